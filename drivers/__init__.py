@@ -1,0 +1,1 @@
+"""Drivers: reached by the runtime through entry points only."""

@@ -1,0 +1,259 @@
+"""The in-process event bus: typed subscriptions over bounded queues.
+
+* ``subscribe(types, maxsize=..., overflow=...)`` returns a :class:`Subscription`, an async
+  iterator over a bounded queue of the events whose class is (a subclass of) one of ``types``.
+* ``publish`` never blocks the publisher. Per subscription, a full queue either drops its oldest
+  event (``drop_oldest``: sensor streams; drops are counted and exposed) or refuses the new one
+  (``never``: decisions and commands) — then :class:`~emobot.errors.QueueFull` is raised to the
+  publisher *and* a ``Fault`` is published, so a loss is never silent.
+* Events from one publisher reach every subscriber in publish order.
+* ``publish_threadsafe`` is the twin for callbacks running in other threads.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+from collections import deque
+from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
+from typing import Literal, TypeVar
+
+import structlog
+
+from emobot.errors import QueueFull
+from emobot.events import Event, Fault
+
+Overflow = Literal["drop_oldest", "never"]
+E = TypeVar("E", bound=Event)
+
+_LOGGER = structlog.get_logger("emobot.bus")
+
+
+class Subscription:
+    """A bounded queue of events for one consumer. Iterate it with ``async for``."""
+
+    __slots__ = (
+        "_bus",
+        "_closed",
+        "_items",
+        "_waiter",
+        "delivered",
+        "drops",
+        "maxsize",
+        "name",
+        "overflow",
+        "types",
+    )
+
+    def __init__(
+        self,
+        bus: Bus,
+        types: tuple[type[Event], ...],
+        maxsize: int,
+        overflow: Overflow,
+        name: str,
+    ) -> None:
+        if maxsize < 1:
+            raise ValueError(f"subscription {name!r}: maxsize must be >= 1, got {maxsize}")
+        self._bus = bus
+        self.types = types
+        self.maxsize = maxsize
+        self.overflow = overflow
+        self.name = name
+        self._items: deque[Event] = deque()
+        self._waiter: asyncio.Future[None] | None = None
+        self._closed = False
+        #: events dropped because the queue was full (``drop_oldest``) or refused (``never``)
+        self.drops = 0
+        self.delivered = 0
+
+    # -- producer side (called by the bus, on the loop thread)
+
+    def _offer(self, event: Event) -> bool:
+        items = self._items
+        if len(items) >= self.maxsize:
+            self.drops += 1
+            if self.overflow == "never":
+                return False
+            items.popleft()
+        items.append(event)
+        waiter = self._waiter
+        if waiter is not None:
+            self._waiter = None
+            if not waiter.done():
+                waiter.set_result(None)
+        return True
+
+    # -- consumer side
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __aiter__(self) -> Subscription:
+        return self
+
+    async def __anext__(self) -> Event:
+        while True:
+            if self._items:
+                self.delivered += 1
+                return self._items.popleft()
+            if self._closed:
+                raise StopAsyncIteration
+            waiter = asyncio.get_running_loop().create_future()
+            self._waiter = waiter
+            try:
+                await waiter
+            finally:
+                if self._waiter is waiter:
+                    self._waiter = None
+
+    def get_nowait(self) -> Event | None:
+        """The next queued event, or None when the queue is empty."""
+        if self._items:
+            self.delivered += 1
+            return self._items.popleft()
+        return None
+
+    def close(self) -> None:
+        """Stop receiving; iteration ends once the queued events are consumed."""
+        if self._closed:
+            return
+        self._closed = True
+        self._bus._remove(self)
+        waiter = self._waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> Subscription:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class Bus:
+    """Publish/subscribe over typed events, single event loop, non-blocking publishers."""
+
+    def __init__(self) -> None:
+        self._subs: list[Subscription] = []
+        # concrete event class -> subscriptions that want it (rebuilt on (un)subscribe)
+        self._routes: dict[type[Event], tuple[Subscription, ...]] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._fault_seq = itertools.count(1)
+        self._closed = False
+        self.published = 0
+
+    def subscribe(
+        self,
+        types: type[Event] | Iterable[type[Event]],
+        *,
+        maxsize: int = 1024,
+        overflow: Overflow = "drop_oldest",
+        name: str = "",
+    ) -> Subscription:
+        """Subscribe to events of ``types`` (and their subclasses)."""
+        wanted = (types,) if isinstance(types, type) else tuple(types)
+        if not wanted:
+            raise ValueError("subscribe() needs at least one event type")
+        sub = Subscription(self, wanted, maxsize, overflow, name or "+".join(t.__name__ for t in wanted))
+        if self._closed:
+            sub._closed = True
+            return sub
+        self._subs.append(sub)
+        self._routes.clear()
+        return sub
+
+    def _remove(self, sub: Subscription) -> None:
+        if sub in self._subs:
+            self._subs.remove(sub)
+            self._routes.clear()
+
+    def _route(self, cls: type[Event]) -> tuple[Subscription, ...]:
+        subs = tuple(s for s in self._subs if issubclass(cls, s.types))
+        self._routes[cls] = subs
+        return subs
+
+    def bind_loop(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
+        """Remember the loop that ``publish_threadsafe`` hands events to."""
+        self._loop = loop or asyncio.get_running_loop()
+
+    def publish(self, event: Event) -> None:
+        """Deliver ``event`` to every matching subscription without blocking.
+
+        Raises:
+            QueueFull: a ``never`` subscription had no room. Every other subscriber still got
+                the event, and a ``Fault`` (code ``queue_full``) was published.
+        """
+        self.published += 1
+        cls = type(event)
+        subs = self._routes.get(cls)
+        if subs is None:
+            subs = self._route(cls)
+        refused: list[Subscription] | None = None
+        for sub in subs:
+            if not sub._offer(event) and sub.overflow == "never":
+                if refused is None:
+                    refused = []
+                refused.append(sub)
+        if refused:
+            names = ", ".join(s.name for s in refused)
+            _LOGGER.error("bus.queue_full", subscriptions=names, event_id=event.event_id, kind=event.kind)
+            if not isinstance(event, Fault):
+                self.publish(
+                    Fault(
+                        t_ns=event.t_ns,
+                        source="emobot.bus",
+                        event_id=f"emobot.bus#{next(self._fault_seq)}",
+                        cause_id=event.event_id,
+                        code="queue_full",
+                        message=f"subscription(s) {names} full: {event.kind} {event.event_id} refused",
+                        severity="critical",
+                        component="bus",
+                    )
+                )
+            raise QueueFull(f"{event.kind} {event.event_id} refused by full subscription(s) {names}")
+
+    def publish_threadsafe(self, event: Event) -> None:
+        """``publish`` from another thread (OpenCV capture, BLE backends, rospy callbacks)."""
+        if self._loop is None:
+            raise RuntimeError("Bus.bind_loop() was not called before publish_threadsafe()")
+        self._loop.call_soon_threadsafe(self._publish_logged, event)
+
+    def _publish_logged(self, event: Event) -> None:
+        try:
+            self.publish(event)
+        except QueueFull:
+            pass  # already reported as a Fault and logged
+
+    def close(self) -> None:
+        """Close every subscription: consumers finish what is queued, then stop."""
+        self._closed = True
+        for sub in list(self._subs):
+            sub.close()
+
+    def stats(self) -> dict[str, dict[str, int]]:
+        """Per-subscription queue length, delivered and dropped counts."""
+        return {
+            s.name: {"queued": len(s), "delivered": s.delivered, "drops": s.drops} for s in self._subs
+        }
+
+
+async def dispatch(
+    sub: AsyncIterator[Event],
+    handler: Callable[[Event], Awaitable[None]],
+    *,
+    component: str,
+) -> None:
+    """Feed every event of ``sub`` to ``handler``, containing and logging its exceptions."""
+    log = _LOGGER.bind(component=component)
+    async for event in sub:
+        try:
+            await handler(event)
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("bus.handler_error", event_id=event.event_id, kind=event.kind)

@@ -1,0 +1,5 @@
+import sys
+
+from emobot.cli import main
+
+sys.exit(main())

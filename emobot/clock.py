@@ -1,0 +1,170 @@
+"""Time, injected: every timestamp and every wait in emobot goes through a :class:`Clock`.
+
+Two implementations:
+
+* :class:`RealClock` — the event loop's monotonic time.
+* :class:`VirtualClock` — an event loop whose time jumps to the next scheduled wake-up as soon
+  as every task is idle (the approach of ``looptime``), so a 36-minute simulated session runs
+  as fast as the CPU allows and is deterministic for a seed. It never jumps while real I/O is
+  ready or while work handed to :meth:`Clock.run_blocking` is still running in a thread.
+
+Use :func:`run` (or :func:`new_event_loop`) to get a loop driven by the wanted clock.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import selectors
+import threading
+import time
+from collections.abc import Callable, Coroutine
+from typing import Any, Literal, Protocol, TypeVar, runtime_checkable
+
+T = TypeVar("T")
+
+ClockMode = Literal["real", "virtual"]
+
+
+@runtime_checkable
+class Clock(Protocol):
+    """What components may ask of time."""
+
+    virtual: bool
+
+    def now_ns(self) -> int:
+        """Current clock time in nanoseconds (monotonic or virtual)."""
+
+    def now_s(self) -> float:
+        """Current clock time in seconds."""
+
+    def wall_ns(self) -> int:
+        """Wall-clock time (Unix epoch ns) matching ``now_ns`` — for headers and file names."""
+
+    async def sleep(self, seconds: float) -> None:
+        """Wait ``seconds`` of clock time."""
+
+    async def run_blocking(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run CPU-heavy or blocking ``fn`` off the loop (inline, deterministically, if virtual)."""
+
+
+class RealClock:
+    """Monotonic time of the running loop; blocking work goes to a thread."""
+
+    virtual = False
+
+    def __init__(self) -> None:
+        self._wall_anchor_ns = time.time_ns() - time.monotonic_ns()
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    def now_s(self) -> float:
+        return time.monotonic()
+
+    def wall_ns(self) -> int:
+        return self._wall_anchor_ns + time.monotonic_ns()
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+
+    async def run_blocking(self, fn: Callable[..., T], *args: Any) -> T:
+        return await asyncio.to_thread(fn, *args)
+
+
+class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
+    """A selector that, instead of sleeping, advances the virtual time by the timeout."""
+
+    def __init__(self, clock: VirtualClock) -> None:
+        super().__init__()
+        self._clock = clock
+
+    def select(self, timeout: float | None = None) -> list[Any]:
+        ready = super().select(0)
+        if ready or timeout == 0:
+            return ready
+        if self._clock._pending_threads:
+            # Something real is still working; wait for it in real time, frozen virtual time.
+            return super().select(0.05 if timeout is None else min(timeout, 0.05))
+        if timeout is None:
+            # Nothing scheduled and nothing ready: a real wait (e.g. for a signal or a socket).
+            return super().select(0.05)
+        self._clock._advance_ns(max(0, round(timeout * 1e9)))
+        return []
+
+
+class VirtualClock:
+    """Virtual time owned by one event loop (see :func:`new_event_loop`)."""
+
+    virtual = True
+
+    def __init__(self, *, start_ns: int = 0, wall_anchor_ns: int | None = None) -> None:
+        self._now_ns = start_ns
+        self._wall_anchor_ns = 1_700_000_000_000_000_000 if wall_anchor_ns is None else wall_anchor_ns
+        self._pending_threads = 0
+        self._lock = threading.Lock()
+
+    def _advance_ns(self, delta_ns: int) -> None:
+        self._now_ns += delta_ns
+
+    def loop_time(self) -> float:
+        return self._now_ns / 1e9
+
+    def now_ns(self) -> int:
+        return self._now_ns
+
+    def now_s(self) -> float:
+        return self._now_ns / 1e9
+
+    def wall_ns(self) -> int:
+        return self._wall_anchor_ns + self._now_ns
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+
+    async def run_blocking(self, fn: Callable[..., T], *args: Any) -> T:
+        # Inline: a thread would finish at an unpredictable virtual time.
+        return fn(*args)
+
+    async def in_thread(self, fn: Callable[..., T], *args: Any) -> T:
+        """Run truly blocking I/O in a thread; virtual time stands still until it returns."""
+        with self._lock:
+            self._pending_threads += 1
+        try:
+            return await asyncio.to_thread(fn, *args)
+        finally:
+            with self._lock:
+                self._pending_threads -= 1
+
+
+class _VirtualLoop(asyncio.SelectorEventLoop):
+    def __init__(self, clock: VirtualClock) -> None:
+        super().__init__(selector=_VirtualSelector(clock))
+        self._virtual_clock = clock
+        # Timers due within this slack fire together; keep it tight for determinism.
+        self._clock_resolution = 1e-9
+
+    def time(self) -> float:
+        return self._virtual_clock.loop_time()
+
+
+def new_event_loop(mode: ClockMode) -> tuple[asyncio.AbstractEventLoop, Clock]:
+    """A fresh event loop and the clock that drives it."""
+    if mode == "virtual":
+        vclock = VirtualClock()
+        return _VirtualLoop(vclock), vclock
+    return asyncio.new_event_loop(), RealClock()
+
+
+def run(main: Callable[[Clock], Coroutine[Any, Any, T]], mode: ClockMode = "real") -> T:
+    """Run ``main(clock)`` to completion on a new loop driven by a ``mode`` clock."""
+    loop, clock = new_event_loop(mode)
+    try:
+        asyncio.set_event_loop(loop)
+        return loop.run_until_complete(main(clock))
+    finally:
+        with contextlib.suppress(Exception):
+            loop.run_until_complete(loop.shutdown_asyncgens())
+            loop.run_until_complete(loop.shutdown_default_executor())
+        asyncio.set_event_loop(None)
+        loop.close()

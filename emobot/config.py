@@ -1,0 +1,257 @@
+"""Configuration: ``config.toml`` -> typed models, with environment overrides.
+
+Layout (every section the design names)::
+
+    seed = 7                     # the run's master seed
+    [clock]        mode = "virtual" | "real"
+    [recording]    dir, enabled, raw_frames, transitions_csv
+    [runtime]      shutdown and restart timings
+    [drivers.NAME] one driver each; ``plugin = "..."`` picks the entry point (default NAME)
+    [interpreters.NAME]  one handler each (eda_arousal, facial_emotion, board_state, ...)
+    [session] [policy] [game]   the handlers of those names
+    [mqtt]         the MQTT bridge driver
+
+Every plugin section may say ``enabled = false``. Plugin sections are validated by the plugin's
+own ``Config`` model (``emobot.plugin.validate_config``) before any task starts.
+
+Environment overrides: ``EMOBOT__SECTION__KEY=value`` (double underscores separate the key
+path; the value is read as a TOML value when it parses as one, else as a string), e.g.
+``EMOBOT__DRIVERS__SIM__SUBJECTS=3`` or ``EMOBOT__CLOCK__MODE=real``.
+
+Errors name the file, the key path (and its line when it can be found) and the problem.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from emobot.errors import ConfigError
+
+ENV_PREFIX = "EMOBOT__"
+
+_Section = ConfigDict(extra="forbid", frozen=True)
+
+
+class ClockConfig(BaseModel):
+    model_config = _Section
+    mode: Literal["virtual", "real"] = "virtual"
+
+
+class RecordingConfig(BaseModel):
+    model_config = _Section
+    enabled: bool = True
+    dir: Path = Path("recordings")
+    #: store camera pixels (PNG, base64) in the JSONL — off by default for privacy
+    raw_frames: bool = False
+    #: also write ``transitions.csv`` (one row per Transition) next to the recordings
+    transitions_csv: bool = True
+    #: event kinds not written (high-rate streams one may not want on disk)
+    exclude_kinds: tuple[str, ...] = ()
+
+
+class RuntimeConfig(BaseModel):
+    model_config = _Section
+    shutdown_timeout_s: float = Field(default=5.0, gt=0)
+    restart_initial_s: float = Field(default=0.5, gt=0)
+    restart_max_s: float = Field(default=30.0, gt=0)
+    #: a driver failing this many times in a row is given up (0 = never)
+    restart_limit: int = Field(default=0, ge=0)
+    watchdog_s: float = Field(default=10.0, gt=0)
+    #: stop once every driver has returned (how the simulator ends a study)
+    exit_when_drivers_done: bool = True
+
+
+class Settings(BaseModel):
+    """The whole configuration file. Plugin sections stay raw until their plugin validates them."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    seed: int = 0
+    clock: ClockConfig = ClockConfig()
+    recording: RecordingConfig = RecordingConfig()
+    runtime: RuntimeConfig = RuntimeConfig()
+    drivers: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    interpreters: dict[str, dict[str, Any]] = Field(default_factory=dict)
+    session: dict[str, Any] | None = None
+    policy: dict[str, Any] | None = None
+    game: dict[str, Any] | None = None
+    mqtt: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class ComponentSpec:
+    """One configured plugin: where it was configured and what it is."""
+
+    group: Literal["emobot.drivers", "emobot.handlers"]
+    name: str  # the instance name, e.g. "head_camera"
+    plugin: str  # the entry-point name, e.g. "camera"
+    where: str  # the key path of its section, e.g. "drivers.head_camera"
+    raw: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class LoadedConfig:
+    settings: Settings
+    path: Path | None
+    raw: dict[str, Any]
+    text: str
+
+    @property
+    def digest(self) -> str:
+        """sha256 of the effective configuration (after overrides), for recording headers."""
+        blob = json.dumps(self.raw, sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()
+
+    def components(self) -> list[ComponentSpec]:
+        """Every enabled plugin section, drivers first, in file order."""
+        specs: list[ComponentSpec] = []
+        s = self.settings
+        for name, raw in s.drivers.items():
+            specs.append(_spec("emobot.drivers", name, raw, f"drivers.{name}"))
+        if s.mqtt is not None:
+            specs.append(_spec("emobot.drivers", "mqtt", s.mqtt, "mqtt"))
+        for name, raw in s.interpreters.items():
+            specs.append(_spec("emobot.handlers", name, raw, f"interpreters.{name}"))
+        for name in ("session", "policy", "game"):
+            raw = getattr(s, name)
+            if raw is not None:
+                specs.append(_spec("emobot.handlers", name, raw, name))
+        return [sp for sp in specs if sp.raw.get("enabled", True) is not False]
+
+    def locate(self, key_path: str) -> int | None:
+        """Best-effort line number of ``key_path`` in the file text."""
+        return locate_key(self.text, key_path)
+
+
+def _spec(group: Any, name: str, raw: dict[str, Any], where: str) -> ComponentSpec:
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{where}: must be a table, got {type(raw).__name__}")
+    raw = dict(raw)
+    plugin = raw.pop("plugin", name)
+    if not isinstance(plugin, str):
+        raise ConfigError(f"{where}.plugin: must be a string, got {plugin!r}")
+    return ComponentSpec(group, name, plugin, where, raw)
+
+
+def locate_key(text: str, key_path: str) -> int | None:
+    """Line (1-based) where the last key of ``key_path`` is set, searching within its table."""
+    if not text:
+        return None
+    parts = [p for p in key_path.split(".") if p]
+    if not parts:
+        return None
+    lines = text.splitlines()
+    # Try the longest table prefix that appears as a [header].
+    for cut in range(len(parts) - 1, -1, -1):
+        table, rest = parts[:cut], parts[cut:]
+        start = 0
+        if table:
+            header = re.compile(r"^\s*\[\s*" + r"\s*\.\s*".join(map(re.escape, table)) + r"\s*\]\s*(#.*)?$")
+            found = [i for i, ln in enumerate(lines) if header.match(ln)]
+            if not found:
+                continue
+            start = found[0] + 1
+        key = re.compile(r"^\s*" + re.escape(rest[0]) + r"\s*=")
+        for i in range(start, len(lines)):
+            if lines[i].lstrip().startswith("[") and i > start - 1 and table:
+                break
+            if key.match(lines[i]):
+                return i + 1
+        if table:
+            return start  # the header line of the table
+    return None
+
+
+def format_validation_error(err: ValidationError, *, prefix: str = "", file: str = "", text: str = "") -> str:
+    """One line per problem: ``file:line: key.path: message (got value)``."""
+    out = []
+    for e in err.errors():
+        path = ".".join(str(p) for p in (prefix.split(".") if prefix else []) + list(e["loc"]))
+        line = locate_key(text, path) if text else None
+        where = f"{file}:{line}" if file and line else file
+        got = "" if e["type"] == "missing" else f" (got {e.get('input')!r})"
+        if e["type"] == "extra_forbidden":
+            msg = "unknown key"
+        else:
+            msg = e["msg"]
+        out.append(f"{where + ': ' if where else ''}{path}: {msg}{got}")
+    return "\n".join(out)
+
+
+def _parse_env_value(value: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {value}")["v"]
+    except tomllib.TOMLDecodeError:
+        return value
+
+
+def apply_env_overrides(raw: dict[str, Any], environ: Mapping[str, str]) -> dict[str, Any]:
+    """A copy of ``raw`` with every ``EMOBOT__A__B=value`` applied as ``raw[a][b] = value``."""
+    out = json.loads(json.dumps(raw, default=str)) if raw else {}
+    for name, value in sorted(environ.items()):
+        if not name.startswith(ENV_PREFIX):
+            continue
+        path = [p.lower() for p in name[len(ENV_PREFIX) :].split("__") if p]
+        if not path:
+            continue
+        node = out
+        for part in path[:-1]:
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"environment {name}: {'.'.join(path)} is not a table in the config")
+            node = nxt
+        node[path[-1]] = _parse_env_value(value)
+    return out
+
+
+def set_key(raw: dict[str, Any], key_path: str, value: Any) -> None:
+    """Set ``a.b.c = value`` in a raw config dict (used for CLI overrides)."""
+    parts = key_path.split(".")
+    node = raw
+    for part in parts[:-1]:
+        node = node.setdefault(part, {})
+    node[parts[-1]] = value
+
+
+def parse(text: str, *, file: str = "<config>", environ: Mapping[str, str] | None = None,
+          overrides: Mapping[str, Any] | None = None, path: Path | None = None) -> LoadedConfig:
+    """Parse TOML text into a :class:`LoadedConfig`.
+
+    Raises:
+        ConfigError: TOML syntax or a value the models refuse; the message names file, line, key.
+    """
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{file}: invalid TOML: {err}") from None
+    raw = apply_env_overrides(raw, os.environ if environ is None else environ)
+    for key, value in (overrides or {}).items():
+        set_key(raw, key, value)
+    try:
+        settings = Settings.model_validate(raw)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, file=file, text=text)) from None
+    return LoadedConfig(settings=settings, path=path, raw=raw, text=text)
+
+
+def load(path: str | os.PathLike[str], *, environ: Mapping[str, str] | None = None,
+         overrides: Mapping[str, Any] | None = None) -> LoadedConfig:
+    """Read and validate a config file (see :func:`parse`)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: config file not found") from None
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read config file: {err.strerror}") from None
+    return parse(text, file=str(p), environ=environ, overrides=overrides, path=p)

@@ -1,0 +1,458 @@
+"""Every event and command that travels on the bus.
+
+Facts (nouns: ``EdaSample``, ``BoardObserved``) and commands (imperatives: ``ShowFace``,
+``ArmMove``) are distinct frozen pydantic models. Each has a ``kind`` literal that
+discriminates the :data:`AnyEvent` union used to (de)serialise recordings, ``t_ns`` from the
+injected clock, the ``source`` that emitted it, an ``event_id`` unique within a run and an
+optional ``cause_id`` naming the event it answers.
+
+Camera frames carry their pixels as an in-memory ``numpy`` reference that is never written
+to JSON unless raw-frame recording asks for it (``context={"raw_frames": True}``).
+"""
+
+from __future__ import annotations
+
+import base64
+from typing import Annotated, Any, ClassVar, Literal, TypeAlias
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    SerializationInfo,
+    SerializerFunctionWrapHandler,
+    TypeAdapter,
+    field_validator,
+    model_serializer,
+)
+
+FaceLabel: TypeAlias = Literal["angry", "happy", "neutral"]
+GameSituation: TypeAlias = Literal["winning", "losing", "drawing"]
+DifficultyChange: TypeAlias = Literal["harder", "easier", "constant"]
+GameResult: TypeAlias = Literal["user_win", "robot_win", "draw", "aborted"]
+Side: TypeAlias = Literal["user", "robot"]
+
+
+class Event(BaseModel):
+    """Base of every bus message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    #: True for commands (exactly one executor each); facts leave it False.
+    is_command: ClassVar[bool] = False
+
+    kind: str
+    t_ns: int = Field(description="clock time (virtual or monotonic) in nanoseconds")
+    source: str = Field(description="emitting component, e.g. 'drivers.e4'")
+    event_id: str = Field(description="unique within a run, e.g. 'drivers.e4#17'")
+    cause_id: str | None = None
+
+
+class Command(Event):
+    """Base of requests addressed to one executor."""
+
+    is_command: ClassVar[bool] = True
+
+
+# --------------------------------------------------------------------------- sensors
+
+
+class EdaSample(Event):
+    """Skin conductance (electrodermal activity), 4 Hz on the E4."""
+
+    kind: Literal["eda_sample"] = "eda_sample"
+    value_us: float = Field(description="skin conductance in microsiemens; NaN when invalid")
+    device_t_s: float | None = None
+
+
+class BvpSample(Event):
+    """Blood volume pulse (photoplethysmograph), 64 Hz on the E4."""
+
+    kind: Literal["bvp_sample"] = "bvp_sample"
+    value: float
+    device_t_s: float | None = None
+
+
+class AccSample(Event):
+    """Three-axis acceleration in g, 32 Hz on the E4 (raw unit 1/64 g)."""
+
+    kind: Literal["acc_sample"] = "acc_sample"
+    x_g: float
+    y_g: float
+    z_g: float
+    device_t_s: float | None = None
+
+
+class TempSample(Event):
+    """Skin temperature in degrees Celsius, 4 Hz on the E4."""
+
+    kind: Literal["temp_sample"] = "temp_sample"
+    value_c: float
+    device_t_s: float | None = None
+
+
+class Frame(Event):
+    """One camera image. ``image`` is an in-memory reference, excluded from JSON by default.
+
+    ``sim_expression`` is set only by the simulator's head camera: the simulated user's true
+    expression, which the face interpreter's sim mode passes through a confusion matrix.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+
+    kind: Literal["frame"] = "frame"
+    camera: str = Field(description="logical camera name, e.g. 'head' or 'arm'")
+    seq: int = Field(ge=0)
+    width: int = Field(ge=0)
+    height: int = Field(ge=0)
+    encoding: Literal["bgr8", "mono8"] = "bgr8"
+    sim_expression: FaceLabel | None = None
+    image: np.ndarray | None = None
+
+    @field_validator("image", mode="before")
+    @classmethod
+    def _decode_image(cls, value: Any) -> Any:
+        if isinstance(value, dict) and "png_b64" in value:
+            import cv2
+
+            data = np.frombuffer(base64.b64decode(value["png_b64"]), dtype=np.uint8)
+            return cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+        return value
+
+    @model_serializer(mode="wrap")
+    def _serialise(
+        self, handler: SerializerFunctionWrapHandler, info: SerializationInfo
+    ) -> dict[str, Any]:
+        image = self.image
+        # The array itself must never reach pydantic's JSON encoder.
+        data = handler(self.model_copy(update={"image": None}))
+        raw = bool(info.context and info.context.get("raw_frames"))
+        if raw and image is not None:
+            import cv2
+
+            ok, png = cv2.imencode(".png", image)
+            data["image"] = {"png_b64": base64.b64encode(png.tobytes()).decode()} if ok else None
+        else:
+            data.pop("image", None)
+        return data
+
+
+# --------------------------------------------------------------------------- interpretation
+
+
+class ScrPeak(Event):
+    """One skin-conductance response: its peak time and onset-to-peak amplitude."""
+
+    kind: Literal["scr_peak"] = "scr_peak"
+    peak_t_ns: int
+    onset_t_ns: int
+    amplitude_us: float = Field(ge=0)
+
+
+class ArousalState(Event):
+    """SCR count over one window of EDA and whether physiological arousal is present."""
+
+    kind: Literal["arousal_state"] = "arousal_state"
+    window_start_ns: int
+    window_end_ns: int
+    n_scr: int = Field(ge=0)
+    present: bool
+    signal: Literal["ok", "no_signal", "stale", "short"] = "ok"
+
+
+class FaceEmotion(Event):
+    """Facial expression read from one head-camera frame (``label`` None: no face found)."""
+
+    kind: Literal["face_emotion"] = "face_emotion"
+    camera: str = "head"
+    frame_seq: int = Field(ge=0)
+    label: FaceLabel | None
+    probs: tuple[float, float, float] | None = Field(
+        default=None, description="angry, happy, neutral"
+    )
+    box: tuple[int, int, int, int] | None = Field(default=None, description="x, y, w, h")
+
+
+class BoardObserved(Event):
+    """A stable arm-camera reading of the 32 playable squares.
+
+    ``pieces`` has one character per square 1..32: ``.`` empty, ``b``/``B`` black man/king,
+    ``w``/``W`` white man/king.
+    """
+
+    kind: Literal["board_observed"] = "board_observed"
+    pieces: str = Field(min_length=32, max_length=32, pattern=r"^[.bBwW]{32}$")
+    confidence: tuple[float, ...] = Field(min_length=32, max_length=32)
+    method: Literal["aruco", "chessboard", "yolo", "sim"] = "aruco"
+
+
+class UserMoved(Event):
+    """A legal user move recognised from the board (standard notation, e.g. ``22x15``)."""
+
+    kind: Literal["user_moved"] = "user_moved"
+    game_id: int = Field(ge=0)
+    move: str
+    fen_before: str
+    fen_after: str
+
+
+class GameStatus(Event):
+    """The game after every change: position, score and situation from the user's side."""
+
+    kind: Literal["game_status"] = "game_status"
+    game_id: int = Field(ge=0)
+    fen: str
+    turn: Side
+    user_color: Literal["black", "white"]
+    user_pieces: int = Field(ge=0)
+    robot_pieces: int = Field(ge=0)
+    score: float = Field(description="user pieces - robot pieces, kings weighted")
+    situation: GameSituation
+    level: int = Field(ge=0)
+    ply: int = Field(ge=0)
+    last_move: str | None = None
+    last_mover: Side | None = None
+    captured: int = Field(default=0, ge=0, description="pieces captured by last_move")
+    over: bool = False
+    result: GameResult | None = None
+    reason: str | None = None
+
+
+class SessionStarted(Event):
+    """A subject's session begins; the recorder opens a new file."""
+
+    kind: Literal["session_started"] = "session_started"
+    subject: str = Field(description="pseudonym, never a real name")
+    session_id: str
+    seeds: dict[str, int] = Field(default_factory=dict)
+
+
+class SessionEnded(Event):
+    """A subject's session is over (all games played, aborted or stopped)."""
+
+    kind: Literal["session_ended"] = "session_ended"
+    subject: str
+    session_id: str
+    reason: str = "completed"
+
+
+class GameStarted(Event):
+    """A new game (episode) begins."""
+
+    kind: Literal["game_started"] = "game_started"
+    game_id: int = Field(ge=0)
+    subject: str
+    user_color: Literal["black", "white"]
+    robot_first: bool
+    level: int = Field(ge=0)
+
+
+# --------------------------------------------------------------------------- decisions
+
+
+class StepStarted(Event):
+    """A decision point: the observed MDP state at the start of a robot turn."""
+
+    kind: Literal["step_started"] = "step_started"
+    subject: str
+    game_id: int = Field(ge=0)
+    step: int = Field(ge=0)
+    state: int = Field(ge=0, lt=18)
+    gs: GameSituation
+    fe: FaceLabel
+    pa: Literal["absent", "present"]
+    n_scr: int = Field(ge=0)
+    level: int = Field(ge=0)
+    terminal: bool = False
+    flags: tuple[str, ...] = ()
+
+
+class RobotAction(Event):
+    """The policy's choice at a decision point."""
+
+    kind: Literal["robot_action"] = "robot_action"
+    subject: str
+    game_id: int = Field(ge=0)
+    step: int = Field(ge=0)
+    state: int = Field(ge=0, lt=18)
+    action: int = Field(ge=0, lt=9)
+    fd: FaceLabel
+    da: DifficultyChange
+    behaviour_prob: float = Field(gt=0, le=1)
+    policy: str
+
+
+class Transition(Event):
+    """One completed (s, a, r, s') of the MDP, logged for offline RL (DESIGN §9)."""
+
+    kind: Literal["transition"] = "transition"
+    subject: str
+    game_id: int = Field(ge=0)
+    step: int = Field(ge=0)
+    state: int = Field(ge=0, lt=18)
+    action: int = Field(ge=0, lt=9)
+    reward: float = Field(ge=-1, le=1)
+    next_state: int = Field(ge=0, lt=18)
+    terminal: bool
+    behaviour_prob: float = Field(gt=0, le=1)
+    level: int = Field(ge=0)
+    game_score: int
+    fe_score: int
+    n_scr: int = Field(ge=0)
+    flags: tuple[str, ...] = ()
+
+
+# --------------------------------------------------------------------------- health
+
+
+class DriverStatus(Event):
+    """Lifecycle and health of a driver (or the robot behind it)."""
+
+    kind: Literal["driver_status"] = "driver_status"
+    driver: str
+    status: Literal["starting", "running", "degraded", "restarting", "stopped", "failed"]
+    detail: str = ""
+    attempt: int = Field(default=0, ge=0)
+    battery: float | None = None
+
+
+class Fault(Event):
+    """Something went wrong that an operator or a handler must know about."""
+
+    kind: Literal["fault"] = "fault"
+    code: str = Field(description="machine-readable, e.g. 'board_mismatch', 'queue_full'")
+    message: str
+    severity: Literal["warning", "error", "critical"] = "error"
+    component: str = ""
+
+
+class ArmStatus(Event):
+    """Progress of an ``ArmMove`` plan, confirmed from the robot's state topics."""
+
+    kind: Literal["arm_status"] = "arm_status"
+    move: str
+    step_index: int = Field(ge=-1, description="-1: the plan as a whole")
+    phase: str = Field(description="e.g. 'ik', 'approach', 'grip', 'release', 'done'")
+    ok: bool
+    detail: str = ""
+
+
+class ShownFace(Event):
+    """The face the robot's display is showing now (confirmation of ``ShowFace``)."""
+
+    kind: Literal["shown_face"] = "shown_face"
+    face: FaceLabel
+    message: str = ""
+
+
+# --------------------------------------------------------------------------- commands
+
+
+class ShowFace(Command):
+    """Display a facial expression and a short message on the robot's screen."""
+
+    kind: Literal["show_face"] = "show_face"
+    face: FaceLabel
+    message: str = Field(default="", max_length=120)
+
+
+class SetDifficulty(Command):
+    """Change the game's difficulty by one level (clamped by game control)."""
+
+    kind: Literal["set_difficulty"] = "set_difficulty"
+    change: DifficultyChange
+
+
+class ArmStep(BaseModel):
+    """One pick or place of an arm plan; ``square`` None with ``bin`` True means the bin."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    action: Literal["pick", "place"]
+    square: int | None = Field(default=None, ge=1, le=32)
+    bin: bool = False
+    piece: Literal["man", "king"] = "man"
+
+
+class ArmMove(Command):
+    """Carry out the robot's checkers move as a pick/place plan over board squares."""
+
+    kind: Literal["arm_move"] = "arm_move"
+    game_id: int = Field(ge=0)
+    move: str = Field(description="standard notation, e.g. '11-15' or '30x23x16'")
+    path: tuple[int, ...] = Field(min_length=2)
+    captures: tuple[int, ...] = ()
+    crown: bool = False
+    steps: tuple[ArmStep, ...] = Field(min_length=2)
+    fen_after: str = ""
+
+
+class Abort(Command):
+    """Stop what is going on now (the game, or the whole session) and make actuators safe."""
+
+    kind: Literal["abort"] = "abort"
+    reason: str = ""
+    scope: Literal["game", "session"] = "game"
+
+
+class SessionControl(Command):
+    """Operator control of the session: pause, resume, or set the next subject's pseudonym."""
+
+    kind: Literal["session_control"] = "session_control"
+    action: Literal["pause", "resume", "set_subject"]
+    subject: str | None = None
+
+
+AnyEvent = Annotated[
+    EdaSample
+    | BvpSample
+    | AccSample
+    | TempSample
+    | Frame
+    | ScrPeak
+    | ArousalState
+    | FaceEmotion
+    | BoardObserved
+    | UserMoved
+    | GameStatus
+    | SessionStarted
+    | SessionEnded
+    | GameStarted
+    | StepStarted
+    | RobotAction
+    | Transition
+    | DriverStatus
+    | Fault
+    | ArmStatus
+    | ShownFace
+    | ShowFace
+    | SetDifficulty
+    | ArmMove
+    | Abort
+    | SessionControl,
+    Field(discriminator="kind"),
+]
+
+EVENT_ADAPTER: TypeAdapter[Any] = TypeAdapter(AnyEvent)
+
+#: kind string -> model class, for every event in :data:`AnyEvent`.
+EVENT_TYPES: dict[str, type[Event]] = {
+    cls.model_fields["kind"].default: cls
+    for cls in (
+        EdaSample, BvpSample, AccSample, TempSample, Frame, ScrPeak, ArousalState,
+        FaceEmotion, BoardObserved, UserMoved, GameStatus, SessionStarted, SessionEnded,
+        GameStarted, StepStarted, RobotAction, Transition, DriverStatus, Fault, ArmStatus,
+        ShownFace, ShowFace, SetDifficulty, ArmMove, Abort, SessionControl,
+    )
+}  # fmt: skip
+
+
+def to_json(event: Event, *, raw_frames: bool = False) -> str:
+    """One JSON line for ``event`` (frames without pixels unless ``raw_frames``)."""
+    return event.model_dump_json(context={"raw_frames": raw_frames})
+
+
+def from_json(line: str | bytes) -> Event:
+    """Parse one JSON event; raises ``pydantic.ValidationError`` on anything malformed."""
+    return EVENT_ADAPTER.validate_json(line)  # type: ignore[no-any-return]

@@ -1,0 +1,170 @@
+"""Plugins: drivers, handlers and policies, found by entry point and validated before start.
+
+A **component** (driver or handler) is a class with
+
+* ``Config`` — a pydantic model (extra keys forbidden) of its own options;
+* ``consumes`` — the event types the runtime feeds to :meth:`Component.handle`;
+* ``emits`` — the event types it may publish (checked by the conformance suite);
+* ``async run()`` — its own long-running work (a driver's read loop); the default waits forever;
+* ``async handle(event)`` — one consumed event; exceptions are contained and logged;
+* ``async safe_stop()`` — actuators make themselves safe here, under the runtime's timeout.
+
+Components publish through their :class:`Context`: ``ctx.emit(EventCls, **fields)`` stamps the
+clock time, the source and a per-component event id.
+
+A **policy** (group ``emobot.policies``) is a class with ``Config`` and
+``act(state) -> (action, behaviour_prob)``; see :class:`Policy`.
+
+Entry-point groups: ``emobot.drivers``, ``emobot.handlers``, ``emobot.policies``. Tests register
+fakes with :func:`register` (no installation needed).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import Any, ClassVar, Literal, Protocol, TypeVar
+
+import structlog
+from pydantic import BaseModel, ConfigDict, ValidationError
+
+from emobot.bus import Bus, Overflow
+from emobot.clock import Clock
+from emobot.errors import PluginError
+from emobot.events import Event
+
+Group = Literal["emobot.drivers", "emobot.handlers", "emobot.policies"]
+GROUPS: tuple[Group, ...] = ("emobot.drivers", "emobot.handlers", "emobot.policies")
+E = TypeVar("E", bound=Event)
+
+
+class PluginConfig(BaseModel):
+    """Base of every plugin's own configuration model."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = True
+
+
+@dataclass
+class Context:
+    """What a component gets from the runtime: bus, clock, its name and a seed."""
+
+    bus: Bus
+    clock: Clock
+    name: str
+    source: str
+    seed: int = 0
+    #: paths and other run-level facts a component may need (output dir, raw-frame flag, ...)
+    run_info: dict[str, Any] = field(default_factory=dict)
+    _seq: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
+
+    @property
+    def log(self) -> Any:
+        return structlog.get_logger(self.source)
+
+    def next_id(self) -> str:
+        return f"{self.source}#{next(self._seq)}"
+
+    def make(self, cls: type[E], /, **fields: Any) -> E:
+        """Build an event stamped with the clock time, this source and a fresh id."""
+        fields.setdefault("t_ns", self.clock.now_ns())
+        return cls(source=self.source, event_id=self.next_id(), **fields)
+
+    def emit(self, cls: type[E], /, **fields: Any) -> E:
+        """Build and publish an event; returns it (e.g. to use its id as a cause)."""
+        event = self.make(cls, **fields)
+        self.bus.publish(event)
+        return event
+
+
+class Component:
+    """Base of drivers and handlers (see the module docstring)."""
+
+    Config: ClassVar[type[PluginConfig]] = PluginConfig
+    consumes: ClassVar[tuple[type[Event], ...]] = ()
+    emits: ClassVar[tuple[type[Event], ...]] = ()
+    #: how the runtime subscribes this component to ``consumes``
+    queue_size: ClassVar[int] = 1024
+    overflow: ClassVar[Overflow] = "never"
+    #: "sensor" components stop first on shutdown, "actuator" ones last (after the bus drains)
+    role: ClassVar[Literal["sensor", "handler", "actuator"]] = "handler"
+
+    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+        self.config = config
+        self.ctx = ctx
+
+    async def run(self) -> None:
+        """Long-running work. Returning ends it; raising restarts a driver with backoff."""
+        await asyncio.Event().wait()
+
+    async def handle(self, event: Event) -> None:
+        """Process one consumed event."""
+
+    async def safe_stop(self) -> None:
+        """Make actuators safe; called once on shutdown under a timeout."""
+
+
+class Policy(Protocol):
+    """A decision rule over the 18 states (``emobot.spaces``) and 9 actions."""
+
+    Config: ClassVar[type[PluginConfig]]
+
+    def __init__(self, config: PluginConfig, *, seed: int) -> None: ...
+
+    def act(self, state: int) -> tuple[int, float]:
+        """The action index for ``state`` and the probability the policy gave it."""
+
+
+_REGISTRY: dict[tuple[str, str], type[Any]] = {}
+
+
+def register(group: Group, name: str, cls: type[Any]) -> None:
+    """Make ``cls`` loadable as ``name`` in ``group`` without installing an entry point."""
+    _REGISTRY[(group, name)] = cls
+
+
+def unregister(group: Group, name: str) -> None:
+    _REGISTRY.pop((group, name), None)
+
+
+def available(group: Group) -> list[str]:
+    """Names loadable in ``group`` (installed entry points and registered fakes)."""
+    names = {ep.name for ep in entry_points(group=group)}
+    names |= {n for g, n in _REGISTRY if g == group}
+    return sorted(names)
+
+
+def load(group: Group, name: str) -> type[Any]:
+    """The plugin class registered as ``name`` in ``group``.
+
+    Raises:
+        PluginError: no such plugin, or importing it failed.
+    """
+    if (group, name) in _REGISTRY:
+        return _REGISTRY[(group, name)]
+    matches = [ep for ep in entry_points(group=group) if ep.name == name]
+    if not matches:
+        known = ", ".join(available(group)) or "none"
+        raise PluginError(f"no plugin named {name!r} in {group} (available: {known})")
+    try:
+        cls = matches[0].load()
+    except Exception as err:  # an import error inside a plugin is the plugin's fault
+        raise PluginError(f"plugin {name!r} ({matches[0].value}) failed to import: {err}") from err
+    if not hasattr(cls, "Config"):
+        raise PluginError(f"plugin {name!r} ({matches[0].value}) has no Config model")
+    return cls  # type: ignore[no-any-return]
+
+
+def validate_config(
+    cls: type[Any], raw: dict[str, Any], *, where: str, file: str = "", text: str = ""
+) -> PluginConfig:
+    """Validate ``raw`` against ``cls.Config``; errors name the file and the key path."""
+    try:
+        return cls.Config.model_validate(raw)  # type: ignore[no-any-return]
+    except ValidationError as err:
+        from emobot.config import format_validation_error
+
+        raise PluginError(format_validation_error(err, prefix=where, file=file, text=text)) from None

@@ -1,0 +1,1 @@
+"""Plugins: reached by the runtime through entry points only."""
