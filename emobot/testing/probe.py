@@ -1,0 +1,112 @@
+"""EventProbe, make_context, ScriptedDriver: the small fakes most tests need."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable, Coroutine, Iterable, Sequence
+from typing import Any, ClassVar, TypeVar
+
+from emobot.bus import Bus
+from emobot.clock import Clock, RealClock, VirtualClock, run
+from emobot.events import Event
+from emobot.plugin import Component, Context, PluginConfig
+
+E = TypeVar("E", bound=Event)
+T = TypeVar("T")
+
+
+class EventProbe:
+    """Collects every event of ``types`` published on ``bus`` (synchronously, never drops).
+
+    The probe hooks the bus's publish path rather than a queue, so it sees events in publish
+    order even when nobody yields to the loop.
+    """
+
+    def __init__(self, bus: Bus, types: type[Event] | Iterable[type[Event]] = Event) -> None:
+        self.types = (types,) if isinstance(types, type) else tuple(types)
+        self.events: list[Event] = []
+        self._bus = bus
+        self._orig = bus.publish
+
+        def publish(event: Event) -> None:
+            if isinstance(event, self.types):
+                self.events.append(event)
+            self._orig(event)
+
+        bus.publish = publish  # type: ignore[method-assign]
+
+    def of(self, cls: type[E]) -> list[E]:
+        """The recorded events of class ``cls``."""
+        return [e for e in self.events if isinstance(e, cls)]
+
+    def kinds(self) -> list[str]:
+        return [e.kind for e in self.events]
+
+    def clear(self) -> None:
+        self.events.clear()
+
+    def close(self) -> None:
+        self._bus.publish = self._orig  # type: ignore[method-assign]
+
+    async def wait_for(self, cls: type[E], n: int = 1, *, timeout_s: float = 5.0,
+                       where: Callable[[E], bool] | None = None) -> list[E]:
+        """Wait (loop time) until ``n`` events of ``cls`` (matching ``where``) were seen."""
+        async with asyncio.timeout(timeout_s):
+            while True:
+                got = [e for e in self.of(cls) if where is None or where(e)]
+                if len(got) >= n:
+                    return got
+                await asyncio.sleep(0.001)
+
+
+def make_context(name: str = "test", *, bus: Bus | None = None, clock: Clock | None = None,
+                 seed: int = 0, source: str | None = None, **run_info: Any) -> Context:
+    """A Context for unit-testing one component.
+
+    Defaults: a fresh bus; the clock of the running loop when it is a virtual-clock loop (see
+    :func:`run_virtual`), else a real clock.
+    """
+    if clock is None:
+        clock = current_clock()
+    return Context(bus=bus or Bus(), clock=clock, name=name,
+                   source=source or f"test.{name}", seed=seed, run_info=dict(run_info))
+
+
+def current_clock() -> Clock:
+    """The clock driving the running loop (virtual if it is a virtual loop, else real)."""
+    try:
+        loop = asyncio.get_running_loop()
+    except RuntimeError:
+        return RealClock()
+    vclock = getattr(loop, "_virtual_clock", None)
+    return vclock if isinstance(vclock, VirtualClock) else RealClock()
+
+
+def run_virtual(main: Callable[[Clock], Coroutine[Any, Any, T]]) -> T:
+    """Run ``main(clock)`` on a fresh virtual-clock loop (for sync tests)."""
+    return run(main, "virtual")
+
+
+class ScriptedConfig(PluginConfig):
+    pass
+
+
+class ScriptedDriver(Component):
+    """Publishes ``script`` — (delay_s, event-factory) pairs — then returns.
+
+    Each factory gets the Context and returns the event (use ``ctx.make``).
+    """
+
+    Config: ClassVar[type[PluginConfig]] = ScriptedConfig
+    role = "sensor"
+
+    def __init__(self, config: PluginConfig, ctx: Context,
+                 script: Sequence[tuple[float, Callable[[Context], Event]]] = ()) -> None:
+        super().__init__(config, ctx)
+        self.script = list(script)
+
+    async def run(self) -> None:
+        for delay_s, factory in self.script:
+            if delay_s > 0:
+                await self.ctx.clock.sleep(delay_s)
+            self.ctx.bus.publish(factory(self.ctx))
