@@ -105,11 +105,21 @@ class LoadedConfig:
     path: Path | None
     raw: dict[str, Any]
     text: str
+    file: str = ""
+
+    @property
+    def behaviour(self) -> dict[str, Any]:
+        """The effective configuration minus where outputs go (which changes no decision)."""
+        data = json.loads(json.dumps(self.raw, default=str))
+        rec = data.get("recording")
+        if isinstance(rec, dict):
+            rec.pop("dir", None)
+        return data
 
     @property
     def digest(self) -> str:
-        """sha256 of the effective configuration (after overrides), for recording headers."""
-        blob = json.dumps(self.raw, sort_keys=True, default=str).encode()
+        """sha256 of :attr:`behaviour`, for recording headers."""
+        blob = json.dumps(self.behaviour, sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()
 
     def components(self) -> list[ComponentSpec]:
@@ -151,16 +161,23 @@ def locate_key(text: str, key_path: str) -> int | None:
     if not parts:
         return None
     lines = text.splitlines()
+
+    def header_line(table: list[str]) -> int | None:
+        pat = re.compile(r"^\s*\[\s*" + r"\s*\.\s*".join(map(re.escape, table)) + r"\s*\]\s*(#.*)?$")
+        return next((i for i, ln in enumerate(lines) if pat.match(ln)), None)
+
+    whole = header_line(parts)
+    if whole is not None:
+        return whole + 1
     # Try the longest table prefix that appears as a [header].
     for cut in range(len(parts) - 1, -1, -1):
         table, rest = parts[:cut], parts[cut:]
         start = 0
         if table:
-            header = re.compile(r"^\s*\[\s*" + r"\s*\.\s*".join(map(re.escape, table)) + r"\s*\]\s*(#.*)?$")
-            found = [i for i, ln in enumerate(lines) if header.match(ln)]
-            if not found:
+            found = header_line(table)
+            if found is None:
                 continue
-            start = found[0] + 1
+            start = found + 1
         key = re.compile(r"^\s*" + re.escape(rest[0]) + r"\s*=")
         for i in range(start, len(lines)):
             if lines[i].lstrip().startswith("[") and i > start - 1 and table:
@@ -241,7 +258,17 @@ def parse(text: str, *, file: str = "<config>", environ: Mapping[str, str] | Non
         settings = Settings.model_validate(raw)
     except ValidationError as err:
         raise ConfigError(format_validation_error(err, file=file, text=text)) from None
-    return LoadedConfig(settings=settings, path=path, raw=raw, text=text)
+    return LoadedConfig(settings=settings, path=path, raw=raw, text=text, file=file)
+
+
+def from_mapping(raw: Mapping[str, Any], *, file: str = "<config>") -> LoadedConfig:
+    """A :class:`LoadedConfig` from an already-parsed mapping (e.g. a recording's header)."""
+    data = json.loads(json.dumps(dict(raw), default=str))
+    try:
+        settings = Settings.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(format_validation_error(err, file=file)) from None
+    return LoadedConfig(settings=settings, path=None, raw=data, text="", file=file)
 
 
 def load(path: str | os.PathLike[str], *, environ: Mapping[str, str] | None = None,

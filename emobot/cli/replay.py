@@ -1,0 +1,123 @@
+"""``emobot replay FILE [--speed X] [--check]``: feed a recording back through the handlers.
+
+The replay driver republishes the recording's *sensor-level* facts (E4 samples, camera frames,
+arm and display confirmations, session start/end, operator commands) and the handlers of the
+recorded configuration run again. Handlers that need camera pixels the recording does not hold
+(frames are stored without pixels unless raw-frame recording was on) are not re-run: their
+recorded outputs are republished instead. ``--check`` compares every re-derived ``StepStarted``,
+``RobotAction`` and ``Transition`` with the recorded one and reports the first difference
+(exit 1), or confirms they are identical (exit 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from emobot.clock import Clock, run
+from emobot.config import from_mapping
+from emobot.events import Event, Frame, RobotAction, StepStarted, Transition
+from emobot.recording.reader import read_recording
+
+SENSOR_KINDS = (
+    "eda_sample", "bvp_sample", "acc_sample", "temp_sample", "frame", "arm_status", "shown_face",
+    "session_started", "session_ended", "driver_status", "session_control", "abort",
+)  # fmt: skip
+CHECKED = (StepStarted, RobotAction, Transition)
+IGNORED_FIELDS = {"event_id", "cause_id"}
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("replay", help="replay a recording through the handlers")
+    p.add_argument("file", type=Path)
+    p.add_argument("--speed", type=float, default=0.0,
+                   help="0: as fast as possible on the virtual clock (default); N: N x real time")
+    p.add_argument("--check", action="store_true",
+                   help="verify that the decisions come out identical (exit 1 on the first difference)")
+    p.set_defaults(func=_run)
+
+
+def plan(header: dict[str, Any]) -> tuple[Any, list[Any], tuple[str, ...]]:
+    """The config, prepared handlers and republished kinds for replaying a recording."""
+    from emobot.runtime import prepare
+
+    raw = dict(header.get("config") or {})
+    raw["drivers"] = {}
+    raw.pop("mqtt", None)
+    raw["recording"] = {**(raw.get("recording") or {}), "enabled": False}
+    raw["clock"] = {"mode": "virtual"}
+    loaded = from_mapping(raw, file=f"{header.get('session_id', 'recording')} header config")
+    prepared = prepare(loaded)
+    raw_frames = bool((header.get("config") or {}).get("recording", {}).get("raw_frames"))
+    kinds = list(SENSOR_KINDS)
+    keep = []
+    for p in prepared:
+        needs_pixels = Frame in p.cls.consumes and getattr(p.config, "mode", "model") != "sim"
+        if needs_pixels and not raw_frames:
+            kinds += [cls.model_fields["kind"].default for cls in p.cls.emits
+                      if "kind" in getattr(cls, "model_fields", {})]
+            continue
+        keep.append(p)
+    return loaded, keep, tuple(dict.fromkeys(kinds))
+
+
+def _diff(a: Event, b: Event) -> str:
+    da, db = a.model_dump(), b.model_dump()
+    for key in da:
+        if key in IGNORED_FIELDS:
+            continue
+        if da[key] != db.get(key):
+            return f"{key}: recorded {da[key]!r}, replayed {db.get(key)!r}"
+    return "identical"
+
+
+def _run(args: argparse.Namespace) -> int:
+    recording = read_recording(args.file)
+    loaded, prepared, kinds = plan(recording.header)
+    from emobot.plugin import Context
+    from emobot.recording.replay import ReplayConfig, ReplayDriver
+    from emobot.runtime import App
+    from emobot.testing.probe import EventProbe
+
+    probes: list[EventProbe] = []
+
+    def replay(ctx: Context) -> ReplayDriver:
+        return ReplayDriver(ReplayConfig(path=str(args.file), speed=args.speed, kinds=kinds), ctx)
+
+    async def main(clock: Clock) -> int:
+        app = App(loaded, clock, prepared=prepared, extra=[("replay", replay)], record=False,
+                  on_bus=lambda bus: probes.append(EventProbe(bus, CHECKED)))
+        return await app.run()
+
+    mode = "virtual" if args.speed == 0 else "real"
+    run(main, mode)
+    derived = probes[0].events
+    for p in recording.problems:
+        print(f"{args.file}: {p}", file=sys.stderr)
+    if not args.check:
+        print(f"replayed {args.file}: {len(derived)} decisions re-derived")
+        return 0
+    expected = [(n, e) for n, e in recording.numbered() if isinstance(e, CHECKED)]
+    for i, (lineno, want) in enumerate(expected):
+        if i >= len(derived):
+            print(f"{args.file}:{lineno}: recorded {want.kind} (step {getattr(want, 'step', '?')}) "
+                  "was not re-derived", file=sys.stderr)
+            return 1
+        got = derived[i]
+        if type(got) is not type(want):
+            print(f"{args.file}:{lineno}: recorded {want.kind}, replay produced {got.kind}", file=sys.stderr)
+            return 1
+        d = _diff(want, got)
+        if d != "identical":
+            print(f"{args.file}:{lineno}: {want.kind} {want.event_id} differs: {d}", file=sys.stderr)
+            return 1
+    if len(derived) > len(expected):
+        extra = derived[len(expected)]
+        print(f"{args.file}: replay produced an extra {extra.kind} after the last recorded one",
+              file=sys.stderr)
+        return 1
+    print(f"{args.file}: {len(expected)} decisions re-derived identically "
+          f"({sum(isinstance(e, Transition) for _, e in expected)} transitions)")
+    return 0

@@ -1,0 +1,133 @@
+"""The recorder: the runtime's own subscriber that writes every event to disk.
+
+One file per subject session (opened on ``SessionStarted``, closed on ``SessionEnded``), named
+``<subject>-<session_id>.jsonl``; events outside any session go to a ``daemon-<time>.jsonl``
+file created only when such an event arrives. ``Transition`` events are also appended to
+``transitions.csv``. Nothing is dropped: the subscription never overflows silently.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+import structlog
+
+from emobot import __version__
+from emobot.bus import Bus, Subscription
+from emobot.clock import Clock
+from emobot.events import Event, SessionEnded, SessionStarted, Transition
+from emobot.recording.transitions import TransitionsCsv
+from emobot.recording.writer import RecordingWriter
+
+_LOGGER = structlog.get_logger("emobot.recording")
+_SAFE = re.compile(r"[^A-Za-z0-9_.-]+")
+
+
+def _safe(name: str) -> str:
+    return _SAFE.sub("_", name)[:80] or "unnamed"
+
+
+class Recorder:
+    """Writes the events of ``bus`` under ``directory``."""
+
+    def __init__(self, bus: Bus, clock: Clock, directory: Path, *, config_digest: str,
+                 config: dict[str, Any], seed: int, raw_frames: bool = False,
+                 transitions_csv: bool = True, exclude_kinds: tuple[str, ...] = ()) -> None:
+        self.directory = Path(directory)
+        self.clock = clock
+        self.config_digest = config_digest
+        self.config = config
+        self.seed = seed
+        self.raw_frames = raw_frames
+        self.exclude = frozenset(exclude_kinds)
+        self.want_csv = transitions_csv
+        self.subscription: Subscription = bus.subscribe(Event, maxsize=1_000_000, overflow="never",
+                                                        name="recorder")
+        self._session: RecordingWriter | None = None
+        self._daemon: RecordingWriter | None = None
+        self._csv: TransitionsCsv | None = None
+        self.files: list[Path] = []
+        self.events_written = 0
+
+    def _header(self, **extra: Any) -> dict[str, Any]:
+        return {
+            "software_version": __version__,
+            "config_digest": self.config_digest,
+            "config": self.config,
+            "seed": self.seed,
+            "clock": "virtual" if self.clock.virtual else "real",
+            "wall_anchor_ns": self.clock.wall_ns(),
+            "mono_anchor_ns": self.clock.now_ns(),
+            **extra,
+        }
+
+    def _open(self, name: str, **extra: Any) -> RecordingWriter:
+        path = self.directory / name
+        n = 1
+        while path.exists():  # never clobber an earlier recording
+            n += 1
+            path = self.directory / name.replace(".jsonl", f"-{n}.jsonl")
+        writer = RecordingWriter(path, self._header(**extra), raw_frames=self.raw_frames)
+        self.files.append(path)
+        _LOGGER.info("recording.opened", file=str(path))
+        return writer
+
+    def write(self, event: Event) -> None:
+        if isinstance(event, SessionStarted):
+            self._close_session()
+            self._session = self._open(
+                f"{_safe(event.subject)}-{_safe(event.session_id)}.jsonl",
+                subject=event.subject, session_id=event.session_id, seeds=event.seeds,
+            )
+        if isinstance(event, Transition) and self.want_csv:
+            if self._csv is None:
+                self._csv = TransitionsCsv(self.directory / "transitions.csv")
+                self.files.append(self._csv.path)
+            self._csv.write(event)
+        if event.kind not in self.exclude:
+            target = self._session
+            if target is None:
+                if self._daemon is None:
+                    stamp = self.clock.wall_ns() // 1_000_000_000
+                    self._daemon = self._open(f"daemon-{stamp}.jsonl", subject=None)
+                target = self._daemon
+            target.write(event)
+            self.events_written += 1
+        if isinstance(event, SessionEnded):
+            self._close_session()
+
+    def _close_session(self) -> None:
+        if self._session is not None:
+            self._session.close()
+            _LOGGER.info("recording.closed", file=str(self._session.path), lines=self._session.lines)
+            self._session = None
+
+    def drain(self) -> int:
+        """Write everything queued now (without waiting); returns the count."""
+        n = 0
+        while (event := self.subscription.get_nowait()) is not None:
+            self.write(event)
+            n += 1
+        return n
+
+    async def run(self) -> None:
+        async for event in self.subscription:
+            try:
+                self.write(event)
+            except OSError:
+                _LOGGER.exception("recording.write_failed", event_id=event.event_id)
+                raise
+
+    def close(self) -> None:
+        """Write what is queued, then flush and fsync every open file."""
+        self.drain()
+        self.subscription.close()
+        self._close_session()
+        if self._daemon is not None:
+            self._daemon.close()
+            self._daemon = None
+        if self._csv is not None:
+            self._csv.close()
+            self._csv = None

@@ -1,0 +1,55 @@
+"""Append-only JSONL recording writer (header + one event per line, 0600, flushed per line)."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from emobot.events import Event, to_json
+
+SCHEMA = "emobot.recording"
+SCHEMA_VERSION = 1
+
+
+class RecordingWriter:
+    """Writes one recording file. Every line is flushed as written; ``close`` fsyncs."""
+
+    def __init__(self, path: str | os.PathLike[str], header: dict[str, Any], *,
+                 raw_frames: bool = False) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.raw_frames = raw_frames
+        # O_EXCL: never append to (or clobber) someone else's recording.
+        fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        os.fchmod(fd, 0o600)  # the umask must not widen it
+        self._file = os.fdopen(fd, "w", encoding="utf-8", newline="\n")
+        self.lines = 0
+        full = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, **header}
+        self._write_line(json.dumps(full, sort_keys=True, default=str))
+
+    def _write_line(self, line: str) -> None:
+        self._file.write(line + "\n")
+        self._file.flush()
+        self.lines += 1
+
+    def write(self, event: Event) -> None:
+        self._write_line(to_json(event, raw_frames=self.raw_frames))
+
+    def close(self) -> None:
+        if self._file.closed:
+            return
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._file.closed
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

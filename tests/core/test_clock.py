@@ -1,0 +1,68 @@
+"""The virtual clock jumps over idle time and is deterministic."""
+
+import asyncio
+import time
+
+from emobot.clock import RealClock, new_event_loop, run
+
+
+def test_virtual_clock_skips_idle_time():
+    async def main(clock):
+        t0 = clock.now_ns()
+        await clock.sleep(3600)
+        return clock.now_ns() - t0
+
+    wall = time.perf_counter()
+    elapsed = run(main, "virtual")
+    assert elapsed == 3600 * 10**9
+    assert time.perf_counter() - wall < 1.0
+
+
+def test_virtual_clock_orders_concurrent_sleepers_deterministically():
+    async def main(clock):
+        log = []
+
+        async def sleeper(name, delays):
+            for d in delays:
+                await clock.sleep(d)
+                log.append((clock.now_ns(), name))
+
+        await asyncio.gather(sleeper("a", [0.5, 1.0, 0.25]), sleeper("b", [0.75, 0.75]),
+                             sleeper("c", [2.0]))
+        return log
+
+    first = run(main, "virtual")
+    assert first == run(main, "virtual")
+    assert [t for t, _ in first] == sorted(t for t, _ in first)
+    assert first[-1][0] == 2 * 10**9
+
+
+def test_virtual_clock_waits_for_real_threads_without_advancing():
+    async def main(clock):
+        t0 = clock.now_ns()
+        result = await clock.in_thread(lambda: (time.sleep(0.05), 42)[1])
+        return result, clock.now_ns() - t0
+
+    result, advanced = run(main, "virtual")
+    assert result == 42 and advanced == 0
+
+
+def test_virtual_timeouts_fire_in_virtual_time():
+    async def main(clock):
+        try:
+            async with asyncio.timeout(10):
+                await asyncio.Event().wait()
+        except TimeoutError:
+            return clock.now_s()
+        return None
+
+    assert run(main, "virtual") == 10.0
+
+
+def test_real_clock_is_monotonic():
+    loop, clock = new_event_loop("real")
+    loop.close()
+    assert isinstance(clock, RealClock)
+    a = clock.now_ns()
+    assert clock.now_ns() >= a
+    assert abs(clock.wall_ns() - time.time_ns()) < 10**9

@@ -1,0 +1,60 @@
+"""Events are frozen, strict, and survive a JSON round trip through the union."""
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from emobot import events as ev
+
+
+def _base(**kw):
+    return {"t_ns": 5, "source": "test", "event_id": "test#1", **kw}
+
+
+def test_every_kind_is_in_the_union_exactly_once():
+    kinds = [cls.model_fields["kind"].default for cls in ev.EVENT_TYPES.values()]
+    assert len(kinds) == len(set(kinds))
+    for kind, cls in ev.EVENT_TYPES.items():
+        assert cls.model_config["frozen"] is True
+        assert cls.model_config["extra"] == "forbid"
+        assert kind == cls.model_fields["kind"].default
+
+
+def test_commands_and_facts_are_distinct():
+    assert ev.ShowFace.is_command and ev.ArmMove.is_command and ev.SetDifficulty.is_command
+    assert not ev.EdaSample.is_command and not ev.Transition.is_command
+
+
+def test_round_trip_keeps_type_and_fields():
+    e = ev.Transition(**_base(), subject="S01", game_id=0, step=3, state=4, action=5, reward=0.5,
+                      next_state=6, terminal=False, behaviour_prob=1 / 9, level=3, game_score=1,
+                      fe_score=0, n_scr=2, flags=("stale_eda",))
+    back = ev.from_json(ev.to_json(e))
+    assert type(back) is ev.Transition and back == e
+
+
+def test_frozen_and_extra_forbidden():
+    e = ev.EdaSample(**_base(), value_us=1.0)
+    with pytest.raises(ValidationError):
+        e.value_us = 2.0  # type: ignore[misc]
+    with pytest.raises(ValidationError):
+        ev.EdaSample(**_base(), value_us=1.0, unexpected=1)
+    with pytest.raises(ValidationError):
+        ev.from_json('{"kind": "no_such_kind", "t_ns": 1, "source": "x", "event_id": "x"}')
+
+
+def test_frames_carry_pixels_in_memory_only_unless_asked():
+    img = np.arange(4 * 5 * 3, dtype=np.uint8).reshape(4, 5, 3)
+    f = ev.Frame(**_base(), camera="arm", seq=1, width=5, height=4, image=img)
+    plain = ev.to_json(f)
+    assert "image" not in plain and "png" not in plain
+    assert ev.from_json(plain).image is None
+    raw = ev.from_json(ev.to_json(f, raw_frames=True))
+    assert np.array_equal(raw.image, img)
+
+
+def test_board_observed_validates_the_pieces_string():
+    with pytest.raises(ValidationError):
+        ev.BoardObserved(**_base(), pieces="x" * 32, confidence=(1.0,) * 32)
+    ok = ev.BoardObserved(**_base(), pieces="b" * 12 + "." * 8 + "w" * 12, confidence=(1.0,) * 32)
+    assert ev.from_json(ev.to_json(ok)) == ok

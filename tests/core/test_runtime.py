@@ -1,0 +1,212 @@
+"""Runtime: lifecycle, restarts, contained handler errors, determinism, SIGTERM, sd_notify."""
+
+import asyncio
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from typing import ClassVar
+
+import pytest
+
+from emobot.clock import run
+from emobot.config import parse
+from emobot.events import DriverStatus, EdaSample, Event, ScrPeak, SessionEnded, SessionStarted
+from emobot.plugin import Component, PluginConfig, register, unregister
+from emobot.recording import RecordingWriter, read_recording
+from emobot.runtime import App, sd_notify
+
+
+class TickerConfig(PluginConfig):
+    n: int = 20
+    period_s: float = 0.25
+    fail_first: int = 0
+
+
+class Ticker(Component):
+    """A fake sensor: a session of n EDA samples whose values come from a seeded RNG."""
+
+    Config = TickerConfig
+    emits: ClassVar = (EdaSample, SessionStarted, SessionEnded)
+    role = "sensor"
+    failures: ClassVar[int] = 0
+
+    async def run(self):
+        import random
+
+        cfg = self.config
+        if Ticker.failures < cfg.fail_first:
+            Ticker.failures += 1
+            raise ConnectionError("device went away")
+        rng = random.Random(self.ctx.seed)
+        self.ctx.emit(SessionStarted, subject="S01", session_id="s1")
+        for _ in range(cfg.n):
+            await self.ctx.clock.sleep(cfg.period_s)
+            self.ctx.emit(EdaSample, value_us=round(rng.uniform(1, 2), 6))
+        self.ctx.emit(SessionEnded, subject="S01", session_id="s1")
+
+
+class Peaker(Component):
+    """A fake interpreter: one ScrPeak per sample above 1.5; raises on exactly 1.9-ish values."""
+
+    consumes: ClassVar = (EdaSample,)
+    emits: ClassVar = (ScrPeak,)
+
+    async def handle(self, event: Event):
+        if event.value_us > 1.9:
+            raise ValueError("bad sample")
+        if event.value_us > 1.5:
+            self.ctx.emit(ScrPeak, peak_t_ns=event.t_ns, onset_t_ns=event.t_ns,
+                          amplitude_us=event.value_us - 1.5, cause_id=event.event_id)
+
+
+@pytest.fixture(autouse=True)
+def plugins():
+    register("emobot.drivers", "ticker", Ticker)
+    register("emobot.handlers", "peaker", Peaker)
+    Ticker.failures = 0
+    yield
+    unregister("emobot.drivers", "ticker")
+    unregister("emobot.handlers", "peaker")
+
+
+def config(tmp_path, seed=1, extra=""):
+    return parse(f"""
+seed = {seed}
+[recording]
+dir = "{tmp_path}"
+[runtime]
+restart_initial_s = 0.1
+[drivers.ticker]
+n = 40
+{extra}
+[interpreters.peaker]
+""", environ={})
+
+
+def run_app(loaded):
+    async def main(clock):
+        app = App(loaded, clock)
+        code = await app.run()
+        return code, app
+
+    return run(main, "virtual")
+
+
+def test_runs_to_completion_records_and_stops_cleanly(tmp_path):
+    code, app = run_app(config(tmp_path))
+    assert code == 0 and app.stop_reason == "all drivers finished"
+    files = sorted(tmp_path.glob("S01-*.jsonl"))
+    assert len(files) == 1
+    events = read_recording(files[0]).events()
+    kinds = [e.kind for e in events]
+    assert kinds[0] == "session_started" and kinds[-1] == "session_ended"
+    assert kinds.count("eda_sample") == 40
+    peaks = [e for e in events if e.kind == "scr_peak"]
+    assert peaks and all(p.cause_id.startswith("drivers.ticker#") for p in peaks)
+
+
+def test_same_seed_gives_byte_identical_recordings(tmp_path):
+    a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
+    run_app(config(a, seed=5))
+    run_app(config(b, seed=5))
+    run_app(config(c, seed=6))
+    fa, fb, fc = (next(d.glob("S01-*.jsonl")).read_bytes() for d in (a, b, c))
+    assert fa == fb
+    assert fa != fc
+
+
+def test_failing_driver_is_restarted_with_backoff_and_reports_status(tmp_path):
+    code, app = run_app(config(tmp_path, extra="fail_first = 3"))
+    assert code == 0
+    daemon = next(tmp_path.glob("daemon-*.jsonl"))
+    statuses = [e for e in read_recording(daemon) if isinstance(e, DriverStatus)]
+    assert [s.attempt for s in statuses] == [1, 2, 3]
+    assert all(s.status == "restarting" and "device went away" in s.detail for s in statuses)
+    # the backoff grew: restarts are spread out in (virtual) time
+    gaps = [b.t_ns - a.t_ns for a, b in zip(statuses, statuses[1:], strict=False)]
+    assert all(g > 0 for g in gaps)
+    assert len(next(tmp_path.glob("S01-*.jsonl")).read_text().splitlines()) > 40
+
+
+def test_handler_exception_does_not_stop_the_run(tmp_path):
+    # seed 3's stream contains values > 1.9 (the handler raises on those) and still completes
+    code, app = run_app(config(tmp_path, seed=3))
+    events = read_recording(next(tmp_path.glob("S01-*.jsonl"))).events()
+    assert code == 0 and any(e.kind == "eda_sample" and e.value_us > 1.9 for e in events)
+    assert events[-1].kind == "session_ended"
+
+
+def test_empty_configuration_starts_and_exits_cleanly(tmp_path):
+    loaded = parse(f"[recording]\ndir = '{tmp_path}'\n", environ={})
+    code, app = run_app(loaded)
+    assert code == 0 and list(tmp_path.iterdir()) == []
+
+
+def test_sd_notify_sends_datagrams(tmp_path):
+    path = str(tmp_path / "notify.sock")
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(path)
+    try:
+        assert sd_notify("READY=1", environ={"NOTIFY_SOCKET": path})
+        assert server.recv(64) == b"READY=1"
+        assert not sd_notify("READY=1", environ={})
+    finally:
+        server.close()
+
+
+def _long_recording(path, seconds=600):
+    with RecordingWriter(path, {"subject": "S09"}) as w:
+        w.write(SessionStarted(t_ns=0, source="drivers.e4", event_id="e#0", subject="S09", session_id="long"))
+        for i in range(1, seconds * 4):
+            w.write(EdaSample(t_ns=i * 250_000_000, source="drivers.e4", event_id=f"e#{i}", value_us=1.0))
+
+
+def test_sigterm_during_recording_leaves_a_complete_readable_file(tmp_path):
+    """The real CLI, real clock: SIGTERM mid-session → exit 0, every line complete, watchdog pinged."""
+    source = tmp_path / "source.jsonl"
+    _long_recording(source)
+    out = tmp_path / "out"
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(f"""
+[clock]
+mode = "real"
+[recording]
+dir = "{out}"
+[runtime]
+watchdog_s = 0.2
+[drivers.replay]
+path = "{source}"
+speed = 1.0
+""")
+    notify = tmp_path / "n.sock"
+    server = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    server.bind(str(notify))
+    server.settimeout(20)
+    env = {**os.environ, "NOTIFY_SOCKET": str(notify)}
+    proc = subprocess.Popen([sys.executable, "-m", "emobot.cli", "--log-format", "json", "run",
+                             "--config", str(cfg)], env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        messages = set()
+        deadline = time.monotonic() + 20
+        while not {"READY=1", "WATCHDOG=1"} <= messages and time.monotonic() < deadline:
+            messages.add(server.recv(64).decode())
+        assert {"READY=1", "WATCHDOG=1"} <= messages
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+        server.close()
+    assert proc.returncode == 0, err
+    rec_file = next(out.glob("S09-*.jsonl"))
+    rec = read_recording(rec_file)
+    events = rec.events()
+    assert rec.problems == []
+    assert rec_file.read_bytes().endswith(b"\n")
+    assert 2 <= len(events) < 600 * 4  # stopped mid-session
+    assert "runtime.stopped" in err and "SIGTERM" in err
