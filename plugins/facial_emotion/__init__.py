@@ -1,0 +1,1 @@
+"""Facial-emotion interpreter: head-camera frames → ``FaceEmotion`` (see ``handler``)."""

@@ -1,0 +1,191 @@
+"""Facial-emotion interpreter: head-camera ``Frame`` → ``FaceEmotion`` (angry / happy / neutral).
+
+A thin adapter over :mod:`emobot.perception.face`. It consumes the frames of one camera
+(``camera``, default ``"head"``) from a small drop-oldest queue — frames are a sensor stream,
+and a stale frame is worth less than the next one — and runs detection, cropping and the
+ONNX classifier off the event loop through ``ctx.clock.run_blocking``. Each frame it handles
+gives one ``FaceEmotion``; ``label`` None means no face (or no usable pixels).
+
+Modes
+-----
+``mode = "model"`` (default) runs the real pipeline on every frame. The model (the cached
+mini-Xception from ``emobot models fetch``, or ``model_path``) is loaded at start; if it cannot
+be, one ``Fault`` (``face_model_unavailable``) says why and what to run, and frames are then
+ignored — the daemon keeps going, and the session falls back to the last known / neutral face.
+
+``mode = "sim"``: frames the simulator tags with ``sim_expression`` (the simulated user's true
+expression; such frames carry few or no pixels) are not looked at. Instead the *reported* label
+is drawn from row ``sim_expression`` of a 3×3 confusion matrix (rows: true angry/happy/neutral,
+columns: reported), after a no-face draw with probability ``no_face_rate``; the probabilities
+are a Dirichlet draw around the reported label (concentration ``sim_concentration`` on it, 1 on
+the others; the label's entry is made the largest). The RNG is seeded from ``ctx.seed``, so a
+simulated session is reproducible. Untagged frames still go through the model.
+
+Default confusion matrix (rows true, columns reported; angry, happy, neutral)::
+
+    angry   0.56  0.06  0.38
+    happy   0.03  0.86  0.11
+    neutral 0.22  0.20  0.58
+
+Why these numbers: mini-Xception's published FER2013 test accuracy is about 66% (Arriaga et
+al., 2017, "Real-time convolutional neural networks for emotion and gender classification").
+The diagonal averages 0.667 so the simulated reader is about that good on a balanced stream.
+The shape follows the usual FER2013 pattern: happy is by far the easiest class (~0.86), angry
+is read as neutral more often than as happy, and neutral is the least distinct of the three
+(its errors spread over both). These values were not fitted on data here; they are a
+deliberately imperfect stand-in that a lab should replace with its own measured matrix.
+``no_face_rate`` 0.05 stands for frames where the user looks down at the board.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+from typing import Any, ClassVar, Literal
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from emobot.errors import EmobotError
+from emobot.events import Event, FaceEmotion, Fault, Frame
+from emobot.perception.face import (
+    LABELS,
+    EmotionClassifier,
+    FaceDetector,
+    FacePipeline,
+    FaceResult,
+    InvalidImage,
+)
+from emobot.plugin import Component, Context, PluginConfig
+
+Row = tuple[float, float, float]
+
+DEFAULT_CONFUSION: tuple[Row, Row, Row] = (
+    (0.56, 0.06, 0.38),
+    (0.03, 0.86, 0.11),
+    (0.22, 0.20, 0.58),
+)
+
+
+class FacialEmotionConfig(PluginConfig):
+    """Options of the facial-emotion interpreter (``[interpreters.facial_emotion]``)."""
+
+    mode: Literal["model", "sim"] = "model"
+    #: only frames of this camera are interpreted
+    camera: str = "head"
+    #: ONNX model; None: the cached mini-Xception (``emobot models fetch``)
+    model_path: Path | None = None
+    min_face_px: int = Field(default=48, ge=16, description="smallest face side searched for")
+    margin: float = Field(default=0.1, ge=0, le=1, description="crop margin per side, × box")
+    redetect_interval: int = Field(default=10, ge=1,
+                                   description="frames between full-frame searches")
+    confusion: tuple[Row, Row, Row] = DEFAULT_CONFUSION
+    no_face_rate: float = Field(default=0.05, ge=0, le=1)
+    sim_concentration: float = Field(default=8.0, gt=0)
+
+    @field_validator("confusion")
+    @classmethod
+    def _rows_are_distributions(cls, value: tuple[Row, Row, Row]) -> tuple[Row, Row, Row]:
+        for label, row in zip(LABELS, value, strict=True):
+            if any(p < 0 for p in row):
+                raise ValueError(f"row {label!r} has a negative entry: {list(row)}")
+            if abs(sum(row) - 1.0) > 1e-6:
+                raise ValueError(f"row {label!r} sums to {sum(row):.6g}, not 1: {list(row)}")
+        return value
+
+
+class FacialEmotion(Component):
+    """Head-camera frames in, one ``FaceEmotion`` per interpreted frame out."""
+
+    Config: ClassVar[type[PluginConfig]] = FacialEmotionConfig
+    consumes: ClassVar[tuple[type[Event], ...]] = (Frame,)
+    emits: ClassVar[tuple[type[Event], ...]] = (FaceEmotion, Fault)
+    # A short queue: under load we skip to the newest frames instead of lagging behind.
+    queue_size: ClassVar[int] = 4
+    overflow: ClassVar[Literal["drop_oldest", "never"]] = "drop_oldest"
+
+    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+        super().__init__(config, ctx)
+        assert isinstance(config, FacialEmotionConfig)
+        self.cfg: FacialEmotionConfig = config
+        self._rng = np.random.default_rng([ctx.seed, 0xFACE])
+        self._confusion = np.asarray(config.confusion, dtype=np.float64)
+        self._pipeline: FacePipeline | None = None
+        self._load_error: str | None = None
+        self._lock = asyncio.Lock()
+        self._warned: set[str] = set()
+
+    async def run(self) -> None:
+        if self.cfg.mode == "model":
+            # Load at start so a missing model is reported now, not at the first frame.
+            await self._ensure_pipeline()
+        await asyncio.Event().wait()
+
+    async def handle(self, event: Event) -> None:
+        if not isinstance(event, Frame) or event.camera != self.cfg.camera:
+            return
+        if self.cfg.mode == "sim" and event.sim_expression is not None:
+            self._emit_sim(event)
+            return
+        pipeline = await self._ensure_pipeline()
+        if pipeline is None:
+            return
+        try:
+            result = await self.ctx.clock.run_blocking(pipeline.process, event.image)
+        except InvalidImage as err:
+            self._warn_once("plugins.facial_emotion.bad_frame", str(err), seq=event.seq)
+            result = None
+        self._emit(event, result)
+
+    # ------------------------------------------------------------------ internals
+
+    async def _ensure_pipeline(self) -> FacePipeline | None:
+        async with self._lock:
+            if self._pipeline is None and self._load_error is None:
+                try:
+                    self._pipeline = await self.ctx.clock.run_blocking(self._build_pipeline)
+                except EmobotError as err:
+                    self._load_error = str(err)
+                    self.ctx.emit(Fault, code="face_model_unavailable", severity="error",
+                                  component=self.ctx.name,
+                                  message=f"facial emotion disabled: {err}")
+                    self.ctx.log.error("plugins.facial_emotion.model_unavailable", error=str(err))
+            return self._pipeline
+
+    def _build_pipeline(self) -> FacePipeline:
+        classifier = EmotionClassifier(self.cfg.model_path)
+        detector = FaceDetector(min_face_px=self.cfg.min_face_px)
+        return FacePipeline(classifier, detector, margin=self.cfg.margin,
+                            redetect_interval=self.cfg.redetect_interval)
+
+    def _emit(self, frame: Frame, result: FaceResult | None) -> None:
+        if result is None:
+            self.ctx.emit(FaceEmotion, camera=frame.camera, frame_seq=frame.seq, label=None,
+                          cause_id=frame.event_id)
+        else:
+            self.ctx.emit(FaceEmotion, camera=frame.camera, frame_seq=frame.seq,
+                          label=result.label, probs=result.probs, box=result.box,
+                          cause_id=frame.event_id)
+
+    def _emit_sim(self, frame: Frame) -> None:
+        assert frame.sim_expression is not None
+        if self._rng.random() < self.cfg.no_face_rate:
+            self._emit(frame, None)
+            return
+        true = LABELS.index(frame.sim_expression)
+        reported = int(self._rng.choice(3, p=self._confusion[true]))
+        alpha = np.ones(3)
+        alpha[reported] = self.cfg.sim_concentration
+        probs = self._rng.dirichlet(alpha)
+        top = int(np.argmax(probs))
+        if top != reported:  # the label must be the most probable class, as with the model
+            probs[[top, reported]] = probs[[reported, top]]
+        p: Any = tuple(float(v) for v in probs)
+        self.ctx.emit(FaceEmotion, camera=frame.camera, frame_seq=frame.seq,
+                      label=LABELS[reported], probs=p, cause_id=frame.event_id)
+
+    def _warn_once(self, event: str, message: str, **fields: Any) -> None:
+        # One warning per distinct problem: a broken camera would otherwise flood the log.
+        if message not in self._warned:
+            self._warned.add(message)
+            self.ctx.log.warning(event, error=message, **fields)
