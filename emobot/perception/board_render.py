@@ -1,0 +1,400 @@
+"""A fast, deterministic renderer of the physical board as the arm camera sees it.
+
+The simulator's fake arm camera calls :func:`render_board` every frame, and the board reader's
+tests use it as their ground truth. Everything random is drawn from the ``rng`` argument in a
+fixed order, so the same generator state gives the same image. The static parts (board,
+markers, the noise tile) are cached per :class:`BoardLook`.
+
+Typical cost on one core: 2-4 ms per 640x480 frame with every effect on.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from emobot.perception.board import (
+    BGR,
+    DEFAULT_BLACK_PIECE,
+    DEFAULT_DARK_SQUARE,
+    DEFAULT_KING_MARK,
+    DEFAULT_LIGHT_SQUARE,
+    DEFAULT_MARKER_DICTIONARY,
+    DEFAULT_MARKER_IDS,
+    DEFAULT_MARKER_OFFSET_SQ,
+    DEFAULT_MARKER_SIZE_SQ,
+    DEFAULT_WHITE_PIECE,
+    SQUARE_CELLS,
+    BoardReaderConfig,
+    Calibration,
+    validate_pieces,
+)
+
+Occluder = Literal["hand", "arm"]
+
+_SHIFT = 4  # sub-pixel bits for cv2 drawing
+_NOISE_PAD = 64
+
+
+@dataclass(frozen=True)
+class BoardLook:
+    """What the physical board looks like (colours BGR 0..255, sizes in squares)."""
+
+    light_square: BGR = DEFAULT_LIGHT_SQUARE
+    dark_square: BGR = DEFAULT_DARK_SQUARE
+    black_piece: BGR = DEFAULT_BLACK_PIECE
+    white_piece: BGR = DEFAULT_WHITE_PIECE
+    king_mark: BGR = DEFAULT_KING_MARK
+    border: BGR = (40.0, 75.0, 110.0)  # wood
+    table: BGR = (95.0, 95.0, 100.0)
+    #: frame around the 8x8 squares, holding the markers
+    border_sq: float = 1.5
+    piece_radius_sq: float = 0.40
+    #: kings carry a gold crown disc of this radius
+    king_radius_sq: float = 0.17
+    #: pieces are placed by hand: uniform offset up to this, per axis
+    piece_jitter_sq: float = 0.04
+    markers_dictionary: str = DEFAULT_MARKER_DICTIONARY
+    marker_ids: tuple[int, int, int, int] = DEFAULT_MARKER_IDS
+    marker_size_sq: float = DEFAULT_MARKER_SIZE_SQ
+    marker_offset_sq: float = DEFAULT_MARKER_OFFSET_SQ
+    #: texture resolution of the board, pixels per square
+    texture_px: int = 40
+
+    def calibration(self) -> Calibration:
+        """The colours a reader should expect from this look."""
+        return Calibration(light_square=self.light_square, dark_square=self.dark_square,
+                           black_piece=self.black_piece, white_piece=self.white_piece,
+                           king_mark=self.king_mark)
+
+    def reader_config(self, **overrides: object) -> BoardReaderConfig:
+        """A :class:`BoardReaderConfig` matching this look's markers and colours."""
+        fields: dict[str, object] = {
+            "marker_dictionary": self.markers_dictionary, "marker_ids": self.marker_ids,
+            "marker_size_sq": self.marker_size_sq, "marker_offset_sq": self.marker_offset_sq,
+            "calibration": self.calibration()}
+        fields.update(overrides)
+        return BoardReaderConfig.model_validate(fields)
+
+
+@dataclass(frozen=True)
+class RenderedBoard:
+    """A rendered frame with its ground truth."""
+
+    image: np.ndarray  # HxWx3 uint8 BGR
+    #: board frame (squares) -> image pixels
+    homography: np.ndarray
+    #: True where the occluder (or its shadow) covers the image; None without an occluder
+    occluder_mask: np.ndarray | None
+
+    def occluded_squares(self) -> tuple[int, ...]:
+        """Squares (1..32) whose cell the occluder or its shadow touches."""
+        if self.occluder_mask is None:
+            return ()
+        px = 16
+        warp = np.diag([px, px, 1.0]) @ np.linalg.inv(self.homography)
+        top = cv2.warpPerspective(self.occluder_mask.astype(np.uint8), warp, (8 * px, 8 * px),
+                                  flags=cv2.INTER_NEAREST)
+        out = []
+        for i, (r, c) in enumerate(SQUARE_CELLS):
+            if top[r * px:(r + 1) * px, c * px:(c + 1) * px].any():
+                out.append(i + 1)
+        return tuple(out)
+
+
+# --------------------------------------------------------------------------- cached parts
+
+
+@functools.lru_cache(maxsize=8)
+def _texture(look: BoardLook, markers: bool) -> np.ndarray:
+    """The empty board with its frame (and markers), seen straight from above."""
+    px = look.texture_px
+    b = look.border_sq
+    size = round((8 + 2 * b) * px)
+    tex = np.empty((size, size, 3), np.uint8)
+    tex[:] = np.array(look.border, np.uint8)
+    o = round(b * px)
+    for r in range(8):
+        for c in range(8):
+            colour = look.light_square if (r + c) % 2 == 0 else look.dark_square
+            tex[o + r * px:o + (r + 1) * px, o + c * px:o + (c + 1) * px] = np.array(colour, np.uint8)
+    if markers:
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, look.markers_dictionary))
+        side = round(look.marker_size_sq * px)
+        quiet = max(2, round(0.15 * px))
+        off = look.marker_offset_sq
+        centres = [(-off, -off), (8 + off, -off), (8 + off, 8 + off), (-off, 8 + off)]
+        for marker_id, (cx, cy) in zip(look.marker_ids, centres, strict=True):
+            img = cv2.aruco.generateImageMarker(dictionary, marker_id, side)
+            x0 = round((b + cx) * px - side / 2)
+            y0 = round((b + cy) * px - side / 2)
+            tex[y0 - quiet:y0 + side + quiet, x0 - quiet:x0 + side + quiet] = 245
+            tex[y0:y0 + side, x0:x0 + side] = img[:, :, None]
+    return tex
+
+
+@functools.lru_cache(maxsize=8)
+def _noise_tile(height: int, width: int, sigma: float, sign: int) -> np.ndarray:
+    # A fixed int16 tile, sampled at a random offset and sign per frame: drawing fresh
+    # Gaussian noise for 640x480x3 costs more than the rest of the frame.
+    gen = np.random.default_rng(0x5EED)
+    tile = gen.standard_normal((height + _NOISE_PAD, width + _NOISE_PAD, 3), dtype=np.float32)
+    return np.round(sign * sigma * tile).astype(np.int16)
+
+
+def _apply_occluder(img: np.ndarray, mask: np.ndarray, colour: tuple[float, float, float],
+                    shift: np.ndarray) -> np.ndarray:
+    """Paint the occluder and its soft shadow into ``img`` (in place); returns the covered mask."""
+    height, width = mask.shape
+    x, y, w, h = cv2.boundingRect(mask)
+    covered = np.zeros((height, width), dtype=bool)
+    if w == 0 or h == 0:
+        return covered
+    pad = 24
+    x0, y0 = max(0, x - pad), max(0, y - pad)
+    x1, y1 = min(width, x + w + pad + int(shift[0]) + 1), min(height, y + h + pad + int(shift[1]) + 1)
+    roi = mask[y0:y1, x0:x1]
+    shadow = cv2.warpAffine(roi, np.array([[1, 0, shift[0]], [0, 1, shift[1]]]), roi.shape[::-1])
+    # A soft edge (sigma ~5 px) blurred at quarter resolution: a full-size blur this wide
+    # costs more than the rest of the frame.
+    small = cv2.resize(shadow, (max(1, shadow.shape[1] // 4), max(1, shadow.shape[0] // 4)),
+                       interpolation=cv2.INTER_AREA)
+    shadow = cv2.resize(cv2.GaussianBlur(small, (0, 0), 1.25), shadow.shape[::-1],
+                        interpolation=cv2.INTER_LINEAR)
+    shade = (255 - (0.45 * shadow.astype(np.float32))).astype(np.uint8)
+    part = img[y0:y1, x0:x1]
+    part[:] = cv2.multiply(part, cv2.merge([shade, shade, shade]), scale=1 / 255)
+    part[roi > 0] = np.array(colour, np.uint8)
+    covered[y0:y1, x0:x1] = (roi > 0) | (shadow > 25)
+    return covered
+
+
+# --------------------------------------------------------------------------- rendering
+
+
+def _camera(look: BoardLook, rng: np.random.Generator, width: int, height: int,
+            perspective: float) -> np.ndarray:
+    """Texture -> image homography for a random camera pose (tilt grows with ``perspective``)."""
+    tsize = (8 + 2 * look.border_sq) * look.texture_px
+    near = rng.uniform(0.82, 0.95) * min(width, height)
+    top_w = 1.0 - perspective * rng.uniform(0.12, 0.30)
+    depth = 1.0 - perspective * rng.uniform(0.05, 0.20)
+    angle = math.radians(perspective * rng.uniform(-10.0, 10.0))
+    jitter = perspective * 0.02 * near * rng.uniform(-1, 1, size=(4, 2))
+    quad = np.array([[-top_w / 2, -depth / 2], [top_w / 2, -depth / 2],
+                     [0.5, depth / 2], [-0.5, depth / 2]]) * near + jitter
+    rot = np.array([[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]])
+    quad = quad @ rot.T
+    # Keep the whole board in view, then shift it randomly within the room left.
+    span = quad.max(axis=0) - quad.min(axis=0)
+    fit = min(1.0, 0.97 * width / span[0], 0.97 * height / span[1])
+    quad *= fit
+    span *= fit
+    room = np.array([width, height]) - span
+    centre = np.array([width, height]) / 2 + rng.uniform(-0.4, 0.4, size=2) * room
+    quad += centre - (quad.max(axis=0) + quad.min(axis=0)) / 2
+    src = np.array([[0, 0], [tsize, 0], [tsize, tsize], [0, tsize]], np.float32)
+    return cv2.getPerspectiveTransform(src, quad.astype(np.float32))
+
+
+def _draw_pieces(tex: np.ndarray, pieces: str, look: BoardLook, rng: np.random.Generator) -> None:
+    px = look.texture_px
+    o = look.border_sq * px
+    scale = 1 << _SHIFT
+    jit = rng.uniform(-look.piece_jitter_sq, look.piece_jitter_sq, size=(32, 2))
+    r_piece = round(look.piece_radius_sq * px * scale)
+    r_rim = round((look.piece_radius_sq - 0.03) * px * scale)
+    r_king = round(look.king_radius_sq * px * scale)
+    for i, ch in enumerate(pieces):
+        if ch == ".":
+            continue
+        r, c = SQUARE_CELLS[i]
+        centre = (round((o + (c + 0.5 + jit[i, 0]) * px) * scale),
+                  round((o + (r + 0.5 + jit[i, 1]) * px) * scale))
+        body = look.black_piece if ch in "bB" else look.white_piece
+        rim = tuple(0.75 * v for v in body) if ch in "wW" else tuple(min(255.0, v + 25) for v in body)
+        cv2.circle(tex, centre, r_piece, rim, -1, cv2.LINE_AA, _SHIFT)
+        cv2.circle(tex, centre, r_rim, body, -1, cv2.LINE_AA, _SHIFT)
+        if ch in "BW":
+            cv2.circle(tex, centre, r_king, look.king_mark, -1, cv2.LINE_AA, _SHIFT)
+            ring = tuple(0.7 * v for v in look.king_mark)
+            cv2.circle(tex, centre, r_king, ring, max(1, px // 40), cv2.LINE_AA, _SHIFT)
+
+
+def _ellipse(mask: np.ndarray, centre: np.ndarray, axes: tuple[float, float], angle_deg: float,
+             value: int = 255) -> None:
+    cv2.ellipse(mask, (round(centre[0]), round(centre[1])), (max(1, round(axes[0])),
+                max(1, round(axes[1]))), angle_deg, 0, 360, value, -1, cv2.LINE_8)
+
+
+def _occluder_mask(kind: Occluder, rng: np.random.Generator, board_to_image: np.ndarray,
+                   width: int, height: int) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """The occluder's silhouette (uint8 0/255) and its colour."""
+    target_board = rng.uniform(1.0, 7.0, size=2)
+    target = cv2.perspectiveTransform(target_board[None, None, :].astype(np.float64),
+                                      board_to_image)[0, 0]
+    sq = float(np.linalg.norm(
+        cv2.perspectiveTransform(np.array([[[4.0, 4.0], [5.0, 4.0]]]), board_to_image)[0, 1]
+        - cv2.perspectiveTransform(np.array([[[4.0, 4.0]]]), board_to_image)[0, 0]))
+    mask = np.zeros((height, width), np.uint8)
+    if kind == "hand":
+        # The user reaches in from their side (the bottom of the image, roughly).
+        start = np.array([rng.uniform(0.2, 0.8) * width, height + 20.0])
+        direction = target - start
+        direction /= max(float(np.linalg.norm(direction)), 1.0)
+        angle = math.degrees(math.atan2(direction[1], direction[0]))
+        forearm_w = 0.9 * sq
+        normal = np.array([-direction[1], direction[0]])
+        pts = np.array([start + normal * forearm_w, start - normal * forearm_w,
+                        target - normal * forearm_w, target + normal * forearm_w])
+        cv2.fillConvexPoly(mask, np.round(pts).astype(np.int32), 255)
+        _ellipse(mask, target, (1.0 * sq, 0.85 * sq), angle)
+        for k, spread in enumerate((-0.6, -0.2, 0.2, 0.6)):
+            length = (0.9 + 0.25 * (1 - abs(spread))) * sq * rng.uniform(0.9, 1.1)
+            base = target + direction * 0.7 * sq + normal * spread * sq
+            tip = base + direction * length * 0.5
+            _ellipse(mask, tip, (length * 0.55, 0.17 * sq), angle)
+            del k
+        thumb = target + normal * 0.9 * sq * rng.choice([-1.0, 1.0])
+        _ellipse(mask, thumb, (0.55 * sq, 0.2 * sq), angle + 40)
+        colour = tuple(float(v) for v in np.array([105.0, 140.0, 195.0]) * rng.uniform(0.85, 1.1))
+    else:
+        # The robot's arm comes in from the robot's side (top) with a two-finger gripper.
+        start = np.array([rng.uniform(0.2, 0.8) * width, -20.0])
+        direction = target - start
+        direction /= max(float(np.linalg.norm(direction)), 1.0)
+        normal = np.array([-direction[1], direction[0]])
+        w = 0.8 * sq
+        pts = np.array([start + normal * w, start - normal * w, target - normal * w,
+                        target + normal * w])
+        cv2.fillConvexPoly(mask, np.round(pts).astype(np.int32), 255)
+        for side in (-1, 1):
+            f0 = target + normal * side * 0.55 * sq
+            f1 = f0 + direction * 0.9 * sq
+            fp = np.array([f0 + normal * 0.12 * sq, f0 - normal * 0.12 * sq,
+                           f1 - normal * 0.12 * sq, f1 + normal * 0.12 * sq])
+            cv2.fillConvexPoly(mask, np.round(fp).astype(np.int32), 255)
+        colour = tuple(float(v) for v in np.array([70.0, 72.0, 78.0]) * rng.uniform(0.8, 1.3))
+    return mask, colour
+
+
+def render_board_scene(
+    pieces: str,
+    *,
+    rng: np.random.Generator,
+    width: int = 640,
+    height: int = 480,
+    perspective: float = 0.5,
+    blur: float = 0.8,
+    noise: float = 3.0,
+    illumination_gradient: float = 0.25,
+    occluder: Occluder | None = None,
+    markers: bool = True,
+    config: BoardLook = BoardLook(),  # noqa: B008 - frozen, hashable default
+) -> RenderedBoard:
+    """Render one arm-camera frame and return it with its ground truth.
+
+    Args:
+        pieces: the 32-character ``BoardObserved.pieces`` string (``.bBwW``).
+        rng: every random choice (pose, piece placement, light, noise offset, occluder).
+        width, height: image size in pixels.
+        perspective: 0 looks straight down; 1 is a strongly tilted, rotated camera.
+        blur: Gaussian blur sigma in pixels (0: sharp).
+        noise: Gaussian sensor noise sigma in grey levels (0: none).
+        illumination_gradient: relative brightness change from the image centre to its edge
+            along a random direction (0: even light; keep below 0.6).
+        occluder: ``"hand"`` (the user's, from the bottom) or ``"arm"`` (the robot's gripper,
+            from the top) over a random square, with a soft shadow; None for a clear view.
+        markers: draw the four ArUco corner markers (False exercises the chessboard fallback).
+        config: colours and geometry (:class:`BoardLook`).
+
+    Raises:
+        ValueError: ``pieces`` is not a 32-character ``.bBwW`` string or a size is too small.
+    """
+    validate_pieces(pieces)
+    if width < 64 or height < 64:
+        raise ValueError(f"image size must be at least 64x64, got {width}x{height}")
+    look = config
+    tex = _texture(look, markers).copy()
+    _draw_pieces(tex, pieces, look, rng)
+    tex_to_image = _camera(look, rng, width, height, float(np.clip(perspective, 0.0, 1.0)))
+    offset = np.array([[1, 0, look.border_sq], [0, 1, look.border_sq], [0, 0, 1.0]])
+    board_to_image = tex_to_image @ np.diag([look.texture_px, look.texture_px, 1.0]) @ offset
+    board_to_image /= board_to_image[2, 2]
+    img = cv2.warpPerspective(tex, tex_to_image, (width, height), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=look.table)
+
+    # Draw order of the random numbers is fixed: occluder, light, noise.
+    mask_out: np.ndarray | None = None
+    if occluder is not None:
+        if occluder not in ("hand", "arm"):
+            raise ValueError(f"occluder must be None, 'hand' or 'arm', got {occluder!r}")
+        mask, colour = _occluder_mask(occluder, rng, board_to_image, width, height)
+        shift = rng.uniform(6, 14, size=2)
+        mask_out = _apply_occluder(img, mask, colour, shift)
+    if blur > 0:
+        img = cv2.GaussianBlur(img, (0, 0), float(blur))
+    theta = rng.uniform(0, 2 * math.pi)
+    gain = float(illumination_gradient) * rng.uniform(0.6, 1.0)
+    oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, size=2))
+    sign = 1 if rng.random() < 0.5 else -1
+    if gain > 0:
+        # A linear ramp across the image: 2x2 corner gains, bilinearly stretched (x128 fixed
+        # point, so cv2.multiply stays in uint8 with saturation).
+        ramp = np.array([[-1 - 1j, 1 - 1j], [-1 + 1j, 1 + 1j]])
+        corners = 1.0 + gain * (math.cos(theta) * ramp.real + math.sin(theta) * ramp.imag)
+        light = cv2.resize(np.clip(corners * 128, 0, 255).astype(np.uint8), (width, height),
+                           interpolation=cv2.INTER_LINEAR)
+        img = cv2.multiply(img, cv2.merge([light, light, light]), scale=1 / 128)
+    if noise > 0:
+        tile = _noise_tile(height, width, round(float(noise), 2), sign)
+        img = cv2.add(img, tile[oy:oy + height, ox:ox + width], dtype=cv2.CV_8U)
+    return RenderedBoard(img, board_to_image, mask_out)
+
+
+def render_board(
+    pieces: str,
+    *,
+    rng: np.random.Generator,
+    width: int = 640,
+    height: int = 480,
+    perspective: float = 0.5,
+    blur: float = 0.8,
+    noise: float = 3.0,
+    illumination_gradient: float = 0.25,
+    occluder: Occluder | None = None,
+    markers: bool = True,
+    config: BoardLook = BoardLook(),  # noqa: B008 - frozen, hashable default
+) -> np.ndarray:
+    """Render one arm-camera frame (HxWx3 uint8 BGR); see :func:`render_board_scene`."""
+    return render_board_scene(
+        pieces, rng=rng, width=width, height=height, perspective=perspective, blur=blur,
+        noise=noise, illumination_gradient=illumination_gradient, occluder=occluder,
+        markers=markers, config=config).image
+
+
+def random_position(rng: np.random.Generator, *, kings: float = 0.2) -> str:
+    """A random legal-looking position: up to 12 pieces a side, men never on their own
+    crowning row, and about ``kings`` of the pieces crowned."""
+    cells = ["."] * 32
+    free = list(range(32))
+    rng.shuffle(free)
+    n_black, n_white = (int(x) for x in rng.integers(1, 13, size=2))
+    for colour, n in (("b", n_black), ("w", n_white)):
+        placed = 0
+        for sq in list(free):
+            if placed == n:
+                break
+            king = rng.random() < kings
+            # A man on its crowning row would already be a king.
+            if not king and ((colour == "b" and sq >= 28) or (colour == "w" and sq < 4)):
+                king = True
+            cells[sq] = colour.upper() if king else colour
+            free.remove(sq)
+            placed += 1
+    return "".join(cells)
