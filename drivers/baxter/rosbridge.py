@@ -1,0 +1,393 @@
+"""An asyncio rosbridge v2 client on ``websockets``.
+
+One :class:`RosbridgeClient` owns one websocket to a rosbridge server (``rosbridge_server``'s
+``rosbridge_websocket``, port 9090 by default). It keeps a registry of what the application
+asked for — advertised topics (with the last message of latched ones), subscriptions, pending
+service calls — so that after the socket drops it reconnects with jittered exponential backoff
+and restores every advertisement, the latched messages and every subscription before it reports
+itself connected again. Pending service calls fail with :class:`ConnectionLost`; a ROS 1
+rosbridge server never answers a call sent over a socket that has since closed.
+
+What the server does *not* do matters more than what it does: it sends no error frame for a
+bad ``publish``, so anything the application needs confirmed must be confirmed from a state
+topic (see :mod:`drivers.baxter.driver`).
+
+Typical use::
+
+    client = RosbridgeClient("ws://baxter.local:9090", clock=clock)
+    async with asyncio.TaskGroup() as tg:
+        tg.create_task(client.run(), name="rosbridge")
+        await client.advertise("/robot/xdisplay", "sensor_msgs/Image", latch=True)
+        await client.subscribe("/robot/state", "baxter_core_msgs/AssemblyState", on_state)
+        await client.wait_connected(5.0)
+        values = await client.call_service("/some/service", {...}, timeout_s=2.0)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import random
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import structlog
+import websockets
+from websockets.asyncio.client import ClientConnection, connect
+
+from drivers.baxter import protocol
+from emobot.clock import Clock
+from emobot.errors import DeviceUnavailable
+
+MessageCallback = Callable[[dict[str, Any]], None]
+LinkCallback = Callable[[Literal["connected", "disconnected"], str, int], None]
+
+_LOGGER = structlog.get_logger("drivers.baxter.rosbridge")
+
+
+class RosbridgeError(DeviceUnavailable):
+    """Base of the client's expected failures (the robot or the link, not our code)."""
+
+
+class NotConnected(RosbridgeError):
+    """The websocket is down right now (the client keeps reconnecting)."""
+
+
+class ConnectionLost(RosbridgeError):
+    """The websocket closed while a service call was waiting for its answer."""
+
+
+class ServiceFailed(RosbridgeError):
+    """The server answered ``result: false``; the message is its error string."""
+
+
+class ServiceTimeout(RosbridgeError):
+    """No ``service_response`` arrived in time."""
+
+
+@dataclass
+class _Subscription:
+    id: str
+    topic: str
+    msg_type: str
+    callback: MessageCallback
+    throttle_rate_ms: int
+    queue_length: int
+    fragment_size: int | None
+
+    def frame(self) -> dict[str, Any]:
+        return protocol.subscribe(
+            self.topic,
+            self.msg_type,
+            id_=self.id,
+            throttle_rate_ms=self.throttle_rate_ms,
+            queue_length=self.queue_length,
+            fragment_size=self.fragment_size,
+        )
+
+
+@dataclass
+class _Advertisement:
+    id: str
+    topic: str
+    msg_type: str
+    latch: bool
+    queue_size: int
+    #: last message published on a latched topic, re-published after a reconnect: the server
+    #: drops our publisher (and with it the latched value) when the socket closes.
+    last: dict[str, Any] | None = None
+
+
+class RosbridgeClient:
+    """A reconnecting rosbridge v2 client (see the module docstring)."""
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        clock: Clock,
+        name: str = "rosbridge",
+        open_timeout_s: float = 5.0,
+        backoff_initial_s: float = 0.5,
+        backoff_max_s: float = 10.0,
+        ping_interval_s: float | None = 10.0,
+        seed: int = 0,
+        on_link: LinkCallback | None = None,
+    ) -> None:
+        if not url.startswith(("ws://", "wss://")):
+            raise ValueError(f"rosbridge url must start with ws:// or wss://, got {url!r}")
+        self.url = url
+        self.clock = clock
+        self.name = name
+        self.open_timeout_s = open_timeout_s
+        self.backoff_initial_s = backoff_initial_s
+        self.backoff_max_s = backoff_max_s
+        self.ping_interval_s = ping_interval_s
+        self.on_link = on_link
+        self._rng = random.Random(seed)
+        self._ids = itertools.count(1)
+        self._ws: ClientConnection | None = None
+        self._connected = asyncio.Event()
+        self._subs: dict[str, _Subscription] = {}
+        self._advs: dict[str, _Advertisement] = {}
+        self._calls: dict[str, asyncio.Future[dict[str, Any]]] = {}
+        self._fragments = protocol.FragmentBuffer()
+        self._log = _LOGGER.bind(client=name, url=url)
+        #: completed connections so far (1 after the first connect)
+        self.connections = 0
+        #: frames from the server that were not valid rosbridge (logged and skipped)
+        self.bad_frames = 0
+        self.last_error = ""
+
+    # ------------------------------------------------------------------ state
+
+    @property
+    def connected(self) -> bool:
+        return self._connected.is_set()
+
+    async def wait_connected(self, timeout_s: float) -> bool:
+        """True once connected (advertisements and subscriptions restored), False on timeout."""
+        if self._connected.is_set():
+            return True
+        try:
+            async with asyncio.timeout(timeout_s):
+                await self._connected.wait()
+        except TimeoutError:
+            return False
+        return True
+
+    def _next_id(self, op: str, name: str) -> str:
+        return f"{op}:{name}:{next(self._ids)}"
+
+    # ------------------------------------------------------------------ connection loop
+
+    async def run(self) -> None:
+        """Connect, serve, reconnect with jittered backoff — until cancelled."""
+        attempt = 0
+        try:
+            while True:
+                try:
+                    async with connect(
+                        self.url,
+                        max_size=None,
+                        open_timeout=self.open_timeout_s,
+                        ping_interval=self.ping_interval_s,
+                        ping_timeout=self.ping_interval_s,
+                        close_timeout=1.0,
+                    ) as ws:
+                        attempt = 0
+                        await self._serve(ws)
+                    reason = "server closed the connection"
+                except asyncio.CancelledError:
+                    raise
+                except (OSError, TimeoutError, websockets.exceptions.WebSocketException) as err:
+                    reason = f"{type(err).__name__}: {err}".rstrip(": ")
+                finally:
+                    self._link_down()
+                self.last_error = reason
+                attempt += 1
+                # Full jitter over an exponential ceiling (aiomqtt's scheme), with a floor so a
+                # dead server is not hammered.
+                ceiling = min(self.backoff_max_s, self.backoff_initial_s * 2 ** min(attempt - 1, 16))
+                delay = self._rng.uniform(ceiling / 2, ceiling)
+                self._log.warning("rosbridge.disconnected", reason=reason, attempt=attempt, retry_s=round(delay, 3))
+                if self.on_link is not None:
+                    self.on_link("disconnected", reason, attempt)
+                await self.clock.sleep(delay)
+        finally:
+            self._link_down()
+
+    async def _serve(self, ws: ClientConnection) -> None:
+        self._ws = ws
+        # Restore what the application asked for before anyone may use the link. The reader is
+        # not running yet, but the server only needs our frames here.
+        for adv in list(self._advs.values()):
+            await ws.send(protocol.encode(self._advertise_frame(adv)))
+            if adv.last is not None:
+                await ws.send(protocol.encode(protocol.publish(adv.topic, adv.last)))
+        for sub in list(self._subs.values()):
+            await ws.send(protocol.encode(sub.frame()))
+        self.connections += 1
+        self._connected.set()
+        self._log.info("rosbridge.connected", connections=self.connections)
+        if self.on_link is not None:
+            self.on_link("connected", f"connected to {self.url}", 0)
+        async for text in ws:
+            self._on_frame(text)
+
+    def _link_down(self) -> None:
+        self._connected.clear()
+        self._ws = None
+        calls, self._calls = self._calls, {}
+        for fut in calls.values():
+            if not fut.done():
+                fut.set_exception(ConnectionLost(f"rosbridge {self.url}: connection lost during call"))
+
+    # ------------------------------------------------------------------ inbound
+
+    def _on_frame(self, text: str | bytes) -> None:
+        try:
+            frame = protocol.decode(text)
+            if frame["op"] == "fragment":
+                now = self.clock.now_s()
+                self._fragments.expire(now)
+                whole = self._fragments.add(frame, now_s=now)
+                if whole is None:
+                    return
+                frame = whole
+        except protocol.ProtocolError as err:
+            self.bad_frames += 1
+            self._log.warning("rosbridge.bad_frame", error=str(err))
+            return
+        op = frame["op"]
+        if op == "publish":
+            self._deliver(frame)
+        elif op == "service_response":
+            self._resolve(frame)
+        elif op == "status":
+            self._log.info("rosbridge.status", level=frame.get("level"), msg=frame.get("msg"), id=frame.get("id"))
+        else:
+            self._log.debug("rosbridge.ignored_op", op=op)
+
+    def _deliver(self, frame: dict[str, Any]) -> None:
+        topic, msg = frame.get("topic"), frame.get("msg")
+        if not isinstance(msg, dict):
+            self.bad_frames += 1
+            return
+        for sub in [s for s in self._subs.values() if s.topic == topic]:
+            try:
+                sub.callback(msg)
+            except Exception:  # one bad callback must not kill the link
+                self._log.exception("rosbridge.callback_error", topic=topic, subscription=sub.id)
+
+    def _resolve(self, frame: dict[str, Any]) -> None:
+        fut = self._calls.pop(str(frame.get("id")), None)
+        if fut is None or fut.done():
+            self._log.info("rosbridge.late_response", id=frame.get("id"), service=frame.get("service"))
+            return
+        values = frame.get("values")
+        if frame.get("result") is False:
+            fut.set_exception(ServiceFailed(f"{frame.get('service')}: {values}"))
+        elif values is None:
+            fut.set_result({})
+        elif isinstance(values, dict):
+            fut.set_result(values)
+        else:
+            fut.set_exception(ServiceFailed(f"{frame.get('service')}: unexpected values {values!r}"))
+
+    # ------------------------------------------------------------------ outbound
+
+    async def _send(self, frame: dict[str, Any]) -> None:
+        ws = self._ws
+        if ws is None:
+            raise NotConnected(f"rosbridge {self.url} is not connected ({self.last_error or 'connecting'})")
+        try:
+            await ws.send(protocol.encode(frame))
+        except websockets.exceptions.ConnectionClosed as err:
+            raise NotConnected(f"rosbridge {self.url}: connection closed ({err})") from None
+
+    def _advertise_frame(self, adv: _Advertisement) -> dict[str, Any]:
+        return protocol.advertise(
+            adv.topic, adv.msg_type, id_=adv.id, latch=adv.latch, queue_size=adv.queue_size
+        )
+
+    async def advertise(
+        self, topic: str, msg_type: str, *, latch: bool = False, queue_size: int = 1
+    ) -> None:
+        """Declare that we publish ``topic``; restored after every reconnect."""
+        adv = self._advs.get(topic)
+        if adv is not None and adv.msg_type == msg_type and adv.latch == latch:
+            return
+        adv = _Advertisement(self._next_id("advertise", topic), topic, msg_type, latch, queue_size)
+        self._advs[topic] = adv
+        if self._ws is not None:
+            with contextlib.suppress(NotConnected):  # the reconnect restores it
+                await self._send(self._advertise_frame(adv))
+
+    async def unadvertise(self, topic: str) -> None:
+        adv = self._advs.pop(topic, None)
+        if adv is not None and self._ws is not None:
+            with contextlib.suppress(NotConnected):
+                await self._send(protocol.unadvertise(topic, id_=adv.id))
+
+    async def publish(self, topic: str, msg: dict[str, Any]) -> None:
+        """Publish on an advertised topic. No confirmation exists in the protocol.
+
+        A latched topic remembers ``msg`` and re-publishes it after a reconnect, so it reaches
+        the robot even when this call raises :class:`NotConnected`.
+
+        Raises:
+            KeyError: ``topic`` was never advertised (a programming error).
+            NotConnected: the link is down.
+        """
+        adv = self._advs[topic]
+        if adv.latch:
+            adv.last = msg
+        await self._send(protocol.publish(topic, msg))
+
+    async def subscribe(
+        self,
+        topic: str,
+        msg_type: str,
+        callback: MessageCallback,
+        *,
+        throttle_rate_ms: int = 0,
+        queue_length: int = 0,
+        fragment_size: int | None = None,
+    ) -> str:
+        """Call ``callback(msg)`` for every message on ``topic``; returns the subscription id.
+
+        The callback runs on the event loop and must not block. Subscriptions are restored
+        after every reconnect.
+        """
+        sub = _Subscription(
+            self._next_id("subscribe", topic),
+            topic,
+            msg_type,
+            callback,
+            throttle_rate_ms,
+            queue_length,
+            fragment_size,
+        )
+        self._subs[sub.id] = sub
+        if self._ws is not None:
+            with contextlib.suppress(NotConnected):
+                await self._send(sub.frame())
+        return sub.id
+
+    async def unsubscribe(self, sub_id: str) -> None:
+        sub = self._subs.pop(sub_id, None)
+        if sub is not None and self._ws is not None:
+            with contextlib.suppress(NotConnected):
+                await self._send(protocol.unsubscribe(sub.topic, id_=sub.id))
+
+    async def call_service(
+        self, service: str, args: dict[str, Any] | None = None, *, timeout_s: float
+    ) -> dict[str, Any]:
+        """Call a ROS service; returns its response ``values``.
+
+        Raises:
+            NotConnected: the link is down when the call is made.
+            ConnectionLost: the link dropped before the answer came.
+            ServiceFailed: the server answered ``result: false`` (message = its error string).
+            ServiceTimeout: no answer within ``timeout_s``.
+        """
+        call_id = self._next_id("call_service", service)
+        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self._calls[call_id] = fut
+        try:
+            await self._send(protocol.call_service(service, args, id_=call_id))
+            async with asyncio.timeout(timeout_s):
+                return await fut
+        except TimeoutError:
+            raise ServiceTimeout(f"{service}: no response within {timeout_s:g} s") from None
+        finally:
+            self._calls.pop(call_id, None)
+
+    async def close(self) -> None:
+        """Close the websocket (``run`` then reconnects unless it is cancelled too)."""
+        ws = self._ws
+        if ws is not None:
+            await ws.close()

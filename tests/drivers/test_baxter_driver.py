@@ -1,0 +1,361 @@
+"""The Baxter driver against the fake rosbridge server and its simulated Baxter (real sockets)."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from drivers.baxter.driver import BaxterConfig, BaxterDriver
+from emobot.bus import Bus
+from emobot.clock import RealClock
+from emobot.display import render_face
+from emobot.events import (
+    Abort,
+    ArmMove,
+    ArmStatus,
+    ArmStep,
+    DriverStatus,
+    Event,
+    Fault,
+    ShowFace,
+    ShownFace,
+)
+from emobot.plugin import Context
+from emobot.testing.fake_rosbridge import FakeRosbridge, SimulatedBaxter
+
+pytestmark = pytest.mark.timeout(30)
+
+
+class Probe:
+    """Everything the driver publishes, with a wait-for-predicate helper."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.sub = bus.subscribe((ShownFace, ArmStatus, Fault, DriverStatus), maxsize=100_000)
+        self.events: list[Event] = []
+
+    def _drain(self) -> None:
+        while (e := self.sub.get_nowait()) is not None:
+            self.events.append(e)
+
+    async def wait(self, pred: Callable[[Event], bool], timeout_s: float = 5.0) -> Event:
+        async with asyncio.timeout(timeout_s):
+            seen = 0
+            while True:
+                self._drain()
+                for e in self.events[seen:]:
+                    if pred(e):
+                        return e
+                seen = len(self.events)
+                await asyncio.sleep(0.01)
+
+    def of(self, cls: type[Any]) -> list[Any]:
+        self._drain()
+        return [e for e in self.events if isinstance(e, cls)]
+
+
+@pytest.fixture
+async def fake() -> AsyncIterator[FakeRosbridge]:
+    robot = SimulatedBaxter(max_joint_speed_rad_s=6.0, state_hz=50.0)
+    async with FakeRosbridge(robot=robot) as server:
+        yield server
+
+
+_ids = iter(range(1, 10_000))
+
+
+def cmd(cls: type[Any], **fields: Any) -> Any:
+    return cls(t_ns=0, source="test", event_id=f"test#{next(_ids)}", **fields)
+
+
+def capture_move() -> ArmMove:
+    """Black man 15 jumps 18 to 22: pick 15, place 22, pick 18, drop it in the bin."""
+    return cmd(
+        ArmMove, game_id=0, move="15x22", path=(15, 22), captures=(18,),
+        steps=(ArmStep(action="pick", square=15), ArmStep(action="place", square=22),
+               ArmStep(action="pick", square=18), ArmStep(action="place", bin=True)),
+    )
+
+
+def simple_move() -> ArmMove:
+    return cmd(ArmMove, game_id=0, move="11-15", path=(11, 15),
+               steps=(ArmStep(action="pick", square=11), ArmStep(action="place", square=15)))
+
+
+@contextlib.asynccontextmanager
+async def running(fake: FakeRosbridge, **overrides: Any) -> AsyncIterator[tuple[BaxterDriver, Probe]]:
+    bus = Bus()
+    ctx = Context(bus=bus, clock=RealClock(), name="baxter", source="drivers.baxter")
+    raw: dict[str, Any] = {
+        "url": fake.url, "speed_ratio": 1.0, "motion_timeout_s": 2.0, "ik_timeout_s": 0.3,
+        "enable_timeout_s": 1.5, "gripper_timeout_s": 1.5, "reconnect_wait_s": 2.0,
+        "backoff_initial_s": 0.05, "backoff_max_s": 0.2, "resend_s": 0.2, "joint_tolerance_rad": 0.03,
+    }
+    raw.update(overrides)
+    driver = BaxterDriver(BaxterConfig.model_validate(raw), ctx)
+    probe = Probe(bus)
+    task = asyncio.create_task(driver.run())
+    try:
+        yield driver, probe
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+
+
+def is_done(move: ArmMove) -> Callable[[Event], bool]:
+    return lambda e: isinstance(e, ArmStatus) and e.step_index == -1 and e.cause_id == move.event_id
+
+
+async def test_full_move_enables_shows_face_solves_moves_grips_and_bins(fake: FakeRosbridge) -> None:
+    """Enable, face, IK, joint motion, gripper calibration and grips, bin drop: all confirmed."""
+    robot = fake.robot
+    async with running(fake) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        assert robot.enabled
+        assert robot.speed_ratio["left"] == pytest.approx(1.0)
+        await driver.handle(cmd(ShowFace, face="happy", message="Nice move!"))
+        await probe.wait(lambda e: isinstance(e, ShownFace) and e.face == "happy")
+        move = capture_move()
+        await driver.handle(move)
+        done = await probe.wait(is_done(move), timeout_s=15)
+        assert done.ok, [e for e in probe.of(Fault)]
+    statuses = [(e.step_index, e.phase) for e in probe.of(ArmStatus) if e.ok]
+    assert (0, "grip") in statuses and (1, "release") in statuses and (3, "bin") in statuses
+    assert statuses[-1] == (-1, "done")
+    assert robot.grippers["left"].calibrated
+    # the arm really went to the last target: the bin drop pose's joint solution
+    x, y, z = driver.cfg.board.bin_m
+    expected = robot.ik_solution("left", x, y, z)
+    got = [robot.positions[f"left_{s}"] for s in ("s0", "s1", "e0", "e1", "w0", "w1", "w2")]
+    # the last motion is the bin; after it only the release happened
+    assert np.allclose(got, expected, atol=0.05)
+    assert robot.ik_calls == 1  # the whole plan is solved (and checked) up front
+    assert len(robot.display_images) == 1 and not robot.display_rejected
+    assert np.array_equal(robot.display_images[0][1], render_face("happy", "Nice move!"))
+    assert not probe.of(Fault)
+
+
+async def test_face_is_published_only_on_change(fake: FakeRosbridge) -> None:
+    """The same face twice is one image on the display, two ShownFace confirmations."""
+    async with running(fake) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        for face, text in (("angry", "hm"), ("angry", "hm"), ("neutral", ""), ("neutral", "")):
+            await driver.handle(cmd(ShowFace, face=face, message=text))
+        await probe.wait(lambda e: len(probe.of(ShownFace)) == 4)
+        await until(lambda: len(fake.robot.display_images) >= 2)
+        await asyncio.sleep(0.1)
+    assert len(fake.robot.display_images) == 2
+    assert len(fake.client_frames("publish", "/robot/xdisplay")) == 2
+
+
+async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
+    async with asyncio.timeout(timeout_s):
+        while not cond():
+            await asyncio.sleep(0.01)
+
+
+def faults(probe: Probe, code: str) -> list[Fault]:
+    return [f for f in probe.of(Fault) if f.code == code]
+
+
+async def test_estop_mid_move_stops_it_and_refuses_moves_while_the_face_still_shows(fake: FakeRosbridge) -> None:
+    """E-stop: critical Fault, plan ends not ok, later moves refused, faces still published."""
+    robot = fake.robot
+    async with running(fake, speed_ratio=0.2) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        move = simple_move()
+        await driver.handle(move)
+        await probe.wait(lambda e: isinstance(e, ArmStatus) and e.phase == "ik")
+        robot.press_estop()
+        done = await probe.wait(is_done(move))
+        assert not done.ok
+        assert any(f.severity == "critical" for f in faults(probe, "robot_stopped"))
+        frozen = dict(robot.positions)
+        second = simple_move()
+        await driver.handle(second)
+        refused = await probe.wait(is_done(second))
+        assert not refused.ok and "robot_stopped" in refused.detail
+        assert robot.positions == frozen
+        await driver.handle(cmd(ShowFace, face="angry", message="stopped"))
+        await probe.wait(lambda e: isinstance(e, ShownFace) and e.face == "angry")
+        await until(lambda: len(robot.display_images) == 1)
+        # Released but not re-enabled by the driver (reenable_after_estop is off by default).
+        robot.release_estop()
+        await asyncio.sleep(0.1)
+        third = simple_move()
+        await driver.handle(third)
+        assert not (await probe.wait(is_done(third))).ok
+        assert not robot.enabled
+
+
+async def test_reenable_after_estop_resets_and_enables_before_the_next_move(fake: FakeRosbridge) -> None:
+    """With reenable_after_estop, the next move after a released e-stop resets, enables, runs."""
+    robot = fake.robot
+    async with running(fake, reenable_after_estop=True) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        robot.press_estop()
+        await probe.wait(lambda e: isinstance(e, Fault) and e.code == "robot_stopped")
+        robot.release_estop()
+        await until(lambda: driver.state is not None and not driver.state.estop_pressed)
+        move = simple_move()
+        await driver.handle(move)
+        done = await probe.wait(is_done(move), timeout_s=10)
+        assert done.ok, probe.of(Fault)
+        assert robot.enabled and not robot.stopped
+        assert fake.client_frames("publish", "/robot/set_super_reset")
+
+
+
+async def test_ik_invalid_refuses_the_plan_before_any_motion(fake: FakeRosbridge) -> None:
+    """isValid false for one pose: Fault ik_invalid, no joint command sent."""
+    fake.robot.ik_invalid = True
+    async with running(fake) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        move = simple_move()
+        await driver.handle(move)
+        done = await probe.wait(is_done(move))
+    assert not done.ok
+    assert faults(probe, "ik_invalid")
+    assert fake.robot.joint_commands == 0
+
+
+async def test_unreachable_board_gives_ik_invalid(fake: FakeRosbridge) -> None:
+    """A board inside the workspace box but outside the robot's reach: refused by IK."""
+    fake.robot.reach_max = (0.7, 1.0, 0.8)
+    async with running(fake) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        move = simple_move()
+        await driver.handle(move)
+        assert not (await probe.wait(is_done(move))).ok
+    assert "pose (0.8" in faults(probe, "ik_invalid")[0].message or faults(probe, "ik_invalid")
+    assert fake.robot.joint_commands == 0
+
+
+async def test_target_outside_workspace_is_refused_before_ik(fake: FakeRosbridge) -> None:
+    """A calibration that puts squares outside the workspace box: no IK call, no motion."""
+    board = {"origin_m": (0.70, 0.20, -0.10), "yaw_deg": 0.0}  # board would stick out in +x
+    async with running(fake, board=board) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        move = cmd(ArmMove, game_id=0, move="1-5", path=(1, 5),
+                   steps=(ArmStep(action="pick", square=1), ArmStep(action="place", square=32)))
+        await driver.handle(move)
+        done = await probe.wait(is_done(move))
+    assert not done.ok and "outside_workspace" in done.detail
+    assert "outside the workspace box" in faults(probe, "outside_workspace")[0].message
+    assert fake.robot.ik_calls == 0 and fake.robot.joint_commands == 0
+
+
+async def test_ik_never_answering_times_out_after_retries(fake: FakeRosbridge) -> None:
+    """A service call that is never answered: retried, then Fault ik_timeout, no hang."""
+    fake.never_answer.add("*")
+    async with running(fake, ik_retries=1) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        move = simple_move()
+        await driver.handle(move)
+        done = await probe.wait(is_done(move))
+    assert not done.ok and faults(probe, "ik_timeout")
+    assert len(fake.client_frames("call_service")) == 2
+
+
+async def test_ik_retry_succeeds_when_the_second_call_is_answered(fake: FakeRosbridge) -> None:
+    """First IK call delayed past the timeout, second answered: the move succeeds."""
+    fake.service_delay_s["*"] = 1.0
+    async with running(fake, ik_retries=1) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        move = simple_move()
+        await driver.handle(move)
+        await until(lambda: bool(fake.client_frames("call_service")))
+        fake.service_delay_s.clear()
+        done = await probe.wait(is_done(move), timeout_s=10)
+    assert done.ok, probe.of(Fault)
+    assert len(fake.client_frames("call_service")) == 2
+
+
+async def test_socket_drop_mid_move_reconnects_restores_and_finishes(fake: FakeRosbridge) -> None:
+    """Link dropped during motion: reconnect, re-advertise, re-subscribe, re-latch, finish."""
+    async with running(fake, speed_ratio=0.3) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        await driver.handle(cmd(ShowFace, face="happy", message="hi"))
+        move = simple_move()
+        await driver.handle(move)
+        await probe.wait(lambda e: isinstance(e, ArmStatus) and e.phase == "approach")
+        assert fake.drop_connections() == 1
+        done = await probe.wait(is_done(move), timeout_s=10)
+        assert done.ok, probe.of(Fault)
+        assert fake.connections == 2
+        second = fake.live_connections[0]
+        advertised = {f["topic"] for f in fake.client_frames("advertise", conn=second)}
+        subscribed = {f["topic"] for f in fake.client_frames("subscribe", conn=second)}
+        assert {"/robot/xdisplay", "/robot/limb/left/joint_command", "/robot/set_super_enable",
+                "/robot/end_effector/left_gripper/command"} <= advertised
+        assert {"/robot/state", "/robot/joint_states", "/robot/end_effector/left_gripper/state"} <= subscribed
+        # the latched face and speed ratio were published again on the new connection
+        assert fake.client_frames("publish", "/robot/xdisplay", conn=second)
+        assert fake.client_frames("publish", "/robot/limb/left/set_speed_ratio", conn=second)
+        assert any(e.status == "degraded" for e in probe.of(DriverStatus))
+
+
+async def test_gripper_miss_fails_the_pick(fake: FakeRosbridge) -> None:
+    """The gripper closes to the end of travel (no piece): Fault grip_missed."""
+    fake.robot.gripper_miss = True
+    async with running(fake) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        move = simple_move()
+        await driver.handle(move)
+        done = await probe.wait(is_done(move), timeout_s=10)
+    assert not done.ok and faults(probe, "grip_missed")
+    failed = [e for e in probe.of(ArmStatus) if not e.ok and e.step_index == 0]
+    assert failed and failed[0].phase == "grip"
+
+
+async def test_abort_cancels_the_running_move_and_reports_queued_ones(fake: FakeRosbridge) -> None:
+    """Abort: the running move and every queued one end with done/ok=False; the arm holds."""
+    async with running(fake, speed_ratio=0.2) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        first, second = simple_move(), simple_move()
+        await driver.handle(first)
+        await driver.handle(second)
+        await probe.wait(lambda e: isinstance(e, ArmStatus) and e.phase == "ik")
+        await driver.handle(cmd(Abort, reason="operator"))
+        assert not (await probe.wait(is_done(first))).ok
+        assert not (await probe.wait(is_done(second))).ok
+        await asyncio.sleep(0.3)
+        frozen = dict(fake.robot.positions)
+        await asyncio.sleep(0.2)
+        assert fake.robot.positions == frozen
+        # the driver still works afterwards
+        third = simple_move()
+        await driver.handle(third)
+        assert (await probe.wait(is_done(third), timeout_s=15)).ok
+
+
+async def test_safe_stop_holds_and_shows_neutral_even_after_run_ended(fake: FakeRosbridge) -> None:
+    """safe_stop after run() was cancelled: a short link shows the neutral face."""
+    async with running(fake) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        await driver.handle(cmd(ShowFace, face="angry", message="grr"))
+        await probe.wait(lambda e: isinstance(e, ShownFace))
+    async with asyncio.timeout(3):
+        await driver.safe_stop()
+    neutral = render_face("neutral", "")
+    await until(lambda: np.array_equal(fake.robot.display_images[-1][1], neutral))
+
+
+async def test_unreachable_server_degrades_and_fails_moves_without_hanging(fake: FakeRosbridge) -> None:
+    """Connections refused: DriverStatus degraded, a move fails rosbridge_disconnected."""
+    fake.refuse = True
+    async with running(fake, connect_timeout_s=0.3, reconnect_wait_s=0.3) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "degraded")
+        move = simple_move()
+        await driver.handle(move)
+        done = await probe.wait(is_done(move))
+        assert not done.ok and faults(probe, "rosbridge_disconnected")
+        await driver.handle(cmd(ShowFace, face="happy", message=""))
+        await probe.wait(lambda e: isinstance(e, Fault) and e.code == "display_deferred")
+        fake.refuse = False  # once the server is back, the deferred face reaches the display
+        await until(lambda: bool(fake.robot.display_images), 5.0)
