@@ -1,0 +1,518 @@
+"""The search engine: iterative-deepening PVS with a transposition table.
+
+* **Search**: negamax principal-variation search, iterative deepening, a transposition table
+  (cleared at the start of every :meth:`Engine.search`, so a result depends only on its
+  inputs), move ordering by TT move, captures (most pieces first), two killers per ply and
+  the history heuristic.
+* **Quiescence**: captures are compulsory in checkers, so a position where the side to move
+  must capture is never evaluated: the search follows the forced captures until the position
+  is quiet. Repetitions along the search path score as a draw.
+* **Evaluation** (:func:`evaluate`), from the side to move: material (man 100, king 135 by
+  default), men's advancement, the back-rank guard while the opponent still has men, centre
+  control, kings off the edges, a light mobility term (steps available to each side), and an
+  incentive to trade down when ahead.
+* **Budget**: every search has a hard node budget and an optional hard time budget. Nodes are
+  the default source of determinism — with only the node budget binding, the same position
+  and limits always give the same move (the simulator runs on a virtual clock, where a wall
+  time limit would make runs irreproducible). The time budget is a safety net for slow CPUs.
+
+Scores are in hundredths of a man; a won position scores ``WIN - plies to the win``.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Final, Literal
+
+from emobot.checkers import board as bb
+from emobot.checkers.position import Move, Position
+
+WIN: Final = 100_000
+_INF: Final = 1_000_000
+#: scores beyond this are wins/losses found by the search
+WIN_THRESHOLD: Final = WIN - 1000
+
+_EXACT, _LOWER, _UPPER = 0, 1, 2
+
+StopReason = Literal["depth", "nodes", "time", "only_move", "no_moves", "win"]
+
+
+def _rows(*rows: int) -> int:
+    m = 0
+    for r in rows:
+        m |= 0xF << (4 * r)
+    return m
+
+
+def _sq(*squares: int) -> int:
+    m = 0
+    for s in squares:
+        m |= 1 << (s - 1)
+    return m
+
+
+# Black's men advance with the row index, White's with 7 - row.
+_B_ADV: Final = (_rows(3, 4, 5, 6), _rows(4, 5, 6), _rows(5, 6), _rows(6))
+_W_ADV: Final = (_rows(4, 3, 2, 1), _rows(3, 2, 1), _rows(2, 1), _rows(1))
+_CENTRE: Final = _sq(14, 15, 18, 19)
+_NEAR_CENTRE: Final = _sq(10, 11, 22, 23, 13, 16, 17, 20)
+_EDGE: Final = _sq(5, 13, 21, 29, 4, 12, 20, 28, 1, 2, 3, 30, 31, 32)
+# The classic guard: keeping men on 1 and 3 (White: 30 and 32) stops the opponent crowning.
+_B_GUARD: Final = _sq(1, 3)
+_W_GUARD: Final = _sq(30, 32)
+_B_BACK: Final = _sq(1, 2, 3, 4)
+_W_BACK: Final = _sq(29, 30, 31, 32)
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Evaluation weights (hundredths of a man)."""
+
+    man: int = 100
+    king: int = 135
+    advance: int = 3
+    guard: int = 8
+    back: int = 3
+    centre_man: int = 4
+    centre_king: int = 6
+    edge_king: int = 5
+    mobility: int = 2
+    #: added per unit of material lead as the board empties (trade down when ahead)
+    trade: int = 4
+    #: endgame: per square of distance between the leading side's kings and their targets
+    hunt: int = 3
+
+
+DEFAULT_WEIGHTS: Final = Weights()
+
+
+def _distance_table() -> tuple[tuple[int, ...], ...]:
+    coords = [bb._coords(i) for i in range(32)]
+    return tuple(
+        tuple(max(abs(a[0] - b[0]), abs(a[1] - b[1])) for b in coords) for a in coords
+    )
+
+
+#: Chebyshev distance between squares (0-based indices)
+_DIST: Final = _distance_table()
+
+
+def _hunt_distance(kings: int, targets: int) -> int:
+    """Sum over ``kings`` of the distance to the nearest of ``targets``."""
+    total = 0
+    tlist = [t.bit_length() - 1 for t in bb._bits(targets)]
+    for kb in bb._bits(kings):
+        row = _DIST[kb.bit_length() - 1]
+        total += min(row[t] for t in tlist)
+    return total
+
+
+def _mobility(own_down: int, own_up: int, empty: int) -> int:
+    n = 0
+    if own_down:
+        n = (
+            (((own_down & bb._D4) << 4) & empty).bit_count()
+            + (((own_down & bb._D5) << 5) & empty).bit_count()
+            + (((own_down & bb._D3) << 3) & empty).bit_count()
+        )
+    if own_up:
+        n += (
+            (((own_up & bb._U4) >> 4) & empty).bit_count()
+            + (((own_up & bb._U3) >> 3) & empty).bit_count()
+            + (((own_up & bb._U5) >> 5) & empty).bit_count()
+        )
+    return n
+
+
+def evaluate_black(b: int, w: int, k: int, wt: Weights = DEFAULT_WEIGHTS) -> int:
+    """Static evaluation from Black's side (positive: Black is better)."""
+    bk = b & k
+    wk = w & k
+    bm = b ^ bk
+    wm = w ^ wk
+    nbm, nwm, nbk, nwk = bm.bit_count(), wm.bit_count(), bk.bit_count(), wk.bit_count()
+    mat_b = nbm * wt.man + nbk * wt.king
+    mat_w = nwm * wt.man + nwk * wt.king
+    score = mat_b - mat_w
+    adv = 0
+    for m in _B_ADV:
+        adv += (bm & m).bit_count()
+    for m in _W_ADV:
+        adv -= (wm & m).bit_count()
+    score += wt.advance * adv
+    if nwm:
+        score += wt.guard * (bm & _B_GUARD).bit_count() + wt.back * (bm & _B_BACK).bit_count()
+    if nbm:
+        score -= wt.guard * (wm & _W_GUARD).bit_count() + wt.back * (wm & _W_BACK).bit_count()
+    score += wt.centre_man * ((bm & _CENTRE).bit_count() - (wm & _CENTRE).bit_count())
+    score += wt.centre_king * (
+        ((bk & (_CENTRE | _NEAR_CENTRE)).bit_count() - (wk & (_CENTRE | _NEAR_CENTRE)).bit_count())
+    )
+    score -= wt.edge_king * ((bk & _EDGE).bit_count() - (wk & _EDGE).bit_count())
+    empty = bb.FULL ^ (b | w)
+    score += wt.mobility * (_mobility(b, bk, empty) - _mobility(wk, w, empty))
+    total = nbm + nwm + nbk + nwk
+    lead = mat_b - mat_w
+    if lead and total < 24:
+        # The same lead is worth more on an emptier board: trading down wins endgames.
+        score += lead * wt.trade * (24 - total) // (100 * 4)
+        if total <= 10:
+            # Endgame: the side ahead must go and get the rest, or the 40-move rule draws.
+            if lead > 0 and bk and w:
+                score -= wt.hunt * _hunt_distance(bk, w)
+            elif lead < 0 and wk and b:
+                score += wt.hunt * _hunt_distance(wk, b)
+    return score
+
+
+def evaluate(position: Position, weights: Weights = DEFAULT_WEIGHTS) -> int:
+    """Static evaluation from the side to move's point of view."""
+    s = evaluate_black(position.black, position.white, position.kings, weights)
+    return s if position.black_to_move else -s
+
+
+class _Stop(Exception):
+    """The budget ran out mid-search (internal)."""
+
+
+@dataclass
+class SearchResult:
+    """The outcome of one search.
+
+    Attributes:
+        move: the chosen move (None only when the side to move has no legal move).
+        score: its score from the mover's side (hundredths of a man; wins near ``WIN``).
+        depth: the deepest completed iteration.
+        nodes: positions visited.
+        elapsed_s: wall time spent (informational; never used for decisions unless a time
+            budget was given).
+        stopped_by: why the search ended.
+        pv: the expected continuation, starting with ``move``.
+        root_scores: (move, score) for every root move when :meth:`Engine.analyse` was used.
+    """
+
+    move: Move | None
+    score: int
+    depth: int
+    nodes: int
+    elapsed_s: float
+    stopped_by: StopReason
+    pv: list[Move] = field(default_factory=list)
+    root_scores: list[tuple[Move, int]] = field(default_factory=list)
+
+
+class Engine:
+    """A reusable searcher. Not thread-safe: use one per thread.
+
+    Args:
+        weights: evaluation weights.
+        time_fn: seconds clock for the optional time budget (``time.perf_counter``).
+        tt_max_entries: the transposition table is cleared when it grows past this.
+    """
+
+    def __init__(
+        self,
+        weights: Weights = DEFAULT_WEIGHTS,
+        *,
+        time_fn: Callable[[], float] = time.perf_counter,
+        tt_max_entries: int = 400_000,
+    ) -> None:
+        self.weights = weights
+        self.time_fn = time_fn
+        self.tt_max_entries = tt_max_entries
+        self._tt: dict[tuple[int, int, int, bool], tuple[int, int, int, bb.RawMove | None]] = {}
+        self._killers: list[list[bb.RawMove | None]] = []
+        self._history: dict[tuple[int, int], int] = {}
+        self._nodes = 0
+        self._node_limit = 0
+        self._deadline: float | None = None
+        self._path: list[tuple[int, int, int, bool]] = []
+
+    # ------------------------------------------------------------------ public API
+
+    def search(
+        self,
+        position: Position,
+        *,
+        max_depth: int = 64,
+        node_budget: int = 50_000,
+        time_budget_s: float | None = None,
+        history: Iterable[Position] = (),
+    ) -> SearchResult:
+        """Best move by iterative deepening within the budgets.
+
+        Args:
+            position: the position to move in.
+            max_depth: deepest iteration (plies, not counting forced-capture extensions).
+            node_budget: hard limit on visited positions (the deterministic budget).
+            time_budget_s: optional hard wall-time limit.
+            history: earlier positions of the game since the last irreversible move; reaching
+                one of them again scores as a draw.
+        """
+        start = self.time_fn()
+        self._begin(node_budget, time_budget_s, start, history)
+        b, w, k, btm = position.key
+        root = bb.legal_moves(b, w, k, btm)
+        if not root:
+            return SearchResult(None, -WIN, 0, 0, 0.0, "no_moves")
+        if len(root) == 1:
+            only = position._wrap(root[0])
+            return SearchResult(only, 0, 0, 0, self.time_fn() - start, "only_move", [only])
+        best_move = self._order(root, None, 0, b, w, k, btm)[0]
+        best_score = 0
+        done_depth = 0
+        stopped: StopReason = "depth"
+        for depth in range(1, max_depth + 1):
+            try:
+                score, move = self._root(b, w, k, btm, root, depth, best_move)
+            except _Stop:
+                stopped = "time" if self._time_out() else "nodes"
+                break
+            best_score, best_move, done_depth = score, move, depth
+            if abs(score) >= WIN_THRESHOLD:
+                stopped = "win"
+                break
+        return SearchResult(
+            position._wrap(best_move),
+            best_score,
+            done_depth,
+            self._nodes,
+            self.time_fn() - start,
+            stopped,
+            self._pv(position, best_move, done_depth),
+        )
+
+    def analyse(
+        self,
+        position: Position,
+        *,
+        depth: int,
+        node_budget: int = 50_000,
+        time_budget_s: float | None = None,
+        history: Iterable[Position] = (),
+    ) -> SearchResult:
+        """Score *every* root move by a full-window search ``depth`` plies deep.
+
+        Used by the weak levels, which sample among root moves. If the budget runs out, the
+        moves not yet scored get the score of the shallower completed pass (depth 1 always
+        completes unless the budget is below the number of root moves).
+        """
+        start = self.time_fn()
+        self._begin(node_budget, time_budget_s, start, history)
+        b, w, k, btm = position.key
+        root = bb.legal_moves(b, w, k, btm)
+        if not root:
+            return SearchResult(None, -WIN, 0, 0, 0.0, "no_moves")
+        scores: dict[bb.RawMove, int] = {m: 0 for m in root}
+        done_depth = 0
+        stopped: StopReason = "depth"
+        nbtm = not btm
+        for d in range(1, max(1, depth) + 1):
+            new: dict[bb.RawMove, int] = {}
+            try:
+                for m in root:
+                    nb, nw, nk = bb.make_move(b, w, k, btm, m)
+                    self._path.append((nb, nw, nk, nbtm))
+                    try:
+                        new[m] = -self._search(nb, nw, nk, nbtm, d - 1, -_INF, _INF, 1)
+                    finally:
+                        self._path.pop()
+            except _Stop:
+                stopped = "time" if self._time_out() else "nodes"
+                scores.update(new)
+                break
+            scores = new
+            done_depth = d
+        ranked = sorted(root, key=lambda m: -scores[m])
+        pairs = [(position._wrap(m), scores[m]) for m in ranked]
+        return SearchResult(
+            pairs[0][0],
+            pairs[0][1],
+            done_depth,
+            self._nodes,
+            self.time_fn() - start,
+            stopped,
+            [pairs[0][0]],
+            pairs,
+        )
+
+    # ------------------------------------------------------------------ internals
+
+    def _begin(
+        self,
+        node_budget: int,
+        time_budget_s: float | None,
+        start: float,
+        history: Iterable[Position],
+    ) -> None:
+        self._tt.clear()
+        self._history.clear()
+        self._killers = [[None, None] for _ in range(128)]
+        self._nodes = 0
+        self._node_limit = max(1, node_budget)
+        self._deadline = None if time_budget_s is None else start + time_budget_s
+        self._path = [p.key for p in history]
+
+    def _time_out(self) -> bool:
+        return self._deadline is not None and self.time_fn() >= self._deadline
+
+    def _tick(self) -> None:
+        self._nodes += 1
+        if self._nodes >= self._node_limit:
+            raise _Stop
+        if self._deadline is not None and not self._nodes & 255 and self.time_fn() >= self._deadline:
+            raise _Stop
+
+    def _order(
+        self,
+        moves: list[bb.RawMove],
+        tt_move: bb.RawMove | None,
+        ply: int,
+        b: int,
+        w: int,
+        k: int,
+        btm: bool,
+    ) -> list[bb.RawMove]:
+        if len(moves) < 2:
+            return moves
+        killers = self._killers[ply] if ply < len(self._killers) else (None, None)
+        hist = self._history
+
+        def key(m: bb.RawMove) -> int:
+            if m == tt_move:
+                return -(1 << 40)
+            if m[2]:
+                return -(1 << 30) - m[2].bit_count() * 1000 - bool(k & m[2]) * 100
+            if m == killers[0]:
+                return -(1 << 25)
+            if m == killers[1]:
+                return -(1 << 24)
+            return -hist.get((m[0], m[1]), 0)
+
+        return sorted(moves, key=key)
+
+    def _root(
+        self,
+        b: int,
+        w: int,
+        k: int,
+        btm: bool,
+        root: list[bb.RawMove],
+        depth: int,
+        first: bb.RawMove,
+    ) -> tuple[int, bb.RawMove]:
+        moves = self._order(root, first, 0, b, w, k, btm)
+        alpha, beta = -_INF, _INF
+        best = moves[0]
+        nbtm = not btm
+        for i, m in enumerate(moves):
+            nb, nw, nk = bb.make_move(b, w, k, btm, m)
+            self._path.append((nb, nw, nk, nbtm))
+            try:
+                if i == 0:
+                    score = -self._search(nb, nw, nk, nbtm, depth - 1, -beta, -alpha, 1)
+                else:
+                    score = -self._search(nb, nw, nk, nbtm, depth - 1, -alpha - 1, -alpha, 1)
+                    if score > alpha:
+                        score = -self._search(nb, nw, nk, nbtm, depth - 1, -beta, -alpha, 1)
+            finally:
+                self._path.pop()
+            if score > alpha:
+                alpha, best = score, m
+        self._tt[(b, w, k, btm)] = (depth, _EXACT, alpha, best)
+        return alpha, best
+
+    def _search(
+        self, b: int, w: int, k: int, btm: bool, depth: int, alpha: int, beta: int, ply: int
+    ) -> int:
+        self._tick()
+        key = (b, w, k, btm)
+        # A repetition along the path (or of the game's recent history) is a draw.
+        if ply > 1 and key in self._path[:-1]:
+            return 0
+        moves = bb.captures(b, w, k, btm)
+        forced = bool(moves)
+        if not forced:
+            if depth <= 0:
+                s = evaluate_black(b, w, k, self.weights)
+                return s if btm else -s
+            moves = bb.simple_moves(b, w, k, btm)
+            if not moves:
+                return -WIN + ply
+        elif depth < 0:
+            depth = 0
+        entry = self._tt.get(key)
+        tt_move = None
+        if entry is not None:
+            e_depth, e_flag, e_score, tt_move = entry
+            if e_depth >= depth:
+                if e_flag == _EXACT:
+                    return e_score
+                if e_flag == _LOWER and e_score >= beta:
+                    return e_score
+                if e_flag == _UPPER and e_score <= alpha:
+                    return e_score
+        alpha0 = alpha
+        moves = self._order(moves, tt_move, ply, b, w, k, btm)
+        best_score = -_INF
+        best_move = moves[0]
+        nbtm = not btm
+        # A forced capture does not use up depth: the quiescence extension.
+        child_depth = depth if forced and depth == 0 else depth - 1
+        path = self._path
+        for i, m in enumerate(moves):
+            nb, nw, nk = bb.make_move(b, w, k, btm, m)
+            path.append((nb, nw, nk, nbtm))
+            try:
+                if i == 0:
+                    score = -self._search(nb, nw, nk, nbtm, child_depth, -beta, -alpha, ply + 1)
+                else:
+                    score = -self._search(
+                        nb, nw, nk, nbtm, child_depth, -alpha - 1, -alpha, ply + 1
+                    )
+                    if alpha < score < beta:
+                        score = -self._search(
+                            nb, nw, nk, nbtm, child_depth, -beta, -alpha, ply + 1
+                        )
+            finally:
+                path.pop()
+            if score > best_score:
+                best_score, best_move = score, m
+                if score > alpha:
+                    alpha = score
+                    if alpha >= beta:
+                        if not m[2] and ply < len(self._killers):
+                            ks = self._killers[ply]
+                            if ks[0] != m:
+                                ks[1] = ks[0]
+                                ks[0] = m
+                            hk = (m[0], m[1])
+                            self._history[hk] = self._history.get(hk, 0) + depth * depth
+                        break
+        flag = _UPPER if best_score <= alpha0 else _LOWER if best_score >= beta else _EXACT
+        if len(self._tt) >= self.tt_max_entries:
+            self._tt.clear()
+        self._tt[key] = (depth, flag, best_score, best_move)
+        return best_score
+
+    def _pv(self, position: Position, first: bb.RawMove, depth: int) -> list[Move]:
+        pv = [position._wrap(first)]
+        pos = position.apply(pv[0])
+        seen = {position.key}
+        for _ in range(max(0, depth - 1)):
+            if pos.key in seen:
+                break
+            seen.add(pos.key)
+            entry = self._tt.get(pos.key)
+            if entry is None or entry[3] is None:
+                break
+            raw = entry[3]
+            legal = bb.legal_moves(*pos.key)
+            if raw not in legal:
+                break
+            mv = pos._wrap(raw)
+            pv.append(mv)
+            pos = pos.apply(mv)
+        return pv
