@@ -1,0 +1,54 @@
+"""``emobot dataset build|stats|export``: the transitions dataset (DESIGN §9)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("dataset", help="build, describe and export the transitions dataset")
+    dsub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
+
+    b = dsub.add_parser("build", help="collect the transitions of recordings into one CSV")
+    b.add_argument("inputs", nargs="+", metavar="RECORDING",
+                   help="recordings (*.jsonl) and/or transitions CSV files")
+    b.add_argument("-o", "--output", required=True, metavar="FILE", help="the dataset CSV to write")
+    b.set_defaults(func=_build)
+
+    s = dsub.add_parser("stats", help="the paper's §IV-B numbers and the state-action visitation table")
+    s.add_argument("inputs", nargs="+", metavar="FILE", help="dataset CSV(s) or recordings")
+    s.add_argument("--json", action="store_true", help="print JSON instead of text")
+    s.set_defaults(func=_stats)
+
+    e = dsub.add_parser("export", help="export to d3rlpy's HDF5 layout (one episode per game)")
+    e.add_argument("inputs", nargs="+", metavar="FILE", help="dataset CSV(s) or recordings")
+    e.add_argument("--d3rlpy", required=True, metavar="OUT.h5", help="the HDF5 file to write")
+    e.set_defaults(func=_export)
+
+
+def _build(args: argparse.Namespace) -> int:
+    from emobot.learning import dataset
+
+    ds = dataset.load(args.inputs)
+    path = dataset.write_csv(ds, args.output)
+    print(f"{path}: {len(ds)} transitions, {len(ds.subjects)} subjects, {len(ds.episodes())} games")
+    return 0
+
+
+def _stats(args: argparse.Namespace) -> int:
+    from emobot.learning import dataset
+
+    st = dataset.stats(dataset.load(args.inputs))
+    print(json.dumps(st.to_json(), indent=2) if args.json else dataset.format_stats(st))
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from emobot.learning import dataset
+
+    ds = dataset.load(args.inputs)
+    path = dataset.export_d3rlpy(ds, args.d3rlpy)
+    print(f"{path}: {len(ds.episodes())} episodes, {len(ds)} transitions "
+          "(load with emobot.learning.dataset.load_d3rlpy, or pass action_size=9 to d3rlpy)")
+    return 0

@@ -1,0 +1,295 @@
+"""``emobot report DIR``: the paper's Tables II and III and its figures, from a results store.
+
+Aggregation (paper §V-A/B):
+
+* each run contributes V̂(s0) at its step of lowest squared error (``best.v_hat``);
+* a configuration's V̂ is the mean of its folds' V̂, its ground truth the mean of the folds'
+  truths, its error |V̂ - truth| (the paper compares the fold-averaged V̂ with the
+  fold-averaged truth, -1.36 there);
+* **Table II**: per algorithm, mean / std (sample, ddof 1) / min / max of the configurations' V̂;
+* **Table III**: per algorithm, the configuration of lowest error, with its hyper-parameters.
+
+Only configurations with every fold finished enter the tables; runs whose V̂ never was finite
+are counted and reported, not averaged. Outputs, in ``DIR/report/`` unless told otherwise:
+``table2.{md,csv,tex}``, ``table3.{md,csv,tex}``, ``summary.json`` and the PNG figures
+``visitation.png``, ``reward_by_subject.png``, ``v_hat_distribution.png``, ``loss_curves.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from emobot import spaces
+from emobot.errors import UserInputError
+from emobot.learning import dataset as dsmod
+from emobot.learning.engines import ALGOS, SHORT_NAMES
+from emobot.learning.study import ResultsStore
+
+
+@dataclass
+class ConfigScore:
+    """One (algorithm, configuration), folds averaged."""
+
+    algo: str
+    config_id: str
+    config: dict[str, Any]
+    v_hat: float
+    truth: float
+    error: float
+    runs: list[dict[str, Any]]
+
+
+def config_scores(runs: list[dict[str, Any]], n_folds: int) -> tuple[list[ConfigScore], list[str]]:
+    """Fold-averaged scores of every complete configuration, and the ids of diverged runs."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
+    for r in runs:
+        groups[(r["algo"], r["config_id"])].append(r)
+    scores, diverged = [], []
+    for (algo, cid), rs in sorted(groups.items()):
+        if len({r["fold"] for r in rs}) < n_folds:
+            continue
+        good = [r for r in rs if r["best"] is not None]
+        diverged += [r["run_id"] for r in rs if r["best"] is None]
+        if not good:
+            continue
+        v = float(np.mean([r["best"]["v_hat"] for r in good]))
+        t = float(np.mean([r["ground_truth"] for r in good]))
+        scores.append(ConfigScore(algo, cid, rs[0]["config"], v, t, abs(v - t), sorted(rs, key=lambda r: r["fold"])))
+    return scores, diverged
+
+
+def _algos_in(scores: list[ConfigScore]) -> list[str]:
+    present = {s.algo for s in scores}
+    # the paper lists algorithms alphabetically by short name
+    return sorted((a for a in ALGOS if a in present), key=lambda a: SHORT_NAMES[a])
+
+
+def table2(scores: list[ConfigScore]) -> list[dict[str, Any]]:
+    """Rows: algorithm, n configs, mean, std, min, max of V̂(s0)."""
+    rows = []
+    for algo in _algos_in(scores):
+        v = np.array([s.v_hat for s in scores if s.algo == algo])
+        rows.append({"algorithm": SHORT_NAMES[algo], "n_configs": int(v.size), "mean": float(v.mean()),
+                     "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+                     "min": float(v.min()), "max": float(v.max())})  # fmt: skip
+    return rows
+
+
+def table3(scores: list[ConfigScore]) -> list[dict[str, Any]]:
+    """Rows: algorithm, best configuration's hyper-parameters, V̂, truth and error."""
+    rows = []
+    for algo in _algos_in(scores):
+        best = min((s for s in scores if s.algo == algo), key=lambda s: (s.error, s.config_id))
+        c = best.config
+        rows.append({"algorithm": SHORT_NAMES[algo], "lr": c["lr"], "batch_size": c["batch_size"],
+                     "layers": c["layers"], "units": c["units"], "activation": c["activation"],
+                     "v_hat": best.v_hat, "truth": best.truth, "error": best.error,
+                     "config_id": best.config_id})  # fmt: skip
+    return rows
+
+
+def best_config(scores: list[ConfigScore], algo: str) -> ConfigScore:
+    """Table III's configuration of ``algo``.
+
+    Raises:
+        UserInputError: the algorithm has no complete configuration in the store.
+    """
+    cand = [s for s in scores if s.algo == algo]
+    if not cand:
+        raise UserInputError(f"no complete configuration of {algo} in this study")
+    return min(cand, key=lambda s: (s.error, s.config_id))
+
+
+# --------------------------------------------------------------------------- rendering
+
+_T2 = [("algorithm", "Algorithm"), ("mean", "Mean"), ("std", "STD"), ("min", "Min"), ("max", "Max")]
+_T3 = [("algorithm", "Algorithm"), ("lr", "Learning rate"), ("batch_size", "Batch size"),
+       ("layers", "Hidden layers"), ("units", "Hidden units"), ("activation", "Activation"),
+       ("error", "Error")]  # fmt: skip
+
+
+def _fmt(key: str, v: Any) -> str:
+    if key == "activation":
+        return {"relu": "ReLU", "tanh": "Tanh"}.get(v, str(v))
+    if key == "lr":
+        return f"{v:g}"
+    if isinstance(v, float):
+        return f"{v:.2f}" if math.isfinite(v) else str(v)
+    return str(v)
+
+
+def to_markdown(rows: list[dict[str, Any]], cols: list[tuple[str, str]]) -> str:
+    out = ["| " + " | ".join(h for _, h in cols) + " |",
+           "|" + "|".join("---" if k == "algorithm" else "---:" for k, _ in cols) + "|"]  # fmt: skip
+    out += ["| " + " | ".join(_fmt(k, r[k]) for k, _ in cols) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def to_latex(rows: list[dict[str, Any]], cols: list[tuple[str, str]], caption: str, label: str) -> str:
+    spec = "l" + "r" * (len(cols) - 1)
+    body = "\n".join(" & ".join(_fmt(k, r[k]).replace("_", r"\_") for k, _ in cols) + r" \\" for r in rows)
+    head = " & ".join(rf"\multicolumn{{1}}{{c}}{{{h}}}" for _, h in cols) + r" \\ \hline"
+    return (
+        "\\begin{table}[htbp]\n\\centering\n"
+        f"\\caption{{{caption}}}\n\\label{{{label}}}\n\\begin{{tabular}}{{{spec}}}\n\\hline\n"
+        f"{head}\n{body} \\\\ \\hline\n\\end{{tabular}}\n\\end{{table}}\n"
+    ).replace("\\\\ \\\\ \\hline", "\\\\ \\hline")
+
+
+def to_csv(rows: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    if rows:
+        w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+        w.writeheader()
+        w.writerows(rows)
+    return buf.getvalue()
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def _figures(out: Path, ds: dsmod.TransitionsDataset, scores: list[ConfigScore], runs_truth: float) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless, whatever the user's backend
+    import matplotlib.pyplot as plt
+
+    paths = []
+    # state-action visitation heatmap
+    table = dsmod.visitation(ds)
+    fig, ax = plt.subplots(figsize=(7.5, 7))
+    im = ax.imshow(table, cmap="viridis", aspect="auto")
+    for s in range(spaces.N_STATES):
+        for a in range(spaces.N_ACTIONS):
+            ax.text(a, s, str(table[s, a]), ha="center", va="center", fontsize=7,
+                    color="white" if table[s, a] < table.max() / 2 else "black")  # fmt: skip
+    ax.set_xticks(range(spaces.N_ACTIONS), [dsmod.action_label(a) for a in range(spaces.N_ACTIONS)], rotation=45)
+    ax.set_yticks(range(spaces.N_STATES), [dsmod.state_label(s) for s in range(spaces.N_STATES)])
+    ax.set_xlabel("action (face, difficulty + harder / - easier / = constant)")
+    ax.set_ylabel("state (game situation / face / SCR present)")
+    st = dsmod.stats(ds)
+    ax.set_title(f"State-action visitation ({st.coverage_pct:.0f}% coverage, {len(ds)} steps)")
+    fig.colorbar(im, ax=ax, label="visits")
+    fig.tight_layout()
+    paths.append(_save(fig, out / "visitation.png"))
+
+    # reward distribution per subject
+    subjects = ds.subjects
+    fig, ax = plt.subplots(figsize=(max(5, 1.1 * len(subjects) + 2), 4))
+    bottom = np.zeros(len(subjects))
+    for key, color in (("negative", "tab:red"), ("zero", "tab:gray"), ("positive", "tab:green")):
+        vals = np.array([st.reward_counts_by_subject[s][key] for s in subjects], dtype=float)
+        ax.bar(subjects, vals, bottom=bottom, color=color, label=f"{key} ({st.reward_pct[key]:.0f}%)")
+        bottom += vals
+    ax.set_ylabel("steps")
+    ax.set_title("Reward distribution per subject")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(_save(fig, out / "reward_by_subject.png"))
+
+    algos = _algos_in(scores)
+    # V̂(s0) distribution per algorithm, with the ground truth
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    data = [[s.v_hat for s in scores if s.algo == a] for a in algos]
+    if algos:
+        ax.boxplot(data, showfliers=False)
+        rng = np.random.default_rng(0)
+        for i, d in enumerate(data, start=1):
+            ax.scatter(i + rng.uniform(-0.15, 0.15, len(d)), d, s=10, alpha=0.6)
+        ax.set_xticks(range(1, len(algos) + 1), [SHORT_NAMES[a] for a in algos])
+    ax.axhline(runs_truth, color="black", linestyle="--", label=f"ground truth {runs_truth:.2f}")
+    if data and max(abs(v) for d in data for v in d) > 20 * max(1.0, abs(runs_truth)):
+        ax.set_yscale("symlog")  # NFQ diverges by orders of magnitude (paper: max 323)
+    ax.set_ylabel("V̂(s0), folds averaged")
+    ax.set_title("V̂(s0) per algorithm across the grid")
+    ax.legend()
+    fig.tight_layout()
+    paths.append(_save(fig, out / "v_hat_distribution.png"))
+
+    # loss curves of each algorithm's best configuration: mean over folds, min-max shaded
+    n = max(1, len(algos))
+    cols = min(3, n)
+    rows_ = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows_, cols, figsize=(4.2 * cols, 3.2 * rows_), squeeze=False)
+    for ax, algo in zip(axes.flat, algos, strict=False):
+        best = best_config(scores, algo)
+        key = best.runs[0]["primary_loss"]
+        curves = [np.array([np.nan if v is None else v for v in r["losses"].get(key, [])], dtype=float)
+                  for r in best.runs]  # fmt: skip
+        length = min(len(c) for c in curves)
+        if key is None or length == 0:
+            continue
+        c = np.stack([c[:length] for c in curves])
+        steps = np.array(best.runs[0]["steps"][:length])
+        ax.plot(steps, np.nanmean(c, axis=0), label=f"mean of {len(curves)} folds")
+        ax.fill_between(steps, np.nanmin(c, axis=0), np.nanmax(c, axis=0), alpha=0.3, label="fold range")
+        ax.set_title(f"{SHORT_NAMES[algo]}: {best.config_id}", fontsize=9)
+        ax.set_xlabel("gradient step")
+        ax.set_ylabel(key)
+        if np.nanmax(c) > 100 * max(np.nanmin(np.abs(c)), 1e-6):
+            ax.set_yscale("log")
+        ax.legend(fontsize=7)
+    for ax in list(axes.flat)[len(algos):]:
+        ax.axis("off")
+    fig.suptitle("Training loss of each algorithm's best configuration")
+    fig.tight_layout()
+    paths.append(_save(fig, out / "loss_curves.png"))
+    return paths
+
+
+def _save(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+# --------------------------------------------------------------------------- entry point
+
+
+def write_report(study_dir: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Write the tables and figures of the study in ``study_dir``; returns the summary.
+
+    Raises:
+        UserInputError: no study, or no configuration with all folds finished.
+    """
+    store = ResultsStore(study_dir)
+    manifest = store.manifest()
+    n_folds = manifest["protocol"]["n_folds"]
+    runs = store.runs()
+    scores, diverged = config_scores(runs, n_folds)
+    if not scores:
+        raise UserInputError(f"{store.root}: no configuration has all {n_folds} folds finished yet ({len(runs)} runs)")
+    out = Path(out_dir) if out_dir is not None else store.root / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    t2, t3 = table2(scores), table3(scores)
+    files = []
+    for name, rows, cols, caption in (
+        ("table2", t2, _T2, r"Summary statistics of the average $\hat{V}(s_0)$ for each algorithm"),
+        ("table3", t3, _T3, "Best performance (lowest absolute error) for each algorithm with its hyper-parameters"),
+    ):
+        for ext, text in (("md", to_markdown(rows, cols)), ("csv", to_csv(rows)),
+                          ("tex", to_latex(rows, cols, caption, f"tab:{name}"))):  # fmt: skip
+            p = out / f"{name}.{ext}"
+            p.write_text(text)
+            files.append(p)
+    truth = float(np.mean([f["ground_truth"] for f in manifest["folds"]]))
+    files += _figures(out, store.dataset(), scores, truth)
+    summary = {
+        "study": str(store.root), "runs": len(runs), "complete_configs": len(scores),
+        "diverged_runs": diverged, "ground_truth_mean": truth,
+        "protocol": manifest["protocol"], "table2": t2, "table3": t3,
+        "files": [str(p) for p in files],
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    return summary

@@ -1,0 +1,466 @@
+"""The paper's study (DESIGN §10): protocol, grid, results store and the runner.
+
+Protocol, exactly:
+
+* folds: ``StratifiedGroupKFold(n_splits=3, shuffle=True, random_state=seed)`` over the
+  transitions, subjects as groups, stratified on the sign of the reward (-1/0/+1);
+* six algorithms (:data:`~emobot.learning.engines.ALGOS`) × the 48-point grid
+  (:func:`paper_grid`) × 3 folds = 864 runs, each with its own seed
+  (:func:`~emobot.learning.engines.member_seed`), recorded in its result;
+* 10,000 gradient steps; every 200 steps V̂(s0) = mean over the test fold's games of
+  Q(s0, π(s0)) (greedy action) and the training loss (mean since the previous evaluation);
+* ground truth of a fold = mean over its test games of sum_t γ^t r_t, γ = 0.99;
+* a run is scored at its evaluation step of lowest squared error (V̂ - truth)²; ties go to the
+  earliest step; non-finite V̂ never wins.
+
+Results store (``-o DIR``)::
+
+    DIR/manifest.json          protocol, dataset sha256, folds (subjects, truth), grid, algos
+    DIR/dataset.csv            the dataset the study ran on (+ .meta.json)
+    DIR/runs/ALGO/CONFIG_ID/foldK.json   one per finished run (written atomically)
+
+A run's file exists only once the run finished, so an interrupted study (Ctrl-C, kill, power
+cut) resumes by running again with the same ``-o DIR``: finished runs are skipped. Rerunning
+with more algorithms or grid points adds them; a different dataset or protocol is refused.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import multiprocessing
+import os
+import time
+import warnings
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import structlog
+
+from emobot import __version__, spaces
+from emobot.errors import UserInputError
+from emobot.learning import dataset as dsmod
+from emobot.learning.dataset import TransitionsDataset
+from emobot.learning.engines import (
+    ALGOS,
+    SHORT_NAMES,
+    FoldData,
+    HyperParams,
+    Member,
+    MemberResult,
+    Schedule,
+    get_engine,
+    member_seed,
+)
+
+_LOGGER = structlog.get_logger("emobot.learning.study")
+
+STORE_SCHEMA = "emobot.study"
+STORE_VERSION = 1
+
+PAPER_GRID_AXES: dict[str, list[Any]] = {
+    "lr": [1e-2, 1e-3],
+    "batch_size": [8, 16],
+    "layers": [1, 2],
+    "units": [8, 16, 32],
+    "activation": ["relu", "tanh"],
+}
+
+
+# --------------------------------------------------------------------------- grid and algorithms
+
+
+def grid_from_axes(axes: Mapping[str, Sequence[Any]]) -> list[HyperParams]:
+    """The cartesian product of the axes (keys: lr, batch_size, layers, units, activation)."""
+    keys = ("lr", "batch_size", "layers", "units", "activation")
+    missing = [k for k in keys if k not in axes]
+    if missing:
+        raise UserInputError(f"grid: missing axes {missing} (need {', '.join(keys)})")
+    return [HyperParams.from_json(dict(zip(keys, vals, strict=True)))
+            for vals in itertools.product(*(axes[k] for k in keys))]  # fmt: skip
+
+
+def paper_grid() -> list[HyperParams]:
+    """The 48 grid points of the paper's Table I."""
+    return grid_from_axes(PAPER_GRID_AXES)
+
+
+def load_grid(path: str | Path) -> list[HyperParams]:
+    """A grid file: JSON, either a dict of axes (as :data:`PAPER_GRID_AXES`) or a list of points.
+
+    Raises:
+        UserInputError: unreadable file, bad JSON, or bad values (naming the file).
+    """
+    p = Path(path)
+    try:
+        data = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise UserInputError(f"--grid: {p}: no such file") from None
+    except ValueError as err:
+        raise UserInputError(f"--grid: {p}: not JSON: {err}") from None
+    try:
+        grid = grid_from_axes(data) if isinstance(data, dict) else [HyperParams.from_json(d) for d in data]
+    except (KeyError, TypeError, ValueError) as err:
+        raise UserInputError(f"--grid: {p}: bad grid point: {err!r}") from None
+    except UserInputError as err:
+        raise UserInputError(f"--grid: {p}: {err}") from None
+    if not grid:
+        raise UserInputError(f"--grid: {p}: empty grid")
+    ids = [g.id for g in grid]
+    if len(set(ids)) != len(ids):
+        raise UserInputError(f"--grid: {p}: duplicate grid points")
+    return grid
+
+
+def resolve_algo(name: str) -> str:
+    """d3rlpy name of an algorithm given its d3rlpy or short name (case-insensitive)."""
+    for algo in ALGOS:
+        if name.lower() in (algo.lower(), SHORT_NAMES[algo].lower()):
+            return algo
+    names = ", ".join(f"{a} ({SHORT_NAMES[a]})" for a in ALGOS)
+    raise UserInputError(f"unknown algorithm {name!r}: one of {names}")
+
+
+# --------------------------------------------------------------------------- protocol
+
+
+@dataclass(frozen=True)
+class Fold:
+    """One cross-validation fold."""
+
+    index: int
+    train_subjects: list[str]
+    test_subjects: list[str]
+    ground_truth: float
+    n_test_episodes: int
+
+    def to_json(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def make_folds(ds: TransitionsDataset, n_splits: int = 3, seed: int = 0, gamma: float = 0.99) -> list[Fold]:
+    """StratifiedGroupKFold over transitions: subjects as groups, stratified on the reward sign.
+
+    Raises:
+        UserInputError: fewer subjects than folds.
+    """
+    from sklearn.model_selection import StratifiedGroupKFold
+
+    subjects = ds.subjects
+    if n_splits < 2:
+        raise UserInputError(f"--folds must be at least 2, got {n_splits}")
+    if len(subjects) < n_splits:
+        raise UserInputError(f"{len(subjects)} subjects cannot make {n_splits} subject-disjoint folds")
+    y = dsmod.reward_sign(ds.reward)
+    groups = np.array([subjects.index(s) for s in ds.subject.tolist()])
+    splitter = StratifiedGroupKFold(n_splits=n_splits, shuffle=True, random_state=seed)
+    folds = []
+    with warnings.catch_warnings():
+        # sklearn warns when a reward sign has fewer rows than folds; the split is still valid
+        warnings.simplefilter("ignore", UserWarning)
+        splits = list(splitter.split(np.zeros(len(ds)), y, groups))
+    for k, (train_idx, test_idx) in enumerate(splits):
+        train_s = sorted({subjects[g] for g in groups[train_idx]})
+        test_s = sorted({subjects[g] for g in groups[test_idx]})
+        test = ds.subset(test_s)
+        folds.append(Fold(k, train_s, test_s, ground_truth(test, gamma), len(test.episodes())))
+    return folds
+
+
+def ground_truth(ds: TransitionsDataset, gamma: float = 0.99) -> float:
+    """Mean over the games of their discounted return sum_t γ^t r_t."""
+    eps = ds.episodes()
+    if not eps:
+        raise UserInputError("no episodes to compute a ground truth on")
+    return float(np.mean([dsmod.discounted_return(ds.reward[e.rows], gamma) for e in eps]))
+
+
+def initial_states(ds: TransitionsDataset) -> np.ndarray:
+    """The first state of every game."""
+    return np.array([ds.state[e.rows[0]] for e in ds.episodes()], dtype=np.int64)
+
+
+def best_index(v_hat: Sequence[float], truth: float) -> int | None:
+    """Index of the lowest squared error (earliest on ties); None when no V̂ is finite."""
+    v = np.asarray(v_hat, dtype=np.float64)
+    err = np.where(np.isfinite(v), (v - truth) ** 2, np.inf)
+    if not np.isfinite(err).any():
+        return None
+    return int(np.argmin(err))
+
+
+def primary_loss(losses: Mapping[str, Sequence[float]]) -> str | None:
+    """The loss a report plots: ``loss`` (Q-learning family) or ``critic_loss`` (SAC)."""
+    for k in ("loss", "critic_loss"):
+        if k in losses:
+            return k
+    return next(iter(losses), None)
+
+
+def fold_data(ds: TransitionsDataset, fold: Fold) -> FoldData:
+    test = ds.subset(fold.test_subjects)
+    return FoldData(fold.index, ds.subset(fold.train_subjects), initial_states(test), fold.ground_truth)
+
+
+# --------------------------------------------------------------------------- results store
+
+
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def run_record(result: MemberResult, fold: Fold, schedule: Schedule) -> dict[str, Any]:
+    """The JSON record of a finished run (non-finite numbers stored as null)."""
+    m = result.member
+    i = best_index(result.v_hat, fold.ground_truth)
+    best = None
+    if i is not None:
+        v = result.v_hat[i]
+        best = {"index": i, "step": result.steps[i], "v_hat": v,
+                "sq_error": (v - fold.ground_truth) ** 2, "abs_error": abs(v - fold.ground_truth)}  # fmt: skip
+    return {
+        "schema": STORE_SCHEMA + ".run", "version": STORE_VERSION,
+        "run_id": m.run_id, "algo": m.algo, "config_id": m.config.id, "config": m.config.to_json(),
+        "fold": m.fold, "seed": m.seed, "engine": result.engine,
+        "schedule": schedule.__dict__, "ground_truth": fold.ground_truth,
+        "n_test_episodes": fold.n_test_episodes,
+        "steps": result.steps, "v_hat": [_finite_or_none(v) for v in result.v_hat],
+        "losses": {k: [_finite_or_none(v) for v in vs] for k, vs in result.losses.items()},
+        "primary_loss": primary_loss(result.losses), "best": best,
+        "wall_s": result.wall_s, "extra": result.extra, "emobot_version": __version__,
+    }  # fmt: skip
+
+
+class ResultsStore:
+    """The study directory (layout in the module docstring)."""
+
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    @property
+    def manifest_path(self) -> Path:
+        return self.root / "manifest.json"
+
+    @property
+    def dataset_path(self) -> Path:
+        return self.root / "dataset.csv"
+
+    def run_path(self, algo: str, config_id: str, fold: int) -> Path:
+        return self.root / "runs" / algo / config_id / f"fold{fold}.json"
+
+    def exists(self) -> bool:
+        return self.manifest_path.exists()
+
+    def manifest(self) -> dict[str, Any]:
+        """The manifest.
+
+        Raises:
+            UserInputError: no study in this directory, or an unreadable manifest.
+        """
+        try:
+            data = json.loads(self.manifest_path.read_text())
+        except FileNotFoundError:
+            raise UserInputError(f"{self.root}: no study here (no manifest.json)") from None
+        except ValueError as err:
+            raise UserInputError(f"{self.manifest_path}: not JSON: {err}") from None
+        if data.get("schema") != STORE_SCHEMA or data.get("version") != STORE_VERSION:
+            raise UserInputError(f"{self.manifest_path}: not an emobot study (version {STORE_VERSION})")
+        return data  # type: ignore[no-any-return]
+
+    def write_json(self, path: Path, data: Any) -> None:
+        """Write atomically (temp file + rename): a killed study never leaves half a run."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
+        os.replace(tmp, path)
+
+    def runs(self) -> list[dict[str, Any]]:
+        """Every finished run record."""
+        out = []
+        for p in sorted((self.root / "runs").glob("*/*/fold*.json")):
+            try:
+                out.append(json.loads(p.read_text()))
+            except ValueError as err:
+                raise UserInputError(f"{p}: corrupt run record: {err}") from None
+        return out
+
+    def folds(self) -> list[Fold]:
+        return [Fold(**f) for f in self.manifest()["folds"]]
+
+    def dataset(self) -> TransitionsDataset:
+        return dsmod.load(self.dataset_path)
+
+
+# --------------------------------------------------------------------------- runner
+
+
+@dataclass
+class StudyPlan:
+    """What a call of :func:`run_study` will do."""
+
+    members: list[Member]
+    done: list[Member]
+    todo: list[Member]
+
+
+def plan_members(algos: Sequence[str], grid: Sequence[HyperParams], n_folds: int, seed: int) -> list[Member]:
+    return [Member(a, hp, k, member_seed(seed, a, hp.id, k))
+            for a in algos for hp in grid for k in range(n_folds)]  # fmt: skip
+
+
+def _worker_init() -> None:
+    """One torch thread per worker process (two 1-thread processes beat one 2-thread one)."""
+    import torch
+
+    torch.set_num_threads(1)
+    torch.set_num_interop_threads(1)
+    from emobot import log
+
+    log.configure(fmt="json", level="warning")
+
+
+def _work(engine_name: str, unit: list[Member], folds: dict[int, FoldData], schedule: Schedule) -> list[MemberResult]:
+    return get_engine(engine_name).train(unit, folds, schedule)
+
+
+def run_study(
+    data: TransitionsDataset,
+    out_dir: str | Path,
+    *,
+    algos: Sequence[str] = ALGOS,
+    grid: Sequence[HyperParams] | None = None,
+    schedule: Schedule | None = None,
+    n_folds: int = 3,
+    seed: int = 0,
+    engine: str = "d3rlpy",
+    workers: int = 1,
+    only: Iterable[str] | None = None,
+    progress: bool = True,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+) -> StudyPlan:
+    """Run (or resume) the study into ``out_dir``.
+
+    Args:
+        data: the transitions.
+        out_dir: the results store; an existing one is resumed.
+        algos, grid, schedule, n_folds, seed: the protocol (defaults: the paper's).
+        engine: training engine name (``d3rlpy``; ``batched`` once available).
+        workers: worker processes (each with one torch thread); 1 runs in this process.
+        only: run ids (``ALGO/CONFIG_ID/foldK``) to restrict to; finished ones are rerun.
+        progress: show a tqdm bar on stderr.
+        on_result: called with each run record as it is stored.
+
+    Raises:
+        UserInputError: bad options, or ``out_dir`` holds a different study.
+    """
+    grid = list(grid) if grid is not None else paper_grid()
+    schedule = schedule or Schedule()
+    if workers < 1:
+        raise UserInputError(f"--workers must be >= 1, got {workers}")
+    eng = get_engine(engine)  # fail fast on an unknown engine
+    store = ResultsStore(out_dir)
+    dsmod.check_chained(data)
+    sha = data.sha256()
+    folds = make_folds(data, n_folds, seed, schedule.gamma)
+    protocol = {"schedule": schedule.__dict__, "n_folds": n_folds, "seed": seed, "dataset_sha256": sha}
+    members = plan_members(algos, grid, n_folds, seed)
+    manifest: dict[str, Any] = {
+        "schema": STORE_SCHEMA, "version": STORE_VERSION, "protocol": protocol,
+        "folds": [f.to_json() for f in folds], "spaces_version": spaces.SPACES_VERSION,
+        "dataset_sources": list(data.sources), "emobot_version": __version__,
+    }  # fmt: skip
+    if store.exists():
+        old = store.manifest()
+        if old["protocol"] != protocol:
+            raise UserInputError(
+                f"{store.root} holds a study with a different dataset or protocol "
+                f"({old['protocol']} vs {protocol}); use another -o DIR"
+            )
+        algos_all = list(dict.fromkeys([*old["algos"], *algos]))
+        grid_all = {c["id"]: c for c in old["grid"]}
+    else:
+        algos_all, grid_all = list(algos), {}
+        dsmod.write_csv(data, store.dataset_path)
+    grid_all.update({hp.id: {"id": hp.id, **hp.to_json()} for hp in grid})
+    manifest.update(algos=algos_all, grid=list(grid_all.values()), engine_last=engine)
+    store.write_json(store.manifest_path, manifest)
+
+    if only is not None:
+        wanted = set(only)
+        unknown = wanted - {m.run_id for m in members}
+        if unknown:
+            raise UserInputError(f"--only: not runs of this study: {sorted(unknown)}")
+        members = [m for m in members if m.run_id in wanted]
+        done: list[Member] = []
+    else:
+        done = [m for m in members if store.run_path(m.algo, m.config.id, m.fold).exists()]
+    todo = [m for m in members if m not in done]
+    plan = StudyPlan(members, done, todo)
+    _LOGGER.info("study.plan", out=str(store.root), runs=len(members), done=len(done), todo=len(todo),
+                 engine=engine, workers=workers)  # fmt: skip
+    if not todo:
+        return plan
+
+    fold_by_index = {f.index: f for f in folds}
+    fdata = {f.index: fold_data(data, f) for f in folds}
+    units = eng.plan(todo)
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(members), initial=len(done), desc="study", unit="run", disable=not progress,
+               dynamic_ncols=True, smoothing=0.1)  # fmt: skip
+
+    def store_results(results: list[MemberResult]) -> None:
+        for r in results:
+            rec = run_record(r, fold_by_index[r.member.fold], schedule)
+            store.write_json(store.run_path(r.member.algo, r.member.config.id, r.member.fold), rec)
+            if on_result is not None:
+                on_result(rec)
+            bar.update(1)
+            bar.set_postfix_str(r.member.run_id, refresh=False)
+
+    t0 = time.perf_counter()
+    try:
+        if workers == 1:
+            import torch
+
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                for unit in units:
+                    store_results(eng.train(unit, {m.fold: fdata[m.fold] for m in unit}, schedule))
+            finally:
+                torch.set_num_threads(threads)
+        else:
+            _run_pool(engine, units, fdata, schedule, workers, store_results)
+    finally:
+        bar.close()
+    _LOGGER.info("study.done", out=str(store.root), runs=len(todo), wall_s=round(time.perf_counter() - t0, 1))
+    return plan
+
+
+def _run_pool(engine: str, units: list[list[Member]], fdata: dict[int, FoldData], schedule: Schedule,
+              workers: int, store_results: Callable[[list[MemberResult]], None]) -> None:  # fmt: skip
+    # spawn, not fork: torch's thread pools do not survive a fork of a process that used them
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
+        pending: set[Future[list[MemberResult]]] = set()
+        queue = list(reversed(units))
+        try:
+            # keep at most 2 units per worker in flight so an interrupt loses little queued work
+            while queue or pending:
+                while queue and len(pending) < 2 * workers:
+                    unit = queue.pop()
+                    pending.add(pool.submit(_work, engine, unit, {m.fold: fdata[m.fold] for m in unit}, schedule))
+                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    store_results(fut.result())
+        except BaseException:
+            for fut in pending:
+                fut.cancel()
+            pool.shutdown(wait=False, cancel_futures=True)
+            raise
