@@ -40,6 +40,8 @@ LABELS: tuple[str, str, str] = ("angry", "happy", "neutral")
 FER7_TO_3: tuple[int, int, int] = tuple(FER_CLASSES.index(n) for n in LABELS)  # type: ignore[assignment]
 CROP_SIZE = 64
 CASCADE_FILE = "haarcascade_frontalface_default.xml"
+#: the frontal-face cascade's detection window
+CASCADE_WINDOW_PX = 24
 
 
 class InvalidImage(UserInputError):
@@ -107,8 +109,16 @@ class FaceDetector:
         self.min_neighbors = min_neighbors
 
     def detect(self, grey: np.ndarray, *, region: Box | None = None,
-               min_px: int | None = None, max_px: int | None = None) -> list[Box]:
-        """Face boxes in ``grey`` (optionally only inside ``region``), largest first."""
+               min_px: int | None = None, max_px: int | None = None,
+               scale: float = 1.0) -> list[Box]:
+        """Face boxes in ``grey`` (optionally only inside ``region``), largest first.
+
+        ``scale`` < 1 searches a resized copy (boxes are mapped back to ``grey``'s pixels):
+        the cascade works on 24×24 windows, so a face of ``min_px`` needs no more than
+        ``24 / min_px`` of the resolution — far fewer pyramid levels for the same faces.
+        """
+        import cv2
+
         x0, y0 = 0, 0
         img = grey
         if region is not None:
@@ -117,12 +127,20 @@ class FaceDetector:
         lo = max(self.min_face_px, min_px or 0)
         if img.shape[0] < lo or img.shape[1] < lo:
             return []
+        if scale < 1.0:
+            img = cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        lo_s = max(CASCADE_WINDOW_PX, int(lo * scale))
+        if img.shape[0] < lo_s or img.shape[1] < lo_s:
+            return []
         kwargs: dict[str, Any] = {"scaleFactor": self.scale_factor,
-                                  "minNeighbors": self.min_neighbors, "minSize": (lo, lo)}
+                                  "minNeighbors": self.min_neighbors, "minSize": (lo_s, lo_s)}
         if max_px is not None:
-            kwargs["maxSize"] = (max_px, max_px)
+            hi_s = max(lo_s + 1, int(np.ceil(max_px * scale)))
+            kwargs["maxSize"] = (hi_s, hi_s)
         found = self._cascade.detectMultiScale(img, **kwargs)
-        boxes = [(int(x) + x0, int(y) + y0, int(w), int(h)) for x, y, w, h in found]
+        inv = 1.0 / scale
+        boxes = [(int(round(x * inv)) + x0, int(round(y * inv)) + y0, int(round(w * inv)),
+                  int(round(h * inv))) for x, y, w, h in found]
         return sorted(boxes, key=lambda b: b[2] * b[3], reverse=True)
 
 
@@ -223,14 +241,18 @@ class FaceTracker:
 
     ``roi_scale`` sets the search window (that many times the last box's side, centred on it)
     and ``size_tolerance`` the face sizes looked for there (±40% of the last side by default).
+    Both searches run on downscaled images (see :meth:`FaceDetector.detect`): the full one at
+    ``24 / min_face_px`` (the same smallest face as at full resolution), the local one so that
+    the smallest face looked for spans the cascade's 24-pixel window.
     """
 
-    def __init__(self, detector: FaceDetector, *, redetect_interval: int = 10,
+    def __init__(self, detector: FaceDetector, *, redetect_interval: int = 15,
                  roi_scale: float = 2.0, size_tolerance: float = 0.4) -> None:
         self.detector = detector
         self.redetect_interval = redetect_interval
         self.roi_scale = roi_scale
         self.size_tolerance = size_tolerance
+        self.full_scale = min(1.0, CASCADE_WINDOW_PX / detector.min_face_px)
         self.last: Box | None = None
         self._since_full = 0
         #: counters, for benchmarks and diagnostics
@@ -251,7 +273,7 @@ class FaceTracker:
                 return box
         self._since_full = 0
         self.full_searches += 1
-        boxes = self.detector.detect(grey)
+        boxes = self.detector.detect(grey, scale=self.full_scale)
         self.last = self._nearest(boxes, self.last) if boxes else None
         return self.last
 
@@ -266,7 +288,9 @@ class FaceTracker:
         x1, y1 = min(width, int(cx + win / 2)), min(height, int(cy + win / 2))
         lo = max(1, int(side * (1 - self.size_tolerance)))
         hi = int(side * (1 + self.size_tolerance)) + 1
-        boxes = self.detector.detect(grey, region=(x0, y0, x1 - x0, y1 - y0), min_px=lo, max_px=hi)
+        scale = min(1.0, CASCADE_WINDOW_PX / lo)
+        boxes = self.detector.detect(grey, region=(x0, y0, x1 - x0, y1 - y0), min_px=lo,
+                                     max_px=hi, scale=scale)
         return self._nearest(boxes, last) if boxes else None
 
     @staticmethod
@@ -281,7 +305,7 @@ class FacePipeline:
     """Detector + crop + classifier, for single images (all faces) or a stream (one tracked)."""
 
     def __init__(self, classifier: EmotionClassifier, detector: FaceDetector | None = None, *,
-                 margin: float = 0.1, redetect_interval: int = 10) -> None:
+                 margin: float = 0.1, redetect_interval: int = 15) -> None:
         self.classifier = classifier
         self.detector = detector or FaceDetector()
         self.margin = margin

@@ -77,7 +77,7 @@ class FacialEmotionConfig(PluginConfig):
     model_path: Path | None = None
     min_face_px: int = Field(default=48, ge=16, description="smallest face side searched for")
     margin: float = Field(default=0.1, ge=0, le=1, description="crop margin per side, × box")
-    redetect_interval: int = Field(default=10, ge=1,
+    redetect_interval: int = Field(default=15, ge=1,
                                    description="frames between full-frame searches")
     confusion: tuple[Row, Row, Row] = DEFAULT_CONFUSION
     no_face_rate: float = Field(default=0.05, ge=0, le=1)
