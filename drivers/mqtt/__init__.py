@@ -1,0 +1,1 @@
+"""MQTT bridge: selected bus events out to a broker, whitelisted operator commands in."""
