@@ -1,0 +1,1 @@
+"""An example policy plugin: naive emotion mirroring (the rule the paper argues against)."""

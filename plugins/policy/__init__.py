@@ -1,0 +1,1 @@
+"""The policy handler and the built-in policies (random, table, onnx)."""

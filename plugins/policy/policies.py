@@ -1,0 +1,115 @@
+"""Built-in policies over the 18 states × 9 actions of ``emobot.spaces``.
+
+* ``random`` — uniform and seeded: the data-collection mode; behaviour probability 1/9.
+* ``table`` — greedy over an 18×9 Q table from JSON (``{"q": [[...9 floats...] × 18]}``).
+* ``onnx`` — greedy over a model taking the one-hot 8 observation (``[N, 8]`` float32) and
+  returning 9 Q values; runs on onnxruntime, no torch.
+
+Greedy policies may explore with ``epsilon`` (uniform with that probability); the logged
+behaviour probability is then the true probability of the chosen action. Ties go to the
+lowest action index.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+from pydantic import Field
+
+from emobot import spaces
+from emobot.errors import UserInputError
+from emobot.plugin import PluginConfig
+
+
+class RandomConfig(PluginConfig):
+    pass
+
+
+class RandomPolicy:
+    """Uniform over the 9 actions (seeded)."""
+
+    Config: ClassVar[type[PluginConfig]] = RandomConfig
+
+    def __init__(self, config: PluginConfig, *, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, state: int) -> tuple[int, float]:
+        return int(self.rng.integers(spaces.N_ACTIONS)), 1.0 / spaces.N_ACTIONS
+
+
+class GreedyConfig(PluginConfig):
+    model: str
+    epsilon: float = Field(default=0.0, ge=0.0, le=1.0)
+
+
+class _Greedy:
+    Config: ClassVar[type[PluginConfig]] = GreedyConfig
+
+    def __init__(self, config: PluginConfig, *, seed: int) -> None:
+        self.cfg: GreedyConfig = config  # type: ignore[assignment]
+        self.rng = np.random.default_rng(seed)
+        self.q = self._load(Path(self.cfg.model))
+        if self.q.shape != (spaces.N_STATES, spaces.N_ACTIONS):
+            raise UserInputError(f"{self.cfg.model}: Q values must be 18×9, got {self.q.shape}")
+        if not np.all(np.isfinite(self.q)):
+            raise UserInputError(f"{self.cfg.model}: Q values contain NaN or infinity")
+
+    def _load(self, path: Path) -> np.ndarray:
+        raise NotImplementedError
+
+    def greedy(self, state: int) -> int:
+        return int(np.argmax(self.q[state]))
+
+    def act(self, state: int) -> tuple[int, float]:
+        best = self.greedy(state)
+        eps = self.cfg.epsilon
+        if eps > 0 and self.rng.random() < eps:
+            a = int(self.rng.integers(spaces.N_ACTIONS))
+        else:
+            a = best
+        prob = eps / spaces.N_ACTIONS + (1 - eps if a == best else 0.0)
+        return a, prob
+
+
+class TablePolicy(_Greedy):
+    """Greedy over a Q table stored as JSON."""
+
+    def _load(self, path: Path) -> np.ndarray:
+        try:
+            data = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise UserInputError(f"{path}: Q-table file not found") from None
+        except ValueError as err:
+            raise UserInputError(f"{path}: not JSON: {err}") from None
+        q = data.get("q") if isinstance(data, dict) else data
+        try:
+            return np.asarray(q, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise UserInputError(f"{path}: 'q' must be an 18×9 array of numbers") from None
+
+
+class OnnxPolicy(_Greedy):
+    """Greedy over an ONNX Q network (one-hot 8 in, 9 Q values out)."""
+
+    def _load(self, path: Path) -> np.ndarray:
+        import onnxruntime as ort
+
+        if not path.is_file():
+            raise UserInputError(f"{path}: policy model not found (export one with "
+                                 "'emobot policy export')")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = 1
+        opts.inter_op_num_threads = 1
+        try:
+            sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as err:  # onnxruntime raises its own untyped errors
+            raise UserInputError(f"{path}: not a loadable ONNX model: {err}") from None
+        inp = sess.get_inputs()[0]
+        if inp.shape[-1] not in (spaces.OBS_SIZE, "8"):
+            raise UserInputError(f"{path}: input must have {spaces.OBS_SIZE} features, got {inp.shape}")
+        (q,) = sess.run(None, {inp.name: spaces.all_observations()})[:1]
+        # The network is a pure function of 18 possible inputs: evaluate it once.
+        return np.asarray(q, dtype=np.float64).reshape(spaces.N_STATES, -1)

@@ -1,0 +1,1 @@
+"""The session step machine: sessions, games, user-move acceptance, decision points."""

@@ -1,0 +1,136 @@
+"""Policies and the policy handler."""
+
+import json
+
+import numpy as np
+import pytest
+
+from emobot import spaces
+from emobot.errors import UserInputError
+from emobot.events import RobotAction, SetDifficulty, ShowFace, StepStarted
+from emobot.plugin import load
+from emobot.testing import EventProbe, make_context
+from emobot.testing.conformance import check_component
+from plugins.policy.handler import PolicyHandler, PolicyHandlerConfig
+
+
+def step(ctx, state=7, step=0, terminal=False):
+    gs, fe, pa = spaces.state_components(state)
+    return ctx.make(StepStarted, subject="S01", game_id=0, step=step, state=state, gs=gs, fe=fe,
+                    pa=pa, n_scr=1 if pa == "present" else 0, level=3, terminal=terminal)
+
+
+def write_table(tmp_path, q):
+    p = tmp_path / "q.json"
+    p.write_text(json.dumps({"q": np.asarray(q).tolist()}))
+    return str(p)
+
+
+async def test_random_policy_is_uniform_seeded_and_logs_one_ninth():
+    pol = load("emobot.policies", "random")
+    a = pol(pol.Config(), seed=3)
+    b = pol(pol.Config(), seed=3)
+    draws = [a.act(0) for _ in range(9000)]
+    assert draws == [b.act(0) for _ in range(9000)]
+    counts = np.bincount([d for d, _ in draws], minlength=9)
+    assert all(abs(c - 1000) < 150 for c in counts)
+    assert {p for _, p in draws} == {1 / 9}
+
+
+async def test_handler_emits_action_face_and_difficulty_consistently():
+    ctx = make_context("policy", seed=1)
+    probe = EventProbe(ctx.bus)
+    h = PolicyHandler(PolicyHandlerConfig(), ctx)
+    for i in range(30):
+        await h.handle(step(ctx, state=i % 18, step=i))
+    acts = probe.of(RobotAction)
+    faces = probe.of(ShowFace)
+    diffs = probe.of(SetDifficulty)
+    assert len(acts) == len(faces) == len(diffs) == 30
+    for a, f, d in zip(acts, faces, diffs, strict=True):
+        assert (a.fd, a.da) == spaces.action_components(a.action)
+        assert f.face == a.fd and d.change == a.da
+        assert f.cause_id == a.event_id == d.cause_id
+        assert a.behaviour_prob == pytest.approx(1 / 9)
+
+
+async def test_terminal_steps_get_no_action():
+    ctx = make_context("policy")
+    probe = EventProbe(ctx.bus)
+    await PolicyHandler(PolicyHandlerConfig(), ctx).handle(step(ctx, terminal=True))
+    assert probe.events == [] or all(e.kind == "step_started" for e in probe.events)
+
+
+async def test_table_policy_is_greedy_with_lowest_index_ties(tmp_path):
+    q = np.zeros((18, 9))
+    for s in range(18):
+        q[s, (s * 5) % 9] = 1.0
+    q[3] = 0.0  # all tied -> action 0
+    cfg = PolicyHandlerConfig(policy="table", model=write_table(tmp_path, q))
+    ctx = make_context("policy")
+    probe = EventProbe(ctx.bus)
+    h = PolicyHandler(cfg, ctx)
+    for s in range(18):
+        await h.handle(step(ctx, state=s, step=s))
+    got = [a.action for a in probe.of(RobotAction)]
+    assert got == [0 if s == 3 else (s * 5) % 9 for s in range(18)]
+    assert {a.behaviour_prob for a in probe.of(RobotAction)} == {1.0}
+
+
+def test_epsilon_greedy_logs_true_probabilities(tmp_path):
+    pol = load("emobot.policies", "table")
+    q = np.zeros((18, 9))
+    q[:, 4] = 1
+    p = pol(pol.Config(model=write_table(tmp_path, q), epsilon=0.3), seed=0)
+    for _ in range(200):
+        a, prob = p.act(0)
+        assert prob == pytest.approx(0.7 + 0.3 / 9 if a == 4 else 0.3 / 9)
+
+
+def test_bad_tables_are_clear_errors(tmp_path):
+    pol = load("emobot.policies", "table")
+    with pytest.raises(UserInputError, match="18×9"):
+        pol(pol.Config(model=write_table(tmp_path, np.zeros((18, 8)))), seed=0)
+    with pytest.raises(UserInputError, match="not found"):
+        pol(pol.Config(model=str(tmp_path / "missing.json")), seed=0)
+    bad = tmp_path / "bad.json"
+    bad.write_text("{nope")
+    with pytest.raises(UserInputError, match="not JSON"):
+        pol(pol.Config(model=str(bad)), seed=0)
+
+
+def test_unknown_policy_is_refused_at_config_time():
+    with pytest.raises(ValueError, match="no plugin named 'oracle'"):
+        PolicyHandlerConfig(policy="oracle")
+
+
+def test_onnx_policy_reads_a_real_onnx_graph(tmp_path):
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = np.arange(8 * 9, dtype=np.float32).reshape(8, 9) % 7 - 3
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["obs", "w"], ["q"])], "q",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 8])],
+        [helper.make_tensor_value_info("q", TensorProto.FLOAT, ["N", 9])],
+        initializer=[numpy_helper.from_array(w, "w")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    path = tmp_path / "p.onnx"
+    onnx.save(model, path)
+    pol = load("emobot.policies", "onnx")
+    p = pol(pol.Config(model=str(path)), seed=0)
+    expected = (spaces.all_observations() @ w).argmax(axis=1)
+    assert [p.act(s)[0] for s in range(18)] == expected.tolist()
+
+
+def test_mirror_policy_shows_the_users_face_back():
+    pol = load("emobot.policies", "mirror")
+    p = pol(pol.Config(), seed=0)
+    for s in range(18):
+        a, prob = p.act(s)
+        assert spaces.action_components(a) == (spaces.state_components(s).fe, "constant")
+        assert prob == 1.0
+
+
+async def test_policy_handler_conformance():
+    await check_component(PolicyHandler, {"policy": "random"}, feed=[lambda c: step(c)])
