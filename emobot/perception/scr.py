@@ -671,6 +671,7 @@ class ScrCounter:
         covered_to = self._last_sample_ns
         while self._window(self._next_k)[1] + self.settle_ns <= sample_now:
             _, end = self._window(self._next_k)
-            complete = covered_to is not None and covered_to >= end
+            # Covered up to its last sample slot: the window's data is whole, only late.
+            complete = covered_to is not None and covered_to + self.params.period_ns >= end
             out.append(self._close(self._next_k, stale=not complete))
         return out

@@ -1,0 +1,109 @@
+"""The EDA arousal interpreter: SCR peaks and one arousal state per window.
+
+A thin adapter over :class:`emobot.perception.scr.ScrCounter` (the method is documented
+there). It consumes ``EdaSample`` and emits
+
+* ``ScrPeak`` as soon as a response is confirmed (``cause_id``: the sample that confirmed it);
+* ``ArousalState`` once per window, when every peak in it is settled (``confirm_s`` plus the
+  filter's half-span after the window's end): ``n_scr``, ``present = n_scr >= min_peaks`` and
+  ``signal`` (``ok``, ``no_signal``, ``short`` or ``stale``).
+
+Stale detection runs off the clock: ``run()`` polls the counter every ``poll_interval_s``, so a
+dead stream is flagged even though no sample arrives to trigger anything.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+from pydantic import Field, model_validator
+
+from emobot.events import ArousalState, EdaSample, Event, ScrPeak
+from emobot.perception.scr import Scr, ScrCounter, ScrParams, WindowResult
+from emobot.plugin import Component, Context, PluginConfig
+
+
+class EdaArousalConfig(PluginConfig, ScrParams):
+    """``[interpreters.eda_arousal]``: the SCR method's constants plus the windowing."""
+
+    window_s: float = Field(default=10.0, gt=0, description="length of one arousal window")
+    min_peaks: int = Field(default=1, ge=1, description="SCRs per window that mean 'present'")
+    stale_timeout_s: float = Field(
+        default=5.0, gt=0, description="no sample for this long (clock time): stream stale"
+    )
+    poll_interval_s: float = Field(default=1.0, gt=0, description="how often staleness is checked")
+
+    @model_validator(mode="after")
+    def _check_window(self) -> EdaArousalConfig:
+        if self.window_s < self.min_window_s:
+            raise ValueError(
+                f"window_s ({self.window_s}) is shorter than min_window_s ({self.min_window_s})"
+            )
+        return self
+
+    def scr_params(self) -> ScrParams:
+        """The method's constants alone."""
+        return ScrParams.model_validate(self.model_dump(include=set(ScrParams.model_fields)))
+
+
+class EdaArousal(Component):
+    """Counts SCRs in the EDA stream and reports arousal per window."""
+
+    Config: ClassVar[type[PluginConfig]] = EdaArousalConfig
+    consumes: ClassVar[tuple[type[Event], ...]] = (EdaSample,)
+    emits: ClassVar[tuple[type[Event], ...]] = (ScrPeak, ArousalState)
+    # A sensor stream: losing the oldest samples under overload beats blocking the bus.
+    overflow = "drop_oldest"
+
+    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+        super().__init__(config, ctx)
+        assert isinstance(config, EdaArousalConfig)
+        self.cfg = config
+        self.counter = ScrCounter(
+            config.scr_params(), window_s=config.window_s, stale_timeout_s=config.stale_timeout_s
+        )
+        self._stale = False
+
+    async def run(self) -> None:
+        """Check for a stale stream every ``poll_interval_s`` of clock time."""
+        while True:
+            now = self.ctx.clock.now_ns()
+            self._publish(self.counter.poll(now), cause_id=None)
+            stale = self.counter.stale(now)
+            if stale and not self._stale:
+                self.ctx.log.warning(
+                    "eda_arousal.stale", timeout_s=self.cfg.stale_timeout_s, t_ns=now
+                )
+            self._stale = stale
+            await self.ctx.clock.sleep(self.cfg.poll_interval_s)
+
+    async def handle(self, event: Event) -> None:
+        """Feed one EDA sample to the counter and publish what it settles."""
+        if not isinstance(event, EdaSample):
+            return
+        if self._stale:
+            self.ctx.log.info("eda_arousal.resumed", t_ns=event.t_ns)
+            self._stale = False
+        out = self.counter.push(event.t_ns, event.value_us, arrival_ns=self.ctx.clock.now_ns())
+        self._publish(out, cause_id=event.event_id)
+
+    def _publish(self, items: list[Scr | WindowResult], *, cause_id: str | None) -> None:
+        for item in items:
+            if isinstance(item, Scr):
+                self.ctx.emit(
+                    ScrPeak,
+                    cause_id=cause_id,
+                    peak_t_ns=item.peak_t_ns,
+                    onset_t_ns=item.onset_t_ns,
+                    amplitude_us=item.amplitude_us,
+                )
+            else:
+                self.ctx.emit(
+                    ArousalState,
+                    cause_id=cause_id,
+                    window_start_ns=item.start_ns,
+                    window_end_ns=item.end_ns,
+                    n_scr=item.n_scr,
+                    present=item.present(self.cfg.min_peaks),
+                    signal=item.signal,
+                )
