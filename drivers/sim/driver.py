@@ -1,0 +1,426 @@
+"""The simulated world: subjects, an E4, two cameras and a Baxter, on the injected clock.
+
+One driver owns the whole world because its parts share one physical state — the pieces on the
+board, the user's emotional state, what the robot's display shows. Its fake devices publish the
+same events the real drivers do, so everything downstream is the real code:
+
+* **fake E4** — EDA in µS at 4 Hz (tonic level + drift + SCRs as bi-exponential responses at the
+  user's simulated arousal events + noise; :class:`emobot.perception.eda_synth.EdaStream`), BVP
+  64 Hz, ACC 32 Hz, TEMP 4 Hz; optional dropouts (NaN) and off-wrist spells;
+* **fake arm camera** — the physical board rendered with ArUco markers, perspective, light and
+  noise (:func:`emobot.perception.board_render.render_board`), the user's hand over it while
+  they move and the robot's arm while it moves; ``plugins/board_state`` reads these for real.
+  Frames come at ``arm_fps_active`` for ``arm_active_s`` after anything changed on the board,
+  else at ``arm_fps_idle`` — a real camera streams at 30 fps, but a static board makes the same
+  reading, so the simulator does not spend CPU rendering it;
+* **fake head camera** — pixels of faces cannot be simulated here: frames carry the true
+  simulated expression in ``sim_expression`` (no pixels), and the face interpreter's ``sim``
+  mode applies its confusion matrix;
+* **fake Baxter** — executes ``ArmMove`` plans on the physical board (``baxter_step_s`` per
+  pick or place; with ``grasp_failure_rate`` a grasp slips: a ``Fault`` then a retry), shows
+  ``ShowFace`` (rendered with :func:`emobot.display.render_face`, kept in memory; confirmed
+  with ``ShownFace``);
+* **the operator** — starts each subject's session (``SessionControl(set_subject)``), resets the
+  board for each game, and moves on to the next subject when the session ends.
+
+The user model is documented in :mod:`drivers.sim.user`. Everything is seeded from the run's
+seed: the same seed gives the same study, event for event.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from typing import Any, ClassVar
+
+import numpy as np
+from pydantic import Field
+
+from emobot.checkers import Position
+from emobot.checkers.levels import choose_move
+from emobot.events import (
+    AccSample,
+    Abort,
+    ArmMove,
+    ArmStatus,
+    BvpSample,
+    DriverStatus,
+    EdaSample,
+    Event,
+    Fault,
+    Frame,
+    GameStarted,
+    GameStatus,
+    SessionControl,
+    SessionEnded,
+    ShowFace,
+    ShownFace,
+    TempSample,
+)
+from emobot.perception.board_render import BoardLook, render_board
+from emobot.perception.eda_synth import EdaStream
+from emobot.plugin import Component, Context, PluginConfig
+
+from drivers.sim.user import SubjectParams, UserModel, jitter
+
+START_PIECES = "b" * 12 + "." * 8 + "w" * 12
+
+
+class SimConfig(PluginConfig):
+    subjects: int = Field(default=5, ge=1, le=999)
+    #: parameters every subject starts from; each subject is then drawn around them
+    defaults: SubjectParams = SubjectParams()
+    #: per-subject overrides, by position (first entry → S01, ...)
+    subject: list[dict[str, Any]] = Field(default_factory=list)
+    subject_spread: float = Field(default=0.25, ge=0, le=2)
+    #: skill levels cycled over the subjects (before jitter); empty: all use defaults
+    skill_levels: tuple[int, ...] = (2, 3, 4, 3, 2)
+    pseudonym_prefix: str = Field(default="S", pattern=r"^[A-Za-z][A-Za-z0-9_-]{0,8}$")
+    between_subjects_s: float = Field(default=300.0, ge=0)
+    max_session_s: float = Field(default=3 * 3600.0, gt=0)
+    # E4
+    eda_hz: float = Field(default=4.0, gt=0)
+    bvp_hz: float = Field(default=64.0, ge=0, description="0 disables the stream")
+    acc_hz: float = Field(default=32.0, ge=0)
+    temp_hz: float = Field(default=4.0, ge=0)
+    eda_noise_us: float = Field(default=0.003, ge=0)
+    eda_drift_us_per_min: float = Field(default=0.01)
+    #: mean EDA dropouts (NaN spells of ``dropout_s``) per hour
+    eda_dropouts_per_hour: float = Field(default=0.0, ge=0)
+    dropout_s: float = Field(default=20.0, gt=0)
+    # cameras
+    arm_fps_active: float = Field(default=2.0, gt=0)
+    arm_fps_idle: float = Field(default=0.1, gt=0)
+    arm_active_s: float = Field(default=4.0, ge=0)
+    arm_width: int = Field(default=640, ge=64)
+    arm_height: int = Field(default=480, ge=64)
+    arm_perspective: float = Field(default=0.4, ge=0, le=1)
+    arm_noise: float = Field(default=3.0, ge=0)
+    arm_blur: float = Field(default=0.8, ge=0)
+    head_fps: float = Field(default=2.0, gt=0)
+    # robot and operator
+    baxter_step_s: float = Field(default=2.5, gt=0)
+    grasp_failure_rate: float = Field(default=0.02, ge=0, le=0.9)
+    display_latency_s: float = Field(default=0.2, ge=0)
+    board_reset_s: float = Field(default=10.0, ge=0)
+    keep_face_images: int = Field(default=4, ge=0, description="last ShowFace images kept")
+
+
+class SimWorld(Component):
+    """The simulated lab (see the module docstring)."""
+
+    Config: ClassVar[type[PluginConfig]] = SimConfig
+    consumes: ClassVar[tuple[type[Event], ...]] = (
+        ShowFace, ArmMove, Abort, GameStarted, GameStatus, SessionEnded,
+    )
+    emits: ClassVar[tuple[type[Event], ...]] = (
+        SessionControl, EdaSample, BvpSample, AccSample, TempSample, Frame, ArmStatus, ShownFace,
+        DriverStatus, Fault, Abort,
+    )
+    role = "sensor"
+
+    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+        super().__init__(config, ctx)
+        self.cfg: SimConfig = config  # type: ignore[assignment]
+        self.rng = np.random.default_rng(ctx.seed)
+        self.look = BoardLook()
+        self.board = START_PIECES
+        self.occluder: str | None = None
+        self.active_until_s = 0.0
+        self.user: UserModel | None = None
+        self.subject: str | None = None
+        self.status: GameStatus | None = None
+        self.user_color = "black"
+        self.robot_level = 0
+        self.face_images: list[tuple[str, np.ndarray]] = []
+        self.shown_face = "neutral"
+        self._session_over = asyncio.Event()
+        self._board_ready = asyncio.Event()
+        self._board_ready.set()
+        self._work: asyncio.Queue[tuple[str, Any]] = asyncio.Queue()
+        self._eda: EdaStream | None = None
+        self._arm_seq = 0
+        self._head_seq = 0
+        self._user_ply = -1
+        self.subjects_done = 0
+        self._owned: set[asyncio.Task[Any]] = set()
+
+    # ------------------------------------------------------------------ subjects
+
+    def subject_params(self, index: int) -> SubjectParams:
+        base = self.cfg.defaults
+        if self.cfg.skill_levels:
+            base = base.model_copy(update={"skill_level": self.cfg.skill_levels[index % len(self.cfg.skill_levels)]})
+        params = jitter(base, np.random.default_rng([self.ctx.seed, index, 1]), self.cfg.subject_spread)
+        if index < len(self.cfg.subject):
+            params = SubjectParams.model_validate({**params.model_dump(), **self.cfg.subject[index]})
+        return params
+
+    def pseudonym(self, index: int) -> str:
+        return f"{self.cfg.pseudonym_prefix}{index + 1:02d}"
+
+    async def run(self) -> None:
+        self.ctx.emit(DriverStatus, driver=self.ctx.name, status="running",
+                      detail=f"simulating {self.cfg.subjects} subjects")
+        for index in range(self.cfg.subjects):
+            if index:
+                await self.ctx.clock.sleep(self.cfg.between_subjects_s)
+            await self._run_subject(index)
+            self.subjects_done += 1
+        self.ctx.emit(DriverStatus, driver=self.ctx.name, status="stopped", detail="study complete")
+
+    async def _run_subject(self, index: int) -> None:
+        params = self.subject_params(index)
+        self.user = UserModel(params, np.random.default_rng([self.ctx.seed, index, 2]))
+        self.user.t_s = self.ctx.clock.now_s()
+        self.subject = self.pseudonym(index)
+        c = self.cfg
+        self._eda = EdaStream(sampling_rate_hz=c.eda_hz, tonic_us=params.tonic_us,
+                              drift_us_per_s=c.eda_drift_us_per_min / 60, noise_us=c.eda_noise_us,
+                              seed=int(self.rng.integers(2**31)), t0_s=self.ctx.clock.now_s())
+        self._session_over.clear()
+        self.board = START_PIECES
+        self.status = None
+        async with asyncio.TaskGroup() as tg:
+            tasks = [
+                tg.create_task(self._e4(), name="sim:e4"),
+                tg.create_task(self._arm_camera(), name="sim:arm_camera"),
+                tg.create_task(self._head_camera(), name="sim:head_camera"),
+                tg.create_task(self._worker(), name="sim:world"),
+            ]
+            self.ctx.emit(SessionControl, action="set_subject", subject=self.subject)
+            try:
+                async with asyncio.timeout(c.max_session_s):
+                    await self._session_over.wait()
+            except TimeoutError:
+                self.ctx.emit(Fault, code="sim_session_timeout", severity="warning",
+                              component="sim", message=f"{self.subject}: session exceeded {c.max_session_s}s")
+                self.ctx.emit(Abort, reason="simulated session too long", scope="session")
+                await self._session_over.wait()
+            for t in [*tasks, *self._owned]:
+                t.cancel()
+        while not self._work.empty():
+            self._work.get_nowait()
+        self.user = None
+        self.subject = None
+
+    # ------------------------------------------------------------------ bus events
+
+    async def handle(self, event: Event) -> None:
+        match event:
+            case SessionEnded(subject=s) if s == self.subject:
+                self._session_over.set()
+            case _ if self.subject is None:
+                return
+            case _:
+                # Everything that takes time runs in the world's worker, in arrival order.
+                self._work.put_nowait(("event", event))
+
+    async def _worker(self) -> None:
+        while True:
+            _, event = await self._work.get()
+            match event:
+                case GameStarted():
+                    await self._on_game_started(event)
+                case GameStatus():
+                    self._on_status(event)
+                case ShowFace():
+                    self._spawn(self._show_face(event))
+                case ArmMove():
+                    await self._execute(event)
+                case _:
+                    pass
+
+    def _spawn(self, coro: Any) -> None:
+        # The world owns these short tasks (a user's turn, a display update) and cancels them
+        # when the subject leaves; the set keeps them referenced until they finish.
+        task = asyncio.get_running_loop().create_task(coro)
+        self._owned.add(task)
+        task.add_done_callback(self._owned.discard)
+
+    # ------------------------------------------------------------------ game side
+
+    async def _on_game_started(self, event: GameStarted) -> None:
+        self.user_color = event.user_color
+        self.robot_level = event.level
+        self._user_ply = -1
+        if self.board != START_PIECES:
+            # The operator sets the pieces up again, hands over the board.
+            self._board_ready.clear()
+            self._set_occluder("hand")
+            await self.ctx.clock.sleep(self.cfg.board_reset_s)
+            self.board = START_PIECES
+            self._set_occluder(None)
+            self._board_ready.set()
+
+    def _on_status(self, status: GameStatus) -> None:
+        prev, self.status = self.status, status
+        assert self.user is not None
+        now = self.ctx.clock.now_s()
+        self.robot_level = status.level
+        if prev is not None and prev.game_id == status.game_id and status.ply > prev.ply:
+            if status.last_mover == "user":
+                self.user.on_material(now, captured_by_user=status.captured, lost_by_user=0,
+                                      score=status.score)
+            elif status.last_mover == "robot":
+                self.user.on_material(now, captured_by_user=0, lost_by_user=status.captured,
+                                      score=status.score)
+                self.user.on_robot_move(now, status.level)
+        if status.over:
+            self.user.on_game_over(now, status.result)
+            return
+        if status.turn == "user" and status.ply != self._user_ply:
+            self._user_ply = status.ply
+            self._spawn(self._user_turn(status))
+
+    async def _user_turn(self, status: GameStatus) -> None:
+        assert self.user is not None
+        await self._board_ready.wait()
+        pos = Position.from_fen(status.fen)
+        moves = pos.legal_moves()
+        if not moves:
+            return
+        await self.ctx.clock.sleep(self.user.think_time_s(len(moves)))
+        if self.status is None or self.status.event_id != status.event_id:
+            return  # the game moved on (abort, new game) while the user was thinking
+        move = await self.ctx.clock.run_blocking(
+            lambda: choose_move(pos, self.user.p.skill_level, self.user.move_rng()))
+        self._set_occluder("hand")
+        await self.ctx.clock.sleep(self.user.p.move_s)
+        self.board = pos.apply(move).pieces()
+        self._set_occluder(None)
+
+    async def _show_face(self, cmd: ShowFace) -> None:
+        from emobot.display import render_face
+
+        image = render_face(cmd.face, cmd.message)
+        if self.cfg.keep_face_images:
+            self.face_images = [*self.face_images[-(self.cfg.keep_face_images - 1):], (cmd.face, image)]
+        await self.ctx.clock.sleep(self.cfg.display_latency_s)
+        self.shown_face = cmd.face
+        self.ctx.emit(ShownFace, face=cmd.face, message=cmd.message, cause_id=cmd.event_id)
+        if self.user is not None:
+            self.user.on_robot_face(self.ctx.clock.now_s(), cmd.face)
+
+    async def _execute(self, plan: ArmMove) -> None:
+        """The fake Baxter: pick and place, with the arm over the board, slipping sometimes."""
+        held: str | None = None
+        self._set_occluder("arm")
+        for i, step in enumerate(plan.steps):
+            while True:
+                await self.ctx.clock.sleep(self.cfg.baxter_step_s)
+                if step.action == "pick" and self.rng.random() < self.cfg.grasp_failure_rate:
+                    self.ctx.emit(ArmStatus, move=plan.move, step_index=i, phase="grip", ok=False,
+                                  detail="grasp slipped; retrying", cause_id=plan.event_id)
+                    self.ctx.emit(Fault, code="arm_grasp_failed", severity="warning",
+                                  component="sim.baxter", message=f"{plan.move}: grasp at square "
+                                  f"{step.square} slipped, retrying", cause_id=plan.event_id)
+                    continue
+                break
+            if step.action == "pick":
+                assert step.square is not None
+                held = self.board[step.square - 1]
+                self.board = _put(self.board, step.square, ".")
+            elif not step.bin:
+                assert step.square is not None and held is not None
+                piece = held.upper() if plan.crown and step.square == plan.path[-1] else held
+                self.board = _put(self.board, step.square, piece)
+                held = None
+            else:
+                held = None
+            self.ctx.emit(ArmStatus, move=plan.move, step_index=i, phase=step.action, ok=True,
+                          cause_id=plan.event_id)
+        self._set_occluder(None)
+        self.ctx.emit(ArmStatus, move=plan.move, step_index=-1, phase="done", ok=True,
+                      cause_id=plan.event_id)
+
+    def _set_occluder(self, kind: str | None) -> None:
+        self.occluder = kind
+        self.active_until_s = self.ctx.clock.now_s() + self.cfg.arm_active_s
+
+    # ------------------------------------------------------------------ devices
+
+    async def _e4(self) -> None:
+        c = self.cfg
+        assert self._eda is not None and self.user is not None
+        clock = self.ctx.clock
+        base_hz = max(c.eda_hz, c.bvp_hz, c.acc_hz, c.temp_hz)
+        tick_s = 1.0 / base_hz
+        every = {name: max(1, round(base_hz / hz)) for name, hz in
+                 (("eda", c.eda_hz), ("bvp", c.bvp_hz), ("acc", c.acc_hz), ("temp", c.temp_hz)) if hz > 0}
+        t0 = clock.now_s()
+        dropout_until = -1.0
+        tick = 0
+        rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 3])
+        while True:
+            now = clock.now_s()
+            dev_t = now - t0
+            if tick % every["eda"] == 0:
+                dt = every["eda"] * tick_s
+                user = self.user
+                user.advance(now)
+                if rng.random() < user.scr_rate_per_s() * dt:
+                    self._eda.trigger(dev_t + t0, user.scr_amplitude())
+                if c.eda_dropouts_per_hour and rng.random() < c.eda_dropouts_per_hour * dt / 3600:
+                    dropout_until = now + c.dropout_s
+                self._eda.dropout = now < dropout_until
+                _, value = self._eda.next_sample()
+                self.ctx.emit(EdaSample, value_us=value, device_t_s=round(dev_t, 6))
+            if "bvp" in every and tick % every["bvp"] == 0:
+                hr = 1.1 + 0.3 * self.user.arousal  # beats per second
+                phase = 2 * np.pi * hr * dev_t
+                v = 40 * np.sin(phase) + 15 * np.sin(2 * phase + 0.8) + rng.normal(0, 2)
+                self.ctx.emit(BvpSample, value=round(float(v), 3), device_t_s=round(dev_t, 6))
+            if "acc" in every and tick % every["acc"] == 0:
+                x, y = rng.normal(0, 0.02, 2)
+                self.ctx.emit(AccSample, x_g=round(float(x), 4), y_g=round(float(y), 4),
+                              z_g=round(float(1 + rng.normal(0, 0.02)), 4), device_t_s=round(dev_t, 6))
+            if "temp" in every and tick % every["temp"] == 0:
+                self.ctx.emit(TempSample, value_c=round(33.0 + 0.3 * np.sin(dev_t / 600), 3),
+                              device_t_s=round(dev_t, 6))
+            tick += 1
+            await clock.sleep(t0 + tick * tick_s - clock.now_s())
+
+    async def _arm_camera(self) -> None:
+        c = self.cfg
+        clock = self.ctx.clock
+        rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 4])
+        while True:
+            now = clock.now_s()
+            image = await clock.run_blocking(lambda: render_board(
+                self.board, rng=rng, width=c.arm_width, height=c.arm_height,
+                perspective=c.arm_perspective, blur=c.arm_blur, noise=c.arm_noise,
+                occluder=self.occluder, config=self.look))  # type: ignore[arg-type]
+            self._arm_seq += 1
+            self.ctx.emit(Frame, camera="arm", seq=self._arm_seq, width=c.arm_width,
+                          height=c.arm_height, image=image)
+            active = now < self.active_until_s or self.occluder is not None
+            period = 1 / c.arm_fps_active if active else 1 / c.arm_fps_idle
+            # Wake early when something changes on the board.
+            deadline = now + period
+            while clock.now_s() < deadline:
+                step = min(deadline - clock.now_s(), 1 / c.arm_fps_active)
+                await clock.sleep(step)
+                if not active and (self.active_until_s > clock.now_s() or self.occluder is not None):
+                    break
+
+    async def _head_camera(self) -> None:
+        c = self.cfg
+        clock = self.ctx.clock
+        while True:
+            assert self.user is not None
+            label = self.user.expression_at(clock.now_s())
+            self._head_seq += 1
+            self.ctx.emit(Frame, camera="head", seq=self._head_seq, width=0, height=0,
+                          sim_expression=label)
+            await clock.sleep(1 / c.head_fps)
+
+    async def safe_stop(self) -> None:
+        for task in list(self._owned):
+            task.cancel()
+        with contextlib.suppress(Exception):
+            await asyncio.gather(*self._owned, return_exceptions=True)
+
+
+def _put(pieces: str, square: int, ch: str) -> str:
+    return pieces[: square - 1] + ch + pieces[square:]
