@@ -34,7 +34,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 def _classify(args: argparse.Namespace) -> int:
     import cv2
 
-    from emobot.perception.face import EmotionClassifier, FaceDetector, FacePipeline, LABELS
+    from emobot.perception.face import LABELS, EmotionClassifier, FaceDetector, FacePipeline
 
     if args.min_face < 1:
         raise UserInputError(f"--min-face must be >= 1, got {args.min_face}")
@@ -58,7 +58,8 @@ def _classify(args: argparse.Namespace) -> int:
             for i, f in enumerate(faces):
                 print(json.dumps({"image": str(path), "face": i, "box": list(f.box),
                                   "label": f.label,
-                                  "probs": {n: round(p, 6) for n, p in zip(LABELS, f.probs, strict=True)}}))
+                                  "probs": {n: round(p, 6) for n, p in
+                                            zip(LABELS, f.probs, strict=True)}}))
         else:
             if not faces:
                 print(f"{path}: no face")

@@ -86,7 +86,8 @@ def to_grey(image: Any) -> np.ndarray | None:
         return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
     if image.ndim == 3 and image.shape[2] == 4:
         return cv2.cvtColor(image, cv2.COLOR_BGRA2GRAY)
-    raise InvalidImage(f"expected an H×W, H×W×3 (BGR) or H×W×4 image, got shape {image.shape}")
+    raise InvalidImage(f"expected an HxW, HxWx3 (BGR) or HxWx4 (BGRA) image, "
+                       f"got shape {image.shape}")
 
 
 class FaceDetector:
@@ -202,7 +203,7 @@ class EmotionClassifier:
             self._nhwc = True
         else:
             raise ModelError(f"{path}: input shape {shape}; expected [N, 1, 64, 64] or "
-                             "[N, 64, 64, 1] (one grey 64×64 channel)")
+                             "[N, 64, 64, 1] (one grey 64x64 channel)")
         n_out = outputs[0].shape[-1]
         if n_out not in (3, len(FER_CLASSES)):
             raise ModelError(f"{path}: {n_out} outputs; expected 7 (FER2013) or 3 "

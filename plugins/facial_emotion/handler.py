@@ -75,8 +75,10 @@ class FacialEmotionConfig(PluginConfig):
     camera: str = "head"
     #: ONNX model; None: the cached mini-Xception (``emobot models fetch``)
     model_path: Path | None = None
-    min_face_px: int = Field(default=48, ge=16, description="smallest face side searched for")
-    margin: float = Field(default=0.1, ge=0, le=1, description="crop margin per side, × box")
+    #: smallest face side searched for, in pixels (the cascade's window is 24 px)
+    min_face_px: int = Field(default=48, ge=24)
+    #: crop margin added on each side, as a fraction of the face box
+    margin: float = Field(default=0.1, ge=0, le=1)
     redetect_interval: int = Field(default=15, ge=1,
                                    description="frames between full-frame searches")
     confusion: tuple[Row, Row, Row] = DEFAULT_CONFUSION

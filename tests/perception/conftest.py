@@ -45,7 +45,7 @@ def astronaut_bgr() -> np.ndarray:
 
 
 @pytest.fixture(scope="session")
-def face_frame(astronaut_bgr: np.ndarray):  # noqa: ANN201 - returns a factory
+def face_frame(astronaut_bgr: np.ndarray):
     """Factory: a 640×480 BGR frame with the astronaut's head at a given offset."""
     import cv2
 
@@ -100,6 +100,6 @@ def write_keras_hdf5(path: Path, layers: list[dict], weights: dict[str, dict[str
 
 
 @pytest.fixture(scope="session")
-def write_keras():  # noqa: ANN201 - returns the writer
+def write_keras():
     """:func:`write_keras_hdf5`, for tests that hand-make tiny Keras models."""
     return write_keras_hdf5

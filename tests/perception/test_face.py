@@ -60,7 +60,8 @@ def test_no_face_in_a_scene_without_people(pipeline):
     assert pipeline.process(np.full((480, 640, 3), 255, np.uint8)) is None
 
 
-@pytest.mark.parametrize("image", [None, np.zeros((0, 0, 3), np.uint8), np.zeros((0, 640), np.uint8)])
+@pytest.mark.parametrize("image", [None, np.zeros((0, 0, 3), np.uint8),
+                                   np.zeros((0, 640), np.uint8)])
 def test_empty_frames_are_no_face(pipeline, image):
     assert pipeline.classify_all(image) == []
     assert pipeline.process(image) is None

@@ -17,7 +17,8 @@ from emobot.perception.facemodel import ModelError
 
 def _run_onnx(model: facemodel.KerasModel, x_nhwc: np.ndarray) -> np.ndarray:
     sess = facemodel.onnx_session(facemodel.to_onnx(model).SerializeToString())
-    return sess.run([facemodel.OUTPUT_NAME], {facemodel.INPUT_NAME: x_nhwc.transpose(0, 3, 1, 2)})[0]
+    feed = {facemodel.INPUT_NAME: x_nhwc.transpose(0, 3, 1, 2)}
+    return sess.run([facemodel.OUTPUT_NAME], feed)[0]
 
 
 # --------------------------------------------------------------------------- the real model
@@ -159,7 +160,8 @@ def test_tiny_residual_net_onnx_equals_numpy(tmp_path, write_keras):
                     "use_bias": False, "activation": "linear"}},
         {"class_name": "BatchNormalization", "name": "bn1", "inbound": ["c1"],
          "config": {"axis": -1, "epsilon": 0.001, "center": True, "scale": True}},
-        {"class_name": "Activation", "name": "r1", "inbound": ["bn1"], "config": {"activation": "relu"}},
+        {"class_name": "Activation", "name": "r1", "inbound": ["bn1"],
+         "config": {"activation": "relu"}},
         {"class_name": "SeparableConv2D", "name": "s1", "inbound": ["r1"],
          "config": {"filters": 6, "kernel_size": [3, 3], "strides": [1, 1], "padding": "same",
                     "depth_multiplier": 1, "use_bias": False, "activation": "linear"}},
@@ -173,7 +175,8 @@ def test_tiny_residual_net_onnx_equals_numpy(tmp_path, write_keras):
          "config": {"filters": 3, "kernel_size": [3, 3], "strides": [1, 1], "padding": "same",
                     "use_bias": True, "activation": "linear"}},
         {"class_name": "GlobalAveragePooling2D", "name": "gap", "inbound": ["head"], "config": {}},
-        {"class_name": "Activation", "name": "sm", "inbound": ["gap"], "config": {"activation": "softmax"}},
+        {"class_name": "Activation", "name": "sm", "inbound": ["gap"],
+         "config": {"activation": "softmax"}},
     ]
     weights = {
         "c1": {"kernel": rng.normal(0, 0.5, (3, 3, 1, 4))},
@@ -223,7 +226,7 @@ def test_unsupported_layer_is_named(tmp_path, write_keras):
          "config": {"batch_input_shape": [None, 4, 4, 1]}},
         {"class_name": "LSTM", "name": "rnn", "inbound": ["in"], "config": {}},
     ], {}, input_layer="in", output_layer="rnn")
-    with pytest.raises(ModelError, match="'rnn'.*'LSTM'"):
+    with pytest.raises(ModelError, match=r"'rnn'.*'LSTM'"):
         facemodel.to_onnx(facemodel.read_keras_hdf5(path))
 
 

@@ -69,9 +69,9 @@ async def test_sim_mode_conformance_needs_no_model(tmp_path, monkeypatch):
     monkeypatch.setenv("EMOBOT_MODEL_DIR", str(tmp_path))  # nothing cached there
     probe = await check_component(
         FacialEmotion, {"mode": "sim"},
-        feed=[lambda c: _frame(c, i, None, sim="happy") for i in range(5)],
+        feed=[lambda c, i=i: _frame(c, i, None, sim="happy") for i in range(5)],
     )
-    assert len(probe.of(FaceEmotion)) == 5
+    assert [e.frame_seq for e in probe.of(FaceEmotion)] == [0, 1, 2, 3, 4]
     assert probe.of(Fault) == []
 
 
@@ -106,7 +106,8 @@ async def test_corrupt_model_is_a_fault(tmp_path, astronaut_frame):
     bad.write_bytes(b"garbage")
     ctx = make_context("face", bus=Bus())
     probe = EventProbe(ctx.bus)
-    await FacialEmotion(FacialEmotionConfig(model_path=bad), ctx).handle(_frame(ctx, 0, astronaut_frame))
+    comp = FacialEmotion(FacialEmotionConfig(model_path=bad), ctx)
+    await comp.handle(_frame(ctx, 0, astronaut_frame))
     assert [f.code for f in probe.of(Fault)] == ["face_model_unavailable"]
 
 
