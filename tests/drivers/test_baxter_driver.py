@@ -359,3 +359,28 @@ async def test_unreachable_server_degrades_and_fails_moves_without_hanging(fake:
         await probe.wait(lambda e: isinstance(e, Fault) and e.code == "display_deferred")
         fake.refuse = False  # once the server is back, the deferred face reaches the display
         await until(lambda: bool(fake.robot.display_images), 5.0)
+
+
+async def test_conformance(fake: FakeRosbridge) -> None:
+    """Starts, handles its commands, stops on cancel, emits only declared kinds."""
+    from emobot.testing import make_context
+    from emobot.testing.conformance import check_component
+
+    ctx = make_context("baxter", bus=Bus(), source="drivers.baxter")
+    probe = await check_component(
+        BaxterDriver, {"url": fake.url, "board": {"yaw_deg": -90.0}},
+        ctx=ctx, run_for_s=0.5,
+        feed=[cmd(ShowFace, face="happy", message="hello"), simple_move(), cmd(Abort, reason="test")],
+    )
+    assert probe.of(ShownFace)
+    assert BaxterDriver.overflow == "never" and BaxterDriver.role == "actuator"
+
+
+def test_config_errors_name_the_key() -> None:
+    """A bad limb or speed ratio is refused by the Config model."""
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="limb"):
+        BaxterConfig.model_validate({"limb": "middle"})
+    with pytest.raises(ValidationError, match="speed_ratio"):
+        BaxterConfig.model_validate({"speed_ratio": 1.5})
