@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import os
 import random
 import threading
@@ -57,7 +58,7 @@ _APIS: dict[str, int] = {
 class CameraConfig(PluginConfig):
     """``[drivers.<x>_camera]`` with ``plugin = "camera"``."""
 
-    #: logical camera, copied into every Frame (the face interpreter reads "head", the board one "arm")
+    #: logical camera, copied into every Frame ("head" feeds the face interpreter, "arm" the board)
     name: str = Field(default="head", pattern=r"^[A-Za-z0-9_.-]+$")
     #: device index, file/device path, or URL
     source: int | str = 0
@@ -68,7 +69,7 @@ class CameraConfig(PluginConfig):
     loop: bool = False
     #: OpenCV capture backend
     api: Literal["any", "v4l2", "ffmpeg", "gstreamer", "dshow", "msmf", "avfoundation"] = "any"
-    #: pixel format to request from a device, e.g. "MJPG" (USB cameras reach 30 fps at 1080p only so)
+    #: pixel format to request from a device, e.g. "MJPG" (many USB cameras need it for 1080p30)
     fourcc: str | None = Field(default=None, min_length=4, max_length=4)
     encoding: Literal["bgr8", "mono8"] = "bgr8"
     #: frames held between the capture thread and the loop (oldest dropped beyond)
@@ -120,7 +121,13 @@ class CameraDriver(Component):
         assert isinstance(config, CameraConfig)
         self.cfg: CameraConfig = config
         self.log = ctx.log.bind(driver=ctx.name, camera=config.name)
-        self.stats: dict[str, int] = {"captured": 0, "published": 0, "dropped": 0, "opens": 0, "read_errors": 0}
+        self.stats: dict[str, int] = {
+            "captured": 0,
+            "published": 0,
+            "dropped": 0,
+            "opens": 0,
+            "read_errors": 0,
+        }
         self._frames: collections.deque[tuple[int, int, np.ndarray]] = collections.deque()
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -156,7 +163,9 @@ class CameraDriver(Component):
             # A blocked read on a dead device can take a while; never block the loop on it.
             await asyncio.to_thread(thread.join, 3.0)
             if thread.is_alive():
-                self.log.warning("driver.camera.thread_stuck", detail="capture thread still blocked in read()")
+                self.log.warning(
+                    "driver.camera.thread_stuck", detail="capture thread still blocked in read()"
+                )
 
     def _drain(self) -> None:
         while True:
@@ -166,17 +175,25 @@ class CameraDriver(Component):
                 seq, t_ns, image = self._frames.popleft()
             height, width = image.shape[:2]
             try:
-                self.ctx.emit(Frame, t_ns=t_ns, camera=self.cfg.name, seq=seq, width=width, height=height,
-                              encoding=self.cfg.encoding, image=image)
+                self.ctx.emit(
+                    Frame,
+                    t_ns=t_ns,
+                    camera=self.cfg.name,
+                    seq=seq,
+                    width=width,
+                    height=height,
+                    encoding=self.cfg.encoding,
+                    image=image,
+                )
                 self.stats["published"] += 1
             except QueueFull:
                 pass  # reported by the bus as a Fault; frames are replaceable
 
     def _status(self, status: str, detail: str = "", *, attempt: int = 0) -> None:
-        try:
-            self.ctx.emit(DriverStatus, driver=self.ctx.name, status=status, detail=detail, attempt=attempt)
-        except QueueFull:
-            pass
+        with contextlib.suppress(QueueFull):
+            self.ctx.emit(
+                DriverStatus, driver=self.ctx.name, status=status, detail=detail, attempt=attempt
+            )
 
     # ------------------------------------------------------------------ worker side (own thread)
 
@@ -184,10 +201,8 @@ class CameraDriver(Component):
         loop = self._loop
         if loop is None or loop.is_closed():
             return
-        try:
+        with contextlib.suppress(RuntimeError):  # the loop is shutting down
             loop.call_soon_threadsafe(lambda: fn(*args, **kwargs))
-        except RuntimeError:
-            pass  # the loop is shutting down
 
     def _offer(self, seq: int, t_ns: int, image: np.ndarray) -> None:
         with self._lock:
@@ -216,13 +231,13 @@ class CameraDriver(Component):
         kind = _kind(cfg.source)
         if kind == "path" and not os.path.exists(str(cfg.source)):
             return None, "no such file or device"
-        cap = cv2.VideoCapture(cfg.source, _APIS[cfg.api])  # type: ignore[call-overload]
+        cap = cv2.VideoCapture(cfg.source, _APIS[cfg.api])
         if not cap.isOpened():
             cap.release()
             return None, "OpenCV could not open it (unsupported format, busy or absent device?)"
         if kind != "path" or not os.path.isfile(str(cfg.source)):
             if cfg.fourcc:
-                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*cfg.fourcc))
+                cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter.fourcc(*cfg.fourcc))
             if cfg.width and cfg.height:
                 cap.set(cv2.CAP_PROP_FRAME_WIDTH, cfg.width)
                 cap.set(cv2.CAP_PROP_FRAME_HEIGHT, cfg.height)
@@ -298,7 +313,9 @@ class CameraDriver(Component):
                         attempt = 0
                         h, w = image.shape[:2]
                         rate = f"{pace_fps:g} fps (paced)" if is_file else f"{src_fps:g} fps"
-                        self._post(self._status, "running", f"{self._describe()} open: {w}x{h} @ {rate}")
+                        self._post(
+                            self._status, "running", f"{self._describe()} open: {w}x{h} @ {rate}"
+                        )
                     frames_this_open += 1
                     self.stats["captured"] += 1
                     self._offer(seq, t_ns, image)
@@ -309,7 +326,9 @@ class CameraDriver(Component):
                 return
             if is_file:
                 if frames_this_open and not cfg.loop:
-                    self._finish(f"{self._describe()}: end of file after {frames_this_open} frame(s)")
+                    self._finish(
+                        f"{self._describe()}: end of file after {frames_this_open} frame(s)"
+                    )
                     return
                 if frames_this_open:
                     continue  # loop: reopen at once, which also notices a removed/replaced file
@@ -319,13 +338,26 @@ class CameraDriver(Component):
             else:
                 attempt += 1
                 healthy = False
-                self._failed_attempt(attempt, f"{self._describe()}: {failures} failed reads in a row (unplugged?)")
+                self._failed_attempt(
+                    attempt, f"{self._describe()}: {failures} failed reads in a row (unplugged?)"
+                )
 
     def _failed_attempt(self, attempt: int, reason: str) -> None:
         if self.cfg.max_attempts and attempt >= self.cfg.max_attempts:
-            self._post(self._status, "failed", f"giving up after {attempt} attempt(s): {reason}", attempt=attempt)
-            raise DeviceUnavailable(f"{self.ctx.name}: {reason} (gave up after {attempt} attempt(s))")
+            self._post(
+                self._status,
+                "failed",
+                f"giving up after {attempt} attempt(s): {reason}",
+                attempt=attempt,
+            )
+            raise DeviceUnavailable(
+                f"{self.ctx.name}: {reason} (gave up after {attempt} attempt(s))"
+            )
         delay = self._backoff(attempt)
-        self.log.warning("driver.camera.reopen", reason=reason, attempt=attempt, delay_s=round(delay, 3))
-        self._post(self._status, "restarting", f"{reason}; retrying in {delay:.1f} s", attempt=attempt)
+        self.log.warning(
+            "driver.camera.reopen", reason=reason, attempt=attempt, delay_s=round(delay, 3)
+        )
+        self._post(
+            self._status, "restarting", f"{reason}; retrying in {delay:.1f} s", attempt=attempt
+        )
         self._stop.wait(delay)

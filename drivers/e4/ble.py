@@ -85,7 +85,9 @@ class E4BleConfig(PluginConfig):
         if not value:
             raise ValueError("enable at least one stream")
         if len(set(value)) != len(value):
-            raise ValueError(f"streams listed twice: {sorted({s for s in value if value.count(s) > 1})}")
+            raise ValueError(
+                f"streams listed twice: {sorted({s for s in value if value.count(s) > 1})}"
+            )
         return value
 
 
@@ -98,7 +100,13 @@ class E4BleDriver(Component):
     """
 
     Config: ClassVar[type[PluginConfig]] = E4BleConfig
-    emits: ClassVar[tuple[type[Event], ...]] = (EdaSample, BvpSample, AccSample, TempSample, DriverStatus)
+    emits: ClassVar[tuple[type[Event], ...]] = (
+        EdaSample,
+        BvpSample,
+        AccSample,
+        TempSample,
+        DriverStatus,
+    )
     role = "sensor"
 
     def __init__(
@@ -115,9 +123,9 @@ class E4BleDriver(Component):
         self.log = ctx.log.bind(driver=ctx.name)
         self._client_backend = client_backend
         self._scanner_backend = scanner_backend
-        self.stats: dict[str, int] = {
-            "packets": 0, "samples": 0, "bad_packets": 0, "dropped": 0, "connects": 0, "publish_refused": 0,
-        }  # fmt: skip
+        self.stats: dict[str, int] = dict.fromkeys(
+            ("packets", "samples", "bad_packets", "dropped", "connects", "publish_refused"), 0
+        )
         self.address: str | None = None
         self._queue: asyncio.Queue[Any] = asyncio.Queue()
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -140,18 +148,32 @@ class E4BleDriver(Component):
             except DeviceUnavailable as err:
                 delay = backoff.next_delay()
                 if self.cfg.max_attempts and backoff.attempt >= self.cfg.max_attempts:
-                    self._status("failed", f"giving up after {backoff.attempt} attempt(s): {err}",
-                                 attempt=backoff.attempt)
+                    self._status(
+                        "failed",
+                        f"giving up after {backoff.attempt} attempt(s): {err}",
+                        attempt=backoff.attempt,
+                    )
                     raise DeviceUnavailable(
-                        f"{self.ctx.name}: {self._target()}: gave up after {backoff.attempt} attempt(s): {err}"
+                        f"{self.ctx.name}: {self._target()}: "
+                        f"gave up after {backoff.attempt} attempt(s): {err}"
                     ) from err
-                self.log.warning("driver.e4.ble.reconnect", reason=str(err), attempt=backoff.attempt,
-                                 delay_s=round(delay, 3))
-                self._status("restarting", f"{err}; retrying in {delay:.1f} s", attempt=backoff.attempt)
+                self.log.warning(
+                    "driver.e4.ble.reconnect",
+                    reason=str(err),
+                    attempt=backoff.attempt,
+                    delay_s=round(delay, 3),
+                )
+                self._status(
+                    "restarting", f"{err}; retrying in {delay:.1f} s", attempt=backoff.attempt
+                )
                 await self.ctx.clock.sleep(delay)
 
     def _target(self) -> str:
-        return f"E4 at {self.cfg.address}" if self.cfg.address else f"an E4 advertising as {self.cfg.name!r}"
+        return (
+            f"E4 at {self.cfg.address}"
+            if self.cfg.address
+            else f"an E4 advertising as {self.cfg.name!r}"
+        )
 
     def _bleak_kwargs(self) -> dict[str, Any]:
         return {"bluez": {"adapter": self.cfg.adapter}} if self.cfg.adapter else {}
@@ -163,14 +185,21 @@ class E4BleDriver(Component):
             kwargs["backend"] = self._scanner_backend
         try:
             if cfg.address:
-                device = await BleakScanner.find_device_by_address(cfg.address, timeout=cfg.scan_timeout_s, **kwargs)
+                device = await BleakScanner.find_device_by_address(
+                    cfg.address, timeout=cfg.scan_timeout_s, **kwargs
+                )
             else:
+
                 def wanted(dev: BLEDevice, adv: AdvertisementData) -> bool:
                     return (adv.local_name or dev.name or "").startswith(cfg.name)
 
-                device = await BleakScanner.find_device_by_filter(wanted, timeout=cfg.scan_timeout_s, **kwargs)
+                device = await BleakScanner.find_device_by_filter(
+                    wanted, timeout=cfg.scan_timeout_s, **kwargs
+                )
         except (BleakError, OSError) as err:
-            raise DeviceUnavailable(f"Bluetooth scan failed ({err}); is the adapter present and powered?") from err
+            raise DeviceUnavailable(
+                f"Bluetooth scan failed ({err}); is the adapter present and powered?"
+            ) from err
         if device is None:
             raise DeviceUnavailable(
                 f"found no {self._target()} within {cfg.scan_timeout_s} s "
@@ -184,8 +213,12 @@ class E4BleDriver(Component):
         kwargs: dict[str, Any] = self._bleak_kwargs()
         if self._client_backend is not None:
             kwargs["backend"] = self._client_backend
-        client = BleakClient(device, disconnected_callback=self._on_disconnected, timeout=cfg.connect_timeout_s,
-                             **kwargs)
+        client = BleakClient(
+            device,
+            disconnected_callback=self._on_disconnected,
+            timeout=cfg.connect_timeout_s,
+            **kwargs,
+        )
         self._client = client
         self._queue = asyncio.Queue(maxsize=cfg.queue_size)
         try:
@@ -194,19 +227,28 @@ class E4BleDriver(Component):
                 self.stats["connects"] += 1
                 self.address = client.address
                 for stream in cfg.streams:
-                    await client.start_notify(p.BLE_STREAM_CHARS[stream], functools.partial(self._on_notify, stream))
+                    await client.start_notify(
+                        p.BLE_STREAM_CHARS[stream], functools.partial(self._on_notify, stream)
+                    )
                 if "bat" in cfg.streams:
                     with contextlib.suppress(BleakError, p.ProtocolError):
-                        self._on_battery(p.parse_battery_packet(await client.read_gatt_char(p.BATTERY_CHAR_UUID)))
+                        self._on_battery(
+                            p.parse_battery_packet(await client.read_gatt_char(p.BATTERY_CHAR_UUID))
+                        )
                 self._t0_unix_s = float(self.ctx.clock.wall_ns() // 1_000_000_000)
                 self._n = dict.fromkeys(p.RATE_HZ, 0)
                 if cfg.send_start_command:
-                    await client.write_gatt_char(p.COMMAND_CHAR_UUID, p.start_command(int(self._t0_unix_s)),
-                                                 response=True)
+                    await client.write_gatt_char(
+                        p.COMMAND_CHAR_UUID, p.start_command(int(self._t0_unix_s)), response=True
+                    )
             except (BleakError, OSError, TimeoutError) as err:
-                raise DeviceUnavailable(f"E4 {device.address}: setup failed: {err or type(err).__name__}") from err
+                raise DeviceUnavailable(
+                    f"E4 {device.address}: setup failed: {err or type(err).__name__}"
+                ) from err
             backoff.reset()
-            self.log.info("driver.e4.ble.connected", address=device.address, streams=list(cfg.streams))
+            self.log.info(
+                "driver.e4.ble.connected", address=device.address, streams=list(cfg.streams)
+            )
             self._status("running", f"E4 {device.address} streaming {' '.join(cfg.streams)}")
             await self._consume(device.address)
         finally:
@@ -281,7 +323,13 @@ class E4BleDriver(Component):
             self.stats["bad_packets"] += 1
             n = self.stats["bad_packets"]
             if n <= 5 or n % 100 == 0:
-                self.log.warning("driver.e4.ble.bad_packet", stream=stream, reason=str(err), hex=data.hex(), count=n)
+                self.log.warning(
+                    "driver.e4.ble.bad_packet",
+                    stream=stream,
+                    reason=str(err),
+                    hex=data.hex(),
+                    count=n,
+                )
 
     def _sample(self, stream: str, cls: type[Event], **fields: Any) -> None:
         n = self._n[stream]
@@ -298,9 +346,17 @@ class E4BleDriver(Component):
         else:
             self._status("running", f"battery {level:.0%}", battery=level)
 
-    def _status(self, status: str, detail: str = "", *, attempt: int = 0, battery: float | None = None) -> None:
-        self._publish(DriverStatus, driver=self.ctx.name, status=status, detail=detail, attempt=attempt,
-                      battery=battery if battery is not None else self._battery)
+    def _status(
+        self, status: str, detail: str = "", *, attempt: int = 0, battery: float | None = None
+    ) -> None:
+        self._publish(
+            DriverStatus,
+            driver=self.ctx.name,
+            status=status,
+            detail=detail,
+            attempt=attempt,
+            battery=battery if battery is not None else self._battery,
+        )
 
     def _publish(self, cls: type[Event], **fields: Any) -> None:
         try:

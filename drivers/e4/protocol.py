@@ -26,7 +26,7 @@ Confirmed against Empatica's developer pages ("E4 streaming server > Message Pro
 * Data: ``<STREAM_TYPE> <unix timestamp, s, fractional> <values>``: ``E4_Acc ts x y z``
   (integers, 1/64 g), ``E4_Bvp ts v``, ``E4_Gsr ts µS``, ``E4_Temperature ts °C`` (the list
   on the same page says ``E4_Temp``; both are accepted), ``E4_Ibi ts s``, ``E4_Hr ts bpm``
-  (sent with IBI), ``E4_Battery ts level`` (0.0–1.0), ``E4_Tag ts``. Timestamps are computed by
+  (sent with IBI), ``E4_Battery ts level`` (0.0-1.0), ``E4_Tag ts``. Timestamps are computed by
   the server from the arrival time of the first packet and each stream's nominal rate.
 
 Not in the official pages, handled defensively: third-party clients replace ``,`` by ``.``
@@ -141,8 +141,14 @@ class TagReading:
 
 
 Reading: TypeAlias = (
-    GsrReading | BvpReading | AccReading | TempReading | IbiReading | HrReading
-    | BatteryReading | TagReading
+    GsrReading
+    | BvpReading
+    | AccReading
+    | TempReading
+    | IbiReading
+    | HrReading
+    | BatteryReading
+    | TagReading
 )
 
 
@@ -237,7 +243,8 @@ def parse_data(line: str) -> Reading:
     cls, n_values = spec
     if len(parts) != 2 + n_values:
         raise ProtocolError(
-            f"{parts[0]} needs a timestamp and {n_values} value(s), got {len(parts) - 1} field(s): {line!r}"
+            f"{parts[0]} needs a timestamp and {n_values} value(s), "
+            f"got {len(parts) - 1} field(s): {line!r}"
         )
     t_s = _number(parts[1], line)
     if math.isnan(t_s) or t_s < 0:
@@ -264,7 +271,9 @@ def _parse_devices(rest: str, line: str) -> tuple[int, tuple[DeviceInfo, ...]]:
         name = " ".join(fields[1:])
         devices.append(DeviceInfo(fields[0], name, allowed))
     if count != len(devices):
-        raise ProtocolError(f"device list announces {count} device(s) but lists {len(devices)}: {line!r}")
+        raise ProtocolError(
+            f"device list announces {count} device(s) but lists {len(devices)}: {line!r}"
+        )
     return count, tuple(devices)
 
 
@@ -413,7 +422,7 @@ def start_command(unix_time_s: int) -> bytes:
     return struct.pack("<BI", START_STREAMING, unix_time_s)
 
 
-def parse_start_command(data: bytes) -> int:
+def parse_start_command(data: bytes | bytearray) -> int:
     """The Unix time carried by a start command (for fakes and logs).
 
     Raises:
@@ -424,38 +433,40 @@ def parse_start_command(data: bytes) -> int:
     return int(struct.unpack_from("<I", data, 1)[0])
 
 
-def _floats(data: bytes, what: str) -> tuple[float, ...]:
+def _floats(data: bytes | bytearray, what: str) -> tuple[float, ...]:
     if not data or len(data) % 4:
         raise ProtocolError(f"{what} packet of {len(data)} bytes is not a run of float32 samples")
     return struct.unpack(f"<{len(data) // 4}f", data)
 
 
-def parse_gsr_packet(data: bytes) -> tuple[float, ...]:
+def parse_gsr_packet(data: bytes | bytearray) -> tuple[float, ...]:
     """GSR notification → samples (float32 LE each; unit believed µS — unverified)."""
     return _floats(bytes(data), "GSR")
 
 
-def parse_bvp_packet(data: bytes) -> tuple[float, ...]:
+def parse_bvp_packet(data: bytes | bytearray) -> tuple[float, ...]:
     """BVP notification → samples (float32 LE each, relative units)."""
     return _floats(bytes(data), "BVP")
 
 
-def parse_temp_packet(data: bytes) -> tuple[float, ...]:
+def parse_temp_packet(data: bytes | bytearray) -> tuple[float, ...]:
     """Skin-temperature notification → samples in °C (float32 LE each)."""
     return _floats(bytes(data), "temperature")
 
 
-def parse_acc_packet(data: bytes) -> tuple[tuple[int, int, int], ...]:
+def parse_acc_packet(data: bytes | bytearray) -> tuple[tuple[int, int, int], ...]:
     """ACC notification → (x, y, z) raw counts (int8 triples, 1/64 g)."""
     data = bytes(data)
     if not data or len(data) % 3:
-        raise ProtocolError(f"ACC packet of {len(data)} bytes is not a run of int8 (x, y, z) triples")
+        raise ProtocolError(
+            f"ACC packet of {len(data)} bytes is not a run of int8 (x, y, z) triples"
+        )
     values = struct.unpack(f"<{len(data)}b", data)
     return tuple((values[i], values[i + 1], values[i + 2]) for i in range(0, len(values), 3))
 
 
-def parse_battery_packet(data: bytes) -> float:
-    """Battery notification/read → level 0.0–1.0 (first byte: percent).
+def parse_battery_packet(data: bytes | bytearray) -> float:
+    """Battery notification/read → level 0.0-1.0 (first byte: percent).
 
     Raises:
         ProtocolError: empty, or a percentage above 100.
@@ -473,7 +484,9 @@ def encode_float_packet(samples: tuple[float, ...] | list[float]) -> bytes:
     return struct.pack(f"<{len(samples)}f", *samples)
 
 
-def encode_acc_packet(samples: list[tuple[int, int, int]] | tuple[tuple[int, int, int], ...]) -> bytes:
+def encode_acc_packet(
+    samples: list[tuple[int, int, int]] | tuple[tuple[int, int, int], ...],
+) -> bytes:
     """Inverse of :func:`parse_acc_packet`; counts are clamped to int8."""
     flat = [max(-128, min(127, int(v))) for xyz in samples for v in xyz]
     return struct.pack(f"<{len(flat)}b", *flat)

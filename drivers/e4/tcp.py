@@ -7,7 +7,7 @@ subscribes the configured streams and publishes
 
 * ``EdaSample`` (µS), ``BvpSample``, ``AccSample`` (g) and ``TempSample`` (°C), with the
   server's Unix timestamp in ``device_t_s`` and the injected clock's time in ``t_ns``;
-* ``DriverStatus``: ``starting``, ``running`` (also carrying ``battery`` 0–1), ``degraded``
+* ``DriverStatus``: ``starting``, ``running`` (also carrying ``battery`` 0-1), ``degraded``
   (BTLE link lost, device turned off, battery low), ``restarting`` (with the attempt and the
   reason) and ``failed``.
 
@@ -74,7 +74,9 @@ class E4TcpConfig(PluginConfig):
         if not value:
             raise ValueError("subscribe at least one stream")
         if len(set(value)) != len(value):
-            raise ValueError(f"streams listed twice: {sorted({s for s in value if value.count(s) > 1})}")
+            raise ValueError(
+                f"streams listed twice: {sorted({s for s in value if value.count(s) > 1})}"
+            )
         return value
 
 
@@ -82,7 +84,13 @@ class E4TcpDriver(Component):
     """Empatica E4 through the E4 streaming server (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = E4TcpConfig
-    emits: ClassVar[tuple[type[Event], ...]] = (EdaSample, BvpSample, AccSample, TempSample, DriverStatus)
+    emits: ClassVar[tuple[type[Event], ...]] = (
+        EdaSample,
+        BvpSample,
+        AccSample,
+        TempSample,
+        DriverStatus,
+    )
     role = "sensor"
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
@@ -91,9 +99,9 @@ class E4TcpDriver(Component):
         self.cfg: E4TcpConfig = config
         self.log = ctx.log.bind(driver=ctx.name)
         #: counters for tests, doctor and status pages
-        self.stats: dict[str, int] = {
-            "lines": 0, "samples": 0, "garbage": 0, "connects": 0, "ignored": 0, "publish_refused": 0,
-        }  # fmt: skip
+        self.stats: dict[str, int] = dict.fromkeys(
+            ("lines", "samples", "garbage", "connects", "ignored", "publish_refused"), 0
+        )
         self.device_id: str | None = None
         self._responses: asyncio.Queue[p.Response] = asyncio.Queue()
         self._last_data_s: float | None = None
@@ -112,15 +120,24 @@ class E4TcpDriver(Component):
             except DeviceUnavailable as err:
                 delay = backoff.next_delay()
                 if self.cfg.max_attempts and backoff.attempt >= self.cfg.max_attempts:
-                    self._status("failed", f"giving up after {backoff.attempt} attempt(s): {err}",
-                                 attempt=backoff.attempt)
+                    self._status(
+                        "failed",
+                        f"giving up after {backoff.attempt} attempt(s): {err}",
+                        attempt=backoff.attempt,
+                    )
                     raise DeviceUnavailable(
                         f"{self.ctx.name}: E4 streaming server {self.cfg.host}:{self.cfg.port}: "
                         f"gave up after {backoff.attempt} attempt(s): {err}"
                     ) from err
-                self.log.warning("driver.e4.reconnect", reason=str(err), attempt=backoff.attempt,
-                                 delay_s=round(delay, 3))
-                self._status("restarting", f"{err}; retrying in {delay:.1f} s", attempt=backoff.attempt)
+                self.log.warning(
+                    "driver.e4.reconnect",
+                    reason=str(err),
+                    attempt=backoff.attempt,
+                    delay_s=round(delay, 3),
+                )
+                self._status(
+                    "restarting", f"{err}; retrying in {delay:.1f} s", attempt=backoff.attempt
+                )
                 await self.ctx.clock.sleep(delay)
 
     async def _session(self, backoff: Backoff) -> None:
@@ -131,17 +148,23 @@ class E4TcpDriver(Component):
             )
         except (OSError, TimeoutError) as err:
             raise DeviceUnavailable(
-                f"cannot reach the E4 streaming server at {cfg.host}:{cfg.port} ({err or 'timeout'})"
+                f"cannot reach the E4 streaming server at {cfg.host}:{cfg.port} "
+                f"({err or 'timeout'})"
             ) from err
         self.stats["connects"] += 1
         self._responses = asyncio.Queue()
         self._lost_since_s = None
         self._last_data_s = None
-        read_task = asyncio.create_task(self._read_loop(reader), name=f"driver:{self.ctx.name}:read")
-        main_task = asyncio.create_task(self._setup_and_watch(writer, backoff),
-                                        name=f"driver:{self.ctx.name}:watch")
+        read_task = asyncio.create_task(
+            self._read_loop(reader), name=f"driver:{self.ctx.name}:read"
+        )
+        main_task = asyncio.create_task(
+            self._setup_and_watch(writer, backoff), name=f"driver:{self.ctx.name}:watch"
+        )
         try:
-            done, _ = await asyncio.wait({read_task, main_task}, return_when=asyncio.FIRST_COMPLETED)
+            done, _ = await asyncio.wait(
+                {read_task, main_task}, return_when=asyncio.FIRST_COMPLETED
+            )
             for task in done:
                 task.result()  # re-raises DeviceUnavailable (or a bug) from either side
             raise DeviceUnavailable("E4 session ended unexpectedly")
@@ -160,13 +183,16 @@ class E4TcpDriver(Component):
 
     # ------------------------------------------------------------------ setup and watchdog
 
-    async def _request(self, writer: asyncio.StreamWriter, command: str, *args: str,
-                       answers: tuple[str, ...] = ()) -> p.Response:
+    async def _request(
+        self, writer: asyncio.StreamWriter, command: str, *args: str, answers: tuple[str, ...] = ()
+    ) -> p.Response:
         writer.write(p.format_command(command, *args))
         try:
             await writer.drain()
         except OSError as err:
-            raise DeviceUnavailable(f"lost the streaming server while sending {command!r}: {err}") from err
+            raise DeviceUnavailable(
+                f"lost the streaming server while sending {command!r}: {err}"
+            ) from err
         wanted = answers or (command,)
         try:
             async with asyncio.timeout(self.cfg.response_timeout_s):
@@ -175,11 +201,15 @@ class E4TcpDriver(Component):
                     same_stream = command != "device_subscribe" or response.args[:1] == args[:1]
                     if response.command in wanted and same_stream:
                         return response
-                    self.log.info("driver.e4.unexpected_response", command=response.command,
-                                  args=list(response.args))
+                    self.log.info(
+                        "driver.e4.unexpected_response",
+                        command=response.command,
+                        args=list(response.args),
+                    )
         except TimeoutError:
             raise DeviceUnavailable(
-                f"no answer to {' '.join((command, *args))!r} within {self.cfg.response_timeout_s} s"
+                f"no answer to {' '.join((command, *args))!r} "
+                f"within {self.cfg.response_timeout_s} s"
             ) from None
 
     async def _setup_and_watch(self, writer: asyncio.StreamWriter, backoff: Backoff) -> None:
@@ -192,10 +222,13 @@ class E4TcpDriver(Component):
         ids = [d.device_id for d in listed.devices]
         if not ids:
             raise DeviceUnavailable(
-                "no E4 is connected to the streaming server (wristband on, in range, paired with the dongle?)"
+                "no E4 is connected to the streaming server "
+                "(wristband on, in range, paired with the dongle?)"
             )
         if cfg.device_id is not None and cfg.device_id not in ids:
-            raise DeviceUnavailable(f"E4 {cfg.device_id} is not connected to the server (it lists {', '.join(ids)})")
+            raise DeviceUnavailable(
+                f"E4 {cfg.device_id} is not connected to the server (it lists {', '.join(ids)})"
+            )
         device_id = cfg.device_id or ids[0]
         bound = await self._request(writer, "device_connect", device_id)
         if not bound.ok:
@@ -213,7 +246,9 @@ class E4TcpDriver(Component):
 
     async def _connect_btle(self, writer: asyncio.StreamWriter) -> None:
         cfg = self.cfg
-        found = await self._request(writer, "device_discover_list", answers=("device_discover_list", "device_list"))
+        found = await self._request(
+            writer, "device_discover_list", answers=("device_discover_list", "device_list")
+        )
         if not found.ok:
             raise DeviceUnavailable(f"device_discover_list refused: {found.reason}")
         candidates = [d for d in found.devices if d.allowed is not False]
@@ -241,8 +276,14 @@ class E4TcpDriver(Component):
                     raise DeviceUnavailable(
                         f"E4 {self.device_id} did not come back within {cfg.btle_loss_timeout_s} s"
                     )
-            elif samples_expected and self._last_data_s is not None and now - self._last_data_s > cfg.stale_after_s:
-                raise DeviceUnavailable(f"no data from E4 {self.device_id} for {cfg.stale_after_s} s")
+            elif (
+                samples_expected
+                and self._last_data_s is not None
+                and now - self._last_data_s > cfg.stale_after_s
+            ):
+                raise DeviceUnavailable(
+                    f"no data from E4 {self.device_id} for {cfg.stale_after_s} s"
+                )
 
     # ------------------------------------------------------------------ reading
 
@@ -252,7 +293,9 @@ class E4TcpDriver(Component):
             try:
                 data = await reader.read(65536)
             except OSError as err:
-                raise DeviceUnavailable(f"connection to the streaming server failed: {err}") from err
+                raise DeviceUnavailable(
+                    f"connection to the streaming server failed: {err}"
+                ) from err
             if not data:
                 raise DeviceUnavailable("the streaming server closed the connection")
             overlong = buffer.overlong
@@ -285,10 +328,16 @@ class E4TcpDriver(Component):
             case p.BatteryReading(level=level):
                 self._on_battery(level)
             case p.ConnectionLost(device_id=dev) | p.DeviceTurnedOff(device_id=dev):
-                what = "turned off via its button" if isinstance(message, p.DeviceTurnedOff) else "lost its BTLE link"
+                what = (
+                    "turned off via its button"
+                    if isinstance(message, p.DeviceTurnedOff)
+                    else "lost its BTLE link"
+                )
                 self._lost_since_s = self.ctx.clock.now_s()
                 self.log.warning("driver.e4.device_lost", device_id=dev, detail=what)
-                self._status("degraded", f"E4 {dev} {what}; waiting up to {self.cfg.btle_loss_timeout_s} s")
+                self._status(
+                    "degraded", f"E4 {dev} {what}; waiting up to {self.cfg.btle_loss_timeout_s} s"
+                )
             case p.ConnectionReestablished(device_id=dev):
                 self._lost_since_s = None
                 self._last_data_s = self.ctx.clock.now_s()
@@ -318,10 +367,18 @@ class E4TcpDriver(Component):
         else:
             self._status("running", f"battery {level:.0%}", battery=level)
 
-    def _status(self, status: str, detail: str = "", *, attempt: int = 0, battery: float | None = None) -> None:
+    def _status(
+        self, status: str, detail: str = "", *, attempt: int = 0, battery: float | None = None
+    ) -> None:
         self._status_now = status
-        self._publish(DriverStatus, driver=self.ctx.name, status=status, detail=detail, attempt=attempt,
-                      battery=battery if battery is not None else self._battery)
+        self._publish(
+            DriverStatus,
+            driver=self.ctx.name,
+            status=status,
+            detail=detail,
+            attempt=attempt,
+            battery=battery if battery is not None else self._battery,
+        )
 
     def _publish(self, cls: type[Event], **fields: Any) -> None:
         try:

@@ -20,7 +20,8 @@ unknown command is undocumented; this is the fake's choice).
 :class:`FakeE4Peripheral` simulates the wristband's BLE side (GATT layout from public reverse
 engineering; the packet layout is the *unverified* reading documented in the driver) and
 :class:`FakeBleAir` turns one or more peripherals into backend classes for bleak's seams,
-``BleakClient(..., backend=air.client_backend)`` and ``BleakScanner(..., backend=air.scanner_backend)``.
+``BleakClient(..., backend=air.client_backend)`` and
+``BleakScanner(..., backend=air.scanner_backend)``.
 The fake builds its GATT database from bleak's own service/characteristic classes, so the
 real ``BleakClient`` facade resolves UUIDs, wraps callbacks and reports disconnects exactly as
 it does for a platform backend. Faults: out of range, refused connects, dropped links.
@@ -106,8 +107,9 @@ class FakeE4Device:
 class _Session:
     """One TCP client of the fake server."""
 
-    def __init__(self, server: FakeE4Server, reader: asyncio.StreamReader,
-                 writer: asyncio.StreamWriter) -> None:
+    def __init__(
+        self, server: FakeE4Server, reader: asyncio.StreamReader, writer: asyncio.StreamWriter
+    ) -> None:
         self.server = server
         self.reader = reader
         self.writer = writer
@@ -137,7 +139,9 @@ class _Session:
                     break
                 data += more
             if self.server.split_lines and len(data) > 1:
-                cuts = sorted(rng.sample(range(1, len(data)), k=min(len(data) - 1, rng.randint(1, 4))))
+                cuts = sorted(
+                    rng.sample(range(1, len(data)), k=min(len(data) - 1, rng.randint(1, 4)))
+                )
                 pieces = [data[a:b] for a, b in zip([0, *cuts], [*cuts, len(data)], strict=True)]
             else:
                 pieces = [data]
@@ -164,7 +168,9 @@ class FakeE4Server:
         tick_s: float = 1 / 64,
         seed: int = 0,
     ) -> None:
-        self.devices: list[FakeE4Device] = list(devices) if devices is not None else [FakeE4Device()]
+        self.devices: list[FakeE4Device] = (
+            list(devices) if devices is not None else [FakeE4Device()]
+        )
         self.waveforms = {**default_waveforms(), **(waveforms or {})}
         self.start_unix_s = start_unix_s
         self.battery_level = battery_level
@@ -237,7 +243,9 @@ class FakeE4Server:
         for session in list(self._sessions):
             session.writer.transport.abort()
 
-    def lose_device(self, device_id: str | None = None, *, reestablish_after_s: float | None = None) -> None:
+    def lose_device(
+        self, device_id: str | None = None, *, reestablish_after_s: float | None = None
+    ) -> None:
         """The BTLE link to a device drops; optionally it comes back after a while."""
         device = self._device(device_id)
         device.streaming = False
@@ -328,7 +336,8 @@ class FakeE4Server:
         elif cmd == "device_discover_list":
             found = [d for d in self.devices if not d.btle_connected and d.streaming]
             body = "".join(
-                f" | {d.device_id} {d.name} {'allowed' if d.allowed else 'not_allowed'}" for d in found
+                f" | {d.device_id} {d.name} {'allowed' if d.allowed else 'not_allowed'}"
+                for d in found
             )
             reply(f"R device_discover_list {len(found)}{body}")
         elif cmd == "device_connect_btle":
@@ -353,7 +362,8 @@ class FakeE4Server:
             reply(f"R device_list {len(listed)}{body}")
         elif cmd == "device_connect":
             device = next(
-                (d for d in self.devices if args and d.device_id == args[0] and d.btle_connected), None
+                (d for d in self.devices if args and d.device_id == args[0] and d.btle_connected),
+                None,
             )
             if device is None:
                 reply("R device_connect ERR the requested device is not available")
@@ -433,10 +443,12 @@ class FakeE4Server:
                         ts = self.start_unix_s + n / rate
                         value = _sample(self.waveforms[stream], n, rate)
                         if stream == "acc":
-                            x, y, z = (int(round(v)) for v in value)
+                            x, y, z = (round(v) for v in value)
                             line = f"E4_Acc {self._fmt(ts, 6)} {x} {y} {z}"
                         else:
-                            line = f"{_TOKENS[stream]} {self._fmt(ts, 6)} {self._fmt(float(value), 6)}"
+                            line = (
+                                f"{_TOKENS[stream]} {self._fmt(ts, 6)} {self._fmt(float(value), 6)}"
+                            )
                         for session in clients:
                             if session.wants(stream):
                                 self._data_line(session, line)
@@ -446,8 +458,12 @@ class FakeE4Server:
                     ts = self.start_unix_s + now
                     for session in clients:
                         if session.wants("ibi"):
-                            self._data_line(session, f"E4_Ibi {self._fmt(ts, 6)} {self._fmt(0.833, 3)}")
-                            self._data_line(session, f"E4_Hr {self._fmt(ts, 6)} {self._fmt(72.0, 3)}")
+                            self._data_line(
+                                session, f"E4_Ibi {self._fmt(ts, 6)} {self._fmt(0.833, 3)}"
+                            )
+                            self._data_line(
+                                session, f"E4_Hr {self._fmt(ts, 6)} {self._fmt(72.0, 3)}"
+                            )
                 if now >= next_battery:
                     for session in clients:
                         if session.wants("bat"):
@@ -511,7 +527,13 @@ class FakeE4Peripheral:
         self.address = address
         self.name = name
         self.waveforms = {**default_waveforms(), **(waveforms or {})}
-        self.samples_per_packet = {"gsr": 1, "tmp": 1, "bvp": 4, "acc": 4, **(samples_per_packet or {})}
+        self.samples_per_packet = {
+            "gsr": 1,
+            "tmp": 1,
+            "bvp": 4,
+            "acc": 4,
+            **(samples_per_packet or {}),
+        }
         self.battery_pct = battery_pct
         self.battery_period_s = battery_period_s
         self.tick_s = tick_s
@@ -583,9 +605,11 @@ class FakeE4Peripheral:
             for stream, rate in RATES_HZ.items():
                 per = self.samples_per_packet[stream]
                 while (sent[stream] + per) / rate <= now + 1e-9:
-                    values = [_sample(self.waveforms[stream], sent[stream] + i, rate) for i in range(per)]
+                    values = [
+                        _sample(self.waveforms[stream], sent[stream] + i, rate) for i in range(per)
+                    ]
                     if stream == "acc":
-                        flat = [max(-128, min(127, int(round(v)))) for xyz in values for v in xyz]
+                        flat = [max(-128, min(127, round(v))) for xyz in values for v in xyz]
                         payload = struct.pack(f"<{len(flat)}b", *flat)
                     else:
                         payload = struct.pack(f"<{per}f", *(float(v) for v in values))
@@ -606,7 +630,9 @@ class FakeE4BleClient(BaseBleakClient):
         kwargs.setdefault("disconnected_callback", None)
         kwargs.setdefault("timeout", 10.0)
         super().__init__(address_or_ble_device, **kwargs)
-        details = address_or_ble_device.details if isinstance(address_or_ble_device, BLEDevice) else None
+        details = (
+            address_or_ble_device.details if isinstance(address_or_ble_device, BLEDevice) else None
+        )
         self._peripheral: FakeE4Peripheral | None = (
             details if isinstance(details, FakeE4Peripheral) else self.air.find(self.address)
         )
@@ -628,10 +654,14 @@ class FakeE4BleClient(BaseBleakClient):
         peripheral = self._peripheral
         await asyncio.sleep(0.005)  # radio round trips
         if peripheral is None or not peripheral.in_range:
-            raise BleakDeviceNotFoundError(self.address, f"Device with address {self.address} was not found.")
+            raise BleakDeviceNotFoundError(
+                self.address, f"Device with address {self.address} was not found."
+            )
         if peripheral.refuse_connects > 0:
             peripheral.refuse_connects -= 1
-            raise BleakError(f"fake: connection to {self.address} failed (le-connection-abort-by-local)")
+            raise BleakError(
+                f"fake: connection to {self.address} failed (le-connection-abort-by-local)"
+            )
         if peripheral.client is not None:
             raise BleakError(f"fake: {self.address} is already connected to another central")
         self.services = self._build_services()
@@ -675,28 +705,36 @@ class FakeE4BleClient(BaseBleakClient):
             raise BleakError("Not connected")
         return self._peripheral
 
-    async def read_gatt_char(self, characteristic: BleakGATTCharacteristic, *, use_cached: bool = False,
-                             **kwargs: Any) -> bytearray:
+    async def read_gatt_char(
+        self, characteristic: BleakGATTCharacteristic, *, use_cached: bool = False, **kwargs: Any
+    ) -> bytearray:
         peripheral = self._require()
         if characteristic.uuid == _BLE_CHAR["bat"]:
             return bytearray([peripheral.battery_pct])
         return bytearray()
 
-    async def read_gatt_descriptor(self, descriptor: BleakGATTDescriptor, *, use_cached: bool = False,
-                                   **kwargs: Any) -> bytearray:
+    async def read_gatt_descriptor(
+        self, descriptor: BleakGATTDescriptor, *, use_cached: bool = False, **kwargs: Any
+    ) -> bytearray:
         raise BleakError("fake E4: descriptors are not simulated")
 
-    async def write_gatt_char(self, characteristic: BleakGATTCharacteristic, data: Any, response: bool) -> None:
+    async def write_gatt_char(
+        self, characteristic: BleakGATTCharacteristic, data: Any, response: bool
+    ) -> None:
         peripheral = self._require()
-        if "write" not in characteristic.properties and "write-without-response" not in characteristic.properties:
+        if (
+            "write" not in characteristic.properties
+            and "write-without-response" not in characteristic.properties
+        ):
             raise BleakError(f"characteristic {characteristic.uuid} is not writable")
         peripheral._on_write(characteristic.uuid, bytes(data))
 
     async def write_gatt_descriptor(self, descriptor: BleakGATTDescriptor, data: Any) -> None:
         raise BleakError("fake E4: descriptors are not simulated")
 
-    async def start_notify(self, characteristic: BleakGATTCharacteristic, callback: NotifyCallback,
-                           **kwargs: Any) -> None:
+    async def start_notify(
+        self, characteristic: BleakGATTCharacteristic, callback: NotifyCallback, **kwargs: Any
+    ) -> None:
         peripheral = self._require()
         if "notify" not in characteristic.properties:
             raise BleakError(f"characteristic {characteristic.uuid} does not notify")
@@ -712,15 +750,22 @@ class FakeBleScanner(BaseBleakScanner):
 
     air: ClassVar[FakeBleAir]
 
-    def __init__(self, detection_callback: AdvertisementDataCallback | None,
-                 service_uuids: list[str] | None, scanning_mode: str = "active", **kwargs: Any) -> None:
+    def __init__(
+        self,
+        detection_callback: AdvertisementDataCallback | None,
+        service_uuids: list[str] | None,
+        scanning_mode: str = "active",
+        **kwargs: Any,
+    ) -> None:
         super().__init__(detection_callback, service_uuids)
         self._task: asyncio.Task[None] | None = None
 
     async def start(self) -> None:
         self.seen_devices = {}
         self.air.scans += 1
-        self._task = asyncio.get_running_loop().create_task(self._advertise(), name="fake-ble-scanner")
+        self._task = asyncio.get_running_loop().create_task(
+            self._advertise(), name="fake-ble-scanner"
+        )
 
     async def stop(self) -> None:
         if self._task is not None:
@@ -734,8 +779,15 @@ class FakeBleScanner(BaseBleakScanner):
             for p in self.air.peripherals:
                 if not p.in_range or p.client is not None:
                     continue  # a connected E4 stops advertising
-                adv = AdvertisementData(local_name=p.name, manufacturer_data={}, service_data={},
-                                        service_uuids=[], tx_power=None, rssi=-60, platform_data=())
+                adv = AdvertisementData(
+                    local_name=p.name,
+                    manufacturer_data={},
+                    service_data={},
+                    service_uuids=[],
+                    tx_power=None,
+                    rssi=-60,
+                    platform_data=(),
+                )
                 if not self.is_allowed_uuid(adv.service_uuids):
                     continue
                 device = self.create_or_update_device(p.address, p.address, p.name, p, adv)

@@ -23,7 +23,9 @@ from emobot.testing.conformance import check_component
 N_FRAMES = 20
 
 
-def write_video(path: Path, n: int = N_FRAMES, size: tuple[int, int] = (320, 240), fps: float = 30.0) -> Path:
+def write_video(
+    path: Path, n: int = N_FRAMES, size: tuple[int, int] = (320, 240), fps: float = 30.0
+) -> Path:
     """A real MJPG AVI whose frame i is a flat grey of level 10*i mod 250 (survives JPEG to ±3)."""
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, size)
     assert writer.isOpened(), "OpenCV cannot write MJPG AVI here"
@@ -42,7 +44,9 @@ def video(tmp_path: Path) -> Path:
 async def running(**cfg: Any) -> AsyncIterator[tuple[CameraDriver, EventProbe, asyncio.Task[None]]]:
     ctx = make_context("arm_camera")
     probe = EventProbe(ctx.bus)
-    driver = CameraDriver(CameraConfig.model_validate({"backoff_initial_s": 0.05, "backoff_max_s": 0.2, **cfg}), ctx)
+    driver = CameraDriver(
+        CameraConfig.model_validate({"backoff_initial_s": 0.05, "backoff_max_s": 0.2, **cfg}), ctx
+    )
     task = asyncio.create_task(driver.run())
     try:
         yield driver, probe, task
@@ -58,25 +62,36 @@ def level(frame: Frame) -> int:
 
 async def test_file_plays_in_order_with_metadata_then_stops(video: Path) -> None:
     """Every frame once, in order, as a Frame with pixels; then 'stopped' and run() returns."""
-    async with running(name="arm", source=str(video), fps=100, queue_size=64) as (driver, probe, task):
+    async with running(name="arm", source=str(video), fps=100, queue_size=64) as (_, probe, task):
         await asyncio.wait_for(task, 10)
     frames = probe.of(Frame)
     assert [f.seq for f in frames] == list(range(N_FRAMES))
     assert [level(f) for f in frames] == list(range(N_FRAMES))
     first = frames[0]
     assert (first.camera, first.width, first.height, first.encoding) == ("arm", 320, 240, "bgr8")
-    assert first.image is not None and first.image.shape == (240, 320, 3) and first.image.dtype == np.uint8
+    assert (
+        first.image is not None
+        and first.image.shape == (240, 320, 3)
+        and first.image.dtype == np.uint8
+    )
     t = [f.t_ns for f in frames]
     assert t == sorted(t) and t[-1] - t[0] >= 0.8 * (N_FRAMES - 1) / 100 * 1e9  # paced at ~100 fps
     states = [(e.status, e.detail) for e in probe.of(DriverStatus)]
     assert states[0][0] == "starting" and states[1][0] == "running" and "320x240" in states[1][1]
-    assert states[-1] == ("stopped", f"camera 'arm' (path {str(video)!r}): end of file after {N_FRAMES} frame(s)")
+    assert states[-1] == (
+        "stopped",
+        f"camera 'arm' (path {str(video)!r}): end of file after {N_FRAMES} frame(s)",
+    )
     assert "image" not in first.model_dump(mode="json")  # pixels never reach JSON by default
 
 
 async def test_configured_size_and_mono_encoding(video: Path) -> None:
     """width/height/encoding from config: frames come out resized and grey."""
-    async with running(source=str(video), width=160, height=120, encoding="mono8", fps=200) as (_, probe, task):
+    async with running(source=str(video), width=160, height=120, encoding="mono8", fps=200) as (
+        _,
+        probe,
+        task,
+    ):
         await asyncio.wait_for(task, 10)
     frame = probe.of(Frame)[0]
     assert (frame.width, frame.height, frame.encoding) == (160, 120, "mono8")
@@ -84,7 +99,7 @@ async def test_configured_size_and_mono_encoding(video: Path) -> None:
 
 
 async def test_unplug_and_replug_a_looping_source(tmp_path: Path) -> None:
-    """The file vanishes: open failures with backoff; restored: frames resume, seq keeps counting."""
+    """File gone: open failures with backoff; file back: frames resume, seq keeps counting."""
     path = write_video(tmp_path / "head.avi", n=5)
     hidden = tmp_path / "away.avi"
     async with running(name="head", source=str(path), loop=True, fps=100) as (driver, probe, _):
@@ -107,7 +122,7 @@ async def test_bad_path_fails_clearly(tmp_path: Path) -> None:
     """A source that never opens: restarting, then failed, and run() raises naming the path."""
     missing = tmp_path / "nope.avi"
     async with running(source=str(missing), max_attempts=2) as (_, probe, task):
-        with pytest.raises(DeviceUnavailable, match="nope.avi.*no such file or device"):
+        with pytest.raises(DeviceUnavailable, match=r"nope\.avi.*no such file or device"):
             await asyncio.wait_for(task, 5)
     states = [e.status for e in probe.of(DriverStatus)]
     assert states == ["starting", "restarting", "failed"]
@@ -130,7 +145,9 @@ async def test_slow_loop_gets_the_newest_frames_not_a_backlog(tmp_path: Path) ->
     path = write_video(tmp_path / "fast.avi", n=60)
     async with running(source=str(path), fps=500, queue_size=2) as (driver, probe, task):
         await probe.wait_for(Frame, 1, timeout_s=5)
-        time.sleep(0.15)  # the loop is busy (blocking on purpose): ~75 frames are captured meanwhile
+        time.sleep(
+            0.15
+        )  # the loop is busy (blocking on purpose): ~75 frames are captured meanwhile
         await asyncio.wait_for(task, 10)
     assert driver.stats["dropped"] > 0
     seqs = [f.seq for f in probe.of(Frame)]
@@ -139,16 +156,26 @@ async def test_slow_loop_gets_the_newest_frames_not_a_backlog(tmp_path: Path) ->
 
 
 async def test_conformance(video: Path) -> None:
-    """Starts, emits only declared kinds, stops on cancel (joining its thread), config round-trips."""
-    probe = await check_component(CameraDriver, {"source": str(video), "loop": True, "fps": 60}, run_for_s=0.3)
+    """Starts, emits only declared kinds, stops on cancel (joins its thread), config round-trips."""
+    probe = await check_component(
+        CameraDriver, {"source": str(video), "loop": True, "fps": 60}, run_for_s=0.3
+    )
     assert probe.of(Frame)
 
 
 def test_config_validation() -> None:
     """Digits become a device index; empty sources, half sizes and negative indices are refused."""
     assert CameraConfig.model_validate({"source": "2"}).source == 2
-    assert CameraConfig.model_validate({"source": "rtsp://cam/stream"}).source == "rtsp://cam/stream"
-    for bad in ({"source": ""}, {"source": -1}, {"width": 640}, {"fourcc": "MJ"}, {"name": "head camera"}):
+    assert (
+        CameraConfig.model_validate({"source": "rtsp://cam/stream"}).source == "rtsp://cam/stream"
+    )
+    for bad in (
+        {"source": ""},
+        {"source": -1},
+        {"width": 640},
+        {"fourcc": "MJ"},
+        {"name": "head camera"},
+    ):
         with pytest.raises(ValueError):
             CameraConfig.model_validate(bad)
 

@@ -24,19 +24,35 @@ from emobot.testing import EventProbe, make_context
 from emobot.testing.conformance import check_component
 from emobot.testing.fake_e4 import FakeBleAir, FakeE4Peripheral
 
-FAST = {"backoff_initial_s": 0.05, "backoff_max_s": 0.2, "scan_timeout_s": 0.3, "connect_timeout_s": 2.0}
+FAST = {
+    "backoff_initial_s": 0.05,
+    "backoff_max_s": 0.2,
+    "scan_timeout_s": 0.3,
+    "connect_timeout_s": 2.0,
+}
 
 
 def index_coded() -> dict[str, Any]:
-    return {"gsr": lambda t: t * 4, "bvp": lambda t: t * 64, "acc": lambda t: (32, -64, 64), "tmp": lambda t: 33.25}
+    return {
+        "gsr": lambda t: t * 4,
+        "bvp": lambda t: t * 64,
+        "acc": lambda t: (32, -64, 64),
+        "tmp": lambda t: 33.25,
+    }
 
 
 @contextlib.asynccontextmanager
-async def running(air: FakeBleAir, **cfg: Any) -> AsyncIterator[tuple[E4BleDriver, EventProbe, asyncio.Task[None]]]:
+async def running(
+    air: FakeBleAir, **cfg: Any
+) -> AsyncIterator[tuple[E4BleDriver, EventProbe, asyncio.Task[None]]]:
     ctx = make_context("e4")
     probe = EventProbe(ctx.bus)
-    driver = E4BleDriver(E4BleConfig.model_validate({**FAST, **cfg}), ctx,
-                         client_backend=air.client_backend, scanner_backend=air.scanner_backend)
+    driver = E4BleDriver(
+        E4BleConfig.model_validate({**FAST, **cfg}),
+        ctx,
+        client_backend=air.client_backend,
+        scanner_backend=air.scanner_backend,
+    )
     task = asyncio.create_task(driver.run())
     try:
         yield driver, probe, task
@@ -81,7 +97,9 @@ async def test_scan_by_name_connect_start_and_stream(wristband: FakeE4Peripheral
     assert ("running", f"E4 {wristband.address} streaming gsr bvp acc tmp bat") in statuses(probe)
 
 
-async def test_dropped_link_reconnects_with_backoff_and_restarts_streaming(wristband: FakeE4Peripheral) -> None:
+async def test_dropped_link_reconnects_with_backoff_and_restarts_streaming(
+    wristband: FakeE4Peripheral,
+) -> None:
     """An unsolicited disconnect → restarting → rescan, reconnect, notifications and start again."""
     air = FakeBleAir([wristband])
     async with running(air, streams=["bvp"]) as (driver, probe, _):
@@ -121,7 +139,9 @@ async def test_refused_connections_are_retried(wristband: FakeE4Peripheral) -> N
     async with running(air, streams=["gsr"]) as (_, probe, _):
         await probe.wait_for(EdaSample, 1, timeout_s=5)
     failures = [d for s, d in statuses(probe) if s == "restarting"]
-    assert len(failures) == 2 and all("setup failed" in d and "le-connection-abort" in d for d in failures)
+    assert len(failures) == 2 and all(
+        "setup failed" in d and "le-connection-abort" in d for d in failures
+    )
 
 
 async def test_gives_up_after_max_attempts_with_the_reason() -> None:
@@ -138,8 +158,14 @@ async def test_gives_up_after_max_attempts_with_the_reason() -> None:
 async def test_silent_link_is_reported(wristband: FakeE4Peripheral) -> None:
     """Connected but never started (no start command): the watchdog says so and reconnects."""
     air = FakeBleAir([wristband])
-    async with running(air, send_start_command=False, stale_after_s=0.3, streams=["gsr"]) as (_, probe, _):
-        found = await probe.wait_for(DriverStatus, where=lambda e: e.status == "restarting", timeout_s=5)
+    async with running(air, send_start_command=False, stale_after_s=0.3, streams=["gsr"]) as (
+        _,
+        probe,
+        _,
+    ):
+        found = await probe.wait_for(
+            DriverStatus, where=lambda e: e.status == "restarting", timeout_s=5
+        )
     assert "connected but no notification for 0.3 s" in found[0].detail
     assert wristband.start_commands == []
 
@@ -155,7 +181,9 @@ async def test_bad_packets_are_counted_not_fatal(wristband: FakeE4Peripheral) ->
     assert driver.stats["bad_packets"] == 1
 
 
-async def test_notifications_from_another_thread_and_overflow_drop_oldest(wristband: FakeE4Peripheral) -> None:
+async def test_notifications_from_another_thread_and_overflow_drop_oldest(
+    wristband: FakeE4Peripheral,
+) -> None:
     """Callbacks on a foreign thread reach the loop; a flood beyond the queue drops the oldest."""
     air = FakeBleAir([wristband])
     async with running(air, streams=["gsr"], queue_size=16) as (driver, probe, _):
@@ -182,9 +210,13 @@ async def test_conformance(wristband: FakeE4Peripheral) -> None:
     air = FakeBleAir([wristband])
 
     def factory(config: Any, ctx: Any) -> E4BleDriver:
-        return E4BleDriver(config, ctx, client_backend=air.client_backend, scanner_backend=air.scanner_backend)
+        return E4BleDriver(
+            config, ctx, client_backend=air.client_backend, scanner_backend=air.scanner_backend
+        )
 
-    probe = await check_component(E4BleDriver, {"scan_timeout_s": 1.0}, factory=factory, run_for_s=0.4)
+    probe = await check_component(
+        E4BleDriver, {"scan_timeout_s": 1.0}, factory=factory, run_for_s=0.4
+    )
     assert probe.of(BvpSample)
     assert wristband.client is None  # disconnected on cancel
 
@@ -202,8 +234,9 @@ async def test_real_e4_streams_eda() -> None:
     """A real wristband (``--hardware``; EMOBOT_E4_ADDRESS or scan by name) gives plausible EDA."""
     ctx = make_context("e4")
     probe = EventProbe(ctx.bus)
-    cfg = E4BleConfig.model_validate({"address": os.environ.get("EMOBOT_E4_ADDRESS"), "log_raw_packets": True,
-                                      "max_attempts": 3})
+    cfg = E4BleConfig.model_validate(
+        {"address": os.environ.get("EMOBOT_E4_ADDRESS"), "log_raw_packets": True, "max_attempts": 3}
+    )
     task = asyncio.create_task(E4BleDriver(cfg, ctx).run())
     try:
         eda = await probe.wait_for(EdaSample, 20, timeout_s=60)

@@ -11,7 +11,6 @@ from hypothesis import strategies as st
 
 from drivers.e4 import protocol as p
 
-
 # --------------------------------------------------------------------------- data lines
 
 
@@ -19,10 +18,16 @@ def test_documented_data_examples_parse_with_units() -> None:
     """Every example line from Empatica's 'Data Streaming Packets' page parses to its values."""
     assert p.parse_line("E4_Gsr 123345627891.123 3.129") == p.GsrReading(123345627891.123, 3.129)
     assert p.parse_line("E4_Bvp 123345627891.123 31.128") == p.BvpReading(123345627891.123, 31.128)
-    assert p.parse_line("E4_Temperature 123345627891.123 35.82") == p.TempReading(123345627891.123, 35.82)
+    assert p.parse_line("E4_Temperature 123345627891.123 35.82") == p.TempReading(
+        123345627891.123, 35.82
+    )
     assert p.parse_line("E4_Ibi 123345627891.123 0.822") == p.IbiReading(123345627891.123, 0.822)
-    assert p.parse_line("E4_Hr 123345627891.123 142.2156") == p.HrReading(123345627891.123, 142.2156)
-    assert p.parse_line("E4_Battery 123345627891.123 0.2") == p.BatteryReading(123345627891.123, 0.2)
+    assert p.parse_line("E4_Hr 123345627891.123 142.2156") == p.HrReading(
+        123345627891.123, 142.2156
+    )
+    assert p.parse_line("E4_Battery 123345627891.123 0.2") == p.BatteryReading(
+        123345627891.123, 0.2
+    )
     assert p.parse_line("E4_Tag 123345627891.123") == p.TagReading(123345627891.123)
     acc = p.parse_line("E4_Acc 123345627891.123 51 -2 -10")
     assert isinstance(acc, p.AccReading)
@@ -68,11 +73,17 @@ def test_nan_value_is_kept_for_the_interpreter_to_flag() -> None:
 def test_command_responses_ok_err_and_echo() -> None:
     """OK, ERR with a multi-word reason, and the documented status echo are all understood."""
     assert p.parse_line("R device_connect OK") == p.Response("device_connect", (), True)
-    assert p.parse_line("R device_subscribe gsr OK") == p.Response("device_subscribe", ("gsr",), True)
-    assert p.parse_line("R device_subscribe acc ON") == p.Response("device_subscribe", ("acc", "ON"), True)
+    assert p.parse_line("R device_subscribe gsr OK") == p.Response(
+        "device_subscribe", ("gsr",), True
+    )
+    assert p.parse_line("R device_subscribe acc ON") == p.Response(
+        "device_subscribe", ("acc", "ON"), True
+    )
     assert p.parse_line("R pause ON") == p.Response("pause", ("ON",), True)
     err = p.parse_line("R device_connect ERR The device requested for connection is not available.")
-    assert err == p.Response("device_connect", (), False, "The device requested for connection is not available.")
+    assert err == p.Response(
+        "device_connect", (), False, "The device requested for connection is not available."
+    )
     sub_err = p.parse_line("R device_subscribe gsr ERR You are not connected to any device")
     assert isinstance(sub_err, p.Response) and sub_err.args == ("gsr",) and not sub_err.ok
 
@@ -81,12 +92,20 @@ def test_device_lists_parse_ids_names_and_permission() -> None:
     """device_list and device_discover_list give ids, names and (discover only) permission."""
     listed = p.parse_line("R device_list 2 | 9ff167 Empatica_E4 | 740163 Empatica_E4")
     assert isinstance(listed, p.Response) and listed.ok
-    assert listed.devices == (p.DeviceInfo("9ff167", "Empatica_E4"), p.DeviceInfo("740163", "Empatica_E4"))
+    assert listed.devices == (
+        p.DeviceInfo("9ff167", "Empatica_E4"),
+        p.DeviceInfo("740163", "Empatica_E4"),
+    )
     empty = p.parse_line("R device_list 0")
     assert isinstance(empty, p.Response) and empty.devices == ()
-    found = p.parse_line("R device_discover_list 2 | 9ff167 Empatica_E4 allowed | 740163 Empatica_E4 not_allowed")
+    found = p.parse_line(
+        "R device_discover_list 2 | 9ff167 Empatica_E4 allowed | 740163 Empatica_E4 not_allowed"
+    )
     assert isinstance(found, p.Response)
-    assert [(d.device_id, d.allowed) for d in found.devices] == [("9ff167", True), ("740163", False)]
+    assert [(d.device_id, d.allowed) for d in found.devices] == [
+        ("9ff167", True),
+        ("740163", False),
+    ]
     with pytest.raises(p.ProtocolError, match="announces 3"):
         p.parse_line("R device_list 3 | 9ff167 Empatica_E4")
 
@@ -94,7 +113,9 @@ def test_device_lists_parse_ids_names_and_permission() -> None:
 def test_system_messages() -> None:
     """BTLE loss, re-establishment and the button turn-off are distinct messages."""
     assert p.parse_line("R connection lost to device 9ff167") == p.ConnectionLost("9ff167")
-    assert p.parse_line("R connection re-established to device 9ff167") == p.ConnectionReestablished("9ff167")
+    assert p.parse_line(
+        "R connection re-established to device 9ff167"
+    ) == p.ConnectionReestablished("9ff167")
     assert p.parse_line("R device 9ff167 turned off via button") == p.DeviceTurnedOff("9ff167")
 
 

@@ -33,12 +33,16 @@ def index_coded() -> dict[str, Any]:
 
 @pytest.fixture
 async def server() -> AsyncIterator[FakeE4Server]:
-    async with FakeE4Server(waveforms=index_coded(), start_unix_s=START, battery_period_s=0.5) as srv:
+    async with FakeE4Server(
+        waveforms=index_coded(), start_unix_s=START, battery_period_s=0.5
+    ) as srv:
         yield srv
 
 
 @contextlib.asynccontextmanager
-async def running(port: int, **cfg: Any) -> AsyncIterator[tuple[E4TcpDriver, EventProbe, asyncio.Task[None]]]:
+async def running(
+    port: int, **cfg: Any
+) -> AsyncIterator[tuple[E4TcpDriver, EventProbe, asyncio.Task[None]]]:
     ctx = make_context("e4")
     probe = EventProbe(ctx.bus)
     driver = E4TcpDriver(E4TcpConfig.model_validate({"port": port, **FAST, **cfg}), ctx)
@@ -66,7 +70,9 @@ async def test_streams_every_subscribed_signal_with_device_time(server: FakeE4Se
         await probe.wait_for(BvpSample, 64, timeout_s=5)
         await probe.wait_for(DriverStatus, where=lambda e: e.battery is not None, timeout_s=5)
     assert server.commands[:2] == ["device_list", "device_connect 9ff167"]
-    assert server.commands[2:7] == [f"device_subscribe {s} ON" for s in ("gsr", "bvp", "acc", "tmp", "bat")]
+    assert server.commands[2:7] == [
+        f"device_subscribe {s} ON" for s in ("gsr", "bvp", "acc", "tmp", "bat")
+    ]
     eda = probe.of(EdaSample)
     # value = index; device time = reference + index / 4 Hz, exactly as the server computes it
     for e in eda:
@@ -78,13 +84,15 @@ async def test_streams_every_subscribed_signal_with_device_time(server: FakeE4Se
     assert (acc.x_g, acc.y_g, acc.z_g) == pytest.approx((1 / 64, -2 / 64, 1.0))
     temp = probe.of(TempSample)[0]
     assert temp.value_c == pytest.approx(30 + (temp.device_t_s - START), abs=1e-5)
-    battery = [e for e in probe.of(DriverStatus) if e.battery is not None][0]
+    battery = next(e for e in probe.of(DriverStatus) if e.battery is not None)
     assert battery.battery == pytest.approx(0.87) and battery.driver == "e4"
     assert "running" in statuses(probe) and driver.device_id == "9ff167"
 
 
-async def test_split_segments_garbage_and_comma_decimals_lose_no_sample(server: FakeE4Server) -> None:
-    """Lines cut at random byte positions, junk lines and a comma locale: every sample arrives once."""
+async def test_split_segments_garbage_and_comma_decimals_lose_no_sample(
+    server: FakeE4Server,
+) -> None:
+    """Lines cut at random bytes, junk lines, a comma locale: every sample arrives exactly once."""
     server.split_lines = True
     server.garbage_every = 25
     server.decimal_comma = True
@@ -123,7 +131,9 @@ async def test_btle_loss_that_comes_back_keeps_the_tcp_session(server: FakeE4Ser
         await probe.wait_for(BvpSample, 5, timeout_s=5)
         server.lose_device(reestablish_after_s=0.3)
         await probe.wait_for(DriverStatus, where=lambda e: e.status == "degraded", timeout_s=5)
-        await probe.wait_for(DriverStatus, where=lambda e: "re-established" in e.detail, timeout_s=5)
+        await probe.wait_for(
+            DriverStatus, where=lambda e: "re-established" in e.detail, timeout_s=5
+        )
         n = len(probe.of(BvpSample))
         await probe.wait_for(BvpSample, n + 5, timeout_s=5)
     degraded = next(e for e in probe.of(DriverStatus) if e.status == "degraded")
@@ -131,7 +141,9 @@ async def test_btle_loss_that_comes_back_keeps_the_tcp_session(server: FakeE4Ser
     assert server.connections == 1
 
 
-async def test_device_that_never_returns_is_given_up_with_a_clear_error(server: FakeE4Server) -> None:
+async def test_device_that_never_returns_is_given_up_with_a_clear_error(
+    server: FakeE4Server,
+) -> None:
     """Turned off and gone: reconnect attempts find no device, then failed + DeviceUnavailable."""
     async with running(server.port, btle_loss_timeout_s=0.3, max_attempts=3) as (_, probe, task):
         await probe.wait_for(EdaSample, 1, timeout_s=5)
@@ -144,10 +156,14 @@ async def test_device_that_never_returns_is_given_up_with_a_clear_error(server: 
     assert details[-1][0] == "failed" and "no E4 is connected" in details[-1][1]
 
 
-async def test_unknown_device_id_and_refused_subscription_name_the_problem(server: FakeE4Server) -> None:
+async def test_unknown_device_id_and_refused_subscription_name_the_problem(
+    server: FakeE4Server,
+) -> None:
     """A wrong device id lists what the server has; an ERR answer is retried, then streams."""
     async with running(server.port, device_id="abc123", max_attempts=1) as (_, probe, task):
-        with pytest.raises(DeviceUnavailable, match="abc123 is not connected to the server .it lists 9ff167"):
+        with pytest.raises(
+            DeviceUnavailable, match=r"abc123 is not connected to the server \(it lists 9ff167"
+        ):
             await asyncio.wait_for(task, 5)
     server.fail_next("device_subscribe", "simulated subscribe failure")
     async with running(server.port, streams=["gsr"]) as (_, probe, _):
@@ -171,18 +187,26 @@ async def test_silent_server_triggers_the_stale_watchdog(server: FakeE4Server) -
     async with running(server.port, streams=["gsr"], stale_after_s=0.4) as (_, probe, _):
         await probe.wait_for(EdaSample, 1, timeout_s=5)
         server.devices[0].streaming = False
-        restarting = await probe.wait_for(DriverStatus, where=lambda e: e.status == "restarting", timeout_s=5)
+        restarting = await probe.wait_for(
+            DriverStatus, where=lambda e: e.status == "restarting", timeout_s=5
+        )
     assert "no data from E4 9ff167 for 0.4 s" in restarting[0].detail
 
 
 async def test_manual_btle_discovers_and_connects_first() -> None:
     """With Manual BTLE the driver discovers and BTLE-connects the device before binding."""
     device = FakeE4Device("740163", btle_connected=False)
-    async with FakeE4Server([device]) as srv, running(srv.port, manual_btle=True, btle_timeout_min=10,
-                                                       streams=["gsr"]) as (_, probe, _):
+    async with (
+        FakeE4Server([device]) as srv,
+        running(srv.port, manual_btle=True, btle_timeout_min=10, streams=["gsr"]) as (_, probe, _),
+    ):
         await probe.wait_for(EdaSample, 1, timeout_s=5)
-    assert srv.commands[:4] == ["device_discover_list", "device_connect_btle 740163 10", "device_list",
-                                "device_connect 740163"]
+    assert srv.commands[:4] == [
+        "device_discover_list",
+        "device_connect_btle 740163 10",
+        "device_list",
+        "device_connect 740163",
+    ]
 
 
 async def test_shutdown_unbinds_from_the_device(server: FakeE4Server) -> None:
@@ -197,13 +221,22 @@ async def test_fake_answers_unknown_commands_and_pause(server: FakeE4Server) -> 
     """The fake server itself: unknown commands get ERR, pause needs a bound device."""
     reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
     try:
-        for cmd in (b"frobnicate\r\n", b"pause ON\r\n", b"device_connect 9ff167\r\n", b"pause ON\r\n"):
+        for cmd in (
+            b"frobnicate\r\n",
+            b"pause ON\r\n",
+            b"device_connect 9ff167\r\n",
+            b"pause ON\r\n",
+        ):
             writer.write(cmd)
         lines = [(await reader.readline()).decode().strip() for _ in range(4)]
     finally:
         writer.close()
-    assert lines == ["R frobnicate ERR unknown command", "R pause ERR You are not connected to any device",
-                     "R device_connect OK", "R pause ON"]
+    assert lines == [
+        "R frobnicate ERR unknown command",
+        "R pause ERR You are not connected to any device",
+        "R device_connect OK",
+        "R pause ON",
+    ]
 
 
 async def test_conformance(server: FakeE4Server) -> None:
