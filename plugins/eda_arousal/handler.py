@@ -57,7 +57,8 @@ class EdaArousal(Component):
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
-        assert isinstance(config, EdaArousalConfig)
+        if not isinstance(config, EdaArousalConfig):
+            raise TypeError(f"EdaArousal needs an EdaArousalConfig, got {type(config).__name__}")
         self.cfg = config
         self.counter = ScrCounter(
             config.scr_params(), window_s=config.window_s, stale_timeout_s=config.stale_timeout_s

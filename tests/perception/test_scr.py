@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from emobot.perception.eda_synth import EdaSpec, SynthScr, peak_delay_s, synthesize
@@ -306,3 +308,43 @@ def test_counter_refuses_bad_window_and_timeout() -> None:
         ScrCounter(window_s=0)
     with pytest.raises(ValueError, match="stale_timeout_s"):
         ScrCounter(stale_timeout_s=-1)
+
+
+# --------------------------------------------------------------------------- properties
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 10_000),
+    window_s=st.sampled_from([4.0, 5.0, 7.5, 10.0, 13.0]),
+    n_nan=st.integers(0, 6),
+    gap=st.booleans(),
+)
+def test_every_response_is_counted_exactly_once_whatever_the_windows(
+    seed: int, window_s: float, n_nan: int, gap: bool
+) -> None:
+    """Streaming finds what batch finds, and each SCR lands in exactly the window of its peak."""
+    rng = np.random.default_rng(seed)
+    onsets = np.sort(rng.uniform(0.5, 55, size=int(rng.integers(0, 9))))
+    scrs = _scrs(*[(float(o), float(rng.uniform(0.06, 0.6))) for o in onsets])
+    x = synthesize(_spec(60, scrs, noise_us=0.004, wander_us=0.05), seed=seed).values_us.copy()
+    for start in rng.integers(0, 230, size=n_nan):
+        x[start : start + int(rng.integers(1, 8))] = np.nan
+    times = [round(i * NS / 4) for i in range(len(x))]
+    if gap:
+        cut = int(rng.integers(20, 220))
+        times = times[:cut] + [t + 3 * NS for t in times[cut:]]
+    counter = ScrCounter(window_s=window_s)
+    out: list[Scr | WindowResult] = []
+    for t, v in zip(times, x.tolist(), strict=True):
+        out += counter.push(t, v)
+    streamed = [o for o in out if isinstance(o, Scr)]
+    batch = detect_scrs(x, times_ns=times)
+    # The batch run ends with a flush; the stream may still hold the last few seconds.
+    assert streamed == batch[: len(streamed)]
+    windows = [o for o in out if isinstance(o, WindowResult)]
+    counted = [p for w in windows for p in w.peaks]
+    last_end = windows[-1].end_ns if windows else 0
+    assert counted == [p for p in streamed if p.peak_t_ns < last_end]
+    for w in windows:
+        assert all(w.start_ns <= p.peak_t_ns < w.end_ns for p in w.peaks) or w.signal == "no_signal"

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,12 +91,12 @@ def _nk_count(x: np.ndarray) -> int:
     return int(np.sum(amplitudes >= THRESHOLD_US))
 
 
-def _agreement(make: object) -> Agreement:
+def _agreement(make: Callable[[int, int], np.ndarray]) -> Agreement:
     params = ScrParams(amplitude_min_us=THRESHOLD_US)
     truth, ours, theirs = [], [], []
     for n_scr in COUNTS:
         for seed in SEEDS:
-            x = make(n_scr, seed)  # type: ignore[operator]
+            x = make(n_scr, seed)
             result = analyse_window(x, params)
             assert result.signal == "ok"
             truth.append(n_scr)
@@ -112,13 +113,15 @@ def _agreement(make: object) -> Agreement:
 
 
 @pytest.mark.parametrize("name", ["simulated", "scaled"])
-def test_counts_agree_with_known_scr_numbers(name: str, record_property: object) -> None:
+def test_counts_agree_with_known_scr_numbers(
+    name: str, record_property: Callable[[str, object], None]
+) -> None:
     """≥ 80% exact count agreement and ≥ 95% present/absent agreement over ≥ 50 windows."""
     agreement = _agreement(_simulated if name == "simulated" else _scaled)
     figures = {"set": name, **agreement.__dict__}
     print("\nSCR validation:", json.dumps(figures))
     for key, value in figures.items():
-        record_property(key, value)  # type: ignore[operator]
+        record_property(key, value)
     assert agreement.n_windows >= 50
     assert agreement.ours_exact >= 0.80
     assert agreement.ours_presence >= 0.95
