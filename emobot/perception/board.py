@@ -660,8 +660,11 @@ class BoardReader:
         assert self._detector is not None
         from emobot.perception.yolo import detections_to_squares
 
-        dets = self._detector.detect(bgr)
-        pieces, conf = detections_to_squares(dets, homography, self.config.yolo_classes)
+        # Weak candidates down to 0.05 are kept as doubt about "empty" (see the mapping).
+        thr = self.config.yolo_score_threshold
+        dets = self._detector.detect(bgr, score_threshold=min(0.05, thr))
+        pieces, conf = detections_to_squares(dets, homography, self.config.yolo_classes,
+                                             score_threshold=thr)
         # The detector cannot tell a hand from an empty square; the bare-board check can.
         return list(pieces), np.minimum(conf, conf_bg)
 
@@ -710,6 +713,13 @@ class BoardReader:
                 raise CalibrationError(
                     f"{key.replace('_', ' ')} colours disagree (deviation {dev:.2f} vs contrast "
                     f"{d_min:.2f}): the photo does not look like the start position")
+        # Black's pieces are the darker set in every American convention (black/red, red/white):
+        # lighter pieces on 1-12 mean the colours were set up swapped or the view is turned.
+        lum = {k: float(v @ _LUMA) for k, v in means.items()}
+        if lum["black_piece"] >= lum["white_piece"]:
+            raise CalibrationError(
+                "the pieces on squares 1-12 are lighter than those on 21-32: set up the start "
+                "position with Black (the darker pieces) on 1-12, or check marker_ids/black_edge")
         colours = {k: tuple(float(np.clip(x, 0, 255)) for x in v * light_mean)
                    for k, v in means.items()}
         king = self.config.calibration.king_mark
