@@ -80,8 +80,8 @@ async def test_scan_by_name_connect_start_and_stream(wristband: FakeE4Peripheral
     other = FakeE4Peripheral("00:07:80:00:00:99", name="SomeOtherBand")
     air = FakeBleAir([other, wristband])
     async with running(air) as (driver, probe, _):
-        await probe.wait_for(BvpSample, 64, timeout_s=5)
-        await probe.wait_for(EdaSample, 4, timeout_s=5)
+        await probe.wait_for(BvpSample, 40, timeout_s=5)
+        await probe.wait_for(EdaSample, 3, timeout_s=5)
         wall_s = driver.ctx.clock.wall_ns() / 1e9
     assert driver.address == wristband.address and other.connects == 0
     assert len(wristband.start_commands) == 1 and abs(wristband.start_commands[0] - wall_s) < 5

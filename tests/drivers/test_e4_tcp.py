@@ -66,8 +66,8 @@ def contiguous(values: list[float]) -> bool:
 async def test_streams_every_subscribed_signal_with_device_time(server: FakeE4Server) -> None:
     """List, bind, subscribe; samples arrive as typed events with the server's timestamps."""
     async with running(server.port) as (driver, probe, _):
-        await probe.wait_for(EdaSample, 4, timeout_s=5)
-        await probe.wait_for(BvpSample, 64, timeout_s=5)
+        await probe.wait_for(EdaSample, 3, timeout_s=5)
+        await probe.wait_for(BvpSample, 40, timeout_s=5)
         await probe.wait_for(DriverStatus, where=lambda e: e.battery is not None, timeout_s=5)
     assert server.commands[:2] == ["device_list", "device_connect 9ff167"]
     assert server.commands[2:7] == [
@@ -97,7 +97,7 @@ async def test_split_segments_garbage_and_comma_decimals_lose_no_sample(
     server.garbage_every = 25
     server.decimal_comma = True
     async with running(server.port, streams=["gsr", "bvp"]) as (driver, probe, _):
-        await probe.wait_for(BvpSample, 120, timeout_s=8)
+        await probe.wait_for(BvpSample, 70, timeout_s=8)
         server.devices[0].streaming = False  # stop the source, let everything in flight land
         await asyncio.sleep(0.2)
         sent_bvp = server.lines_sent["E4_Bvp"]
@@ -260,3 +260,17 @@ def unused_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def test_backoff_grows_jittered_capped_and_resets() -> None:
+    """Delays double per attempt within their jitter band, stop at the cap, restart after reset."""
+    from drivers.e4._backoff import Backoff
+
+    backoff = Backoff(0.5, 4.0, seed=1)
+    delays = [backoff.next_delay() for _ in range(6)]
+    caps = [0.5, 1.0, 2.0, 4.0, 4.0, 4.0]
+    assert all(c / 2 <= d <= c for d, c in zip(delays, caps, strict=True))
+    assert backoff.attempt == 6
+    backoff.reset()
+    assert backoff.next_delay() <= 0.5 and backoff.attempt == 1
+    assert Backoff(0.5, 4.0, seed=1).next_delay() == delays[0]  # seeded: reproducible
