@@ -33,7 +33,8 @@ def _frames(n: int) -> list[np.ndarray]:
     import cv2
     from skimage import data
 
-    face = cv2.resize(cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR), (400, 400),
+    photo = data.astronaut()  # type: ignore[no-untyped-call]
+    face = cv2.resize(cv2.cvtColor(photo, cv2.COLOR_RGB2BGR), (400, 400),
                       interpolation=cv2.INTER_AREA)
     out = []
     for i in range(n):

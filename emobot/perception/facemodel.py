@@ -195,7 +195,7 @@ def read_keras_hdf5(path: Path) -> KerasModel:
             config = json.loads(raw.decode() if isinstance(raw, bytes) else str(raw))
         except json.JSONDecodeError as err:
             raise ModelError(f"{path}: model_config is not valid JSON ({err})") from None
-        weights_group = f["model_weights"] if "model_weights" in f else f
+        weights_group = f.get("model_weights", f)
         raw_version = f.attrs.get("keras_version", b"")
         keras_version = (raw_version.decode() if isinstance(raw_version, bytes)
                          else str(raw_version))
@@ -335,6 +335,12 @@ def _conv_attrs(size_hw: tuple[int, int], kernel: tuple[int, int], strides: tupl
     return attrs, (out_h, out_w)
 
 
+def _hw(shape: tuple[int, ...], name: str) -> tuple[int, int]:
+    if len(shape) != 3:
+        raise ModelError(f"layer {name!r}: needs an image (H, W, C) input, got shape {shape}")
+    return shape[1], shape[2]
+
+
 _ONNX_ACTIVATIONS = {"relu": "Relu", "sigmoid": "Sigmoid", "tanh": "Tanh", "softmax": "Softmax"}
 
 
@@ -373,7 +379,7 @@ def to_onnx(model: KerasModel, *, opset: int = OPSET, doc: str = "") -> Any:
         shape = b.shapes[x]
         if kind in ("Conv2D", "SeparableConv2D", "DepthwiseConv2D"):
             kernel = _pair(cfg["kernel_size"])
-            attrs, (oh, ow) = _conv_attrs(shape[1:], kernel, _pair(cfg.get("strides", 1)),
+            attrs, (oh, ow) = _conv_attrs(_hw(shape, name), kernel, _pair(cfg.get("strides", 1)),
                                           _pair(cfg.get("dilation_rate", 1)),
                                           cfg.get("padding", "valid"))
             if kind == "Conv2D":
@@ -422,7 +428,7 @@ def to_onnx(model: KerasModel, *, opset: int = OPSET, doc: str = "") -> Any:
         elif kind == "MaxPooling2D":
             pool = _pair(cfg["pool_size"])
             strides = _pair(cfg.get("strides") or pool)
-            attrs, (oh, ow) = _conv_attrs(shape[1:], pool, strides, (1, 1),
+            attrs, (oh, ow) = _conv_attrs(_hw(shape, name), pool, strides, (1, 1),
                                           cfg.get("padding", "valid"))
             del attrs["dilations"]
             # ONNX MaxPool ignores padded cells (they never win), which is Keras' -inf padding.
@@ -505,14 +511,14 @@ def _np_act(x: np.ndarray, activation: str | None) -> np.ndarray:
     if activation in (None, "linear"):
         return x
     if activation == "relu":
-        return np.maximum(x, 0)
+        return np.asarray(np.maximum(x, 0))
     if activation == "sigmoid":
-        return 1 / (1 + np.exp(-x))
+        return np.asarray(1 / (1 + np.exp(-x)))
     if activation == "tanh":
-        return np.tanh(x)
+        return np.asarray(np.tanh(x))
     if activation == "softmax":
         e = np.exp(x - x.max(axis=-1, keepdims=True))
-        return e / e.sum(axis=-1, keepdims=True)
+        return np.asarray(e / e.sum(axis=-1, keepdims=True))
     raise ModelError(f"unsupported activation {activation!r}")
 
 

@@ -276,3 +276,27 @@ def test_session_uses_one_intra_op_thread(face_model_path):
     assert sess.get_providers() == ["CPUExecutionProvider"]
     assert sess.get_session_options().intra_op_num_threads == 1
     assert isinstance(sess, ort.InferenceSession)
+
+
+def test_custom_keras_model_converts_unverified_and_classifies(tmp_path, write_keras):
+    """A lab's own 3-class Keras model: converted by --from, marked unverified, usable."""
+    from emobot.perception.face import EmotionClassifier
+
+    kernel = np.array([[[[-1.0, 1.0, 0.0]]]], np.float32)  # [1, 1, 1, 3]: brightness votes
+    path = write_keras(tmp_path / "own.h5", [
+        {"class_name": "InputLayer", "name": "in", "inbound": [],
+         "config": {"batch_input_shape": [None, 64, 64, 1]}},
+        {"class_name": "Conv2D", "name": "c", "inbound": ["in"],
+         "config": {"filters": 3, "kernel_size": [1, 1], "strides": [1, 1], "padding": "valid",
+                    "use_bias": False, "activation": "linear"}},
+        {"class_name": "GlobalAveragePooling2D", "name": "gap", "inbound": ["c"], "config": {}},
+        {"class_name": "Activation", "name": "sm", "inbound": ["gap"],
+         "config": {"activation": "softmax"}},
+    ], {"c": {"kernel": kernel}}, input_layer="in", output_layer="sm")
+    result = facemodel.fetch(tmp_path / "cache", source=path)
+    assert result.verified is False
+    side = json.loads(result.sidecar_path.read_text())
+    assert side["hdf5_verified"] is False and side["classes"] == ["class_0", "class_1", "class_2"]
+    clf = EmotionClassifier(result.model_path)
+    assert clf.n_classes == 3
+    assert np.argmax(clf.predict(np.ones((1, 64, 64), np.float32))[0]) == 1
