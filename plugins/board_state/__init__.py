@@ -1,0 +1,1 @@
+"""Board-state interpreter: arm-camera frames -> stable ``BoardObserved`` readings."""

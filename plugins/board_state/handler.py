@@ -1,0 +1,118 @@
+"""Board-state interpreter: arm-camera ``Frame`` -> ``BoardObserved`` once a reading is stable.
+
+A thin adapter over :class:`emobot.perception.board.BoardReader`. It consumes the frames of one
+camera (``camera``, default ``"arm"``) from a small drop-oldest queue (a stale frame is worth
+less than the next one) and reads each off the event loop through ``ctx.clock.run_blocking``.
+
+Stability, so that a hand over the board never produces a move: a reading counts only when
+every one of the 32 squares reaches ``confidence_threshold``. ``BoardObserved`` is emitted when
+``stable_frames`` consecutive frames gave the same confident reading *and* it differs from the
+last one emitted; an unconfident frame (a hand, the robot's arm, no board in view, an
+unreadable image) restarts the count. The emitted confidence is, per square, the lowest seen
+over the stable run.
+
+Config (``[interpreters.board_state]``): ``camera``, ``stable_frames`` and every key of
+:class:`~emobot.perception.board.BoardReaderConfig` (``method`` aruco | chessboard | yolo,
+``fallback``, ``marker_dictionary``, ``marker_ids``, ``marker_size_sq``, ``marker_offset_sq``,
+``min_markers``, ``square_mm``, ``black_edge``, ``confidence_threshold``, ``calibration``
+(a table of BGR colours, written by ``emobot board calibrate``), ``yolo_model``, ...).
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+from pydantic import Field
+
+from emobot.errors import PluginError
+from emobot.events import BoardObserved, Event, Frame
+from emobot.perception.board import (
+    BoardImageError,
+    BoardReader,
+    BoardReaderConfig,
+    BoardReading,
+)
+from emobot.perception.yolo import ModelError
+from emobot.plugin import Component, Context, PluginConfig
+
+
+class BoardStateConfig(PluginConfig, BoardReaderConfig):
+    """``[interpreters.board_state]``: the reader's keys plus the camera and stability."""
+
+    camera: str = "arm"
+    #: consecutive identical confident readings before a position is reported
+    stable_frames: int = Field(default=3, ge=1, le=100)
+
+    def reader_config(self) -> BoardReaderConfig:
+        return BoardReaderConfig.model_validate(
+            self.model_dump(include=set(BoardReaderConfig.model_fields)))
+
+
+class BoardState(Component):
+    """Arm-camera frames in, stable board positions out (see the module docstring)."""
+
+    Config: ClassVar[type[PluginConfig]] = BoardStateConfig
+    consumes: ClassVar[tuple[type[Event], ...]] = (Frame,)
+    emits: ClassVar[tuple[type[Event], ...]] = (BoardObserved,)
+    queue_size: ClassVar[int] = 2
+    overflow = "drop_oldest"
+
+    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+        super().__init__(config, ctx)
+        assert isinstance(config, BoardStateConfig)
+        self.cfg = config
+        try:
+            self._reader = BoardReader(config.reader_config())
+        except ModelError as err:
+            raise PluginError(f"interpreters.board_state: {err}") from None
+        self._candidate: str | None = None
+        self._count = 0
+        self._run_conf: list[float] = []
+        self._last_emitted: str | None = None
+        self._errors_seen: set[str] = set()
+        self.frames_read = 0
+        self.frames_unconfident = 0
+
+    def _reset(self) -> None:
+        self._candidate = None
+        self._count = 0
+        self._run_conf = []
+
+    async def handle(self, event: Event) -> None:
+        if not isinstance(event, Frame) or event.camera != self.cfg.camera:
+            return
+        if event.image is None:
+            self._reset()
+            return
+        try:
+            reading: BoardReading = await self.ctx.clock.run_blocking(self._reader.read, event.image)
+        except BoardImageError as err:
+            # A bad frame is not worth a crash, nor a log line per frame: once per kind.
+            self._reset()
+            if str(err) not in self._errors_seen:
+                self._errors_seen.add(str(err))
+                self.ctx.log.warning("board_state.unreadable_frame", error=str(err),
+                                     frame_seq=event.seq)
+            return
+        self.frames_read += 1
+        if not reading.confident or reading.pieces is None or reading.method is None:
+            self.frames_unconfident += 1
+            self._reset()
+            return
+        if reading.pieces != self._candidate:
+            self._candidate = reading.pieces
+            self._count = 0
+            self._run_conf = list(reading.confidence)
+        self._count += 1
+        self._run_conf = [min(a, b) for a, b in zip(self._run_conf, reading.confidence, strict=True)]
+        if self._count >= self.cfg.stable_frames and reading.pieces != self._last_emitted:
+            self._last_emitted = reading.pieces
+            self.ctx.emit(BoardObserved, pieces=reading.pieces, confidence=tuple(self._run_conf),
+                          method=reading.method, cause_id=event.event_id)
+            self.ctx.log.debug("board_state.observed", pieces=reading.pieces,
+                               method=reading.method, frame_seq=event.seq)
+
+    def status(self) -> dict[str, Any]:
+        """Counters for diagnostics."""
+        return {"frames_read": self.frames_read, "frames_unconfident": self.frames_unconfident,
+                "last_emitted": self._last_emitted}
