@@ -127,3 +127,45 @@ def test_counts_agree_with_known_scr_numbers(
     assert agreement.ours_presence >= 0.95
     # NeuroKit2 is the reference, not the bar; its figures are reported, only sanity-checked.
     assert 0.0 <= agreement.nk_exact <= 1.0
+
+
+def test_realistic_shapes_from_our_generator(record_property: Callable[[str, object], None]) -> None:
+    """Slower, varied responses (τ_rise 0.5-1.5 s, τ_decay 2-6 s, 0.08-1 µS, ≥ 6 s apart) on a
+    wandering, drifting, quantised tonic level: ≥ 90% exact, ≥ 95% present/absent.
+
+    The misses are small responses riding on the decay of a large one: trough-to-peak measures
+    the rise that is visible, which the decay shrinks below 0.05 µS (the method's known bias).
+    """
+    from emobot.perception.eda_synth import EdaSpec, SynthScr, synthesize
+
+    truth, ours = [], []
+    for k in range(100):
+        rng = np.random.default_rng(k)
+        n_scr = int(rng.integers(0, 7))
+        onsets: list[float] = []
+        while len(onsets) < n_scr:
+            onset = float(rng.uniform(1, 52))
+            if all(abs(onset - other) >= 6 for other in onsets):
+                onsets.append(onset)
+        tau_rise = float(rng.uniform(0.5, 1.5))
+        tau_decay = float(rng.uniform(max(2.0, 1.5 * tau_rise), 6.0))
+        spec = EdaSpec(
+            duration_s=DURATION_S, tonic_us=float(rng.uniform(0.5, 10)),
+            scrs=tuple(SynthScr(o, float(rng.uniform(0.08, 1.0))) for o in sorted(onsets)),
+            tau_rise_s=tau_rise, tau_decay_s=tau_decay, noise_us=float(rng.uniform(0.002, 0.01)),
+            wander_us=0.05, drift_us_per_s=float(rng.uniform(-0.003, 0.003)), quantum_us=0.0009,
+        )  # fmt: skip
+        result = analyse_window(synthesize(spec, seed=k).values_us)
+        assert result.signal == "ok"
+        truth.append(n_scr)
+        ours.append(result.n_scr)
+    t, o = np.array(truth), np.array(ours)
+    figures = {"set": "realistic", "n_windows": len(t), "ours_exact": float(np.mean(o == t)),
+               "ours_presence": float(np.mean((o > 0) == (t > 0)))}  # fmt: skip
+    print("\nSCR validation:", json.dumps(figures))
+    for key, value in figures.items():
+        record_property(key, value)
+    assert figures["ours_exact"] >= 0.90
+    assert figures["ours_presence"] >= 0.95
+    # Never more responses than there were: noise, drift and wander add none.
+    assert np.all(o <= t)
