@@ -38,6 +38,11 @@ Method (every constant is a field of :class:`ScrParams`):
    most samples were off-wrist or the valid samples are flat (range below
    ``flat_tolerance_us``), ``short`` when fewer than ``min_coverage`` of the expected samples
    are valid, ``stale`` when the stream stopped before the window ended, else ``ok``.
+
+Known bias: like every trough-to-peak method, a small response riding on the decay of a large
+one is measured by the rise that is visible, which the decay shrinks; it may fall below the
+threshold. Validation (``tests/perception/test_scr_validation.py``): exact counts on 100% of
+NeuroKit2-simulated 60 s windows and 97% of the varied synthetic ones, presence on 100%.
 """
 
 from __future__ import annotations
