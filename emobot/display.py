@@ -1,4 +1,4 @@
-"""The robot's face: a 1024×600 bgr8 image of an angry, happy or neutral face with a message.
+"""The robot's face: a 1024x600 bgr8 image of an angry, happy or neutral face with a message.
 
 Shared by the real Baxter driver (published on ``/robot/xdisplay``) and the simulator's fake
 Baxter, so both show the same pixels. Rendering is pure OpenCV drawing and deterministic: the
@@ -88,7 +88,9 @@ def _render(face: str, message: str) -> np.ndarray:
         top = HEIGHT - _MESSAGE_BAND + (_MESSAGE_BAND - line_h * len(lines)) // 2 + line_h - 12
         for i, line in enumerate(lines):
             w = cv2.getTextSize(line, font, scale, thickness)[0][0]
-            cv2.putText(img, line, ((WIDTH - w) // 2, top + i * line_h), font, scale, _INK, thickness, aa)
+            cv2.putText(
+                img, line, ((WIDTH - w) // 2, top + i * line_h), font, scale, _INK, thickness, aa
+            )
     img.setflags(write=False)
     return img
 
@@ -97,7 +99,7 @@ def render_face(face: FaceLabel, message: str = "") -> np.ndarray:
     """The display image for ``face`` with ``message`` (wrapped to two lines) beneath it.
 
     Returns:
-        A new, writable ``HEIGHT×WIDTH×3`` uint8 array in BGR order (``bgr8``).
+        A new, writable ``HEIGHTxWIDTHx3`` uint8 array in BGR order (``bgr8``).
 
     Raises:
         ValueError: ``face`` is not one of ``angry``, ``happy``, ``neutral``.

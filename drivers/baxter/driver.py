@@ -110,14 +110,18 @@ class BaxterConfig(PluginConfig):
 
 
 class _StepFailed(Exception):
+    """A step could not be confirmed; ``code`` becomes the Fault code."""
+
     def __init__(self, code: str, message: str, *, severity: str = "error") -> None:
         super().__init__(message)
         self.code = code
         self.severity = severity
+        #: (step index, phase) it failed at; (-1, "robot") for plan-level refusals
+        self.where: tuple[int, str] = (-1, "robot")
 
 
 class _LinkDown(Exception):
-    pass
+    """The rosbridge link went down mid-waypoint (the waypoint may be retried once)."""
 
 
 class BaxterDriver(Component):
@@ -177,7 +181,9 @@ class BaxterDriver(Component):
         await c.advertise(self.gripper_command_topic, protocol.END_EFFECTOR_COMMAND)
         await c.subscribe(ROBOT_STATE, protocol.ASSEMBLY_STATE, self._on_state, queue_length=1)
         await c.subscribe(JOINT_STATES, protocol.JOINT_STATE, self._on_joints, queue_length=1)
-        await c.subscribe(self.gripper_state_topic, protocol.END_EFFECTOR_STATE, self._on_gripper, queue_length=1)
+        await c.subscribe(
+            self.gripper_state_topic, protocol.END_EFFECTOR_STATE, self._on_gripper, queue_length=1
+        )
 
     async def run(self) -> None:
         self._status("starting", f"connecting to {self.cfg.url}")
@@ -186,27 +192,41 @@ class BaxterDriver(Component):
             await self._ensure_topics()
             if await self.client.wait_connected(self.cfg.connect_timeout_s):
                 with contextlib.suppress(NotConnected):  # latched: restored on reconnect anyway
-                    await self.client.publish(self.speed_topic, protocol.float64_msg(self.cfg.speed_ratio))
+                    await self.client.publish(
+                        self.speed_topic, protocol.float64_msg(self.cfg.speed_ratio)
+                    )
                 try:
                     await self._enable()
-                    self._status("running", f"enabled, {self.cfg.limb} arm, speed ratio {self.cfg.speed_ratio}")
+                    self._status(
+                        "running",
+                        f"enabled, {self.cfg.limb} arm, speed ratio {self.cfg.speed_ratio}",
+                    )
                 except _StepFailed as err:
                     self._fault(err.code, f"robot not enabled: {err}", severity=err.severity)
                     self._status("degraded", str(err))
             else:
-                self._status("degraded", f"rosbridge {self.cfg.url} unreachable: {self.client.last_error}")
+                self._status(
+                    "degraded", f"rosbridge {self.cfg.url} unreachable: {self.client.last_error}"
+                )
             tg.create_task(self._worker(), name=f"{self.ctx.name}:moves")
 
     # ------------------------------------------------------------------ topic callbacks
 
-    def _on_link(self, what: Literal["connected", "disconnected"], detail: str, attempt: int) -> None:
+    def _on_link(
+        self, what: Literal["connected", "disconnected"], detail: str, attempt: int
+    ) -> None:
         if what == "disconnected":
-            self._status("degraded", f"rosbridge link lost ({detail}); reconnecting", attempt=attempt)
+            self._status(
+                "degraded", f"rosbridge link lost ({detail}); reconnecting", attempt=attempt
+            )
         elif self.state is not None and self.state.can_move:
             self._status("running", detail)
         else:
             robot = self.state.describe() if self.state is not None else "state not yet known"
-            self._status("starting" if self.client.connections == 1 else "degraded", f"{detail}; robot {robot}")
+            self._status(
+                "starting" if self.client.connections == 1 else "degraded",
+                f"{detail}; robot {robot}",
+            )
 
     def _on_state(self, msg: dict[str, Any]) -> None:
         new = protocol.AssemblyState.from_msg(msg)
@@ -217,8 +237,11 @@ class BaxterDriver(Component):
         if (new.stopped or new.estop_pressed) and not (old.stopped or old.estop_pressed):
             if not self.cfg.reenable_after_estop:
                 self._want_enable = False
-            self._fault("robot_stopped", f"robot {new.describe()}: motion refused until it is enabled again",
-                        severity="critical")
+            self._fault(
+                "robot_stopped",
+                f"robot {new.describe()}: motion refused until it is enabled again",
+                severity="critical",
+            )
             self._status("degraded", f"robot {new.describe()}")
         elif old.enabled and not new.enabled and not new.stopped:
             self._fault("robot_disabled", "robot was disabled outside emobot", severity="warning")
@@ -243,15 +266,34 @@ class BaxterDriver(Component):
     # ------------------------------------------------------------------ events
 
     def _status(self, status: str, detail: str, *, attempt: int = 0) -> None:
-        self.ctx.emit(DriverStatus, driver=self.ctx.name, status=status, detail=detail, attempt=attempt)
+        self.ctx.emit(
+            DriverStatus, driver=self.ctx.name, status=status, detail=detail, attempt=attempt
+        )
 
-    def _fault(self, code: str, message: str, *, severity: str = "error", cause: Event | None = None) -> None:
-        self.ctx.emit(Fault, code=code, message=message, severity=severity, component=self.ctx.source,
-                      cause_id=cause.event_id if cause else None)
+    def _fault(
+        self, code: str, message: str, *, severity: str = "error", cause: Event | None = None
+    ) -> None:
+        self.ctx.emit(
+            Fault,
+            code=code,
+            message=message,
+            severity=severity,
+            component=self.ctx.source,
+            cause_id=cause.event_id if cause else None,
+        )
 
-    def _arm_status(self, move: ArmMove, index: int, phase: str, ok: bool, detail: str = "") -> None:
-        self.ctx.emit(ArmStatus, move=move.move, step_index=index, phase=phase, ok=ok, detail=detail,
-                      cause_id=move.event_id)
+    def _arm_status(
+        self, move: ArmMove, index: int, phase: str, ok: bool, detail: str = ""
+    ) -> None:
+        self.ctx.emit(
+            ArmStatus,
+            move=move.move,
+            step_index=index,
+            phase=phase,
+            ok=ok,
+            detail=detail,
+            cause_id=move.event_id,
+        )
 
     async def handle(self, event: Event) -> None:
         if isinstance(event, ShowFace):
@@ -264,7 +306,9 @@ class BaxterDriver(Component):
 
     # ------------------------------------------------------------------ face
 
-    async def _show_face(self, cmd: ShowFace | None, face: str = "neutral", message: str = "") -> None:
+    async def _show_face(
+        self, cmd: ShowFace | None, face: str = "neutral", message: str = ""
+    ) -> None:
         if cmd is not None:
             face, message = cmd.face, cmd.message
         key = (face, message)
@@ -277,8 +321,12 @@ class BaxterDriver(Component):
                 await self.client.publish(XDISPLAY, msg)
             except NotConnected as err:
                 # Latched: the client re-publishes it as soon as the link is back.
-                self._fault("display_deferred", f"face {face!r} shown once rosbridge reconnects ({err})",
-                            severity="warning", cause=cmd)
+                self._fault(
+                    "display_deferred",
+                    f"face {face!r} shown once rosbridge reconnects ({err})",
+                    severity="warning",
+                    cause=cmd,
+                )
                 return
         self.ctx.emit(ShownFace, face=face, message=message, cause_id=cmd.event_id if cmd else None)
 
@@ -287,7 +335,9 @@ class BaxterDriver(Component):
     async def _worker(self) -> None:
         while True:
             move = await self._moves.get()
-            task = asyncio.get_running_loop().create_task(self._execute(move), name=f"{self.ctx.name}:move")
+            task = asyncio.get_running_loop().create_task(
+                self._execute(move), name=f"{self.ctx.name}:move"
+            )
             self._current, self._current_move = task, move
             try:
                 await task
@@ -310,7 +360,9 @@ class BaxterDriver(Component):
             with contextlib.suppress(asyncio.CancelledError):
                 await task
         for m in pending:  # commands are never dropped silently
-            self._fault("aborted", f"move {m.move} not started: {reason}", severity="warning", cause=m)
+            self._fault(
+                "aborted", f"move {m.move} not started: {reason}", severity="warning", cause=m
+            )
             self._arm_status(m, -1, "done", False, f"aborted before start: {reason}")
         if move is not None or pending:
             await self._hold()
@@ -321,14 +373,15 @@ class BaxterDriver(Component):
         if all(n in self.joints for n in names):
             with contextlib.suppress(RosbridgeError):
                 await self.client.publish(
-                    self.joint_command_topic, protocol.joint_command(names, [self.joints[n] for n in names])
+                    self.joint_command_topic,
+                    protocol.joint_command(names, [self.joints[n] for n in names]),
                 )
 
     async def _execute(self, move: ArmMove) -> None:
         try:
             await self._run_plan(move)
         except _StepFailed as err:
-            index, phase = getattr(err, "where", (-1, "robot"))
+            index, phase = err.where
             self._fault(err.code, f"move {move.move}: {err}", severity=err.severity, cause=move)
             if index >= 0:
                 self._arm_status(move, index, phase, False, str(err))
@@ -342,7 +395,7 @@ class BaxterDriver(Component):
 
     @staticmethod
     def _at(err: _StepFailed, index: int, phase: str) -> _StepFailed:
-        err.where = (index, phase)  # type: ignore[attr-defined]
+        err.where = (index, phase)
         return err
 
     async def _run_plan(self, move: ArmMove) -> None:
@@ -368,13 +421,16 @@ class BaxterDriver(Component):
         if not await self.client.wait_connected(self.cfg.reconnect_wait_s):
             raise _StepFailed(
                 "rosbridge_disconnected",
-                f"rosbridge {self.cfg.url} not reachable for {self.cfg.reconnect_wait_s:g} s ({self.client.last_error})",
+                f"rosbridge {self.cfg.url} not reachable for {self.cfg.reconnect_wait_s:g} s "
+                f"({self.client.last_error})",
             )
 
     def _fresh_state(self) -> protocol.AssemblyState:
         st = self.state
         if st is None or self.ctx.clock.now_s() - self._state_t > self.cfg.state_stale_s:
-            raise _StepFailed("robot_state_unknown", f"no {ROBOT_STATE} for {self.cfg.state_stale_s:g} s")
+            raise _StepFailed(
+                "robot_state_unknown", f"no {ROBOT_STATE} for {self.cfg.state_stale_s:g} s"
+            )
         return st
 
     async def _ensure_can_move(self) -> None:
@@ -386,7 +442,11 @@ class BaxterDriver(Component):
             return
         if st.estop_pressed or not self._want_enable:
             code = "robot_stopped" if st.stopped or st.estop_pressed else "robot_disabled"
-            raise _StepFailed(code, f"robot {st.describe()}; enable it (or restart the driver) after checking the table")
+            raise _StepFailed(
+                code,
+                f"robot {st.describe()}; enable it (or restart the driver) after checking "
+                "the table",
+            )
         await self._enable()
 
     async def _wait_for(self, cond: Any, timeout_s: float) -> bool:
@@ -397,7 +457,9 @@ class BaxterDriver(Component):
             await self.ctx.clock.sleep(0.01)
         return True
 
-    async def _publish_until(self, topic: str, msg: dict[str, Any], cond: Any, timeout_s: float) -> bool:
+    async def _publish_until(
+        self, topic: str, msg: dict[str, Any], cond: Any, timeout_s: float
+    ) -> bool:
         """Publish ``msg`` and re-send it every ``resend_s`` until ``cond()`` or the timeout.
 
         Re-sending covers the ROS 1 race where a message published right after ``advertise``
@@ -410,7 +472,9 @@ class BaxterDriver(Component):
             except NotConnected:
                 await self._wait_link()
                 continue
-            if await self._wait_for(cond, min(self.cfg.resend_s, max(0.0, deadline - self.ctx.clock.now_s()))):
+            if await self._wait_for(
+                cond, min(self.cfg.resend_s, max(0.0, deadline - self.ctx.clock.now_s()))
+            ):
                 return True
             if self.ctx.clock.now_s() >= deadline:
                 return False
@@ -421,25 +485,38 @@ class BaxterDriver(Component):
             raise _StepFailed("robot_state_unknown", f"no {ROBOT_STATE} within {timeout:g} s")
         st = self._fresh_state()
         if st.estop_pressed:
-            raise _StepFailed("robot_stopped", f"robot {st.describe()}: release the e-stop", severity="critical")
+            raise _StepFailed(
+                "robot_stopped", f"robot {st.describe()}: release the e-stop", severity="critical"
+            )
         if st.stopped or st.error:
             ok = await self._publish_until(
                 SUPER_RESET, {}, lambda: self.state is not None and not self.state.stopped, timeout
             )
             if not ok:
-                raise _StepFailed("robot_stopped", f"robot still {self._fresh_state().describe()} after reset")
+                raise _StepFailed(
+                    "robot_stopped", f"robot still {self._fresh_state().describe()} after reset"
+                )
         ok = await self._publish_until(
-            SUPER_ENABLE, protocol.bool_msg(True), lambda: self.state is not None and self.state.enabled, timeout
+            SUPER_ENABLE,
+            protocol.bool_msg(True),
+            lambda: self.state is not None and self.state.enabled,
+            timeout,
         )
         if not ok:
-            raise _StepFailed("robot_disabled", f"{ROBOT_STATE} not enabled {timeout:g} s after {SUPER_ENABLE}")
+            raise _StepFailed(
+                "robot_disabled", f"{ROBOT_STATE} not enabled {timeout:g} s after {SUPER_ENABLE}"
+            )
         self._want_enable = True
 
     # -- IK
 
-    async def _solve_ik(self, move: ArmMove, plan: list[list[Waypoint]]) -> dict[tuple[int, str], dict[str, float]]:
+    async def _solve_ik(
+        self, move: ArmMove, plan: list[list[Waypoint]]
+    ) -> dict[tuple[int, str], dict[str, float]]:
         keys = [(i, wp) for i, wps in enumerate(plan) for wp in wps if wp.position is not None]
-        poses = [protocol.pose_stamped(wp.position, self.cfg.board.orientation_xyzw) for _, wp in keys]  # type: ignore[arg-type]
+        poses = [
+            protocol.pose_stamped(wp.position, self.cfg.board.orientation_xyzw) for _, wp in keys
+        ]  # type: ignore[arg-type]
         last: Exception | None = None
         for attempt in range(self.cfg.ik_retries + 1):
             try:
@@ -448,23 +525,39 @@ class BaxterDriver(Component):
                 )
                 solutions = protocol.ik_solutions(values)
                 break
-            except (ServiceTimeout, ServiceFailed, ConnectionLost, NotConnected, protocol.ProtocolError) as err:
+            except (
+                ServiceTimeout,
+                ServiceFailed,
+                ConnectionLost,
+                NotConnected,
+                protocol.ProtocolError,
+            ) as err:
                 last = err
                 self.ctx.log.warning("baxter.ik_retry", attempt=attempt + 1, error=str(err))
                 if isinstance(err, ConnectionLost | NotConnected):
                     await self._wait_link()
         else:
             code = "ik_timeout" if isinstance(last, ServiceTimeout) else "ik_failed"
-            raise _StepFailed(code, f"IK service {self.ik_service}: {last} (after {self.cfg.ik_retries + 1} tries)")
+            raise _StepFailed(
+                code,
+                f"IK service {self.ik_service}: {last} (after {self.cfg.ik_retries + 1} tries)",
+            )
         if len(solutions) != len(keys):
-            raise _StepFailed("ik_failed", f"IK answered {len(solutions)} poses for {len(keys)} asked")
+            raise _StepFailed(
+                "ik_failed", f"IK answered {len(solutions)} poses for {len(keys)} asked"
+            )
         out: dict[tuple[int, str], dict[str, float]] = {}
         for (i, wp), sol in zip(keys, solutions, strict=True):
             if sol is None:
                 x, y, z = wp.position  # type: ignore[misc]
-                raise self._at(_StepFailed(
-                    "ik_invalid", f"no IK solution for the {wp.phase} pose ({x:.3f}, {y:.3f}, {z:.3f}) m"
-                ), i, "ik")
+                raise self._at(
+                    _StepFailed(
+                        "ik_invalid",
+                        f"no IK solution for the {wp.phase} pose ({x:.3f}, {y:.3f}, {z:.3f}) m",
+                    ),
+                    i,
+                    "ik",
+                )
             out[(i, wp.phase)] = sol
         for i in range(len(plan)):
             self._arm_status(move, i, "ik", True)
@@ -484,15 +577,20 @@ class BaxterDriver(Component):
                 return
             except _LinkDown as err:
                 if attempt == 2:
-                    raise _StepFailed("rosbridge_disconnected", f"{wp.phase}: link lost twice ({err})") from None
+                    raise _StepFailed(
+                        "rosbridge_disconnected", f"{wp.phase}: link lost twice ({err})"
+                    ) from None
                 self.ctx.log.warning("baxter.waypoint_retry", phase=wp.phase, reason=str(err))
                 await self._wait_link()
 
     def _check_robot(self) -> None:
         st = self._fresh_state()
         if not st.can_move:
-            raise _StepFailed("robot_stopped" if st.stopped or st.estop_pressed else "robot_disabled",
-                              f"robot {st.describe()} during motion", severity="critical" if st.stopped else "error")
+            raise _StepFailed(
+                "robot_stopped" if st.stopped or st.estop_pressed else "robot_disabled",
+                f"robot {st.describe()} during motion",
+                severity="critical" if st.stopped else "error",
+            )
 
     async def _move_joints(self, target: dict[str, float]) -> None:
         names = list(target)
@@ -511,8 +609,11 @@ class BaxterDriver(Component):
             if self.ctx.clock.now_s() >= deadline:
                 worst = max(names, key=lambda n: abs(self.joints.get(n, float("inf")) - target[n]))
                 err = abs(self.joints.get(worst, float("inf")) - target[worst])
-                raise _StepFailed("motion_timeout", f"{worst} still {err:.3f} rad from target after "
-                                  f"{self.cfg.motion_timeout_s:g} s (tolerance {tol:g})")
+                raise _StepFailed(
+                    "motion_timeout",
+                    f"{worst} still {err:.3f} rad from target after "
+                    f"{self.cfg.motion_timeout_s:g} s (tolerance {tol:g})",
+                )
             try:
                 await self.client.publish(self.joint_command_topic, cmd)
             except NotConnected as err:
@@ -522,27 +623,39 @@ class BaxterDriver(Component):
     async def _ensure_gripper(self) -> protocol.GripperState:
         timeout = self.cfg.gripper_timeout_s
         if not await self._wait_for(lambda: self.gripper is not None, timeout):
-            raise _StepFailed("gripper_unavailable", f"no {self.gripper_state_topic} within {timeout:g} s")
+            raise _StepFailed(
+                "gripper_unavailable", f"no {self.gripper_state_topic} within {timeout:g} s"
+            )
         g = self.gripper
         assert g is not None
         if g.calibrated != protocol.TRISTATE_TRUE:
             ok = await self._send_gripper(
-                "calibrate", None, lambda: self.gripper is not None and self.gripper.calibrated == protocol.TRISTATE_TRUE,
-                resend_if=lambda: self.gripper is not None and self.gripper.moving != protocol.TRISTATE_TRUE,
+                "calibrate",
+                None,
+                lambda: (
+                    self.gripper is not None and self.gripper.calibrated == protocol.TRISTATE_TRUE
+                ),
+                resend_if=lambda: (
+                    self.gripper is not None and self.gripper.moving != protocol.TRISTATE_TRUE
+                ),
             )
             if not ok:
                 raise _StepFailed("gripper_timeout", f"gripper not calibrated within {timeout:g} s")
         assert self.gripper is not None
         return self.gripper
 
-    async def _send_gripper(self, command: str, args: dict[str, Any] | None, done: Any, *, resend_if: Any = None) -> bool:
+    async def _send_gripper(
+        self, command: str, args: dict[str, Any] | None, done: Any, *, resend_if: Any = None
+    ) -> bool:
         assert self.gripper is not None
         deadline = self.ctx.clock.now_s() + self.cfg.gripper_timeout_s
         first = True
         while True:
             if first or resend_if is None or resend_if():
                 self._ee_sequence += 1
-                msg = protocol.end_effector_command(self.gripper.id, command, args, sequence=self._ee_sequence)
+                msg = protocol.end_effector_command(
+                    self.gripper.id, command, args, sequence=self._ee_sequence
+                )
                 try:
                     await self.client.publish(self.gripper_command_topic, msg)
                 except NotConnected as err:
@@ -575,8 +688,11 @@ class BaxterDriver(Component):
             raise _StepFailed("grip_missed", f"gripper closed to {g.position:.0f}% without a piece")
         if not ok:
             where = f"at {g.position:.0f}%" if g is not None else "no state"
-            raise _StepFailed("gripper_timeout", f"gripper {'grip' if grip else 'open'} not confirmed within "
-                              f"{self.cfg.gripper_timeout_s:g} s ({where})")
+            raise _StepFailed(
+                "gripper_timeout",
+                f"gripper {'grip' if grip else 'open'} not confirmed within "
+                f"{self.cfg.gripper_timeout_s:g} s ({where})",
+            )
 
     # ------------------------------------------------------------------ shutdown
 
@@ -585,7 +701,9 @@ class BaxterDriver(Component):
         link: asyncio.Task[None] | None = None
         if not self.client.connected:
             # run() may already be gone: open a short-lived link just to make the robot safe.
-            link = asyncio.get_running_loop().create_task(self.client.run(), name=f"{self.ctx.name}:safe-stop")
+            link = asyncio.get_running_loop().create_task(
+                self.client.run(), name=f"{self.ctx.name}:safe-stop"
+            )
             await self._ensure_topics()
             await self.client.wait_connected(min(2.0, self.cfg.connect_timeout_s))
         try:

@@ -1,9 +1,9 @@
 """Board squares to gripper poses, and the workspace box that every target must lie in.
 
 Board frame (what a lab calibrates): the origin is the **outer corner of the board next to
-square 4** — the corner of the row holding squares 1–4 — the x axis runs along that row and the
+square 4** — the corner of the row holding squares 1-4 — the x axis runs along that row and the
 y axis along the files, towards square 29, in the plane of the board. Squares are numbered in
-standard checkers notation (1–32, four per row): row ``r = (s-1)//4`` and column
+standard checkers notation (1-32, four per row): row ``r = (s-1)//4`` and column
 ``c = 2·((s-1)%4) + (1 if r is even else 0)`` counted from the origin corner, so square 29
 lies on column 0 of the last row. The board frame is placed in Baxter's ``base`` frame by
 ``origin_m`` (x, y, z of that corner on the board surface) and ``yaw_deg`` (rotation of the
@@ -39,8 +39,12 @@ class BoardCalibration(BaseModel):
     square_size_m: float = Field(default=0.05, gt=0.01, le=0.1)
     approach_height_m: float = Field(default=0.10, gt=0, le=0.5)
     grasp_height_m: float = Field(default=0.01, ge=0, le=0.2)
-    bin_m: Vec3 = Field(default=(0.60, 0.45, 0.05), description="drop point above the bin, base frame")
-    orientation_xyzw: Quat = Field(default=(0.0, 1.0, 0.0, 0.0), description="gripper pointing down")
+    bin_m: Vec3 = Field(
+        default=(0.60, 0.45, 0.05), description="drop point above the bin, base frame"
+    )
+    orientation_xyzw: Quat = Field(
+        default=(0.0, 1.0, 0.0, 0.0), description="gripper pointing down"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> BoardCalibration:
@@ -63,7 +67,9 @@ class WorkspaceBox(BaseModel):
     @model_validator(mode="after")
     def _check(self) -> WorkspaceBox:
         if any(lo >= hi for lo, hi in zip(self.min_m, self.max_m, strict=True)):
-            raise ValueError(f"workspace min_m {self.min_m} must be below max_m {self.max_m} on every axis")
+            raise ValueError(
+                f"workspace min_m {self.min_m} must be below max_m {self.max_m} on every axis"
+            )
         return self
 
     def contains(self, p: Vec3) -> bool:

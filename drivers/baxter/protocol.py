@@ -151,7 +151,11 @@ def unsubscribe(topic: str, *, id_: str | None = None) -> dict[str, Any]:
 
 
 def call_service(
-    service: str, args: Mapping[str, Any] | None = None, *, id_: str, fragment_size: int | None = None
+    service: str,
+    args: Mapping[str, Any] | None = None,
+    *,
+    id_: str,
+    fragment_size: int | None = None,
 ) -> dict[str, Any]:
     frame: dict[str, Any] = {"op": "call_service", "id": id_, "service": service}
     frame["args"] = dict(args) if args is not None else {}
@@ -210,7 +214,12 @@ class FragmentBuffer:
         Raises:
             ProtocolError: the fragment is malformed or the reassembled text is not a frame.
         """
-        id_, data, num, total = frame.get("id"), frame.get("data"), frame.get("num"), frame.get("total")
+        id_, data, num, total = (
+            frame.get("id"),
+            frame.get("data"),
+            frame.get("num"),
+            frame.get("total"),
+        )
         if (
             not isinstance(id_, str | int)
             or not isinstance(data, str)
@@ -297,7 +306,9 @@ def image_msg(image: np.ndarray, *, encoding: str = "bgr8", frame_id: str = "") 
     channels = _CHANNELS.get(encoding)
     if channels is None:
         raise ValueError(f"unsupported image encoding {encoding!r}")
-    shape_ok = image.ndim == 3 and image.shape[2] == channels or image.ndim == 2 and channels == 1
+    shape_ok = (image.ndim == 3 and image.shape[2] == channels) or (
+        image.ndim == 2 and channels == 1
+    )
     if not shape_ok:
         raise ValueError(f"image of shape {image.shape} does not match encoding {encoding}")
     height, width = image.shape[:2]

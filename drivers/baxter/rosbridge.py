@@ -190,9 +190,16 @@ class RosbridgeClient:
                 attempt += 1
                 # Full jitter over an exponential ceiling (aiomqtt's scheme), with a floor so a
                 # dead server is not hammered.
-                ceiling = min(self.backoff_max_s, self.backoff_initial_s * 2 ** min(attempt - 1, 16))
+                ceiling = min(
+                    self.backoff_max_s, self.backoff_initial_s * 2 ** min(attempt - 1, 16)
+                )
                 delay = self._rng.uniform(ceiling / 2, ceiling)
-                self._log.warning("rosbridge.disconnected", reason=reason, attempt=attempt, retry_s=round(delay, 3))
+                self._log.warning(
+                    "rosbridge.disconnected",
+                    reason=reason,
+                    attempt=attempt,
+                    retry_s=round(delay, 3),
+                )
                 if self.on_link is not None:
                     self.on_link("disconnected", reason, attempt)
                 await self.clock.sleep(delay)
@@ -223,7 +230,9 @@ class RosbridgeClient:
         calls, self._calls = self._calls, {}
         for fut in calls.values():
             if not fut.done():
-                fut.set_exception(ConnectionLost(f"rosbridge {self.url}: connection lost during call"))
+                fut.set_exception(
+                    ConnectionLost(f"rosbridge {self.url}: connection lost during call")
+                )
 
     # ------------------------------------------------------------------ inbound
 
@@ -247,7 +256,12 @@ class RosbridgeClient:
         elif op == "service_response":
             self._resolve(frame)
         elif op == "status":
-            self._log.info("rosbridge.status", level=frame.get("level"), msg=frame.get("msg"), id=frame.get("id"))
+            self._log.info(
+                "rosbridge.status",
+                level=frame.get("level"),
+                msg=frame.get("msg"),
+                id=frame.get("id"),
+            )
         else:
             self._log.debug("rosbridge.ignored_op", op=op)
 
@@ -265,7 +279,9 @@ class RosbridgeClient:
     def _resolve(self, frame: dict[str, Any]) -> None:
         fut = self._calls.pop(str(frame.get("id")), None)
         if fut is None or fut.done():
-            self._log.info("rosbridge.late_response", id=frame.get("id"), service=frame.get("service"))
+            self._log.info(
+                "rosbridge.late_response", id=frame.get("id"), service=frame.get("service")
+            )
             return
         values = frame.get("values")
         if frame.get("result") is False:
@@ -275,14 +291,18 @@ class RosbridgeClient:
         elif isinstance(values, dict):
             fut.set_result(values)
         else:
-            fut.set_exception(ServiceFailed(f"{frame.get('service')}: unexpected values {values!r}"))
+            fut.set_exception(
+                ServiceFailed(f"{frame.get('service')}: unexpected values {values!r}")
+            )
 
     # ------------------------------------------------------------------ outbound
 
     async def _send(self, frame: dict[str, Any]) -> None:
         ws = self._ws
         if ws is None:
-            raise NotConnected(f"rosbridge {self.url} is not connected ({self.last_error or 'connecting'})")
+            raise NotConnected(
+                f"rosbridge {self.url} is not connected ({self.last_error or 'connecting'})"
+            )
         try:
             await ws.send(protocol.encode(frame))
         except websockets.exceptions.ConnectionClosed as err:

@@ -94,7 +94,9 @@ class RosImageCamera(Component):
         self.stats = {"received": 0, "published": 0, "dropped": 0, "bad": 0}
 
     def _status(self, status: str, detail: str, attempt: int = 0) -> None:
-        self.ctx.emit(DriverStatus, driver=self.ctx.name, status=status, detail=detail, attempt=attempt)
+        self.ctx.emit(
+            DriverStatus, driver=self.ctx.name, status=status, detail=detail, attempt=attempt
+        )
 
     def _on_link(self, what: str, detail: str, attempt: int) -> None:
         if what == "disconnected":
@@ -132,7 +134,9 @@ class RosImageCamera(Component):
                 if not self._stale_reported:
                     self._healthy = False
                     self._stale_reported = True
-                    self._status("degraded", f"no image on {self.cfg.topic} for {self.cfg.stale_s:g} s")
+                    self._status(
+                        "degraded", f"no image on {self.cfg.topic} for {self.cfg.stale_s:g} s"
+                    )
                 continue
             self._arrived.clear()
             item, self._latest = self._latest, None

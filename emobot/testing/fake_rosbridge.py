@@ -25,7 +25,8 @@ is sent after checking their size and encoding.
 
 Fault switches: :meth:`FakeRosbridge.drop_connections` (abort every socket), ``refuse`` (reject
 new connections), ``service_delay_s`` / ``never_answer`` (per service name or ``"*"``),
-``SimulatedBaxter.ik_invalid``, ``SimulatedBaxter.gripper_miss``, :meth:`SimulatedBaxter.press_estop`.
+``SimulatedBaxter.ik_invalid``, ``SimulatedBaxter.gripper_miss``,
+:meth:`SimulatedBaxter.press_estop`.
 
 This module is the *other side* of ``drivers.baxter``: it shares no code with it.
 """
@@ -87,7 +88,9 @@ _CHECKS: dict[str, Callable[[dict[str, Any]], bool]] = {
         and all(isinstance(n, str) for n in m["names"])
     ),
     "baxter_core_msgs/EndEffectorCommand": lambda m: (
-        isinstance(m.get("id"), int) and isinstance(m.get("command"), str) and isinstance(m.get("args", ""), str)
+        isinstance(m.get("id"), int)
+        and isinstance(m.get("command"), str)
+        and isinstance(m.get("args", ""), str)
     ),
     "sensor_msgs/Image": _check_image,
 }
@@ -186,7 +189,9 @@ class FakeRosbridge:
 
     # ------------------------------------------------------------------ observability
 
-    def client_frames(self, op: str, topic: str | None = None, conn: int | None = None) -> list[dict[str, Any]]:
+    def client_frames(
+        self, op: str, topic: str | None = None, conn: int | None = None
+    ) -> list[dict[str, Any]]:
         """Frames received with ``op`` (and ``topic``/``service``, connection number)."""
         return [
             f
@@ -209,7 +214,9 @@ class FakeRosbridge:
         """Declare a topic the robot publishes."""
         self.topic_types[topic] = msg_type
 
-    def on_publish(self, topic: str, msg_type: str, handler: Callable[[dict[str, Any]], None]) -> None:
+    def on_publish(
+        self, topic: str, msg_type: str, handler: Callable[[dict[str, Any]], None]
+    ) -> None:
         """Route client publishes on ``topic`` to ``handler`` (the robot's ROS subscriber)."""
         self.topic_types[topic] = msg_type
         self._publish_handlers[topic] = handler
@@ -228,11 +235,24 @@ class FakeRosbridge:
     def _send_to(self, conn: _Conn, sub: _Sub, text: str) -> None:
         if sub.fragment_size and len(text) > sub.fragment_size:
             fid = f"fragment_{next(self._frag_ids)}"
-            parts = [text[i : i + sub.fragment_size] for i in range(0, len(text), sub.fragment_size)]
+            parts = [
+                text[i : i + sub.fragment_size] for i in range(0, len(text), sub.fragment_size)
+            ]
             for num, part in enumerate(parts):
-                self._spawn(self._send(conn, json.dumps(
-                    {"op": "fragment", "id": fid, "data": part, "num": num, "total": len(parts)}
-                )))
+                self._spawn(
+                    self._send(
+                        conn,
+                        json.dumps(
+                            {
+                                "op": "fragment",
+                                "id": fid,
+                                "data": part,
+                                "num": num,
+                                "total": len(parts),
+                            }
+                        ),
+                    )
+                )
         else:
             self._spawn(self._send(conn, text))
 
@@ -298,10 +318,14 @@ class FakeRosbridge:
             conn.subs.append(sub)
             latched = self._latched.get(topic)
             if latched is not None:
-                self._send_to(conn, sub, json.dumps({"op": "publish", "topic": topic, "msg": latched[1]}))
+                self._send_to(
+                    conn, sub, json.dumps({"op": "publish", "topic": topic, "msg": latched[1]})
+                )
         elif op == "unsubscribe":
             topic, id_ = frame.get("topic"), frame.get("id")
-            conn.subs = [s for s in conn.subs if not (s.topic == topic and (id_ is None or s.id == id_))]
+            conn.subs = [
+                s for s in conn.subs if not (s.topic == topic and (id_ is None or s.id == id_))
+            ]
         elif op == "call_service":
             self._spawn(self._call(conn, frame))
 
@@ -414,7 +438,9 @@ class SimulatedBaxter:
         self.targets = dict(self.positions)
         self.speed_ratio = {"left": 0.3, "right": 0.3}
         self._last_command: dict[str, float] = {"left": -math.inf, "right": -math.inf}
-        self.grippers = {limb: _Gripper(limb, gripper_id + i) for i, limb in enumerate(("left", "right"))}
+        self.grippers = {
+            limb: _Gripper(limb, gripper_id + i) for i, limb in enumerate(("left", "right"))
+        }
         # AssemblyState
         self.enabled = False
         self.stopped = False
@@ -443,18 +469,23 @@ class SimulatedBaxter:
         server.on_publish("/robot/xdisplay", "sensor_msgs/Image", self._on_display)
         for limb in ("left", "right"):
             server.on_publish(
-                f"/robot/limb/{limb}/joint_command", "baxter_core_msgs/JointCommand",
+                f"/robot/limb/{limb}/joint_command",
+                "baxter_core_msgs/JointCommand",
                 lambda m, limb=limb: self._on_joint_command(limb, m),
             )
             server.on_publish(
-                f"/robot/limb/{limb}/set_speed_ratio", "std_msgs/Float64",
+                f"/robot/limb/{limb}/set_speed_ratio",
+                "std_msgs/Float64",
                 lambda m, limb=limb: self._on_speed_ratio(limb, m),
             )
             server.on_publish(
-                f"/robot/end_effector/{limb}_gripper/command", "baxter_core_msgs/EndEffectorCommand",
+                f"/robot/end_effector/{limb}_gripper/command",
+                "baxter_core_msgs/EndEffectorCommand",
                 lambda m, limb=limb: self._on_gripper_command(limb, m),
             )
-            server.serve_topic(f"/robot/end_effector/{limb}_gripper/state", "baxter_core_msgs/EndEffectorState")
+            server.serve_topic(
+                f"/robot/end_effector/{limb}_gripper/state", "baxter_core_msgs/EndEffectorState"
+            )
             server.services[f"/ExternalTools/{limb}/PositionKinematicsNode/IKService"] = (
                 lambda args, limb=limb: self._ik(limb, args)
             )
@@ -549,13 +580,19 @@ class SimulatedBaxter:
 
     def _on_display(self, msg: dict[str, Any]) -> None:
         try:
-            raw = base64.b64decode(msg["data"], validate=True) if isinstance(msg["data"], str) else bytes(msg["data"])
+            raw = (
+                base64.b64decode(msg["data"], validate=True)
+                if isinstance(msg["data"], str)
+                else bytes(msg["data"])
+            )
         except (binascii.Error, ValueError, TypeError) as err:
             self.display_rejected.append(f"data not decodable: {err}")
             return
         w, h, step, enc = msg["width"], msg["height"], msg["step"], msg["encoding"]
         if (w, h) != (DISPLAY_WIDTH, DISPLAY_HEIGHT):
-            self.display_rejected.append(f"size {w}x{h}, the display is {DISPLAY_WIDTH}x{DISPLAY_HEIGHT}")
+            self.display_rejected.append(
+                f"size {w}x{h}, the display is {DISPLAY_WIDTH}x{DISPLAY_HEIGHT}"
+            )
         elif enc != "bgr8" or step != w * 3:
             self.display_rejected.append(f"encoding {enc} step {step}, expected bgr8 step {w * 3}")
         elif len(raw) != step * h:
@@ -596,16 +633,22 @@ class SimulatedBaxter:
                 raise FakeServiceError(f"SolvePositionIK: malformed pose: {err}") from None
             ok = not self.ik_invalid and self.reachable(x, y, z)
             names = [f"{limb}_{s}" for s in _SUFFIXES] if ok else []
-            joints.append({
-                "header": {"seq": 0, "stamp": {"secs": 0, "nsecs": 0}, "frame_id": ""},
-                "name": names,
-                "position": self.ik_solution(limb, x, y, z) if ok else [],
-                "velocity": [],
-                "effort": [],
-            })
+            joints.append(
+                {
+                    "header": {"seq": 0, "stamp": {"secs": 0, "nsecs": 0}, "frame_id": ""},
+                    "name": names,
+                    "position": self.ik_solution(limb, x, y, z) if ok else [],
+                    "velocity": [],
+                    "effort": [],
+                }
+            )
             valid.append(ok)
             kinds.append(1 if ok else 0)
-        return {"joints": joints, "isValid": valid, "result_type": base64.b64encode(bytes(kinds)).decode()}
+        return {
+            "joints": joints,
+            "isValid": valid,
+            "result_type": base64.b64encode(bytes(kinds)).decode(),
+        }
 
     # ------------------------------------------------------------------ simulation
 
@@ -675,14 +718,23 @@ class SimulatedBaxter:
             now = self._now()
             self.tick(now - last)
             last = now
-            self.server.publish("/robot/joint_states", {
-                "header": {"seq": n, "stamp": {"secs": int(now), "nsecs": int(now % 1 * 1e9)}, "frame_id": ""},
-                "name": self.names,
-                "position": [round(self.positions[k], 6) for k in self.names],
-                "velocity": [0.0] * len(self.names),
-                "effort": [0.0] * len(self.names),
-            })
+            self.server.publish(
+                "/robot/joint_states",
+                {
+                    "header": {
+                        "seq": n,
+                        "stamp": {"secs": int(now), "nsecs": int(now % 1 * 1e9)},
+                        "frame_id": "",
+                    },
+                    "name": self.names,
+                    "position": [round(self.positions[k], 6) for k in self.names],
+                    "velocity": [0.0] * len(self.names),
+                    "effort": [0.0] * len(self.names),
+                },
+            )
             if n % every == 0:
                 self.server.publish("/robot/state", self.assembly_state())
                 for limb in ("left", "right"):
-                    self.server.publish(f"/robot/end_effector/{limb}_gripper/state", self.gripper_state(limb))
+                    self.server.publish(
+                        f"/robot/end_effector/{limb}_gripper/state", self.gripper_state(limb)
+                    )

@@ -31,7 +31,10 @@ def test_faces_and_messages_differ_visibly() -> None:
     rows = np.nonzero(diff.any(axis=1))[0]
     assert rows.size and rows.min() >= HEIGHT - 150
     # the mouth differs between happy and neutral in the face area, not only the colour
-    grey = [np.abs(np.diff(f[300:460].astype(int), axis=0)).sum() for f in (faces["happy"], faces["neutral"])]
+    grey = [
+        np.abs(np.diff(f[300:460].astype(int), axis=0)).sum()
+        for f in (faces["happy"], faces["neutral"])
+    ]
     assert grey[0] != grey[1]
 
 

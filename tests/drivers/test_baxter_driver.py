@@ -75,25 +75,48 @@ def cmd(cls: type[Any], **fields: Any) -> Any:
 def capture_move() -> ArmMove:
     """Black man 15 jumps 18 to 22: pick 15, place 22, pick 18, drop it in the bin."""
     return cmd(
-        ArmMove, game_id=0, move="15x22", path=(15, 22), captures=(18,),
-        steps=(ArmStep(action="pick", square=15), ArmStep(action="place", square=22),
-               ArmStep(action="pick", square=18), ArmStep(action="place", bin=True)),
+        ArmMove,
+        game_id=0,
+        move="15x22",
+        path=(15, 22),
+        captures=(18,),
+        steps=(
+            ArmStep(action="pick", square=15),
+            ArmStep(action="place", square=22),
+            ArmStep(action="pick", square=18),
+            ArmStep(action="place", bin=True),
+        ),
     )
 
 
 def simple_move() -> ArmMove:
-    return cmd(ArmMove, game_id=0, move="11-15", path=(11, 15),
-               steps=(ArmStep(action="pick", square=11), ArmStep(action="place", square=15)))
+    return cmd(
+        ArmMove,
+        game_id=0,
+        move="11-15",
+        path=(11, 15),
+        steps=(ArmStep(action="pick", square=11), ArmStep(action="place", square=15)),
+    )
 
 
 @contextlib.asynccontextmanager
-async def running(fake: FakeRosbridge, **overrides: Any) -> AsyncIterator[tuple[BaxterDriver, Probe]]:
+async def running(
+    fake: FakeRosbridge, **overrides: Any
+) -> AsyncIterator[tuple[BaxterDriver, Probe]]:
     bus = Bus()
     ctx = Context(bus=bus, clock=RealClock(), name="baxter", source="drivers.baxter")
     raw: dict[str, Any] = {
-        "url": fake.url, "speed_ratio": 1.0, "motion_timeout_s": 2.0, "ik_timeout_s": 0.3,
-        "enable_timeout_s": 1.5, "gripper_timeout_s": 1.5, "reconnect_wait_s": 2.0,
-        "backoff_initial_s": 0.05, "backoff_max_s": 0.2, "resend_s": 0.2, "joint_tolerance_rad": 0.03,
+        "url": fake.url,
+        "speed_ratio": 1.0,
+        "motion_timeout_s": 2.0,
+        "ik_timeout_s": 0.3,
+        "enable_timeout_s": 1.5,
+        "gripper_timeout_s": 1.5,
+        "reconnect_wait_s": 2.0,
+        "backoff_initial_s": 0.05,
+        "backoff_max_s": 0.2,
+        "resend_s": 0.2,
+        "joint_tolerance_rad": 0.03,
     }
     raw.update(overrides)
     driver = BaxterDriver(BaxterConfig.model_validate(raw), ctx)
@@ -111,7 +134,9 @@ def is_done(move: ArmMove) -> Callable[[Event], bool]:
     return lambda e: isinstance(e, ArmStatus) and e.step_index == -1 and e.cause_id == move.event_id
 
 
-async def test_full_move_enables_shows_face_solves_moves_grips_and_bins(fake: FakeRosbridge) -> None:
+async def test_full_move_enables_shows_face_solves_moves_grips_and_bins(
+    fake: FakeRosbridge,
+) -> None:
     """Enable, face, IK, joint motion, gripper calibration and grips, bin drop: all confirmed."""
     robot = fake.robot
     async with running(fake) as (driver, probe):
@@ -163,7 +188,9 @@ def faults(probe: Probe, code: str) -> list[Fault]:
     return [f for f in probe.of(Fault) if f.code == code]
 
 
-async def test_estop_mid_move_stops_it_and_refuses_moves_while_the_face_still_shows(fake: FakeRosbridge) -> None:
+async def test_estop_mid_move_stops_it_and_refuses_moves_while_the_face_still_shows(
+    fake: FakeRosbridge,
+) -> None:
     """E-stop: critical Fault, plan ends not ok, later moves refused, faces still published."""
     robot = fake.robot
     async with running(fake, speed_ratio=0.2) as (driver, probe):
@@ -193,7 +220,9 @@ async def test_estop_mid_move_stops_it_and_refuses_moves_while_the_face_still_sh
         assert not robot.enabled
 
 
-async def test_reenable_after_estop_resets_and_enables_before_the_next_move(fake: FakeRosbridge) -> None:
+async def test_reenable_after_estop_resets_and_enables_before_the_next_move(
+    fake: FakeRosbridge,
+) -> None:
     """With reenable_after_estop, the next move after a released e-stop resets, enables, runs."""
     robot = fake.robot
     async with running(fake, reenable_after_estop=True) as (driver, probe):
@@ -208,7 +237,6 @@ async def test_reenable_after_estop_resets_and_enables_before_the_next_move(fake
         assert done.ok, probe.of(Fault)
         assert robot.enabled and not robot.stopped
         assert fake.client_frames("publish", "/robot/set_super_reset")
-
 
 
 async def test_ik_invalid_refuses_the_plan_before_any_motion(fake: FakeRosbridge) -> None:
@@ -241,8 +269,13 @@ async def test_target_outside_workspace_is_refused_before_ik(fake: FakeRosbridge
     board = {"origin_m": (0.70, 0.20, -0.10), "yaw_deg": 0.0}  # board would stick out in +x
     async with running(fake, board=board) as (driver, probe):
         await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
-        move = cmd(ArmMove, game_id=0, move="1-5", path=(1, 5),
-                   steps=(ArmStep(action="pick", square=1), ArmStep(action="place", square=32)))
+        move = cmd(
+            ArmMove,
+            game_id=0,
+            move="1-5",
+            path=(1, 5),
+            steps=(ArmStep(action="pick", square=1), ArmStep(action="place", square=32)),
+        )
         await driver.handle(move)
         done = await probe.wait(is_done(move))
     assert not done.ok and "outside_workspace" in done.detail
@@ -291,9 +324,17 @@ async def test_socket_drop_mid_move_reconnects_restores_and_finishes(fake: FakeR
         second = fake.live_connections[0]
         advertised = {f["topic"] for f in fake.client_frames("advertise", conn=second)}
         subscribed = {f["topic"] for f in fake.client_frames("subscribe", conn=second)}
-        assert {"/robot/xdisplay", "/robot/limb/left/joint_command", "/robot/set_super_enable",
-                "/robot/end_effector/left_gripper/command"} <= advertised
-        assert {"/robot/state", "/robot/joint_states", "/robot/end_effector/left_gripper/state"} <= subscribed
+        assert {
+            "/robot/xdisplay",
+            "/robot/limb/left/joint_command",
+            "/robot/set_super_enable",
+            "/robot/end_effector/left_gripper/command",
+        } <= advertised
+        assert {
+            "/robot/state",
+            "/robot/joint_states",
+            "/robot/end_effector/left_gripper/state",
+        } <= subscribed
         # the latched face and speed ratio were published again on the new connection
         assert fake.client_frames("publish", "/robot/xdisplay", conn=second)
         assert fake.client_frames("publish", "/robot/limb/left/set_speed_ratio", conn=second)
@@ -346,7 +387,9 @@ async def test_safe_stop_holds_and_shows_neutral_even_after_run_ended(fake: Fake
     await until(lambda: np.array_equal(fake.robot.display_images[-1][1], neutral))
 
 
-async def test_unreachable_server_degrades_and_fails_moves_without_hanging(fake: FakeRosbridge) -> None:
+async def test_unreachable_server_degrades_and_fails_moves_without_hanging(
+    fake: FakeRosbridge,
+) -> None:
     """Connections refused: DriverStatus degraded, a move fails rosbridge_disconnected."""
     fake.refuse = True
     async with running(fake, connect_timeout_s=0.3, reconnect_wait_s=0.3) as (driver, probe):
@@ -368,9 +411,15 @@ async def test_conformance(fake: FakeRosbridge) -> None:
 
     ctx = make_context("baxter", bus=Bus(), source="drivers.baxter")
     probe = await check_component(
-        BaxterDriver, {"url": fake.url, "board": {"yaw_deg": -90.0}},
-        ctx=ctx, run_for_s=0.5,
-        feed=[cmd(ShowFace, face="happy", message="hello"), simple_move(), cmd(Abort, reason="test")],
+        BaxterDriver,
+        {"url": fake.url, "board": {"yaw_deg": -90.0}},
+        ctx=ctx,
+        run_for_s=0.5,
+        feed=[
+            cmd(ShowFace, face="happy", message="hello"),
+            simple_move(),
+            cmd(Abort, reason="test"),
+        ],
     )
     assert probe.of(ShownFace)
     assert BaxterDriver.overflow == "never" and BaxterDriver.role == "actuator"

@@ -21,7 +21,14 @@ from emobot.events import ArmStep
 
 def test_square_numbering_follows_standard_notation() -> None:
     """Squares 1-4 share row 0 on odd columns; 29 sits in the corner column of row 7."""
-    assert [square_rc(s) for s in (1, 4, 5, 8, 29, 32)] == [(0, 1), (0, 7), (1, 0), (1, 6), (7, 0), (7, 6)]
+    assert [square_rc(s) for s in (1, 4, 5, 8, 29, 32)] == [
+        (0, 1),
+        (0, 7),
+        (1, 0),
+        (1, 6),
+        (7, 0),
+        (7, 6),
+    ]
     cols = {square_rc(s) for s in range(1, 33)}
     assert len(cols) == 32 and all((r + c) % 2 == 1 for r, c in cols)  # only dark squares
     with pytest.raises(ValueError):
@@ -46,7 +53,9 @@ def test_pick_place_and_bin_waypoints() -> None:
     pick = plan_step(calib, ArmStep(action="pick", square=11))
     assert [w.phase for w in pick] == ["approach", "descend", "grip", "lift"]
     assert pick[0].position is not None and pick[1].position is not None
-    assert pick[0].position[2] - pick[1].position[2] == pytest.approx(calib.approach_height_m - calib.grasp_height_m)
+    assert pick[0].position[2] - pick[1].position[2] == pytest.approx(
+        calib.approach_height_m - calib.grasp_height_m
+    )
     drop = plan_step(calib, ArmStep(action="place", bin=True))
     assert [(w.phase, w.position) for w in drop] == [("bin", calib.bin_m), ("release", None)]
     with pytest.raises(ValueError, match="bin"):
@@ -55,7 +64,9 @@ def test_pick_place_and_bin_waypoints() -> None:
 
 def test_default_calibration_fits_the_default_workspace() -> None:
     """Every square and the bin of the default calibration are inside the default box."""
-    steps = [ArmStep(action="pick", square=s) for s in range(1, 33)] + [ArmStep(action="place", bin=True)]
+    steps = [ArmStep(action="pick", square=s) for s in range(1, 33)] + [
+        ArmStep(action="place", bin=True)
+    ]
     assert len(plan_move(BoardCalibration(), WorkspaceBox(), steps)) == 33
 
 

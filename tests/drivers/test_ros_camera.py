@@ -31,10 +31,18 @@ async def fake() -> AsyncIterator[FakeRosbridge]:
 
 
 @contextlib.asynccontextmanager
-async def camera(fake: FakeRosbridge, **kw: Any) -> AsyncIterator[tuple[RosImageCamera, EventProbe]]:
+async def camera(
+    fake: FakeRosbridge, **kw: Any
+) -> AsyncIterator[tuple[RosImageCamera, EventProbe]]:
     ctx = make_context("head_camera", bus=Bus(), source="drivers.camera.ros")
     probe = EventProbe(ctx.bus, (Frame, DriverStatus))
-    raw = {"url": fake.url, "throttle_rate_ms": 0, "backoff_initial_s": 0.05, "backoff_max_s": 0.2, **kw}
+    raw = {
+        "url": fake.url,
+        "throttle_rate_ms": 0,
+        "backoff_initial_s": 0.05,
+        "backoff_max_s": 0.2,
+        **kw,
+    }
     cam = RosImageCamera(RosCameraConfig.model_validate(raw), ctx)
     task = asyncio.create_task(cam.run())
     try:
@@ -60,7 +68,7 @@ def picture(h: int = 80, w: int = 128) -> np.ndarray:
 
 async def test_bgr_and_rgb_images_become_bgr_frames(fake: FakeRosbridge) -> None:
     """A bgr8 image passes unchanged; an rgb8 one is converted, so the same scene is equal."""
-    async with camera(fake) as (cam, probe):
+    async with camera(fake) as (_cam, probe):
         await until(lambda: fake.subscribers(TOPIC) == 1)
         img = picture()
         fake.publish(TOPIC, P.image_msg(img))
@@ -75,7 +83,7 @@ async def test_bgr_and_rgb_images_become_bgr_frames(fake: FakeRosbridge) -> None
 
 async def test_mono_images_and_fragmented_delivery(fake: FakeRosbridge) -> None:
     """mono8 stays mono8; a fragment_size subscription reassembles large images."""
-    async with camera(fake, fragment_size=2000) as (cam, probe):
+    async with camera(fake, fragment_size=2000) as (_cam, probe):
         await until(lambda: fake.subscribers(TOPIC) == 1)
         grey = np.arange(60 * 90, dtype=np.uint32).reshape(60, 90).astype(np.uint8)
         fake.publish(TOPIC, P.image_msg(grey, encoding="mono8"))
@@ -91,7 +99,9 @@ async def test_bad_images_are_skipped_and_silence_is_reported(fake: FakeRosbridg
         bad["height"] = 500
         fake.publish(TOPIC, bad)
         await until(lambda: cam.stats["bad"] == 1)
-        await probe.wait_for(DriverStatus, where=lambda s: s.status == "degraded" and "no image" in s.detail)
+        await probe.wait_for(
+            DriverStatus, where=lambda s: s.status == "degraded" and "no image" in s.detail
+        )
         fake.publish(TOPIC, P.image_msg(picture()))
         await probe.wait_for(Frame, 1)
         await probe.wait_for(DriverStatus, where=lambda s: s.status == "running")
@@ -99,7 +109,7 @@ async def test_bad_images_are_skipped_and_silence_is_reported(fake: FakeRosbridg
 
 async def test_resubscribes_after_the_link_drops(fake: FakeRosbridge) -> None:
     """After a dropped socket the camera subscribes again and frames keep coming."""
-    async with camera(fake) as (cam, probe):
+    async with camera(fake) as (_cam, probe):
         await until(lambda: fake.subscribers(TOPIC) == 1)
         fake.drop_connections()
         await probe.wait_for(DriverStatus, where=lambda s: s.status == "degraded")

@@ -32,7 +32,9 @@ async def fake() -> AsyncIterator[FakeRosbridge]:
 
 @contextlib.asynccontextmanager
 async def client_of(fake: FakeRosbridge, **kw: Any) -> AsyncIterator[RosbridgeClient]:
-    client = RosbridgeClient(fake.url, clock=RealClock(), backoff_initial_s=0.05, backoff_max_s=0.2, **kw)
+    client = RosbridgeClient(
+        fake.url, clock=RealClock(), backoff_initial_s=0.05, backoff_max_s=0.2, **kw
+    )
     task = asyncio.create_task(client.run())
     try:
         yield client
@@ -48,7 +50,9 @@ async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
             await asyncio.sleep(0.01)
 
 
-async def test_publish_reaches_the_robot_and_subscription_delivers_state(fake: FakeRosbridge) -> None:
+async def test_publish_reaches_the_robot_and_subscription_delivers_state(
+    fake: FakeRosbridge,
+) -> None:
     """Advertise + publish enables the simulated robot; /robot/state shows it."""
     states: list[dict[str, Any]] = []
     async with client_of(fake) as c:
@@ -75,6 +79,7 @@ async def test_bad_publish_gets_no_answer_at_all(fake: FakeRosbridge) -> None:
 
 async def test_service_success_failure_unknown_and_timeout(fake: FakeRosbridge) -> None:
     """result:false carries the error string; a missing answer is a ServiceTimeout."""
+
     def boom(args: dict[str, Any]) -> dict[str, Any]:
         raise FakeServiceError("solver exploded")
 
@@ -88,7 +93,7 @@ async def test_service_success_failure_unknown_and_timeout(fake: FakeRosbridge) 
         with pytest.raises(ServiceFailed, match="does not exist"):
             await c.call_service("/nope", {}, timeout_s=1)
         fake.never_answer.add("/echo")
-        with pytest.raises(ServiceTimeout, match="0.2 s"):
+        with pytest.raises(ServiceTimeout, match=r"0\.2 s"):
             await c.call_service("/echo", {}, timeout_s=0.2)
         fake.never_answer.clear()
         fake.service_delay_s["/echo"] = 0.1
@@ -110,7 +115,9 @@ async def test_large_messages_arrive_fragmented_and_are_reassembled(fake: FakeRo
     assert np.array_equal(back, img)
 
 
-async def test_drop_reconnects_and_restores_advertisements_subscriptions_and_latches(fake: FakeRosbridge) -> None:
+async def test_drop_reconnects_and_restores_advertisements_subscriptions_and_latches(
+    fake: FakeRosbridge,
+) -> None:
     """After the socket is aborted: reconnect, re-advertise, re-subscribe, re-publish latched."""
     states: list[dict[str, Any]] = []
     links: list[str] = []
@@ -131,7 +138,9 @@ async def test_drop_reconnects_and_restores_advertisements_subscriptions_and_lat
     assert links == ["connected", "disconnected", "connected"]
 
 
-async def test_pending_call_fails_with_connection_lost_and_publish_while_down_raises(fake: FakeRosbridge) -> None:
+async def test_pending_call_fails_with_connection_lost_and_publish_while_down_raises(
+    fake: FakeRosbridge,
+) -> None:
     """A call in flight when the link drops fails at once; publishing while down raises."""
     fake.never_answer.add("*")
     fake.services["/x"] = lambda a: {}

@@ -14,8 +14,14 @@ from drivers.baxter import protocol as P
 def test_frames_carry_op_topic_type_and_id() -> None:
     """Builders produce the spec's field names; ids only where given."""
     adv = P.advertise("/robot/xdisplay", P.IMAGE, latch=True, id_="a1")
-    assert adv == {"op": "advertise", "topic": "/robot/xdisplay", "type": "sensor_msgs/Image",
-                   "latch": True, "queue_size": 1, "id": "a1"}
+    assert adv == {
+        "op": "advertise",
+        "topic": "/robot/xdisplay",
+        "type": "sensor_msgs/Image",
+        "latch": True,
+        "queue_size": 1,
+        "id": "a1",
+    }
     assert "id" not in P.publish("/t", {"data": True})
     sub = P.subscribe("/robot/state", P.ASSEMBLY_STATE, id_="s1", fragment_size=1000)
     assert sub["fragment_size"] == 1000 and sub["throttle_rate"] == 0
@@ -67,7 +73,8 @@ def test_image_round_trip_is_base64_and_lossless() -> None:
 def test_image_from_msg_cuts_row_padding_and_accepts_int_lists() -> None:
     """A padded mono8 image given as an int list decodes to its visible pixels."""
     rows = [[1, 2, 3, 0], [4, 5, 6, 0]]
-    msg = {"height": 2, "width": 3, "step": 4, "encoding": "mono8", "data": sum(rows, [])}
+    data = [v for r in rows for v in r]
+    msg = {"height": 2, "width": 3, "step": 4, "encoding": "mono8", "data": data}
     img, _ = P.image_from_msg(msg)
     assert img.tolist() == [[1, 2, 3], [4, 5, 6]]
     with pytest.raises(P.ProtocolError, match="bytes of data"):
@@ -79,8 +86,11 @@ def test_image_from_msg_cuts_row_padding_and_accepts_int_lists() -> None:
 def test_ik_solutions_read_isvalid_and_base64_result_type() -> None:
     """Invalid entries are None; result_type (uint8[], base64) 0 also means invalid."""
     js = {"name": ["left_s0", "left_s1"], "position": [0.1, 0.2]}
-    values = {"joints": [js, {"name": [], "position": []}, js], "isValid": [True, False, True],
-              "result_type": base64.b64encode(bytes([1, 0, 0])).decode()}
+    values = {
+        "joints": [js, {"name": [], "position": []}, js],
+        "isValid": [True, False, True],
+        "result_type": base64.b64encode(bytes([1, 0, 0])).decode(),
+    }
     assert P.ik_solutions(values) == [{"left_s0": 0.1, "left_s1": 0.2}, None, None]
     with pytest.raises(P.ProtocolError):
         P.ik_solutions({"joints": [js], "isValid": []})
@@ -88,7 +98,9 @@ def test_ik_solutions_read_isvalid_and_base64_result_type() -> None:
 
 def test_assembly_state_describes_estop() -> None:
     """An e-stopped robot cannot move and says why."""
-    st = P.AssemblyState.from_msg({"enabled": False, "stopped": True, "estop_button": 1, "estop_source": 1})
+    st = P.AssemblyState.from_msg(
+        {"enabled": False, "stopped": True, "estop_button": 1, "estop_source": 1}
+    )
     assert not st.can_move and st.estop_pressed
     assert st.describe() == "stopped (e-stop pressed, source user)"
     assert P.AssemblyState(enabled=True).describe() == "enabled"
@@ -107,7 +119,11 @@ def test_gripper_command_args_are_a_json_string() -> None:
 
 def test_joint_command_and_state_match_by_name() -> None:
     """JointCommand is position mode; JointState is read as a name->position map."""
-    assert P.joint_command(["a", "b"], [1, 2]) == {"mode": 1, "command": [1.0, 2.0], "names": ["a", "b"]}
+    assert P.joint_command(["a", "b"], [1, 2]) == {
+        "mode": 1,
+        "command": [1.0, 2.0],
+        "names": ["a", "b"],
+    }
     with pytest.raises(ValueError):
         P.joint_command(["a"], [1, 2])
     assert P.joint_state({"name": ["b", "a"], "position": [2.0, 1.0]}) == {"b": 2.0, "a": 1.0}
