@@ -157,7 +157,8 @@ def evaluate_black(b: int, w: int, k: int, wt: Weights = DEFAULT_WEIGHTS) -> int
     lead = mat_b - mat_w
     if lead and total < 24:
         # The same lead is worth more on an emptier board: trading down wins endgames.
-        score += lead * wt.trade * (24 - total) // (100 * 4)
+        bonus = abs(lead) * wt.trade * (24 - total) // (100 * 4)
+        score += bonus if lead > 0 else -bonus  # symmetric rounding
         if total <= 10:
             # Endgame: the side ahead must go and get the rest, or the 40-move rule draws.
             if lead > 0 and bk and w:
