@@ -31,6 +31,7 @@ from emobot.bus import Bus
 from emobot.clock import RealClock
 from emobot.display import render_face
 from emobot.events import ArmMove, ArmStatus, ArmStep
+from emobot.log import configure
 from emobot.plugin import Context
 from emobot.testing.fake_rosbridge import FakeRosbridge, SimulatedBaxter
 
@@ -142,6 +143,7 @@ def main() -> None:
     parser.add_argument("--faces", type=int, default=20)
     parser.add_argument("--ik", type=int, default=50)
     args = parser.parse_args()
+    configure("console", level="warning")  # logs to stderr: stdout is the JSON
     print(json.dumps(run(args.faces, args.ik), indent=2))
 
 
