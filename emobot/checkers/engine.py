@@ -224,6 +224,8 @@ class Engine:
         self.time_fn = time_fn
         self.tt_max_entries = tt_max_entries
         self._tt: dict[tuple[int, int, int, bool], tuple[int, int, int, bb.RawMove | None]] = {}
+        # Static scores are pure functions of the position: safe to keep across searches.
+        self._eval_cache: dict[tuple[int, int, int, bool], int] = {}
         self._killers: list[list[bb.RawMove | None]] = []
         self._history: dict[tuple[int, int], int] = {}
         self._nodes = 0
@@ -430,20 +432,30 @@ class Engine:
     ) -> int:
         self._tick()
         key = (b, w, k, btm)
-        # A repetition along the path (or of the game's recent history) is a draw.
-        if ply > 1 and key in self._path[:-1]:
+        # A repetition along the path (or of the game's recent history) is a draw. Without
+        # kings every move is irreversible, so only positions with kings can repeat.
+        if k and ply > 1 and key in self._path[:-1]:
             return 0
-        moves = bb.captures(b, w, k, btm)
-        forced = bool(moves)
-        if not forced:
+        forced = bool(bb.jumpers(b, w, k, btm))
+        if forced:
+            moves = bb.captures(b, w, k, btm)
+            if depth < 0:
+                depth = 0
+        else:
             if depth <= 0:
-                s = evaluate_black(b, w, k, self.weights)
-                return s if btm else -s
+                cache = self._eval_cache
+                s = cache.get(key)
+                if s is None:
+                    s = evaluate_black(b, w, k, self.weights)
+                    if not btm:
+                        s = -s
+                    if len(cache) >= self.tt_max_entries:
+                        cache.clear()
+                    cache[key] = s
+                return s
             moves = bb.simple_moves(b, w, k, btm)
             if not moves:
                 return -WIN + ply
-        elif depth < 0:
-            depth = 0
         entry = self._tt.get(key)
         tt_move = None
         if entry is not None:
