@@ -403,16 +403,19 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
 
 
 def _features(top: np.ndarray) -> _Features:
-    flat = top.reshape(-1, top.shape[2]).astype(np.float32)
-    light = flat[_IDX_LIGHT].mean(axis=1)
+    flat = top.reshape(-1, top.shape[2])
+    light = flat[_IDX_LIGHT].mean(axis=1, dtype=np.float32)
     fld, outliers = _fit_light(light)
-    fld = fld.astype(np.float32)[:, None, :]
-    body_px = flat[_IDX_BODY] / fld
+    fld = fld.astype(np.float32)
+    # Means first, then the division: the light field is constant within one square.
+    body_px = flat[_IDX_BODY].astype(np.float32)
+    body_mean = body_px.mean(axis=1)
+    body_std = np.sqrt(np.maximum((body_px * body_px).mean(axis=1) - body_mean**2, 0))
     return _Features(
-        inner=(flat[_IDX_INNER] / fld).mean(axis=1),
-        body=body_px.mean(axis=1),
-        corner=(flat[_IDX_CORNER] / fld).mean(axis=1),
-        body_spread=body_px.std(axis=1).mean(axis=1),
+        inner=flat[_IDX_INNER].mean(axis=1, dtype=np.float32) / fld,
+        body=body_mean / fld,
+        corner=flat[_IDX_CORNER].mean(axis=1, dtype=np.float32) / fld,
+        body_spread=(body_std / fld).mean(axis=1),
         light_outliers=outliers,
     )
 
@@ -505,10 +508,17 @@ class BoardReader:
                  detector: YoloDetector | None = None) -> None:
         self.config = config or BoardReaderConfig()
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.config.marker_dictionary))
-        params = cv2.aruco.DetectorParameters()
-        # Subpixel corners: the homography comes from 16 marker corners.
-        params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        self._aruco = cv2.aruco.ArucoDetector(dictionary, params)
+        # Two passes: one adaptive-threshold window size (about 2.5x faster than OpenCV's
+        # three and enough for the markers in most frames), then the full default set only when
+        # the first pass found too few. Sub-pixel corners in both: the homography comes from
+        # 16 marker corners.
+        fast = cv2.aruco.DetectorParameters()
+        fast.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        fast.adaptiveThreshWinSizeMin = fast.adaptiveThreshWinSizeMax = 7
+        full = cv2.aruco.DetectorParameters()
+        full.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+        self._aruco_passes = (cv2.aruco.ArucoDetector(dictionary, fast),
+                              cv2.aruco.ArucoDetector(dictionary, full))
         self._marker_corners = marker_board_corners(self.config)
         self._refs = {m: _Refs.from_calibration(self.config.calibration, mono=m) for m in (False, True)}
         self._fallback_channel = _contrast_channel(self.config.calibration)
@@ -526,16 +536,22 @@ class BoardReader:
 
     def locate_markers(self, grey: np.ndarray) -> tuple[np.ndarray | None, tuple[int, ...], str]:
         """Board->image homography from the ArUco markers (None when too few are seen)."""
-        corners, ids, _ = self._aruco.detectMarkers(grey)
-        if ids is None:
-            return None, (), "no ArUco markers found"
-        seen: dict[int, list[np.ndarray]] = {}
-        for marker_id, quad in zip(ids.ravel().tolist(), corners, strict=True):
-            if marker_id in self._marker_corners:
-                seen.setdefault(marker_id, []).append(quad.reshape(4, 2))
-        # An id seen twice is ambiguous (a stray printed sheet in view): use neither copy.
-        usable = {k: v[0] for k, v in seen.items() if len(v) == 1}
+        usable: dict[int, np.ndarray] = {}
+        for detector in self._aruco_passes:
+            corners, ids, _ = detector.detectMarkers(grey)
+            if ids is None:
+                continue
+            seen: dict[int, list[np.ndarray]] = {}
+            for marker_id, quad in zip(ids.ravel().tolist(), corners, strict=True):
+                if marker_id in self._marker_corners:
+                    seen.setdefault(marker_id, []).append(quad.reshape(4, 2))
+            # An id seen twice is ambiguous (a stray printed sheet in view): use neither copy.
+            usable = {k: v[0] for k, v in seen.items() if len(v) == 1}
+            if len(usable) >= self.config.min_markers:
+                break
         found = tuple(sorted(usable))
+        if not usable:
+            return None, (), "no ArUco markers found"
         if len(usable) < self.config.min_markers:
             return None, found, (f"{len(usable)} of the board markers "
                                  f"{list(self.config.marker_ids)} found, need {self.config.min_markers}")
