@@ -82,9 +82,9 @@ def run(frames: int = 30, fallback_frames: int = 10, repeats: int = 3, seed: int
         grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
         ms_d, (h, _, _) = _timed(lambda g=grey: reader.locate_markers(g), repeats)
         detect_ms.append(ms_d)
-        refs = reader._refs[False]  # noqa: SLF001 - timing the classifier on its own
-        ms_c, _ = _timed(lambda img=img, h=h: board_mod._classify(  # noqa: SLF001
-            board_mod._features(reader.top_view(img, h)), refs), repeats)  # noqa: SLF001
+        refs = reader._refs[False]
+        ms_c, _ = _timed(lambda img=img, h=h, refs=refs: board_mod._classify(
+            board_mod._features(reader.top_view(img, h)), refs), repeats)
         classify_ms.append(ms_c)
         right += sum(a == b for a, b in zip(reading.pieces or "", p, strict=False))
         total += 32

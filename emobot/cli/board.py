@@ -138,7 +138,8 @@ def _markers(args: argparse.Namespace) -> int:
     cv2.rectangle(sheet, (x0, y0), (x0 + mm(100), y0 + mm(3)), 0, -1)
     for t in range(11):
         x = x0 + mm(10 * t)
-        cv2.line(sheet, (x, y0 - mm(3 if t % 5 == 0 else 1.5)), (x, y0), 0, max(1, round(2 * scale)))
+        tick = mm(3 if t % 5 == 0 else 1.5)
+        cv2.line(sheet, (x, y0 - tick), (x, y0), 0, max(1, round(2 * scale)))
     lines = [f"100 mm (print at 100%)   {cfg.marker_dictionary}, marker side {marker_mm:.1f} mm",
              f"centres {cfg.marker_offset_sq * cfg.square_mm:.1f} mm out from each board corner "
              f"(square {cfg.square_mm:g} mm)"]

@@ -286,7 +286,8 @@ class BoardReading:
         return pieces_to_fen(self.pieces, turn) if self.pieces is not None else None
 
     @classmethod
-    def not_found(cls, detail: str, threshold: float, markers: tuple[int, ...] = ()) -> BoardReading:
+    def not_found(cls, detail: str, threshold: float,
+                  markers: tuple[int, ...] = ()) -> BoardReading:
         return cls(False, None, (0.0,) * 32, None, threshold, None, detail, markers)
 
 
@@ -464,7 +465,8 @@ def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndar
     s = np.clip(s, 0.05, None)
     bg_err = np.linalg.norm(f.corner / s[:, None] - refs.dark, axis=1) / float(
         np.linalg.norm(refs.dark))
-    conf_bg = np.clip(1 - bg_err / 0.35, 0, 1) * np.clip(1 - np.abs(np.log(s)) / math.log(1.8), 0, 1)
+    conf_bg = (np.clip(1 - bg_err / 0.35, 0, 1)
+               * np.clip(1 - np.abs(np.log(s)) / math.log(1.8), 0, 1))
 
     body = f.body / s[:, None]
     inner = f.inner / s[:, None]
@@ -507,7 +509,8 @@ class BoardReader:
     def __init__(self, config: BoardReaderConfig | None = None, *,
                  detector: YoloDetector | None = None) -> None:
         self.config = config or BoardReaderConfig()
-        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.config.marker_dictionary))
+        dictionary = cv2.aruco.getPredefinedDictionary(
+            getattr(cv2.aruco, self.config.marker_dictionary))
         # Two passes: one adaptive-threshold window size (about 2.5x faster than OpenCV's
         # three and enough for the markers in most frames), then the full default set only when
         # the first pass found too few. Sub-pixel corners in both: the homography comes from
@@ -520,7 +523,8 @@ class BoardReader:
         self._aruco_passes = (cv2.aruco.ArucoDetector(dictionary, fast),
                               cv2.aruco.ArucoDetector(dictionary, full))
         self._marker_corners = marker_board_corners(self.config)
-        self._refs = {m: _Refs.from_calibration(self.config.calibration, mono=m) for m in (False, True)}
+        self._refs = {m: _Refs.from_calibration(self.config.calibration, mono=m)
+                      for m in (False, True)}
         self._fallback_channel = _contrast_channel(self.config.calibration)
         self._detector = detector
         if self.config.method == "yolo" and detector is None:
@@ -554,7 +558,8 @@ class BoardReader:
             return None, (), "no ArUco markers found"
         if len(usable) < self.config.min_markers:
             return None, found, (f"{len(usable)} of the board markers "
-                                 f"{list(self.config.marker_ids)} found, need {self.config.min_markers}")
+                                 f"{list(self.config.marker_ids)} found, "
+                                 f"need {self.config.min_markers}")
         src = np.concatenate([self._marker_corners[k] for k in found])
         dst = np.concatenate([usable[k] for k in found]).astype(np.float64)
         homography, _ = cv2.findHomography(src, dst, 0)
@@ -616,7 +621,8 @@ class BoardReader:
     @staticmethod
     def _parity_score(grey: np.ndarray, homography: np.ndarray) -> float:
         """Mean brightness of light-cell corners minus dark-cell corners (>0: parity right)."""
-        top = cv2.warpPerspective(grey, _TOP_SCALE @ np.linalg.inv(homography), (8 * TOP_PX, 8 * TOP_PX))
+        top = cv2.warpPerspective(grey, _TOP_SCALE @ np.linalg.inv(homography),
+                                  (8 * TOP_PX, 8 * TOP_PX))
         flat = top.reshape(-1).astype(np.float32)
         return float(flat[_IDX_LIGHT_CORNER].mean() - flat[_IDX_CORNER].mean())
 

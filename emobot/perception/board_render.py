@@ -52,6 +52,8 @@ class BoardLook:
     king_mark: BGR = DEFAULT_KING_MARK
     border: BGR = (40.0, 75.0, 110.0)  # wood
     table: BGR = (95.0, 95.0, 100.0)
+    #: the user's hand (the "hand" occluder); its brightness varies by +-15% per frame
+    skin: BGR = (105.0, 140.0, 195.0)
     #: frame around the 8x8 squares, holding the markers
     border_sq: float = 1.5
     piece_radius_sq: float = 0.40
@@ -122,7 +124,8 @@ def _texture(look: BoardLook, markers: bool) -> np.ndarray:
     for r in range(8):
         for c in range(8):
             colour = look.light_square if (r + c) % 2 == 0 else look.dark_square
-            tex[o + r * px:o + (r + 1) * px, o + c * px:o + (c + 1) * px] = np.array(colour, np.uint8)
+            cell = np.array(colour, np.uint8)
+            tex[o + r * px:o + (r + 1) * px, o + c * px:o + (c + 1) * px] = cell
     if markers:
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, look.markers_dictionary))
         side = round(look.marker_size_sq * px)
@@ -157,7 +160,8 @@ def _apply_occluder(img: np.ndarray, mask: np.ndarray, colour: tuple[float, floa
         return covered
     pad = 24
     x0, y0 = max(0, x - pad), max(0, y - pad)
-    x1, y1 = min(width, x + w + pad + int(shift[0]) + 1), min(height, y + h + pad + int(shift[1]) + 1)
+    x1 = min(width, x + w + pad + int(shift[0]) + 1)
+    y1 = min(height, y + h + pad + int(shift[1]) + 1)
     roi = mask[y0:y1, x0:x1]
     shadow = cv2.warpAffine(roi, np.array([[1, 0, shift[0]], [0, 1, shift[1]]]), roi.shape[::-1])
     # A soft edge (sigma ~5 px) blurred at quarter resolution: a full-size blur this wide
@@ -217,7 +221,9 @@ def _draw_pieces(tex: np.ndarray, pieces: str, look: BoardLook, rng: np.random.G
         centre = (round((o + (c + 0.5 + jit[i, 0]) * px) * scale),
                   round((o + (r + 0.5 + jit[i, 1]) * px) * scale))
         body = look.black_piece if ch in "bB" else look.white_piece
-        rim = tuple(0.75 * v for v in body) if ch in "wW" else tuple(min(255.0, v + 25) for v in body)
+        # A rim a shade off the body, as turned pieces have.
+        rim = (tuple(0.75 * v for v in body) if ch in "wW"
+               else tuple(min(255.0, v + 25) for v in body))
         cv2.circle(tex, centre, r_piece, rim, -1, cv2.LINE_AA, _SHIFT)
         cv2.circle(tex, centre, r_rim, body, -1, cv2.LINE_AA, _SHIFT)
         if ch in "BW":
@@ -233,7 +239,8 @@ def _ellipse(mask: np.ndarray, centre: np.ndarray, axes: tuple[float, float], an
 
 
 def _occluder_mask(kind: Occluder, rng: np.random.Generator, board_to_image: np.ndarray,
-                   width: int, height: int) -> tuple[np.ndarray, tuple[float, float, float]]:
+                   width: int, height: int, skin: BGR,
+                   ) -> tuple[np.ndarray, tuple[float, float, float]]:
     """The occluder's silhouette (uint8 0/255) and its colour."""
     target_board = rng.uniform(1.0, 7.0, size=2)
     target = cv2.perspectiveTransform(target_board[None, None, :].astype(np.float64),
@@ -254,15 +261,14 @@ def _occluder_mask(kind: Occluder, rng: np.random.Generator, board_to_image: np.
                         target - normal * forearm_w, target + normal * forearm_w])
         cv2.fillConvexPoly(mask, np.round(pts).astype(np.int32), 255)
         _ellipse(mask, target, (1.0 * sq, 0.85 * sq), angle)
-        for k, spread in enumerate((-0.6, -0.2, 0.2, 0.6)):
+        for spread in (-0.6, -0.2, 0.2, 0.6):
             length = (0.9 + 0.25 * (1 - abs(spread))) * sq * rng.uniform(0.9, 1.1)
             base = target + direction * 0.7 * sq + normal * spread * sq
             tip = base + direction * length * 0.5
             _ellipse(mask, tip, (length * 0.55, 0.17 * sq), angle)
-            del k
         thumb = target + normal * 0.9 * sq * rng.choice([-1.0, 1.0])
         _ellipse(mask, thumb, (0.55 * sq, 0.2 * sq), angle + 40)
-        colour = tuple(float(v) for v in np.array([105.0, 140.0, 195.0]) * rng.uniform(0.85, 1.1))
+        colour = tuple(float(v) for v in np.clip(np.array(skin) * rng.uniform(0.85, 1.15), 0, 255))
     else:
         # The robot's arm comes in from the robot's side (top) with a two-finger gripper.
         start = np.array([rng.uniform(0.2, 0.8) * width, -20.0])
@@ -295,7 +301,7 @@ def render_board_scene(
     illumination_gradient: float = 0.25,
     occluder: Occluder | None = None,
     markers: bool = True,
-    config: BoardLook = BoardLook(),  # noqa: B008 - frozen, hashable default
+    config: BoardLook = BoardLook(),
 ) -> RenderedBoard:
     """Render one arm-camera frame and return it with its ground truth.
 
@@ -334,7 +340,7 @@ def render_board_scene(
     if occluder is not None:
         if occluder not in ("hand", "arm"):
             raise ValueError(f"occluder must be None, 'hand' or 'arm', got {occluder!r}")
-        mask, colour = _occluder_mask(occluder, rng, board_to_image, width, height)
+        mask, colour = _occluder_mask(occluder, rng, board_to_image, width, height, look.skin)
         shift = rng.uniform(6, 14, size=2)
         mask_out = _apply_occluder(img, mask, colour, shift)
     if blur > 0:
@@ -369,7 +375,7 @@ def render_board(
     illumination_gradient: float = 0.25,
     occluder: Occluder | None = None,
     markers: bool = True,
-    config: BoardLook = BoardLook(),  # noqa: B008 - frozen, hashable default
+    config: BoardLook = BoardLook(),
 ) -> np.ndarray:
     """Render one arm-camera frame (HxWx3 uint8 BGR); see :func:`render_board_scene`."""
     return render_board_scene(
@@ -386,8 +392,7 @@ def random_position(rng: np.random.Generator, *, kings: float = 0.2) -> str:
     rng.shuffle(free)
     n_black, n_white = (int(x) for x in rng.integers(1, 13, size=2))
     for colour, n in (("b", n_black), ("w", n_white)):
-        placed = 0
-        for sq in list(free):
+        for placed, sq in enumerate(list(free)):
             if placed == n:
                 break
             king = rng.random() < kings
@@ -396,5 +401,4 @@ def random_position(rng: np.random.Generator, *, kings: float = 0.2) -> str:
                 king = True
             cells[sq] = colour.upper() if king else colour
             free.remove(sq)
-            placed += 1
     return "".join(cells)

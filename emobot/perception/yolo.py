@@ -61,7 +61,7 @@ class Letterbox:
 
 def letterbox(image: np.ndarray, size: int = 640, pad_value: int = PAD_VALUE,
               ) -> tuple[np.ndarray, Letterbox]:
-    """Resize keeping the aspect ratio and pad to ``size`` x ``size`` (centred, ultralytics rules)."""
+    """Resize keeping the aspect ratio, pad to ``size`` x ``size`` (centred, as ultralytics)."""
     h, w = image.shape[:2]
     gain = min(size / h, size / w)
     new_w, new_h = round(w * gain), round(h * gain)
@@ -90,7 +90,8 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_threshold: float) -> np.ndarr
     A box is suppressed when its IoU with a kept, higher-scoring box is *above* the threshold.
     """
     order = np.argsort(-scores, kind="stable")
-    areas = np.clip(boxes[:, 2] - boxes[:, 0], 0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
+    widths = np.clip(boxes[:, 2] - boxes[:, 0], 0, None)
+    areas = widths * np.clip(boxes[:, 3] - boxes[:, 1], 0, None)
     keep: list[int] = []
     while order.size:
         i = int(order[0])
@@ -115,7 +116,8 @@ def decode(output: np.ndarray, box: Letterbox, image_shape: tuple[int, ...], *,
         ModelError: the output does not have the YOLOv8 detection layout.
     """
     if output.ndim != 3 or output.shape[0] != 1 or output.shape[1] < 5:
-        raise ModelError(f"expected a YOLOv8 output of shape [1, 4+nc, N], got {list(output.shape)}")
+        raise ModelError(
+            f"expected a YOLOv8 output of shape [1, 4+nc, N], got {list(output.shape)}")
     pred = output[0].T.astype(np.float32)  # (N, 4 + nc)
     scores_all = pred[:, 4:]
     class_id = scores_all.argmax(axis=1)

@@ -85,7 +85,8 @@ class BoardState(Component):
             self._reset()
             return
         try:
-            reading: BoardReading = await self.ctx.clock.run_blocking(self._reader.read, event.image)
+            reading: BoardReading = await self.ctx.clock.run_blocking(
+                self._reader.read, event.image)
         except BoardImageError as err:
             # A bad frame is not worth a crash, nor a log line per frame: once per kind.
             self._reset()
@@ -104,7 +105,8 @@ class BoardState(Component):
             self._count = 0
             self._run_conf = list(reading.confidence)
         self._count += 1
-        self._run_conf = [min(a, b) for a, b in zip(self._run_conf, reading.confidence, strict=True)]
+        self._run_conf = [min(a, b) for a, b in
+                          zip(self._run_conf, reading.confidence, strict=True)]
         if self._count >= self.cfg.stable_frames and reading.pieces != self._last_emitted:
             self._last_emitted = reading.pieces
             self.ctx.emit(BoardObserved, pieces=reading.pieces, confidence=tuple(self._run_conf),

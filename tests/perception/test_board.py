@@ -128,6 +128,22 @@ def test_occluded_start_position_is_not_confident(reader):
         assert reading.unsure_squares
 
 
+@pytest.mark.parametrize("skin", [(105.0, 140.0, 195.0), (55.0, 70.0, 105.0), (40.0, 45.0, 60.0)])
+def test_hands_of_any_skin_tone_are_not_read_as_pieces(reader, skin):
+    """Light, brown and very dark hands over the board: never a confident wrong square."""
+    look = BoardLook(skin=skin)
+    rng = np.random.default_rng(int(sum(skin)))
+    for _ in range(6):
+        pieces = random_position(rng)
+        scene = render_board_scene(pieces, rng=rng, occluder="hand", config=look)
+        reading = reader.read(scene.image)
+        assert reading.pieces is not None
+        for s in range(32):
+            if reading.confidence[s] >= reading.threshold:
+                assert reading.pieces[s] == pieces[s], (skin, s + 1)
+        assert not reading.confident
+
+
 def test_grey_image_is_handled(reader):
     """A mono8 frame (HxW) or HxWx1 is read without error; confident squares are right."""
     rng = np.random.default_rng(3)
@@ -258,7 +274,7 @@ def test_calibration_round_trips_through_dict_and_toml():
     assert Calibration.from_dict(cal.to_dict()) == cal
     table = tomllib.loads(cal.to_toml())["interpreters"]["board_state"]["calibration"]
     assert Calibration.from_dict(table) == cal
-    with pytest.raises(ValueError, match="0..255"):
+    with pytest.raises(ValueError, match=r"0\.\.255"):
         Calibration(dark_square=(10.0, 20.0, 300.0))
 
 

@@ -128,7 +128,8 @@ def test_calibrate_errors_exit_2(photos, tmp_path, capsys):
 def test_calibration_text_edit_keeps_everything_else():
     section = "[interpreters.board_state.calibration]\nlight_square = [1.0, 2.0, 3.0]\n"
     text = ('[interpreters.board_state]\ncalibration = { light_square = [9, 9, 9] }\n'
-            'camera = "arm"\n\n[interpreters.board_state.calibration]\nold = 1\n\n[session]\nx = 1\n')
+            'camera = "arm"\n\n[interpreters.board_state.calibration]\nold = 1\n\n'
+            '[session]\nx = 1\n')
     new = replace_calibration_text(text, section)
     data = tomllib.loads(new)
     assert data["interpreters"]["board_state"] == {
