@@ -41,7 +41,10 @@ from emobot.plugin import Context
 from emobot.testing.mosquitto import Mosquitto, MqttUser
 
 BASE = "emobot/bench"
-USERS = (MqttUser("bridge", "pw", ("readwrite emobot/#",)), MqttUser("viewer", "pw", ("read emobot/#",)))
+USERS = (
+    MqttUser("bridge", "pw", ("readwrite emobot/#",)),
+    MqttUser("viewer", "pw", ("read emobot/#",)),
+)
 
 
 def _pct(values: list[float]) -> dict[str, float]:
@@ -51,15 +54,39 @@ def _pct(values: list[float]) -> dict[str, float]:
 
 
 def _transition(i: int) -> Transition:
-    return Transition(t_ns=i, source="bench", event_id=f"bench#{i}", subject="P01", game_id=0, step=i,
-                      state=0, action=0, reward=0.0, next_state=0, terminal=False, behaviour_prob=1 / 9,
-                      level=3, game_score=0, fe_score=0, n_scr=0)
+    return Transition(
+        t_ns=i,
+        source="bench",
+        event_id=f"bench#{i}",
+        subject="P01",
+        game_id=0,
+        step=i,
+        state=0,
+        action=0,
+        reward=0.0,
+        next_state=0,
+        terminal=False,
+        behaviour_prob=1 / 9,
+        level=3,
+        game_score=0,
+        fe_score=0,
+        n_scr=0,
+    )
 
 
 async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> dict[str, Any]:
-    cfg = MqttConfig(host="127.0.0.1", port=broker.port, station="bench", username="bridge", password="pw",
-                     tcp_nodelay=nodelay, kinds=("eda_sample", "transition"), max_inflight=32,
-                     outbox_size=max(n_tp, 10), sensor_outbox_size=max(n_tp, 10))
+    cfg = MqttConfig(
+        host="127.0.0.1",
+        port=broker.port,
+        station="bench",
+        username="bridge",
+        password="pw",
+        tcp_nodelay=nodelay,
+        kinds=("eda_sample", "transition"),
+        max_inflight=32,
+        outbox_size=max(n_tp, 10),
+        sensor_outbox_size=max(n_tp, 10),
+    )
     out: dict[str, Any] = {}
 
     # 1. publish -> PUBACK with a client configured as the bridge configures its own.
@@ -74,15 +101,18 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
 
     # 2./3. through the bridge, observed by a subscriber with the same socket setting.
     bus = Bus()
-    bridge = MqttBridge(cfg, Context(bus=bus, clock=RealClock(), name="mqtt", source="drivers.mqtt"))
+    bridge = MqttBridge(
+        cfg, Context(bus=bus, clock=RealClock(), name="mqtt", source="drivers.mqtt")
+    )
     runner = asyncio.create_task(bridge.run())
     received: dict[str, float] = {}
     counts = {"eda": 0, "tr": 0}
     arrived = asyncio.Event()
     sock_opt = [(6, 1, 1 if nodelay else 0)]  # IPPROTO_TCP, TCP_NODELAY
     try:
-        async with aiomqtt.Client("127.0.0.1", broker.port, username="viewer", password="pw",
-                                  socket_options=sock_opt) as sub:
+        async with aiomqtt.Client(
+            "127.0.0.1", broker.port, username="viewer", password="pw", socket_options=sock_opt
+        ) as sub:
             await sub.subscribe(f"{BASE}/#", qos=1)
 
             async def collect() -> None:
@@ -90,8 +120,11 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
                     topic = str(m.topic)
                     if topic.endswith("/transition"):
                         counts["tr"] += 1
-                        received[bytes(m.payload).split(b'"event_id":"', 1)[1].split(b'"', 1)[0].decode()] = (  # type: ignore[arg-type]
-                            time.perf_counter())
+                        received[
+                            bytes(m.payload).split(b'"event_id":"', 1)[1].split(b'"', 1)[0].decode()
+                        ] = (  # type: ignore[arg-type]
+                            time.perf_counter()
+                        )
                         arrived.set()
                     elif topic.endswith("/eda_sample"):
                         counts["eda"] += 1
@@ -116,7 +149,9 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
                 ev = _transition(1_000_000 + i)
                 arrived.clear()
                 t0 = time.perf_counter()
-                await bridge.handle(EdaSample(t_ns=i, source="bench", event_id=f"pre#{i}", value_us=1.0))
+                await bridge.handle(
+                    EdaSample(t_ns=i, source="bench", event_id=f"pre#{i}", value_us=1.0)
+                )
                 await bridge.handle(ev)
                 await asyncio.wait_for(arrived.wait(), 5)
                 lat.append((received[ev.event_id] - t0) * 1e3)
@@ -124,7 +159,11 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
             out["e2e_burst_ms"] = _pct(lat)
 
             for kind, make, key in (
-                ("qos0", lambda i: EdaSample(t_ns=i, source="bench", event_id=f"eda#{i}", value_us=1.0), "eda"),
+                (
+                    "qos0",
+                    lambda i: EdaSample(t_ns=i, source="bench", event_id=f"eda#{i}", value_us=1.0),
+                    "eda",
+                ),
                 ("qos1", lambda i: _transition(10_000_000 + i), "tr"),
             ):
                 start_count = counts[key]
@@ -144,30 +183,44 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
     finally:
         runner.cancel()
         await asyncio.gather(runner, return_exceptions=True)
-    out["bridge_stats"] = {k: v for k, v in bridge.stats.items() if k.startswith(("dropped", "resent"))}
+    out["bridge_stats"] = {
+        k: v for k, v in bridge.stats.items() if k.startswith(("dropped", "resent"))
+    }
     return out
 
 
 def run(n_rtt: int = 200, n_tp: int = 5000, n_rtt_baseline: int = 40) -> dict[str, Any]:
     """Both configurations (see the module docstring); returns the JSON-able results."""
-    results: dict[str, Any] = {"broker": "mosquitto (local, loopback)", "payload": "event JSON (~300 B)"}
+    results: dict[str, Any] = {
+        "broker": "mosquitto (local, loopback)",
+        "payload": "event JSON (~300 B)",
+    }
     for name, nodelay, n in (("nodelay", True, n_rtt), ("baseline", False, n_rtt_baseline)):
         with tempfile.TemporaryDirectory(prefix="emobot-bench-mqtt-") as tmp:
             # No cap on the subscriber's queue: the broker's default (1000 QoS 1 messages per
             # client) would drop messages the bench subscriber has not read yet.
-            broker = Mosquitto(Path(tmp), USERS, tcp_nodelay=nodelay, persistence=False,
-                               extra_config=("max_queued_messages 0",))
+            broker = Mosquitto(
+                Path(tmp),
+                USERS,
+                tcp_nodelay=nodelay,
+                persistence=False,
+                extra_config=("max_queued_messages 0",),
+            )
             broker.start()
             try:
-                results[name] = asyncio.run(_measure(broker, nodelay, n, n_tp if nodelay else n_tp // 5))
+                results[name] = asyncio.run(
+                    _measure(broker, nodelay, n, n_tp if nodelay else n_tp // 5)
+                )
             finally:
                 broker.stop()
     try:
-        results["speedup_puback_p50"] = round(results["baseline"]["puback_ms"]["p50"]
-                                              / results["nodelay"]["puback_ms"]["p50"], 1)
+        results["speedup_puback_p50"] = round(
+            results["baseline"]["puback_ms"]["p50"] / results["nodelay"]["puback_ms"]["p50"], 1
+        )
         for key in ("e2e_qos1_ms", "e2e_burst_ms"):
-            results[f"speedup_{key[:-3]}_p50"] = round(results["baseline"][key]["p50"]
-                                                       / results["nodelay"][key]["p50"], 1)
+            results[f"speedup_{key[:-3]}_p50"] = round(
+                results["baseline"][key]["p50"] / results["nodelay"][key]["p50"], 1
+            )
     except (KeyError, ZeroDivisionError):
         pass
     return results

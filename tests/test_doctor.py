@@ -34,8 +34,12 @@ broker = mosquitto_fixture(MqttUser("bridge", "bridge-pw", ("write emobot/#",)))
 
 def tiny_onnx(path: Path) -> Path:
     node = helper.make_node("Identity", ["input"], ["output"])
-    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 3])],
-                              [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 3])])
+    graph = helper.make_graph(
+        [node],
+        "g",
+        [helper.make_tensor_value_info("input", TensorProto.FLOAT, [1, 3])],
+        [helper.make_tensor_value_info("output", TensorProto.FLOAT, [1, 3])],
+    )
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
     model.ir_version = 8
     onnx.save(model, str(path))
@@ -48,13 +52,18 @@ def by_name(results: list, prefix: str):  # type: ignore[no-untyped-def]
 
 async def test_default_sim_config_is_healthy(tmp_path: Path) -> None:
     """The shipped simulator config passes: plugins valid, no model needed, recordings writable."""
-    loaded = parse((REPO / "config.toml").read_text(), overrides={"recording.dir": str(tmp_path / "rec")},
-                   environ={})
+    loaded = parse(
+        (REPO / "config.toml").read_text(),
+        overrides={"recording.dir": str(tmp_path / "rec")},
+        environ={},
+    )
     results = await run_checks(build_checks(loaded, timeout_s=1.0))
     assert [r for r in results if r.status == "FAIL"] == []
     assert by_name(results, "face model").status == "SKIP"
     assert by_name(results, "recordings").status == "OK"
-    assert not [r for r in results if r.name.startswith(("ble", "camera", "rosbridge", "broker", "clock"))]
+    assert not [
+        r for r in results if r.name.startswith(("ble", "camera", "rosbridge", "broker", "clock"))
+    ]
 
 
 async def test_only_configured_devices_are_checked_with_their_options(tmp_path: Path) -> None:
@@ -66,7 +75,7 @@ mode = "virtual"
 dir = "{tmp_path}"
 [drivers.arm_camera]
 plugin = "camera"
-source = "{tmp_path / 'missing.avi'}"
+source = "{tmp_path / "missing.avi"}"
 [drivers.head_camera]
 plugin = "camera"
 enabled = false
@@ -122,7 +131,12 @@ async def test_rosbridge_reports_robot_state_and_estop() -> None:
 
 async def test_broker_credentials(broker: Mosquitto) -> None:
     """The broker check connects with the [mqtt] credentials and names bad ones."""
-    section = {"host": "127.0.0.1", "port": broker.port, "username": "bridge", "password": "bridge-pw"}
+    section = {
+        "host": "127.0.0.1",
+        "port": broker.port,
+        "username": "bridge",
+        "password": "bridge-pw",
+    }
     assert (await check_broker(section, 2.0)).status == "OK"
     bad = await check_broker({**section, "password": "nope"}, 2.0)
     assert bad.status == "FAIL" and "mosquitto_passwd" in bad.fix
@@ -134,15 +148,18 @@ async def test_ble_scan_finds_the_e4_by_name_or_address() -> None:
     """With a (fake, at bleak's backend seam) adapter: found by name or address, else FAIL."""
     e4 = FakeE4Peripheral("00:07:80:E4:00:01", "Empatica E4 - A01")
     air = FakeBleAir([e4])
-    found = await check_ble(address=None, name="Empatica E4", adapter=None, scan_s=0.2,
-                            backend=air.scanner_backend)
+    found = await check_ble(
+        address=None, name="Empatica E4", adapter=None, scan_s=0.2, backend=air.scanner_backend
+    )
     assert found.status == "OK" and "00:07:80:E4:00:01" in found.detail
-    by_addr = await check_ble(address="00:07:80:e4:00:01", name="x", adapter=None, scan_s=0.2,
-                              backend=air.scanner_backend)
+    by_addr = await check_ble(
+        address="00:07:80:e4:00:01", name="x", adapter=None, scan_s=0.2, backend=air.scanner_backend
+    )
     assert by_addr.status == "OK"
     e4.in_range = False
-    gone = await check_ble(address=None, name="Empatica E4", adapter=None, scan_s=0.2,
-                           backend=air.scanner_backend)
+    gone = await check_ble(
+        address=None, name="Empatica E4", adapter=None, scan_s=0.2, backend=air.scanner_backend
+    )
     assert gone.status == "FAIL" and "wake the E4" in gone.fix
 
 
@@ -182,8 +199,10 @@ async def test_recordings_dir(tmp_path: Path) -> None:
 def test_cli_exit_code_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """`emobot doctor` exits 1 when a check fails and can print JSON."""
     cfg = tmp_path / "c.toml"
-    cfg.write_text(f'[recording]\ndir = "{tmp_path}"\n[drivers.cam]\nplugin = "camera"\n'
-                   f'source = "{tmp_path / "none.avi"}"\n[clock]\nmode = "real"\n')
+    cfg.write_text(
+        f'[recording]\ndir = "{tmp_path}"\n[drivers.cam]\nplugin = "camera"\n'
+        f'source = "{tmp_path / "none.avi"}"\n[clock]\nmode = "real"\n'
+    )
     assert main(["doctor", "--config", str(cfg), "--timeout", "1", "--json"]) == 1
     rows = json.loads(capsys.readouterr().out)
     assert {r["name"]: r["status"] for r in rows}["camera drivers.cam"] == "FAIL"

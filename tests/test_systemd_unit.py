@@ -92,10 +92,15 @@ def test_watchdog_matches_the_runtime_ping_interval(unit: dict[str, dict[str, li
     assert loaded.settings.clock.mode == "real"
 
 
-def test_runs_as_a_dedicated_user_with_a_state_directory(unit: dict[str, dict[str, list[str]]]) -> None:
+def test_runs_as_a_dedicated_user_with_a_state_directory(
+    unit: dict[str, dict[str, list[str]]],
+) -> None:
     """A non-root user (or DynamicUser) and recordings inside StateDirectory=emobot."""
     service = unit["Service"]
-    assert service.get("DynamicUser", ["no"])[-1] == "yes" or one(unit, "Service", "User") not in ("", "root")
+    assert service.get("DynamicUser", ["no"])[-1] == "yes" or one(unit, "Service", "User") not in (
+        "",
+        "root",
+    )
     assert one(unit, "Service", "StateDirectory") == "emobot"
     env = environment(unit)
     loaded = parse("", environ=env)
@@ -116,9 +121,16 @@ def test_logs_to_the_journal_and_is_hardened(unit: dict[str, dict[str, list[str]
     """JSON logs go to the journal; the usual sandboxing options are on."""
     assert one(unit, "Service", "StandardError") == "journal"
     expected = {
-        "NoNewPrivileges": "yes", "ProtectSystem": "strict", "ProtectHome": "yes", "PrivateTmp": "yes",
-        "ProtectKernelTunables": "yes", "ProtectKernelModules": "yes", "ProtectControlGroups": "yes",
-        "RestrictSUIDSGID": "yes", "LockPersonality": "yes", "DevicePolicy": "closed",
+        "NoNewPrivileges": "yes",
+        "ProtectSystem": "strict",
+        "ProtectHome": "yes",
+        "PrivateTmp": "yes",
+        "ProtectKernelTunables": "yes",
+        "ProtectKernelModules": "yes",
+        "ProtectControlGroups": "yes",
+        "RestrictSUIDSGID": "yes",
+        "LockPersonality": "yes",
+        "DevicePolicy": "closed",
     }
     for key, value in expected.items():
         assert one(unit, "Service", key) == value, key
@@ -134,6 +146,8 @@ def test_systemd_analyze_accepts_the_unit(tmp_path: Path) -> None:
     text = UNIT.read_text().replace("/opt/emobot/.venv/bin/emobot", str(exe))
     copy = tmp_path / "emobot.service"
     copy.write_text(text)
-    proc = subprocess.run(["systemd-analyze", "verify", str(copy)], capture_output=True, text=True, timeout=30)
+    proc = subprocess.run(
+        ["systemd-analyze", "verify", str(copy)], capture_output=True, text=True, timeout=30
+    )
     problems = [ln for ln in (proc.stdout + proc.stderr).splitlines() if str(copy) in ln]
     assert problems == [], problems

@@ -43,7 +43,7 @@ from typing import Any, ClassVar, Literal
 import aiomqtt
 from pydantic import Field, field_validator, model_validator
 
-from drivers.mqtt.outbox import OutMessage, Outbox
+from drivers.mqtt.outbox import Outbox, OutMessage
 from drivers.mqtt.protocol import (
     COMMANDS,
     STATUS_OFFLINE,
@@ -129,7 +129,10 @@ class MqttConfig(PluginConfig):
     def _known_kinds(cls, value: tuple[str, ...]) -> tuple[str, ...]:
         unknown = [k for k in value if k not in EVENT_TYPES]
         if unknown:
-            raise ValueError(f"unknown event kind(s) {', '.join(unknown)} (known: {', '.join(sorted(EVENT_TYPES))})")
+            raise ValueError(
+                f"unknown event kind(s) {', '.join(unknown)} "
+                f"(known: {', '.join(sorted(EVENT_TYPES))})"
+            )
         return value
 
     @model_validator(mode="after")
@@ -155,7 +158,9 @@ def make_tls_context(cfg: MqttConfig) -> ssl.SSLContext:
     Raises:
         OSError: a certificate or key file cannot be read (ssl.SSLError is an OSError).
     """
-    context = ssl.create_default_context(ssl.Purpose.SERVER_AUTH, cafile=str(cfg.ca_file) if cfg.ca_file else None)
+    context = ssl.create_default_context(
+        ssl.Purpose.SERVER_AUTH, cafile=str(cfg.ca_file) if cfg.ca_file else None
+    )
     if cfg.cert_file is not None and cfg.key_file is not None:
         context.load_cert_chain(str(cfg.cert_file), str(cfg.key_file))
     if cfg.tls_insecure:
@@ -256,8 +261,13 @@ class MqttBridge(Component):
             # The bridge's own reports while it cannot send: keep only the latest of each, or a
             # long outage would fill the outbox with retry statuses and overflow reports.
             key = f"{kind}:{getattr(event, 'code', '')}"
-        msg = OutMessage(event_topic(self.base, kind), to_json(event).encode(), qos,
-                         event_id=event.event_id, key=key)
+        msg = OutMessage(
+            event_topic(self.base, kind),
+            to_json(event).encode(),
+            qos,
+            event_id=event.event_id,
+            key=key,
+        )
         self._idle.clear()
         dropped = self.outbox.put(msg)
         if dropped is not None and dropped.qos == 1:
@@ -278,16 +288,18 @@ class MqttBridge(Component):
         message = (
             f"MQTT outbox full ({box.qos1_size} QoS 1 messages) while the broker was unreachable: "
             f"{new} more QoS 1 message(s) dropped, {box.dropped_qos1} in total "
-            f"(first {box.first_dropped_qos1}, latest {box.last_dropped_qos1}); they are still in the recording"
+            f"(first {box.first_dropped_qos1}, latest {box.last_dropped_qos1}); "
+            "they are still in the recording"
         )
         self._log.error("driver.mqtt.outbox_overflow", dropped=new, total=box.dropped_qos1)
-        self._emit(Fault, code="mqtt_outbox_overflow", message=message, severity="error", component="mqtt")
+        self._emit(
+            Fault, code="mqtt_outbox_overflow", message=message, severity="error", component="mqtt"
+        )
 
     def _emit(self, cls: type[Event], **fields: Any) -> None:
-        try:
+        # On QueueFull the bus has already published a Fault and logged it.
+        with contextlib.suppress(QueueFull):
             self.ctx.emit(cls, **fields)
-        except QueueFull:
-            pass  # the bus has already published a Fault and logged it
 
     def _status(self, status: str, detail: str = "", attempt: int = 0) -> None:
         self._emit(DriverStatus, driver="mqtt", status=status, detail=detail, attempt=attempt)
@@ -334,9 +346,14 @@ class MqttBridge(Component):
         """Connect, publish, reconnect with jittered backoff; on cancel, flush and say offline."""
         if self.ctx.clock.virtual:
             self._log.error("driver.mqtt.virtual_clock")
-            self._emit(Fault, code="mqtt_needs_real_clock", severity="error", component="mqtt",
-                       message="the MQTT bridge needs clock.mode = 'real' (network timeouts cannot "
-                               "run on virtual time); it is inactive in this run")
+            self._emit(
+                Fault,
+                code="mqtt_needs_real_clock",
+                severity="error",
+                component="mqtt",
+                message="the MQTT bridge needs clock.mode = 'real' (network timeouts cannot "
+                "run on virtual time); it is inactive in this run",
+            )
             self._status("stopped", "inactive on the virtual clock")
             self._kinds = frozenset()  # stop buffering what can never be sent
             return
@@ -355,17 +372,28 @@ class MqttBridge(Component):
                 if self._had_session:
                     attempt = 0  # the last connection worked: start the backoff over
                 attempt += 1
-                delay = min(self.cfg.reconnect_max_s, self.cfg.reconnect_initial_s * 2 ** (attempt - 1))
+                delay = min(
+                    self.cfg.reconnect_max_s, self.cfg.reconnect_initial_s * 2 ** (attempt - 1)
+                )
                 delay = self._rng.uniform(delay / 2, delay)
-                self._status("restarting", f"{reason}; retry in {delay:.2f}s; {self._detail()}", attempt)
+                self._status(
+                    "restarting", f"{reason}; retry in {delay:.2f}s; {self._detail()}", attempt
+                )
                 await self.ctx.clock.sleep(delay)
         finally:
             self._report_drops(force=True)
             lost = self.outbox.pending_qos1 + len(self._inflight)
             if lost:
-                self._log.error("driver.mqtt.unsent_at_stop", qos1=lost, qos0=self.outbox.pending_qos0)
-                self._emit(Fault, code="mqtt_unsent_at_stop", severity="warning", component="mqtt",
-                           message=f"{lost} QoS 1 message(s) not delivered to the broker before stop")
+                self._log.error(
+                    "driver.mqtt.unsent_at_stop", qos1=lost, qos0=self.outbox.pending_qos0
+                )
+                self._emit(
+                    Fault,
+                    code="mqtt_unsent_at_stop",
+                    severity="warning",
+                    component="mqtt",
+                    message=f"{lost} QoS 1 message(s) not delivered to the broker before stop",
+                )
             self._status("stopped", self._detail())
 
     def _on_connection_error(self, err: BaseException) -> str:
@@ -379,8 +407,13 @@ class MqttBridge(Component):
             # Refused credentials or a bad certificate will not fix themselves: tell an operator
             # once per distinct error, not on every retry.
             self._log.error("driver.mqtt.connect_failed", error=text)
-            self._emit(Fault, code="mqtt_connect_failed", severity="error", component="mqtt",
-                       message=f"cannot connect to MQTT broker {self.cfg.host}:{self.cfg.port}: {text}")
+            self._emit(
+                Fault,
+                code="mqtt_connect_failed",
+                severity="error",
+                component="mqtt",
+                message=f"cannot connect to MQTT broker {self.cfg.host}:{self.cfg.port}: {text}",
+            )
         self._last_error = text
         return f"connect failed ({text})"
 
@@ -400,10 +433,17 @@ class MqttBridge(Component):
             self._last_error = None
             self._log.info("driver.mqtt.connected", connections=self.connections)
             try:
-                await client.publish(self.status_topic, STATUS_ONLINE, qos=1, retain=True,
-                                     timeout=self.cfg.ack_timeout_s)
+                await client.publish(
+                    self.status_topic,
+                    STATUS_ONLINE,
+                    qos=1,
+                    retain=True,
+                    timeout=self.cfg.ack_timeout_s,
+                )
                 if self.cfg.accept_commands:
-                    await client.subscribe(command_filter(self.base), qos=1, timeout=self.cfg.ack_timeout_s)
+                    await client.subscribe(
+                        command_filter(self.base), qos=1, timeout=self.cfg.ack_timeout_s
+                    )
                 self._status("running", self._detail())
                 self._report_drops(force=True)
                 async with asyncio.TaskGroup() as tg:
@@ -434,7 +474,9 @@ class MqttBridge(Component):
             if msg.qos == 0:
                 window.release()
                 try:
-                    await client.publish(msg.topic, msg.payload, qos=0, timeout=self.cfg.ack_timeout_s)
+                    await client.publish(
+                        msg.topic, msg.payload, qos=0, timeout=self.cfg.ack_timeout_s
+                    )
                 except BaseException:
                     box.requeue([msg])
                     raise
@@ -443,10 +485,14 @@ class MqttBridge(Component):
             self._inflight[msg.seq] = msg
             tg.create_task(self._publish_qos1(client, msg, window), name="mqtt:publish")
 
-    async def _publish_qos1(self, client: aiomqtt.Client, msg: OutMessage, window: asyncio.Semaphore) -> None:
+    async def _publish_qos1(
+        self, client: aiomqtt.Client, msg: OutMessage, window: asyncio.Semaphore
+    ) -> None:
         try:
             # Returns once the broker's PUBACK is in; until then the message stays in flight.
-            await client.publish(msg.topic, msg.payload, qos=1, retain=msg.retain, timeout=self.cfg.ack_timeout_s)
+            await client.publish(
+                msg.topic, msg.payload, qos=1, retain=msg.retain, timeout=self.cfg.ack_timeout_s
+            )
         finally:
             window.release()
         if self._inflight.pop(msg.seq, None) is not None:
@@ -468,13 +514,25 @@ class MqttBridge(Component):
             return  # deletes a retained message (see drivers.mqtt.protocol); not a command
         try:
             if retained:
-                raise CommandRejected("mqtt_command_refused",
-                                      f"retained message on {topic} refused (commands must not be retained)")
-            cls, fields = parse_command(kind, bytes(raw), allowed=self._allowed, max_bytes=self.cfg.max_command_bytes)
+                raise CommandRejected(
+                    "mqtt_command_refused",
+                    f"retained message on {topic} refused (commands must not be retained)",
+                )
+            cls, fields = parse_command(
+                kind, bytes(raw), allowed=self._allowed, max_bytes=self.cfg.max_command_bytes
+            )
         except CommandRejected as err:
             self.commands_rejected += 1
-            self._log.warning("driver.mqtt.command_rejected", topic=topic, code=err.code, error=str(err))
-            self._emit(Fault, code=err.code, message=f"MQTT {topic}: {err}", severity="warning", component="mqtt")
+            self._log.warning(
+                "driver.mqtt.command_rejected", topic=topic, code=err.code, error=str(err)
+            )
+            self._emit(
+                Fault,
+                code=err.code,
+                message=f"MQTT {topic}: {err}",
+                severity="warning",
+                component="mqtt",
+            )
             return
         self.commands_accepted += 1
         self._log.info("driver.mqtt.command", topic=topic, kind=kind)
@@ -488,8 +546,13 @@ class MqttBridge(Component):
             async with asyncio.timeout(self.cfg.flush_timeout_s):
                 while (msg := box.pop()) is not None:
                     try:
-                        await client.publish(msg.topic, msg.payload, qos=msg.qos, retain=msg.retain,
-                                             timeout=self.cfg.ack_timeout_s)
+                        await client.publish(
+                            msg.topic,
+                            msg.payload,
+                            qos=msg.qos,
+                            retain=msg.retain,
+                            timeout=self.cfg.ack_timeout_s,
+                        )
                     except BaseException:
                         box.requeue([msg])
                         raise
@@ -497,8 +560,13 @@ class MqttBridge(Component):
                         self.acked_qos1 += 1
                     else:
                         self.sent_qos0 += 1
-                await client.publish(self.status_topic, STATUS_OFFLINE, qos=1, retain=True,
-                                     timeout=self.cfg.ack_timeout_s)
+                await client.publish(
+                    self.status_topic,
+                    STATUS_OFFLINE,
+                    qos=1,
+                    retain=True,
+                    timeout=self.cfg.ack_timeout_s,
+                )
         except (TimeoutError, aiomqtt.MqttError, OSError) as err:
             self._log.warning("driver.mqtt.flush_incomplete", error=f"{type(err).__name__}: {err}")
         self._idle.set()

@@ -80,21 +80,32 @@ def parse_command(
             object, or fields the command model refuses (``mqtt_bad_command``).
     """
     if kind not in allowed or kind not in COMMANDS:
-        raise CommandRejected("mqtt_command_refused", f"command kind {kind!r} is not accepted "
-                              f"(accepted: {', '.join(sorted(allowed & COMMANDS.keys())) or 'none'})")
+        raise CommandRejected(
+            "mqtt_command_refused",
+            f"command kind {kind!r} is not accepted "
+            f"(accepted: {', '.join(sorted(allowed & COMMANDS.keys())) or 'none'})",
+        )
     if len(payload) > max_bytes:
-        raise CommandRejected("mqtt_bad_command", f"{kind}: payload of {len(payload)} bytes exceeds {max_bytes}")
+        raise CommandRejected(
+            "mqtt_bad_command", f"{kind}: payload of {len(payload)} bytes exceeds {max_bytes}"
+        )
     try:
         data = json.loads(payload.decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise CommandRejected("mqtt_bad_command", f"{kind}: payload is not JSON: {err}") from None
     if not isinstance(data, dict):
-        raise CommandRejected("mqtt_bad_command", f"{kind}: payload must be a JSON object, got {type(data).__name__}")
+        raise CommandRejected(
+            "mqtt_bad_command", f"{kind}: payload must be a JSON object, got {type(data).__name__}"
+        )
     if data.get("kind", kind) != kind:
-        raise CommandRejected("mqtt_bad_command", f"{kind}: payload kind {data['kind']!r} does not match the topic")
+        raise CommandRejected(
+            "mqtt_bad_command", f"{kind}: payload kind {data['kind']!r} does not match the topic"
+        )
     stamped = sorted(_STAMPED & data.keys())
     if stamped:
-        raise CommandRejected("mqtt_bad_command", f"{kind}: field(s) {', '.join(stamped)} are set by the bridge")
+        raise CommandRejected(
+            "mqtt_bad_command", f"{kind}: field(s) {', '.join(stamped)} are set by the bridge"
+        )
     data.pop("kind", None)
     cls = COMMANDS[kind]
     try:

@@ -20,11 +20,21 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "when anything failed.",
     )
     add_config_option(p)
-    p.add_argument("--timeout", type=float, default=5.0, metavar="S",
-                   help="seconds each device check may take (default 5)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="seconds each device check may take (default 5)",
+    )
     p.add_argument("--json", action="store_true", help="print the results as JSON")
-    p.add_argument("--only", action="append", default=[], metavar="WORD",
-                   help="run only checks whose name contains WORD (repeatable), e.g. --only camera")
+    p.add_argument(
+        "--only",
+        action="append",
+        default=[],
+        metavar="WORD",
+        help="run only checks whose name contains WORD (repeatable), e.g. --only camera",
+    )
     p.set_defaults(func=_run)
 
 

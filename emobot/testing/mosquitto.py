@@ -117,7 +117,14 @@ class Mosquitto:
         passwd.unlink(missing_ok=True)
         for i, user in enumerate(self.users):
             # -c creates the file on the first user; -b takes the password from argv.
-            args = [self._passwd, *(["-c"] if i == 0 else []), "-b", str(passwd), user.name, user.password]
+            args = [
+                self._passwd,
+                *(["-c"] if i == 0 else []),
+                "-b",
+                str(passwd),
+                user.name,
+                user.password,
+            ]
             subprocess.run(args, check=True, capture_output=True, timeout=10)
         if not self.users:
             passwd.write_text("")
@@ -178,12 +185,17 @@ class Mosquitto:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self._proc.poll() is not None:
-                raise RuntimeError(f"mosquitto exited with {self._proc.returncode}:\n{self.log_text()}")
+                raise RuntimeError(
+                    f"mosquitto exited with {self._proc.returncode}:\n{self.log_text()}"
+                )
             if self._listening():
                 return
             time.sleep(0.01)
         self.kill()
-        raise RuntimeError(f"mosquitto did not listen on {self.host}:{self.port} in {timeout_s}s:\n{self.log_text()}")
+        raise RuntimeError(
+            f"mosquitto did not listen on {self.host}:{self.port} in {timeout_s}s:\n"
+            f"{self.log_text()}"
+        )
 
     def _listening(self) -> bool:
         # A log line would be nicer, but a connect is what clients will do anyway.
@@ -277,8 +289,12 @@ class LinkProxy:
             self._tasks.add(task)
             task.add_done_callback(self._tasks.discard)
 
-    async def _pump(self, src: asyncio.StreamReader, dst: asyncio.StreamWriter,
-                    link: tuple[asyncio.StreamWriter, asyncio.StreamWriter]) -> None:
+    async def _pump(
+        self,
+        src: asyncio.StreamReader,
+        dst: asyncio.StreamWriter,
+        link: tuple[asyncio.StreamWriter, asyncio.StreamWriter],
+    ) -> None:
         try:
             while data := await src.read(65536):
                 dst.write(data)
@@ -327,7 +343,9 @@ def running_mosquitto(users: Sequence[MqttUser], **options: Any) -> Iterator[Mos
             broker.stop()
 
 
-def mosquitto_fixture(*users: MqttUser, scope: str = "function", **options: Any) -> Callable[..., Any]:
+def mosquitto_fixture(
+    *users: MqttUser, scope: str = "function", **options: Any
+) -> Callable[..., Any]:
     """A pytest fixture yielding a started :class:`Mosquitto` with ``users`` (see module doc)."""
     import pytest
 

@@ -37,22 +37,40 @@ USERS = (
 )
 broker = mosquitto_fixture(*USERS)
 
-FAST = {"reconnect_initial_s": 0.02, "reconnect_max_s": 0.2, "connect_timeout_s": 2.0,
-        "ack_timeout_s": 2.0, "fault_interval_s": 0.0}
+FAST = {
+    "reconnect_initial_s": 0.02,
+    "reconnect_max_s": 0.2,
+    "connect_timeout_s": 2.0,
+    "ack_timeout_s": 2.0,
+    "fault_interval_s": 0.0,
+}
 
 
 def bridge_config(b: Mosquitto | LinkProxy, **extra: Any) -> dict[str, Any]:
-    return {"host": "127.0.0.1", "port": b.port, "station": STATION, "username": "bridge",
-            "password": "bridge-pw", **FAST, **extra}
+    return {
+        "host": "127.0.0.1",
+        "port": b.port,
+        "station": STATION,
+        "username": "bridge",
+        "password": "bridge-pw",
+        **FAST,
+        **extra,
+    }
 
 
 @contextlib.asynccontextmanager
-async def running_bridge(raw: dict[str, Any]) -> AsyncIterator[tuple[MqttBridge, EventProbe, Context]]:
+async def running_bridge(
+    raw: dict[str, Any],
+) -> AsyncIterator[tuple[MqttBridge, EventProbe, Context]]:
     """The bridge wired as the runtime wires it: its run() task and a dispatch of its queue."""
     bus = Bus()
     probe = EventProbe(bus)
-    bridge = MqttBridge(MqttConfig.model_validate(raw), make_context("mqtt", bus=bus, source="drivers.mqtt"))
-    sub = bus.subscribe(MqttBridge.consumes, maxsize=MqttBridge.queue_size, overflow=MqttBridge.overflow)
+    bridge = MqttBridge(
+        MqttConfig.model_validate(raw), make_context("mqtt", bus=bus, source="drivers.mqtt")
+    )
+    sub = bus.subscribe(
+        MqttBridge.consumes, maxsize=MqttBridge.queue_size, overflow=MqttBridge.overflow
+    )
     feeder = asyncio.create_task(dispatch(sub, bridge.handle, component="mqtt"))
     runner = asyncio.create_task(bridge.run())
     try:
@@ -65,11 +83,14 @@ async def running_bridge(raw: dict[str, Any]) -> AsyncIterator[tuple[MqttBridge,
 
 
 @contextlib.asynccontextmanager
-async def subscriber(b: Mosquitto, topic: str = "emobot/#", *, user: str = "viewer",
-                     **kw: Any) -> AsyncIterator[list[aiomqtt.Message]]:
+async def subscriber(
+    b: Mosquitto, topic: str = "emobot/#", *, user: str = "viewer", **kw: Any
+) -> AsyncIterator[list[aiomqtt.Message]]:
     """A client collecting every message on ``topic`` into a list."""
     got: list[aiomqtt.Message] = []
-    async with aiomqtt.Client("127.0.0.1", b.port, username=user, password=f"{user}-pw", **kw) as client:
+    async with aiomqtt.Client(
+        "127.0.0.1", b.port, username=user, password=f"{user}-pw", **kw
+    ) as client:
         await client.subscribe(topic, qos=1)
 
         async def collect() -> None:
@@ -91,9 +112,22 @@ async def until(pred: Any, timeout_s: float = 5.0) -> None:
 
 
 def transition(ctx: Context, step: int) -> Transition:
-    return ctx.emit(Transition, subject="P01", game_id=0, step=step, state=0, action=4, reward=0.0,
-                    next_state=1, terminal=False, behaviour_prob=1 / 9, level=3, game_score=0,
-                    fe_score=0, n_scr=0)
+    return ctx.emit(
+        Transition,
+        subject="P01",
+        game_id=0,
+        step=step,
+        state=0,
+        action=4,
+        reward=0.0,
+        next_state=1,
+        terminal=False,
+        behaviour_prob=1 / 9,
+        level=3,
+        game_score=0,
+        fe_score=0,
+        n_scr=0,
+    )
 
 
 def payloads(got: list[aiomqtt.Message], topic: str) -> list[bytes]:
@@ -101,15 +135,20 @@ def payloads(got: list[aiomqtt.Message], topic: str) -> list[bytes]:
 
 
 async def test_events_go_out_as_json_with_qos_by_kind(broker: Mosquitto) -> None:
-    """Bridged kinds arrive as event JSON under <prefix>/<station>/<kind>: sensors QoS 0, rest QoS 1."""
+    """Bridged kinds arrive as event JSON on <prefix>/<station>/<kind>; sensors QoS 0, else 1."""
     async with subscriber(broker) as got, running_bridge(bridge_config(broker)) as (bridge, _, ctx):
         await until(lambda: bridge.connected)
         eda = ctx.emit(EdaSample, value_us=0.42)
         tr = transition(ctx, 1)
         fault = ctx.emit(Fault, code="board_mismatch", message="no legal move matches")
         ctx.emit(SessionControl, action="pause")  # bridged (default kinds include commands)
-        await until(lambda: len(payloads(got, f"{BASE}/fault")) >= 1 and len(payloads(got, f"{BASE}/transition")) >= 1
-                    and len(payloads(got, f"{BASE}/eda_sample")) >= 1)
+        await until(
+            lambda: (
+                len(payloads(got, f"{BASE}/fault")) >= 1
+                and len(payloads(got, f"{BASE}/transition")) >= 1
+                and len(payloads(got, f"{BASE}/eda_sample")) >= 1
+            )
+        )
         by_topic = {str(m.topic): m for m in got}
         assert from_json(by_topic[f"{BASE}/eda_sample"].payload) == eda  # type: ignore[arg-type]
         assert from_json(by_topic[f"{BASE}/transition"].payload) == tr  # type: ignore[arg-type]
@@ -118,7 +157,10 @@ async def test_events_go_out_as_json_with_qos_by_kind(broker: Mosquitto) -> None
         assert by_topic[f"{BASE}/transition"].qos == 1
         assert by_topic[f"{BASE}/fault"].qos == 1
         # Kinds not configured stay off the broker.
-    async with subscriber(broker) as got, running_bridge(bridge_config(broker, kinds=["transition"])) as (b2, _, ctx):
+    async with (
+        subscriber(broker) as got,
+        running_bridge(bridge_config(broker, kinds=["transition"])) as (b2, _, ctx),
+    ):
         await until(lambda: b2.connected)
         ctx.emit(EdaSample, value_us=0.1)
         transition(ctx, 2)
@@ -132,7 +174,9 @@ async def test_authentication_is_required(broker: Mosquitto) -> None:
         async with aiomqtt.Client("127.0.0.1", broker.port, timeout=2):
             pass
     async with running_bridge(bridge_config(broker, password="wrong")) as (bridge, probe, _):
-        await until(lambda: len([s for s in probe.of(DriverStatus) if s.status == "restarting"]) >= 3)
+        await until(
+            lambda: len([s for s in probe.of(DriverStatus) if s.status == "restarting"]) >= 3
+        )
         assert not bridge.connected and bridge.connections == 0
     faults = [f for f in probe.of(Fault) if f.code == "mqtt_connect_failed"]
     assert len(faults) == 1, "one Fault per distinct error, not one per retry"
@@ -144,9 +188,13 @@ async def test_acl_is_enforced(broker: Mosquitto) -> None:
     cfg = bridge_config(broker, accept_commands=True)
     async with running_bridge(cfg) as (bridge, probe, _):
         await until(lambda: bridge.connected)
-        async with aiomqtt.Client("127.0.0.1", broker.port, username="viewer", password="viewer-pw") as viewer:
+        async with aiomqtt.Client(
+            "127.0.0.1", broker.port, username="viewer", password="viewer-pw"
+        ) as viewer:
             await viewer.publish(f"{BASE}/cmd/abort", b'{"reason": "viewer"}', qos=1)
-        async with aiomqtt.Client("127.0.0.1", broker.port, username="operator", password="operator-pw") as op:
+        async with aiomqtt.Client(
+            "127.0.0.1", broker.port, username="operator", password="operator-pw"
+        ) as op:
             await op.publish(f"{BASE}/cmd/abort", b'{"reason": "operator"}', qos=1)
         aborts = await probe.wait_for(Abort)
         await asyncio.sleep(0.05)
@@ -160,12 +208,19 @@ async def test_retained_status_and_last_will(broker: Mosquitto) -> None:
     try:
         async with running_bridge(bridge_config(proxy)) as (bridge, _, _ctx):
             await until(lambda: bridge.connected)
-            async with subscriber(broker, f"{BASE}/status") as got:  # joins late: sees the retained value
+            async with subscriber(
+                broker, f"{BASE}/status"
+            ) as got:  # joins late: sees the retained value
                 await until(lambda: payloads(got, f"{BASE}/status") == [b"online"])
                 assert got[0].retain
                 assert proxy.cut() == 1  # no DISCONNECT packet: the broker publishes the will
                 await until(lambda: b"offline" in payloads(got, f"{BASE}/status"))
-                await until(lambda: payloads(got, f"{BASE}/status")[-1:] == [b"online"] and bridge.connections == 2)
+                await until(
+                    lambda: (
+                        payloads(got, f"{BASE}/status")[-1:] == [b"online"]
+                        and bridge.connections == 2
+                    )
+                )
             async with subscriber(broker, f"{BASE}/status") as got:
                 await until(lambda: len(got) >= 1)
                 assert (payloads(got, f"{BASE}/status"), got[0].retain) == ([b"online"], True)
@@ -186,8 +241,15 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
         # A durable subscriber with its own reconnect loop, as a lab dashboard would have. One
         # aiomqtt Client is reused: its queue keeps messages that arrived (and were already
         # acknowledged) just before a disconnect, which a fresh Client would throw away.
-        client = aiomqtt.Client("127.0.0.1", broker.port, username="viewer", password="viewer-pw",
-                                timeout=2, identifier="checker", clean_session=False)
+        client = aiomqtt.Client(
+            "127.0.0.1",
+            broker.port,
+            username="viewer",
+            password="viewer-pw",
+            timeout=2,
+            identifier="checker",
+            clean_session=False,
+        )
         subscribed = False
         while True:
             try:
@@ -213,6 +275,7 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
                 elif step % 20 == 0:
                     await asyncio.sleep(0)
             assert await bridge.wait_idle(10.0), bridge.stats
+
             def missing() -> list[str]:
                 seen = {from_json(m.payload).event_id for m in got}  # type: ignore[arg-type]
                 return [e for e in sent if e not in seen]
@@ -258,15 +321,21 @@ async def test_outbox_overflow_is_counted_and_reported(tmp_path: Path) -> None:
 
 async def test_inbound_commands_whitelisted_and_validated(broker: Mosquitto) -> None:
     """Whitelisted valid commands reach the bus; others become Faults; nothing crashes."""
-    async with aiomqtt.Client("127.0.0.1", broker.port, username="operator", password="operator-pw") as op:
+    async with aiomqtt.Client(
+        "127.0.0.1", broker.port, username="operator", password="operator-pw"
+    ) as op:
         # Retained before the bridge subscribes: it would be replayed on every reconnect.
         await op.publish(f"{BASE}/cmd/session_control", b'{"action": "pause"}', qos=1, retain=True)
     cfg = bridge_config(broker, accept_commands=True, command_kinds=["session_control"])
     async with running_bridge(cfg) as (bridge, probe, _):
         await until(lambda: bridge.connected)
-        async with aiomqtt.Client("127.0.0.1", broker.port, username="operator", password="operator-pw") as op:
+        async with aiomqtt.Client(
+            "127.0.0.1", broker.port, username="operator", password="operator-pw"
+        ) as op:
             await op.publish(f"{BASE}/cmd/session_control", b"", qos=1, retain=True)  # clear it
-            await op.publish(f"{BASE}/cmd/session_control", b'{"action": "set_subject", "subject": "P09"}', qos=1)
+            await op.publish(
+                f"{BASE}/cmd/session_control", b'{"action": "set_subject", "subject": "P09"}', qos=1
+            )
             await op.publish(f"{BASE}/cmd/abort", b"{}", qos=1)  # known, but not in command_kinds
             await op.publish(f"{BASE}/cmd/arm_move", b"{}", qos=1)
             await op.publish(f"{BASE}/cmd/session_control", b'{"action": "dance"}', qos=1)
@@ -274,16 +343,26 @@ async def test_inbound_commands_whitelisted_and_validated(broker: Mosquitto) -> 
             await op.publish(f"{BASE}/cmd/session_control", b'{"action": "resume"}', qos=1)
         await until(lambda: bridge.commands_accepted + bridge.commands_rejected >= 7)
         controls = probe.of(SessionControl)
-        assert [(c.action, c.subject) for c in controls] == [("set_subject", "P09"), ("resume", None)]
+        assert [(c.action, c.subject) for c in controls] == [
+            ("set_subject", "P09"),
+            ("resume", None),
+        ]
         assert not probe.of(Abort)
         codes = sorted(f.code for f in probe.of(Fault) if f.component == "mqtt")
-        assert codes == ["mqtt_bad_command", "mqtt_bad_command", "mqtt_command_refused",
-                         "mqtt_command_refused", "mqtt_command_refused"]
+        assert codes == [
+            "mqtt_bad_command",
+            "mqtt_bad_command",
+            "mqtt_command_refused",
+            "mqtt_command_refused",
+            "mqtt_command_refused",
+        ]
         assert bridge.connected, "bad commands must not cost the connection"
     # Commands off: nothing is subscribed, nothing reaches the bus.
     async with running_bridge(bridge_config(broker)) as (bridge, probe, _):
         await until(lambda: bridge.connected)
-        async with aiomqtt.Client("127.0.0.1", broker.port, username="operator", password="operator-pw") as op:
+        async with aiomqtt.Client(
+            "127.0.0.1", broker.port, username="operator", password="operator-pw"
+        ) as op:
             await op.publish(f"{BASE}/cmd/session_control", b'{"action": "pause"}', qos=1)
         await asyncio.sleep(0.1)
         assert not probe.of(SessionControl) and bridge.commands_rejected == 0
@@ -291,6 +370,10 @@ async def test_inbound_commands_whitelisted_and_validated(broker: Mosquitto) -> 
 
 async def test_conformance(broker: Mosquitto) -> None:
     """The bridge passes the shared component conformance suite against a live broker."""
-    probe = await check_component(MqttBridge, bridge_config(broker), run_for_s=0.3,
-                                  feed=[lambda c: c.make(EdaSample, value_us=1.0)])
+    probe = await check_component(
+        MqttBridge,
+        bridge_config(broker),
+        run_for_s=0.3,
+        feed=[lambda c: c.make(EdaSample, value_us=1.0)],
+    )
     assert any(s.status == "running" for s in probe.of(DriverStatus))

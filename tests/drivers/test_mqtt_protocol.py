@@ -8,7 +8,7 @@ import pytest
 from pydantic import ValidationError
 
 from drivers.mqtt.bridge import MqttBridge, MqttConfig
-from drivers.mqtt.outbox import OutMessage, Outbox
+from drivers.mqtt.outbox import Outbox, OutMessage
 from drivers.mqtt.protocol import (
     CommandRejected,
     base_topic,
@@ -23,8 +23,12 @@ ALLOWED = frozenset({"session_control", "abort"})
 
 def test_parse_command_builds_whitelisted_commands() -> None:
     """A whitelisted kind with valid fields parses into its command class and fields."""
-    cls, fields = parse_command("session_control", b'{"action": "set_subject", "subject": "P07"}',
-                                allowed=ALLOWED, max_bytes=4096)
+    cls, fields = parse_command(
+        "session_control",
+        b'{"action": "set_subject", "subject": "P07"}',
+        allowed=ALLOWED,
+        max_bytes=4096,
+    )
     assert cls is SessionControl
     assert fields == {"action": "set_subject", "subject": "P07"}
     cls, fields = parse_command("abort", b"{}", allowed=ALLOWED, max_bytes=4096)
@@ -40,13 +44,20 @@ def test_parse_command_builds_whitelisted_commands() -> None:
         ("session_control", b"[1, 2]", "mqtt_bad_command", "JSON object"),
         ("session_control", b'{"action": "explode"}', "mqtt_bad_command", "action"),
         ("session_control", b'{"action": "pause", "extra": 1}', "mqtt_bad_command", "extra"),
-        ("session_control", b'{"kind": "abort", "action": "pause"}', "mqtt_bad_command", "does not match"),
+        (
+            "session_control",
+            b'{"kind": "abort", "action": "pause"}',
+            "mqtt_bad_command",
+            "does not match",
+        ),
         ("abort", b'{"source": "me"}', "mqtt_bad_command", "set by the bridge"),
         ("abort", b"\xff\xfe", "mqtt_bad_command", "not JSON"),
         ("abort", b'{"reason": "' + b"x" * 5000 + b'"}', "mqtt_bad_command", "exceeds"),
     ],
 )
-def test_parse_command_rejects_with_a_code(kind: str, payload: bytes, code: str, needle: str) -> None:
+def test_parse_command_rejects_with_a_code(
+    kind: str, payload: bytes, code: str, needle: str
+) -> None:
     """Anything not whitelisted or not valid is rejected with a Fault code and a reason."""
     with pytest.raises(CommandRejected) as info:
         parse_command(kind, payload, allowed=ALLOWED, max_bytes=4096)
