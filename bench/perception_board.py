@@ -5,7 +5,8 @@ Run as a script (prints JSON) or call :func:`run`. OpenCV is pinned to one threa
 interpreter reads frames in one worker thread, and the machine is shared. Frames are rendered
 with perspective, blur, noise and an illumination gradient (seeded). Each frame is timed
 ``repeats`` times and its best time kept (other processes only ever add time); the JSON gives
-the median and 90th percentile over frames.
+the median and 90th percentile over frames, of wall-clock time and of this process's CPU time
+(``cpu_*``: on a loaded machine the steadier of the two).
 
 Measured:
 * ``aruco_ms`` — the whole :meth:`BoardReader.read` with markers in view (target <= 10 ms;
@@ -29,19 +30,35 @@ from typing import Any
 import numpy as np
 
 
-def _timed(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
-    best, out = float("inf"), None
+class _Times(list[float]):
+    """Wall-clock ms per frame, with the process CPU ms of the same calls alongside."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.cpu: list[float] = []
+
+
+def _timed(fn: Callable[[], Any], repeats: int, into: _Times) -> Any:
+    """Run ``fn`` ``repeats`` times; record its best wall and best CPU time into ``into``."""
+    best, best_cpu, out = float("inf"), float("inf"), None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         best = min(best, time.perf_counter() - t0)
-    return best * 1e3, out
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    into.append(best * 1e3)
+    into.cpu.append(best_cpu * 1e3)
+    return out
 
 
-def _stats(ms: list[float]) -> dict[str, float]:
-    ordered = sorted(ms)
-    return {"median": round(statistics.median(ordered), 3),
-            "p90": round(ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))], 3)}
+def _pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return round(ordered[min(len(ordered) - 1, int(q * len(ordered)))], 3)
+
+
+def _stats(ms: _Times) -> dict[str, float]:
+    return {"median": round(statistics.median(ms), 3), "p90": _pct(ms, 0.9),
+            "cpu_median": round(statistics.median(ms.cpu), 3), "cpu_p90": _pct(ms.cpu, 0.9)}
 
 
 def run(frames: int = 30, fallback_frames: int = 10, repeats: int = 3, seed: int = 2026,
@@ -62,39 +79,33 @@ def run(frames: int = 30, fallback_frames: int = 10, repeats: int = 3, seed: int
                 "noise": rng.uniform(2.0, 6.0), "illumination_gradient": rng.uniform(0.1, 0.4)}
 
     positions = [random_position(rng) for _ in range(frames)]
-    render_ms, render_hand_ms, images = [], [], []
+    render_ms, render_hand_ms, images = _Times(), _Times(), []
     for p in positions:
         kw = effects()
         frame_seed = int(rng.integers(1 << 32))
         # A fresh generator per repeat: the same frame each time.
-        ms, img = _timed(lambda p=p, kw=kw, s=frame_seed: render_board(
-            p, rng=np.random.default_rng(s), **kw), repeats)
-        render_ms.append(ms)
-        images.append(img)
-        hand_ms, _ = _timed(lambda p=p, s=frame_seed: render_board(
-            p, rng=np.random.default_rng(s), occluder="hand"), repeats)
-        render_hand_ms.append(hand_ms)
+        images.append(_timed(lambda p=p, kw=kw, s=frame_seed: render_board(
+            p, rng=np.random.default_rng(s), **kw), repeats, render_ms))
+        _timed(lambda p=p, s=frame_seed: render_board(
+            p, rng=np.random.default_rng(s), occluder="hand"), repeats, render_hand_ms)
 
-    aruco_ms, detect_ms, classify_ms, right, total = [], [], [], 0, 0
+    aruco_ms, detect_ms, classify_ms = _Times(), _Times(), _Times()
+    right = total = 0
+    refs = reader._refs[False]  # timing the classifier on its own
     for p, img in zip(positions, images, strict=True):
-        ms, reading = _timed(lambda img=img: reader.read(img), repeats)
-        aruco_ms.append(ms)
+        reading = _timed(lambda img=img: reader.read(img), repeats, aruco_ms)
         grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
-        ms_d, (h, _, _) = _timed(lambda g=grey: reader.locate_markers(g), repeats)
-        detect_ms.append(ms_d)
-        refs = reader._refs[False]
-        ms_c, _ = _timed(lambda img=img, h=h, refs=refs: board_mod._classify(
-            board_mod._features(reader.top_view(img, h)), refs), repeats)
-        classify_ms.append(ms_c)
+        h, _, _ = _timed(lambda g=grey: reader.locate_markers(g), repeats, detect_ms)
+        _timed(lambda img=img, h=h: board_mod._classify(
+            board_mod._features(reader.top_view(img, h)), refs), repeats, classify_ms)
         right += sum(a == b for a, b in zip(reading.pieces or "", p, strict=False))
         total += 32
 
     fb_positions = [random_position(rng) for _ in range(fallback_frames)]
-    fb_ms, fb_found = [], 0
+    fb_ms, fb_found = _Times(), 0
     for p in fb_positions:
         img = render_board(p, rng=rng, markers=False, **effects())
-        ms, reading = _timed(lambda img=img: reader.read(img), repeats)
-        fb_ms.append(ms)
+        reading = _timed(lambda img=img: reader.read(img), repeats, fb_ms)
         fb_found += reading.method == "chessboard"
         right += sum(a == b for a, b in zip(reading.pieces or "", p, strict=False))
         total += 32
