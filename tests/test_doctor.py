@@ -209,3 +209,17 @@ def test_cli_exit_code_and_json(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert main(["doctor", "--config", str(cfg), "--only", "recordings"]) == 0
     assert "recordings" in capsys.readouterr().out
     assert main(["doctor", "--config", str(cfg), "--only", "nothing-like-this"]) == 2
+
+
+async def test_broker_over_tls(tmp_path: Path) -> None:
+    """The broker check speaks TLS with the configured CA."""
+    with Mosquitto(tmp_path, [MqttUser("bridge", "pw")], tls=True) as tls_broker:
+        section = {
+            "host": "127.0.0.1",
+            "port": tls_broker.port,
+            "username": "bridge",
+            "password": "pw",
+            "ca_file": str(tls_broker.ca_file),
+        }
+        res = await check_broker(section, 2.0)
+        assert res.status == "OK" and "(TLS)" in res.detail

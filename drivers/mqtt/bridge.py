@@ -37,6 +37,7 @@ import contextlib
 import random
 import socket
 import ssl
+import traceback
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
@@ -368,6 +369,8 @@ class MqttBridge(Component):
                     leaf = _expected_error(err)
                     if leaf is None:
                         raise  # a bug, not the network: let the runtime restart the driver
+                    if not self._had_session:
+                        _close_orphan_sockets(leaf)
                     reason = self._on_connection_error(leaf)
                 if self._had_session:
                     attempt = 0  # the last connection worked: start the backoff over
@@ -570,6 +573,28 @@ class MqttBridge(Component):
         except (TimeoutError, aiomqtt.MqttError, OSError) as err:
             self._log.warning("driver.mqtt.flush_incomplete", error=f"{type(err).__name__}: {err}")
         self._idle.set()
+
+
+def _close_orphan_sockets(err: BaseException) -> None:
+    """Close sockets left open by a failed connect.
+
+    NB: paho-mqtt 2.x does not close the ``SSLSocket`` of a failed TLS handshake (its
+    ``_ssl_wrap_socket`` lets the exception escape with the socket in a local variable), so a
+    long outage with a bad certificate would pile up file descriptors until the garbage
+    collector runs. The socket is still reachable from the exception's traceback: close it.
+    """
+    seen: set[int] = set()
+    todo: list[BaseException | None] = [err]
+    while todo:
+        exc = todo.pop()
+        if exc is None or id(exc) in seen:
+            continue
+        seen.add(id(exc))
+        todo.extend((exc.__cause__, exc.__context__))
+        for frame, _ in traceback.walk_tb(exc.__traceback__):
+            for value in frame.f_locals.values():
+                if isinstance(value, socket.socket) and value.fileno() != -1:
+                    value.close()
 
 
 def _expected_error(err: BaseException) -> BaseException | None:

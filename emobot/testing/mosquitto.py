@@ -86,6 +86,8 @@ class Mosquitto:
         port: the listener port (default: a free one, kept across restarts).
         tcp_nodelay: ``set_tcp_nodelay`` — off only to measure the Nagle baseline.
         persistence: keep retained messages and durable sessions across a restart.
+        tls: serve TLS only, with a throwaway CA and a server certificate for 127.0.0.1 and
+            localhost made by the ``openssl`` CLI (:attr:`ca_file` is what clients trust).
     """
 
     workdir: Path
@@ -94,6 +96,7 @@ class Mosquitto:
     tcp_nodelay: bool = True
     persistence: bool = True
     host: str = "127.0.0.1"
+    tls: bool = False
     extra_config: tuple[str, ...] = ()
     _proc: subprocess.Popen[bytes] | None = field(default=None, init=False, repr=False)
     _log_file: Any = field(default=None, init=False, repr=False)
@@ -107,6 +110,9 @@ class Mosquitto:
         self._passwd = find_program("mosquitto_passwd")
         self.config_path = self.workdir / "mosquitto.conf"
         self.log_path = self.workdir / "mosquitto.log"
+        self.ca_file: Path | None = None
+        if self.tls:
+            self.ca_file = make_test_certificates(self.workdir)
         self._write_files()
 
     # -- configuration
@@ -138,6 +144,15 @@ class Mosquitto:
             path.chmod(0o600)
         lines = [
             f"listener {self.port} {self.host}",
+            *(
+                [
+                    f"cafile {self.workdir / 'ca.crt'}",
+                    f"certfile {self.workdir / 'server.crt'}",
+                    f"keyfile {self.workdir / 'server.key'}",
+                ]
+                if self.tls
+                else []
+            ),
             "allow_anonymous false",
             f"password_file {passwd}",
             f"acl_file {acl}",
@@ -244,6 +259,43 @@ class Mosquitto:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def make_test_certificates(folder: Path) -> Path:
+    """A throwaway CA and a server certificate for 127.0.0.1/localhost (P-256, 2 days).
+
+    Writes ``ca.crt``, ``ca.key``, ``server.crt``, ``server.key`` into ``folder``; returns the CA
+    certificate path.
+
+    Raises:
+        MosquittoUnavailable: the ``openssl`` program is missing.
+    """
+    openssl = shutil.which("openssl")
+    if openssl is None:
+        raise MosquittoUnavailable("openssl not found: install it (apt-get install openssl)")
+    folder = Path(folder)
+    ec = ["-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes"]
+    ext = folder / "server.ext"
+    ext.write_text(
+        "basicConstraints=critical,CA:FALSE\n"
+        "keyUsage=critical,digitalSignature\n"
+        "extendedKeyUsage=serverAuth\n"
+        "subjectAltName=IP:127.0.0.1,DNS:localhost\n"
+    )
+    steps = [
+        [openssl, "req", "-x509", *ec, "-keyout", "ca.key", "-out", "ca.crt", "-days", "2",
+         "-subj", "/CN=emobot test CA", "-addext", "basicConstraints=critical,CA:TRUE",
+         "-addext", "keyUsage=critical,keyCertSign,cRLSign"],
+        [openssl, "req", *ec, "-keyout", "server.key", "-out", "server.csr",
+         "-subj", "/CN=127.0.0.1"],
+        [openssl, "x509", "-req", "-in", "server.csr", "-CA", "ca.crt", "-CAkey", "ca.key",
+         "-CAcreateserial", "-out", "server.crt", "-days", "2", "-extfile", str(ext)],
+    ]  # fmt: skip
+    for args in steps:
+        subprocess.run(args, cwd=folder, check=True, capture_output=True, timeout=30)
+    for key in ("ca.key", "server.key"):
+        (folder / key).chmod(0o600)
+    return folder / "ca.crt"
 
 
 class LinkProxy:

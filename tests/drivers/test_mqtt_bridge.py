@@ -377,3 +377,22 @@ async def test_conformance(broker: Mosquitto) -> None:
         feed=[lambda c: c.make(EdaSample, value_us=1.0)],
     )
     assert any(s.status == "running" for s in probe.of(DriverStatus))
+
+
+async def test_tls_with_the_configured_ca(tmp_path: Path) -> None:
+    """Over TLS the bridge trusts its ca_file; without it, it reports the bad certificate."""
+    tls_broker = Mosquitto(tmp_path, USERS, tls=True)
+    await asyncio.to_thread(tls_broker.start)
+    try:
+        cfg = bridge_config(tls_broker, ca_file=str(tls_broker.ca_file), kinds=["transition"])
+        async with running_bridge(cfg) as (bridge, _, ctx):
+            await until(lambda: bridge.connected)
+            transition(ctx, 1)
+            await until(lambda: bridge.stats["acked_qos1"] >= 1)
+        async with running_bridge(bridge_config(tls_broker, tls=True)) as (bridge, probe, _):
+            await probe.wait_for(Fault, where=lambda f: f.code == "mqtt_connect_failed")
+            assert not bridge.connected
+        fault = next(f for f in probe.of(Fault) if f.code == "mqtt_connect_failed")
+        assert "certificate" in fault.message.lower()
+    finally:
+        await asyncio.to_thread(tls_broker.stop)
