@@ -26,8 +26,9 @@ The bridge needs a real clock: on the virtual clock its network timeouts would e
 moment the loop goes idle, so it reports a ``Fault`` and stays out of the way.
 
 Verified against a real mosquitto 2.0 (tests/drivers/test_mqtt_bridge.py): authentication,
-ACLs, retained status and will, QoS 1 across a broker restart, the command whitelist.
-TLS is exercised by the test suite only for its configuration handling.
+ACLs, retained status and will, QoS 1 across a broker restart, outbox overflow, the command
+whitelist, TLS with a private CA. Client certificates are configured but not exercised.
+Topics, payloads and a broker set-up: drivers/mqtt/README.md.
 """
 
 from __future__ import annotations
@@ -407,13 +408,17 @@ class MqttBridge(Component):
             self._last_error = None
             return f"connection lost ({text})"
         if text != self._last_error:
-            # Refused credentials or a bad certificate will not fix themselves: tell an operator
-            # once per distinct error, not on every retry.
+            # Tell an operator once per distinct error, not on every retry. Refused credentials
+            # or a bad certificate will not fix themselves (error); an unreachable broker may
+            # just be restarting (warning).
+            refused = isinstance(err, aiomqtt.MqttCodeError | ssl.SSLError) or any(
+                isinstance(e, ssl.SSLError) for e in (err.__cause__, err.__context__)
+            )
             self._log.error("driver.mqtt.connect_failed", error=text)
             self._emit(
                 Fault,
                 code="mqtt_connect_failed",
-                severity="error",
+                severity="error" if refused else "warning",
                 component="mqtt",
                 message=f"cannot connect to MQTT broker {self.cfg.host}:{self.cfg.port}: {text}",
             )

@@ -180,12 +180,21 @@ async def test_authentication_is_required(broker: Mosquitto) -> None:
         assert not bridge.connected and bridge.connections == 0
     faults = [f for f in probe.of(Fault) if f.code == "mqtt_connect_failed"]
     assert len(faults) == 1, "one Fault per distinct error, not one per retry"
-    assert "not authori" in faults[0].message.lower()
+    assert "not authori" in faults[0].message.lower() and faults[0].severity == "error"
 
 
-async def test_acl_is_enforced(broker: Mosquitto) -> None:
-    """A viewer may not send commands: the broker drops them; the operator's arrive."""
-    cfg = bridge_config(broker, accept_commands=True)
+async def test_acl_is_enforced(broker: Mosquitto, tmp_path: Path) -> None:
+    """A viewer may not send commands: the broker drops them; the operator's arrive.
+
+    The bridge reads its password from a file here (as from a systemd credential).
+    """
+    secret = tmp_path / "mqtt-password"
+    secret.write_text("bridge-pw\n")
+    cfg = {
+        **bridge_config(broker, accept_commands=True),
+        "password": None,
+        "password_file": str(secret),
+    }
     async with running_bridge(cfg) as (bridge, probe, _):
         await until(lambda: bridge.connected)
         async with aiomqtt.Client(
@@ -393,6 +402,6 @@ async def test_tls_with_the_configured_ca(tmp_path: Path) -> None:
             await probe.wait_for(Fault, where=lambda f: f.code == "mqtt_connect_failed")
             assert not bridge.connected
         fault = next(f for f in probe.of(Fault) if f.code == "mqtt_connect_failed")
-        assert "certificate" in fault.message.lower()
+        assert "certificate" in fault.message.lower() and fault.severity == "error"
     finally:
         await asyncio.to_thread(tls_broker.stop)
