@@ -366,6 +366,19 @@ _A_LIGHT = _quad_design(LIGHT_CELLS)
 _A_DARK = _quad_design(SQUARE_CELLS)
 
 
+def _light_neighbours() -> np.ndarray:
+    """(32, 4) indices into LIGHT_CELLS of each dark square's edge neighbours (-1: off board)."""
+    index = {(int(r), int(c)): i for i, (r, c) in enumerate(LIGHT_CELLS)}
+    out = np.full((32, 4), -1, dtype=np.int64)
+    for i, (r, c) in enumerate(SQUARE_CELLS):
+        for j, (dr, dc) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1))):
+            out[i, j] = index.get((int(r) + dr, int(c) + dc), -1)
+    return out
+
+
+_LIGHT_NEIGHBOURS = _light_neighbours()
+
+
 @dataclass(frozen=True)
 class _Features:
     """Per dark square colours as ratios to the fitted light-square colour at that square."""
@@ -381,9 +394,14 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
     """Robust quadratic fit of the light-square colours; returns (field at dark squares, outliers).
 
     Light squares covered by a hand or an arm are rejected as outliers (two reweighting
-    passes), so a partial occluder does not bend the illumination model.
+    passes), so a partial occluder does not bend the illumination model. Squares with a
+    channel near saturation are left out from the start: a clipped channel understates the
+    light there, and every ratio taken against it would come out too high.
     """
-    keep = np.ones(len(light), dtype=bool)
+    keep = light.max(axis=1) < 240
+    if keep.sum() < 10:
+        keep = np.ones(len(light), dtype=bool)
+    saturated = ~keep
     coef = None
     for _ in range(3):
         if keep.sum() < 10:
@@ -391,7 +409,7 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
         coef, *_ = np.linalg.lstsq(_A_LIGHT[keep], light[keep], rcond=None)
         pred = _A_LIGHT @ coef
         rel = np.linalg.norm(light - pred, axis=1) / np.maximum(np.linalg.norm(pred, axis=1), 1.0)
-        new_keep = rel < 0.12
+        new_keep = (rel < 0.12) & ~saturated
         if np.array_equal(new_keep, keep):
             break
         keep = new_keep
@@ -400,7 +418,17 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
         # per-square checks decide what is still readable).
         med = np.median(light, axis=0)
         return np.repeat(med[None, :], 32, axis=0), int((~keep).sum())
-    return np.maximum(_A_DARK @ coef, 1.0), int((~keep).sum())
+    fitted = np.maximum(_A_DARK @ coef, 1.0)
+    # Real light is not quadratic (a lamp's cone, a window): where two or more of a square's
+    # edge neighbours are trusted, their mean is the better local estimate (exact for a
+    # linear field); the global fit covers the rest.
+    idx = np.maximum(_LIGHT_NEIGHBOURS, 0)
+    ok = (_LIGHT_NEIGHBOURS >= 0) & keep[idx]
+    count = ok.sum(axis=1)
+    local = (light[idx] * ok[:, :, None]).sum(axis=1)
+    local /= np.maximum(count, 1)[:, None]
+    field = np.where((count >= 2)[:, None], local, fitted)
+    return np.maximum(field, 1.0), int((~keep).sum())
 
 
 def _features(top: np.ndarray) -> _Features:
@@ -408,15 +436,18 @@ def _features(top: np.ndarray) -> _Features:
     light = flat[_IDX_LIGHT].mean(axis=1, dtype=np.float32)
     fld, outliers = _fit_light(light)
     fld = fld.astype(np.float32)
-    # Means first, then the division: the light field is constant within one square.
-    body_px = flat[_IDX_BODY].astype(np.float32)
-    body_mean = body_px.mean(axis=1)
-    body_std = np.sqrt(np.maximum((body_px * body_px).mean(axis=1) - body_mean**2, 0))
+    # Statistics first, then the division: the light field is constant within one square.
+    # Medians for the ring and the corners: a king's mark, a piece's rim or the frame's wood
+    # blurred into the edge of a region must not pull its colour.
+    body_px = flat[_IDX_BODY]
+    body_med = np.median(body_px, axis=1).astype(np.float32)
+    # Spread as the mean absolute deviation from the median (cheap, robust enough).
+    body_dev = np.abs(body_px.astype(np.float32) - body_med[:, None, :]).mean(axis=1)
     return _Features(
         inner=flat[_IDX_INNER].mean(axis=1, dtype=np.float32) / fld,
-        body=body_mean / fld,
-        corner=flat[_IDX_CORNER].mean(axis=1, dtype=np.float32) / fld,
-        body_spread=(body_std / fld).mean(axis=1),
+        body=body_med / fld,
+        corner=np.median(flat[_IDX_CORNER], axis=1).astype(np.float32) / fld,
+        body_spread=(body_dev / fld).mean(axis=1),
         light_outliers=outliers,
     )
 

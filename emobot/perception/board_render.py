@@ -312,8 +312,9 @@ def render_board_scene(
         perspective: 0 looks straight down; 1 is a strongly tilted, rotated camera.
         blur: Gaussian blur sigma in pixels (0: sharp).
         noise: Gaussian sensor noise sigma in grey levels (0: none).
-        illumination_gradient: relative brightness change from the image centre to its edge
-            along a random direction (0: even light; keep below 0.6).
+        illumination_gradient: relative brightness change from the image centre to its
+            brightest corner along a random direction; the darkest corner is then
+            (1 - g) / (1 + g) of the brightest (0: even light; 0.4: about 0.43).
         occluder: ``"hand"`` (the user's, from the bottom) or ``"arm"`` (the robot's gripper,
             from the top) over a random square, with a soft shadow; None for a clear view.
         markers: draw the four ArUco corner markers (False exercises the chessboard fallback).
@@ -350,13 +351,21 @@ def render_board_scene(
     oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, size=2))
     sign = 1 if rng.random() < 0.5 else -1
     if gain > 0:
-        # A linear ramp across the image: 2x2 corner gains, bilinearly stretched (x128 fixed
-        # point, so cv2.multiply stays in uint8 with saturation).
-        ramp = np.array([[-1 - 1j, 1 - 1j], [-1 + 1j, 1 + 1j]])
-        corners = 1.0 + gain * (math.cos(theta) * ramp.real + math.sin(theta) * ramp.imag)
-        light = cv2.resize(np.clip(corners * 128, 0, 255).astype(np.uint8), (width, height),
-                           interpolation=cv2.INTER_LINEAR)
-        img = cv2.multiply(img, cv2.merge([light, light, light]), scale=1 / 128)
+        # A linear ramp along theta, -1 at the darkest image corner and +1 at the brightest,
+        # exposed like an auto-exposing camera: the brightest corner keeps the board's
+        # colours and the rest is darker (a camera does not clip a lamp's gradient). The
+        # gain map is in x255 fixed point so cv2.multiply stays in uint8.
+        # Computed on a 1/8 grid whose samples sit where cv2.resize expects them, so the
+        # bilinear upsampling reproduces the linear ramp exactly (a full-size map costs ~1 ms).
+        c, s_ = math.cos(theta), math.sin(theta)
+        f = 8
+        xs = ((np.arange(-(-width // f)) + 0.5) * f - 0.5) * (2.0 / (width - 1)) - 1.0
+        ys = ((np.arange(-(-height // f)) + 0.5) * f - 0.5) * (2.0 / (height - 1)) - 1.0
+        ramp = np.add.outer(ys * s_, xs * c) / (abs(c) + abs(s_))
+        small = np.clip((1.0 + gain * ramp) * (255.0 / (1.0 + gain)), 0, 255).astype(np.uint8)
+        light = cv2.resize(small, (small.shape[1] * f, small.shape[0] * f),
+                           interpolation=cv2.INTER_LINEAR)[:height, :width]
+        img = cv2.multiply(img, cv2.merge([light, light, light]), scale=1 / 255)
     if noise > 0:
         tile = _noise_tile(height, width, round(float(noise), 2), sign)
         img = cv2.add(img, tile[oy:oy + height, ox:ox + width], dtype=cv2.CV_8U)
