@@ -479,32 +479,29 @@ class MqttBridge(Component):
                     self._idle.set()
                 await box.wait()
                 continue
-            if msg.qos == 0:
-                window.release()
-                try:
-                    await client.publish(
-                        msg.topic, msg.payload, qos=0, timeout=self.cfg.ack_timeout_s
-                    )
-                except BaseException:
-                    box.requeue([msg])
-                    raise
-                self.sent_qos0 += 1
-                continue
+            # Both QoS go through the window: QoS 1 stays in flight until its PUBACK, QoS 0
+            # until paho has written it to the socket.
             self._inflight[msg.seq] = msg
-            tg.create_task(self._publish_qos1(client, msg, window), name="mqtt:publish")
+            tg.create_task(self._publish(client, msg, window), name="mqtt:publish")
 
-    async def _publish_qos1(
+    async def _publish(
         self, client: aiomqtt.Client, msg: OutMessage, window: asyncio.Semaphore
     ) -> None:
         try:
-            # Returns once the broker's PUBACK is in; until then the message stays in flight.
             await client.publish(
-                msg.topic, msg.payload, qos=1, retain=msg.retain, timeout=self.cfg.ack_timeout_s
+                msg.topic,
+                msg.payload,
+                qos=msg.qos,
+                retain=msg.retain,
+                timeout=self.cfg.ack_timeout_s,
             )
         finally:
             window.release()
         if self._inflight.pop(msg.seq, None) is not None:
-            self.acked_qos1 += 1
+            if msg.qos:
+                self.acked_qos1 += 1
+            else:
+                self.sent_qos0 += 1
         if not self._inflight and not len(self.outbox):
             self._idle.set()
 
