@@ -746,7 +746,7 @@ class BoardReader:
         fld, outliers = _fit_light(light_px)
         if outliers > 4:
             raise CalibrationError(f"{outliers} light squares look unlike the others: is something "
-                                   "covering the board?")
+                                   "covering the board, or is the photo overexposed?")
         ratio_body = (flat[_IDX_BODY] / fld[:, None, :]).mean(axis=1)
         ratio_corner = (flat[_IDX_CORNER] / fld[:, None, :]).mean(axis=1)
         groups = {"black_piece": ratio_body[:12], "white_piece": ratio_body[20:],

@@ -5,7 +5,8 @@ tests use it as their ground truth. Everything random is drawn from the ``rng`` 
 fixed order, so the same generator state gives the same image. The static parts (board,
 markers, the noise tile) are cached per :class:`BoardLook`.
 
-Typical cost on one core: 2-4 ms per 640x480 frame with every effect on.
+Typical cost on one core: about 5 ms per 640x480 frame with every effect on, 6-7 ms with an
+occluder (``bench/perception_board.py``).
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ class BoardLook:
     king_radius_sq: float = 0.17
     #: pieces are placed by hand: uniform offset up to this, per axis
     piece_jitter_sq: float = 0.04
-    markers_dictionary: str = DEFAULT_MARKER_DICTIONARY
+    marker_dictionary: str = DEFAULT_MARKER_DICTIONARY
     marker_ids: tuple[int, int, int, int] = DEFAULT_MARKER_IDS
     marker_size_sq: float = DEFAULT_MARKER_SIZE_SQ
     marker_offset_sq: float = DEFAULT_MARKER_OFFSET_SQ
@@ -77,7 +78,7 @@ class BoardLook:
     def reader_config(self, **overrides: object) -> BoardReaderConfig:
         """A :class:`BoardReaderConfig` matching this look's markers and colours."""
         fields: dict[str, object] = {
-            "marker_dictionary": self.markers_dictionary, "marker_ids": self.marker_ids,
+            "marker_dictionary": self.marker_dictionary, "marker_ids": self.marker_ids,
             "marker_size_sq": self.marker_size_sq, "marker_offset_sq": self.marker_offset_sq,
             "calibration": self.calibration()}
         fields.update(overrides)
@@ -127,7 +128,7 @@ def _texture(look: BoardLook, markers: bool) -> np.ndarray:
             cell = np.array(colour, np.uint8)
             tex[o + r * px:o + (r + 1) * px, o + c * px:o + (c + 1) * px] = cell
     if markers:
-        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, look.markers_dictionary))
+        dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, look.marker_dictionary))
         side = round(look.marker_size_sq * px)
         quiet = max(2, round(0.15 * px))
         off = look.marker_offset_sq
