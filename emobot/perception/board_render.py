@@ -303,6 +303,7 @@ def render_board_scene(
     occluder: Occluder | None = None,
     markers: bool = True,
     config: BoardLook = BoardLook(),
+    pose_seed: int | None = None,
 ) -> RenderedBoard:
     """Render one arm-camera frame and return it with its ground truth.
 
@@ -320,6 +321,8 @@ def render_board_scene(
             from the top) over a random square, with a soft shadow; None for a clear view.
         markers: draw the four ArUco corner markers (False exercises the chessboard fallback).
         config: colours and geometry (:class:`BoardLook`).
+        pose_seed: pin the camera pose: drawn from this seed instead of ``rng``, so a fixed
+            camera sees the same board pose in every frame (None: a new pose per frame).
 
     Raises:
         ValueError: ``pieces`` is not a 32-character ``.bBwW`` string or a size is too small.
@@ -330,7 +333,8 @@ def render_board_scene(
     look = config
     tex = _texture(look, markers).copy()
     _draw_pieces(tex, pieces, look, rng)
-    tex_to_image = _camera(look, rng, width, height, float(np.clip(perspective, 0.0, 1.0)))
+    pose_rng = rng if pose_seed is None else np.random.default_rng(pose_seed)
+    tex_to_image = _camera(look, pose_rng, width, height, float(np.clip(perspective, 0.0, 1.0)))
     offset = np.array([[1, 0, look.border_sq], [0, 1, look.border_sq], [0, 0, 1.0]])
     board_to_image = tex_to_image @ np.diag([look.texture_px, look.texture_px, 1.0]) @ offset
     board_to_image /= board_to_image[2, 2]
@@ -386,12 +390,13 @@ def render_board(
     occluder: Occluder | None = None,
     markers: bool = True,
     config: BoardLook = BoardLook(),
+    pose_seed: int | None = None,
 ) -> np.ndarray:
     """Render one arm-camera frame (HxWx3 uint8 BGR); see :func:`render_board_scene`."""
     return render_board_scene(
         pieces, rng=rng, width=width, height=height, perspective=perspective, blur=blur,
         noise=noise, illumination_gradient=illumination_gradient, occluder=occluder,
-        markers=markers, config=config).image
+        markers=markers, config=config, pose_seed=pose_seed).image
 
 
 def random_position(rng: np.random.Generator, *, kings: float = 0.2) -> str:

@@ -70,6 +70,15 @@ def test_renderer_is_deterministic_for_a_generator_state():
     assert not np.array_equal(a, c)
 
 
+def test_pose_seed_pins_the_camera():
+    """A fixed camera: the same board pose under different light, noise and pieces."""
+    a = render_board_scene(START_PIECES, rng=np.random.default_rng(1), pose_seed=9)
+    b = render_board_scene("." * 32, rng=np.random.default_rng(2), pose_seed=9)
+    c = render_board_scene(START_PIECES, rng=np.random.default_rng(1))
+    assert np.allclose(a.homography, b.homography)
+    assert not np.allclose(a.homography, c.homography)
+
+
 def test_renderer_refuses_a_bad_position():
     with pytest.raises(ValueError, match="32 characters"):
         render_board("x" * 32, rng=np.random.default_rng(0))
