@@ -228,6 +228,18 @@ def test_chessboard_fallback_reads_boards_without_markers(reader):
         assert reading.confident, (i, reading.unsure_squares)
 
 
+def test_chessboard_fallback_with_a_hand_is_never_confidently_wrong(reader):
+    rng = np.random.default_rng(78)
+    for _ in range(6):
+        pieces = random_position(rng)
+        reading = reader.read(render_board(pieces, rng=rng, markers=False, occluder="hand"))
+        assert not reading.confident
+        if reading.pieces is not None:
+            for s in range(32):
+                if reading.confidence[s] >= reading.threshold:
+                    assert reading.pieces[s] == pieces[s]
+
+
 def test_chessboard_orientation_comes_from_black_edge():
     """With Black's side configured at the image bottom, the reading is the board turned 180°."""
     rng = np.random.default_rng(12)

@@ -114,6 +114,19 @@ async def test_other_cameras_and_bad_frames_are_ignored(frames):
     assert len(probe.of(BoardObserved)) == 1
 
 
+async def test_on_the_virtual_clock_reads_inline(frames):
+    """Virtual time: reading runs inline (deterministic) and stamps the clock's time."""
+    from emobot.clock import VirtualClock
+
+    ctx = make_context("board_state", clock=VirtualClock(start_ns=5_000))
+    probe = EventProbe(ctx.bus, BoardObserved)
+    comp = _component(ctx, stable_frames=2)
+    for i in range(2):
+        await comp.handle(_frame(ctx, i, frames["moved"][i]))
+    (event,) = probe.of(BoardObserved)
+    assert event.pieces == AFTER_11_15 and event.t_ns == 5_000
+
+
 async def test_configured_camera_name(frames):
     ctx = make_context("board_state")
     probe = EventProbe(ctx.bus, BoardObserved)
