@@ -435,7 +435,9 @@ class MqttBridge(Component):
         self._had_session = False
         will = aiomqtt.Will(self.status_topic, STATUS_OFFLINE, qos=1, retain=True)
         client = make_client(self.cfg, will=will)
-        async with client:
+        await self._connect(client)
+        async with contextlib.AsyncExitStack() as stack:
+            stack.push_async_exit(client)  # connected: disconnect on the way out
             self.connected = self._had_session = True
             self.connections += 1
             self._last_error = None
@@ -454,9 +456,19 @@ class MqttBridge(Component):
                     )
                 self._status("running", self._detail())
                 self._report_drops(force=True)
-                async with asyncio.TaskGroup() as tg:
-                    tg.create_task(self._receive(client), name="mqtt:receive")
-                    tg.create_task(self._send(client, tg), name="mqtt:send")
+                # The session runs in its own task so that a stop does not cancel publishes in
+                # flight (they would be sent twice): it keeps sending while _drain waits.
+                session = asyncio.create_task(self._session(client), name="mqtt:session")
+                try:
+                    await asyncio.shield(session)
+                except asyncio.CancelledError:
+                    if not session.done():
+                        await self._drain(session)
+                    raise
+                finally:
+                    if not session.done():
+                        session.cancel()
+                    await asyncio.gather(session, return_exceptions=True)
             except asyncio.CancelledError:
                 await self._goodbye(client)
                 raise
@@ -464,6 +476,52 @@ class MqttBridge(Component):
                 self.connected = False
                 # Whatever the broker has not acknowledged goes back in front of the outbox.
                 self._requeue_inflight()
+
+    async def _session(self, client: aiomqtt.Client) -> None:
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(self._receive(client), name="mqtt:receive")
+            tg.create_task(self._send(client, tg), name="mqtt:send")
+
+    async def _drain(self, session: asyncio.Task[None]) -> None:
+        """On stop: let the running session deliver the outbox, up to ``flush_timeout_s``."""
+        idle = asyncio.ensure_future(self._idle.wait())
+        try:
+            await asyncio.wait(
+                {idle, session},
+                timeout=self.cfg.flush_timeout_s,
+                return_when=asyncio.FIRST_COMPLETED,
+            )
+        finally:
+            idle.cancel()
+
+    async def _connect(self, client: aiomqtt.Client) -> None:
+        """Connect; a stop arriving meanwhile waits for the connect, then flushes and leaves.
+
+        Stopping right after a burst of events (a short run, a quick restart) must not drop what
+        is queued just because the first connect was still in progress; and abandoning a
+        half-made connection would orphan paho's socket. The wait is bounded by the connect
+        timeout, the flush by ``flush_timeout_s``.
+        """
+        connecting = asyncio.ensure_future(client.__aenter__())
+        # Retrieve its outcome even if nobody awaits it any more (no "never retrieved" noise).
+        connecting.add_done_callback(lambda t: t.cancelled() or t.exception())
+        try:
+            await asyncio.shield(connecting)
+        except asyncio.CancelledError:
+            if not connecting.done():
+                try:
+                    async with asyncio.timeout(self.cfg.connect_timeout_s + 1.0):
+                        await asyncio.shield(connecting)
+                except (TimeoutError, aiomqtt.MqttError, OSError):
+                    raise asyncio.CancelledError from None
+            if connecting.cancelled() or connecting.exception() is not None:
+                raise
+            try:
+                await self._goodbye(client)
+            finally:
+                with contextlib.suppress(aiomqtt.MqttError, OSError, TimeoutError):
+                    await client.__aexit__(None, None, None)
+            raise
 
     async def _send(self, client: aiomqtt.Client, tg: asyncio.TaskGroup) -> None:
         window = asyncio.Semaphore(self.cfg.max_inflight)

@@ -7,23 +7,27 @@ import contextlib
 import re
 from collections.abc import AsyncIterator
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Literal
 
 import aiomqtt
 import pytest
 
 from drivers.mqtt.bridge import MqttBridge, MqttConfig
 from emobot.bus import Bus, dispatch
+from emobot.clock import RealClock
+from emobot.config import parse
 from emobot.events import (
     Abort,
     DriverStatus,
     EdaSample,
+    Event,
     Fault,
     SessionControl,
     Transition,
     from_json,
 )
-from emobot.plugin import Context
+from emobot.plugin import Component, Context, register, unregister
+from emobot.runtime import App
 from emobot.testing import EventProbe, make_context
 from emobot.testing.conformance import check_component
 from emobot.testing.mosquitto import LinkProxy, Mosquitto, MqttUser, mosquitto_fixture
@@ -405,3 +409,55 @@ async def test_tls_with_the_configured_ca(tmp_path: Path) -> None:
         assert "certificate" in fault.message.lower() and fault.severity == "error"
     finally:
         await asyncio.to_thread(tls_broker.stop)
+
+
+class _Burst(Component):
+    """A fake sensor: 50 transitions at once, then done."""
+
+    emits: ClassVar[tuple[type[Event], ...]] = (Transition,)
+    role: ClassVar[Literal["sensor", "handler", "actuator"]] = "sensor"
+    done: ClassVar[asyncio.Event]
+
+    async def run(self) -> None:
+        for step in range(50):
+            transition(self.ctx, step)
+        _Burst.done.set()
+
+
+async def test_runtime_stop_drains_the_bus_into_the_broker(broker: Mosquitto) -> None:
+    """Under the real runtime, a stop right after a burst still delivers it, then says offline."""
+    _Burst.done = asyncio.Event()
+    register("emobot.drivers", "mqtt_test_burst", _Burst)
+    loaded = parse(
+        f"""
+[clock]
+mode = "real"
+[recording]
+enabled = false
+[runtime]
+exit_when_drivers_done = false
+[drivers.burst]
+plugin = "mqtt_test_burst"
+[mqtt]
+host = "127.0.0.1"
+port = {broker.port}
+station = "{STATION}"
+username = "bridge"
+password = "bridge-pw"
+kinds = ["transition"]
+""",
+        environ={},
+    )
+    try:
+        async with subscriber(broker) as got:
+            app = App(loaded, RealClock())
+            task = asyncio.create_task(app.run())
+            await asyncio.wait_for(_Burst.done.wait(), 5)
+            app.request_stop("test")
+            assert await asyncio.wait_for(task, 10) == 0
+            await until(lambda: len(payloads(got, f"{BASE}/transition")) >= 50)
+            await until(lambda: payloads(got, f"{BASE}/status")[-1:] == [b"offline"])
+        steps = sorted(from_json(p).step for p in payloads(got, f"{BASE}/transition"))  # type: ignore[attr-defined]
+        assert steps == list(range(50))
+    finally:
+        unregister("emobot.drivers", "mqtt_test_burst")
