@@ -76,6 +76,9 @@ DEFAULT_KINDS: tuple[str, ...] = (
 )  # fmt: skip
 
 CommandKind = Literal["session_control", "abort"]
+#: the bridge's own status-like Faults (the state of the link): only the latest one waits to be
+#: sent; the bus and the recording still have every one
+_SUMMARY_FAULTS = frozenset({"mqtt_outbox_overflow", "mqtt_connect_failed"})
 _TOPIC_SAFE = r"^[A-Za-z0-9_.\-]+(/[A-Za-z0-9_.\-]+)*$"
 
 
@@ -259,9 +262,12 @@ class MqttBridge(Component):
             return
         qos = 0 if kind in self._qos0 else 1
         key = None
-        if event.source == self.ctx.source and isinstance(event, DriverStatus | Fault):
-            # The bridge's own reports while it cannot send: keep only the latest of each, or a
-            # long outage would fill the outbox with retry statuses and overflow reports.
+        if event.source == self.ctx.source and (
+            isinstance(event, DriverStatus) or getattr(event, "code", "") in _SUMMARY_FAULTS
+        ):
+            # The bridge's own reports while it cannot send: keep only the latest of each (the
+            # overflow report carries running totals), or a long outage would fill the outbox
+            # with retry statuses and overflow reports.
             key = f"{kind}:{getattr(event, 'code', '')}"
         msg = OutMessage(
             event_topic(self.base, kind),
@@ -317,7 +323,7 @@ class MqttBridge(Component):
             "acked_qos1": self.acked_qos1,
             "resent_qos1": self.resent_qos1,
             "pending_qos0": box.pending_qos0,
-            "pending_qos1": box.pending_qos1 + len(self._inflight),
+            "pending_qos1": box.pending_qos1 + sum(m.qos for m in self._inflight.values()),
             "dropped_qos0": box.dropped_qos0,
             "dropped_qos1": box.dropped_qos1,
             "commands_accepted": self.commands_accepted,
