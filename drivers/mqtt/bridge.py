@@ -392,7 +392,7 @@ class MqttBridge(Component):
                 await self.ctx.clock.sleep(delay)
         finally:
             self._report_drops(force=True)
-            lost = self.outbox.pending_qos1 + len(self._inflight)
+            lost = int(self.stats["pending_qos1"])
             if lost:
                 self._log.error(
                     "driver.mqtt.unsent_at_stop", qos1=lost, qos0=self.outbox.pending_qos0
