@@ -11,12 +11,18 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     dsub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
 
     b = dsub.add_parser("build", help="collect the transitions of recordings into one CSV")
-    b.add_argument("inputs", nargs="+", metavar="RECORDING",
-                   help="recordings (*.jsonl) and/or transitions CSV files")
+    b.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="RECORDING",
+        help="recordings (*.jsonl) and/or transitions CSV files",
+    )
     b.add_argument("-o", "--output", required=True, metavar="FILE", help="the dataset CSV to write")
     b.set_defaults(func=_build)
 
-    s = dsub.add_parser("stats", help="the paper's §IV-B numbers and the state-action visitation table")
+    s = dsub.add_parser(
+        "stats", help="the paper's §IV-B numbers and the state-action visitation table"
+    )
     s.add_argument("inputs", nargs="+", metavar="FILE", help="dataset CSV(s) or recordings")
     s.add_argument("--json", action="store_true", help="print JSON instead of text")
     s.set_defaults(func=_stats)
@@ -49,6 +55,8 @@ def _export(args: argparse.Namespace) -> int:
 
     ds = dataset.load(args.inputs)
     path = dataset.export_d3rlpy(ds, args.d3rlpy)
-    print(f"{path}: {len(ds.episodes())} episodes, {len(ds)} transitions "
-          "(load with emobot.learning.dataset.load_d3rlpy, or pass action_size=9 to d3rlpy)")
+    print(
+        f"{path}: {len(ds.episodes())} episodes, {len(ds)} transitions "
+        "(load with emobot.learning.dataset.load_d3rlpy, or pass action_size=9 to d3rlpy)"
+    )
     return 0

@@ -19,7 +19,9 @@ def _run(args: argparse.Namespace) -> int:
     print((args.output or f"{args.study}/report") + ":")
     print("Table II — V̂(s0) per algorithm across the grid (folds averaged)\n")
     print(report.to_markdown(summary["table2"], report._T2))
-    print(f"Table III — best configuration per algorithm (ground truth {summary['ground_truth_mean']:.2f})\n")
+    print(
+        f"Table III — best configuration per algorithm (ground truth {summary['ground_truth_mean']:.2f})\n"
+    )
     print(report.to_markdown(summary["table3"], report._T3))
     if summary["diverged_runs"]:
         print(f"{len(summary['diverged_runs'])} runs never had a finite V̂ and were left out")

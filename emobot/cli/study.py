@@ -7,25 +7,40 @@ import argparse
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = sub.add_parser(
-        "study", help="run (or resume) the offline-RL study: algorithms × grid × folds",
+        "study",
+        help="run (or resume) the offline-RL study: algorithms × grid × folds",
         description="Runs the paper's protocol; rerun with the same -o DIR to resume an "
         "interrupted study (finished runs are kept).",
     )
     p.add_argument("inputs", nargs="+", metavar="DATASET", help="dataset CSV(s) or recordings")
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="results store")
     p.add_argument("--engine", default="d3rlpy", help="training engine (default: d3rlpy)")
-    p.add_argument("--algos", default="all",
-                   help="comma-separated algorithms (NFQ,DQN,DDQN,SAC,BCQ,CQL or d3rlpy names); default all")
-    p.add_argument("--grid", metavar="FILE", help="JSON grid: a dict of axes or a list of points "
-                   "(default: the paper's 48 points)")
-    p.add_argument("--steps", type=int, default=10_000, help="gradient steps per run (default 10000)")
+    p.add_argument(
+        "--algos",
+        default="all",
+        help="comma-separated algorithms (NFQ,DQN,DDQN,SAC,BCQ,CQL or d3rlpy names); default all",
+    )
+    p.add_argument(
+        "--grid",
+        metavar="FILE",
+        help="JSON grid: a dict of axes or a list of points (default: the paper's 48 points)",
+    )
+    p.add_argument(
+        "--steps", type=int, default=10_000, help="gradient steps per run (default 10000)"
+    )
     p.add_argument("--eval-every", type=int, default=200, help="evaluation interval (default 200)")
     p.add_argument("--gamma", type=float, default=0.99, help="discount (default 0.99)")
     p.add_argument("--folds", type=int, default=3, help="StratifiedGroupKFold splits (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="study seed: folds and per-run seeds (default 0)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="study seed: folds and per-run seeds (default 0)"
+    )
     p.add_argument("--workers", type=int, default=1, help="worker processes, one torch thread each")
-    p.add_argument("--only", action="append", metavar="RUN_ID",
-                   help="(re)run only this run, e.g. DQN/lr1e-02_b8_l1_u8_relu/fold0; repeatable")
+    p.add_argument(
+        "--only",
+        action="append",
+        metavar="RUN_ID",
+        help="(re)run only this run, e.g. DQN/lr1e-02_b8_l1_u8_relu/fold0; repeatable",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -34,14 +49,28 @@ def _run(args: argparse.Namespace) -> int:
     from emobot.learning import dataset, study
     from emobot.learning.engines import ALGOS, Schedule
 
-    algos = list(ALGOS) if args.algos == "all" else [study.resolve_algo(a.strip()) for a in args.algos.split(",")]
+    algos = (
+        list(ALGOS)
+        if args.algos == "all"
+        else [study.resolve_algo(a.strip()) for a in args.algos.split(",")]
+    )
     grid = study.load_grid(args.grid) if args.grid else study.paper_grid()
     schedule = Schedule(n_steps=args.steps, eval_every=args.eval_every, gamma=args.gamma)
     data = dataset.load(args.inputs)
     plan = study.run_study(
-        data, args.output, algos=algos, grid=grid, schedule=schedule, n_folds=args.folds,
-        seed=args.seed, engine=args.engine, workers=args.workers, only=args.only,
+        data,
+        args.output,
+        algos=algos,
+        grid=grid,
+        schedule=schedule,
+        n_folds=args.folds,
+        seed=args.seed,
+        engine=args.engine,
+        workers=args.workers,
+        only=args.only,
         progress=not args.no_progress,
     )
-    print(f"{args.output}: {len(plan.members)} runs ({len(plan.done)} already done, {len(plan.todo)} run now)")
+    print(
+        f"{args.output}: {len(plan.members)} runs ({len(plan.done)} already done, {len(plan.todo)} run now)"
+    )
     return 0

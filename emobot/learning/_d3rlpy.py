@@ -20,7 +20,7 @@ _D3RLPY: types.ModuleType | None = None
 
 def import_d3rlpy() -> Any:
     """Import d3rlpy once, keeping emobot's logging configuration intact."""
-    global _D3RLPY  # noqa: PLW0603 - a process-wide import cache, like sys.modules
+    global _D3RLPY
     if _D3RLPY is None:
         saved = structlog.get_config()
         # gym (a d3rlpy dependency) prints an "unmaintained" banner to stderr on import.

@@ -41,8 +41,18 @@ _LOGGER = structlog.get_logger("emobot.learning.dataset")
 #: Sidecar written next to a built dataset: sources, session durations, sha256.
 META_SUFFIX = ".meta.json"
 
-_INT_COLUMNS = ("episode", "step", "state", "action", "next_state", "terminal", "level",
-                "game_score", "fe_score", "n_scr")  # fmt: skip
+_INT_COLUMNS = (
+    "episode",
+    "step",
+    "state",
+    "action",
+    "next_state",
+    "terminal",
+    "level",
+    "game_score",
+    "fe_score",
+    "n_scr",
+)
 
 
 @dataclass(frozen=True)
@@ -113,7 +123,9 @@ class TransitionsDataset:
         return TransitionsDataset(
             **arrays,
             flags=tuple(self.flags[i] for i in idx.tolist()),
-            durations_s={s: d for s, d in self.durations_s.items() if s in set(arrays["subject"].tolist())},
+            durations_s={
+                s: d for s, d in self.durations_s.items() if s in set(arrays["subject"].tolist())
+            },
             sources=self.sources,
         )
 
@@ -121,14 +133,24 @@ class TransitionsDataset:
         """The rows as ``Transition`` events (``t_ns`` 0, source ``emobot.learning``)."""
         return [
             Transition(
-                t_ns=0, source="emobot.learning", event_id=f"dataset#{i}",
-                subject=str(self.subject[i]), game_id=int(self.episode[i]), step=int(self.step[i]),
-                state=int(self.state[i]), action=int(self.action[i]), reward=float(self.reward[i]),
-                next_state=int(self.next_state[i]), terminal=bool(self.terminal[i]),
-                behaviour_prob=float(self.behaviour_prob[i]), level=int(self.level[i]),
-                game_score=int(self.game_score[i]), fe_score=int(self.fe_score[i]),
-                n_scr=int(self.n_scr[i]), flags=self.flags[i],
-            )  # fmt: skip
+                t_ns=0,
+                source="emobot.learning",
+                event_id=f"dataset#{i}",
+                subject=str(self.subject[i]),
+                game_id=int(self.episode[i]),
+                step=int(self.step[i]),
+                state=int(self.state[i]),
+                action=int(self.action[i]),
+                reward=float(self.reward[i]),
+                next_state=int(self.next_state[i]),
+                terminal=bool(self.terminal[i]),
+                behaviour_prob=float(self.behaviour_prob[i]),
+                level=int(self.level[i]),
+                game_score=int(self.game_score[i]),
+                fe_score=int(self.fe_score[i]),
+                n_scr=int(self.n_scr[i]),
+                flags=self.flags[i],
+            )
             for i in range(len(self))
         ]
 
@@ -141,8 +163,21 @@ class TransitionsDataset:
         return h.hexdigest()
 
 
-_ARRAY_FIELDS = ("subject", "episode", "step", "state", "action", "reward", "next_state", "terminal",
-                 "behaviour_prob", "level", "game_score", "fe_score", "n_scr")  # fmt: skip
+_ARRAY_FIELDS = (
+    "subject",
+    "episode",
+    "step",
+    "state",
+    "action",
+    "reward",
+    "next_state",
+    "terminal",
+    "behaviour_prob",
+    "level",
+    "game_score",
+    "fe_score",
+    "n_scr",
+)
 
 
 # --------------------------------------------------------------------------- building
@@ -261,7 +296,9 @@ def _read_csv(path: Path) -> list[Transition]:
             if not cells:
                 continue
             if len(cells) != len(COLUMNS):
-                raise UserInputError(f"{path}:{lineno}: {len(cells)} columns, expected {len(COLUMNS)}")
+                raise UserInputError(
+                    f"{path}:{lineno}: {len(cells)} columns, expected {len(COLUMNS)}"
+                )
             rec: dict[str, Any] = dict(zip(COLUMNS, cells, strict=True))
             try:
                 for c in _INT_COLUMNS:
@@ -271,15 +308,21 @@ def _read_csv(path: Path) -> list[Transition]:
             except ValueError as err:
                 raise UserInputError(f"{path}:{lineno}: {err}") from None
             if rec["terminal"] not in (0, 1):
-                raise UserInputError(f"{path}:{lineno}: terminal must be 0 or 1, got {rec['terminal']}")
+                raise UserInputError(
+                    f"{path}:{lineno}: terminal must be 0 or 1, got {rec['terminal']}"
+                )
             flags = tuple(x for x in rec.pop("flags").split("|") if x)
             try:
                 out.append(
                     Transition(
-                        t_ns=0, source="transitions.csv", event_id=f"{path.name}:{lineno}",
-                        game_id=rec.pop("episode"), terminal=bool(rec.pop("terminal")), flags=flags,
+                        t_ns=0,
+                        source="transitions.csv",
+                        event_id=f"{path.name}:{lineno}",
+                        game_id=rec.pop("episode"),
+                        terminal=bool(rec.pop("terminal")),
+                        flags=flags,
                         **rec,
-                    )  # fmt: skip
+                    )
                 )
             except Exception as err:  # pydantic.ValidationError: ranges (state < 18, ...)
                 raise UserInputError(f"{path}:{lineno}: {_first_error(err)}") from None
@@ -318,11 +361,15 @@ def _read_recording(path: Path) -> tuple[list[Transition], dict[str, float]]:
         if isinstance(ev, Transition):
             transitions.append(ev)
     for p in rec.problems:
-        _LOGGER.warning("dataset.recording_line_skipped", file=str(path), line=p.line, problem=p.message)
+        _LOGGER.warning(
+            "dataset.recording_line_skipped", file=str(path), line=p.line, problem=p.message
+        )
     subjects = {t.subject for t in transitions}
     header_subject = rec.header.get("subject")
     if len(subjects) > 1:
-        raise RecordingError(f"{path}: transitions of several subjects {sorted(subjects)} in one recording")
+        raise RecordingError(
+            f"{path}: transitions of several subjects {sorted(subjects)} in one recording"
+        )
     durations: dict[str, float] = {}
     subject = next(iter(subjects), header_subject)
     if subject is not None and first_ns is not None and last_ns is not None:
@@ -406,8 +453,11 @@ def stats(ds: TransitionsDataset) -> DatasetStats:
     by_subject: dict[str, dict[str, int]] = {}
     for s in ds.subjects:
         sg = sign[ds.subject == s]
-        by_subject[s] = {"positive": int((sg > 0).sum()), "negative": int((sg < 0).sum()),
-                         "zero": int((sg == 0).sum())}  # fmt: skip
+        by_subject[s] = {
+            "positive": int((sg > 0).sum()),
+            "negative": int((sg < 0).sum()),
+            "zero": int((sg == 0).sum()),
+        }
     durs = np.array([ds.durations_s[s] / 60 for s in ds.subjects if s in ds.durations_s])
     return DatasetStats(
         n_transitions=len(ds),
@@ -461,14 +511,18 @@ def format_stats(st: DatasetStats) -> str:
     if st.duration_mean_min is None:
         lines.append("session duration   n/a (not in the source; recordings carry it)")
     else:
-        lines.append(f"session duration   {st.duration_mean_min:.1f} ± {st.duration_sd_min or 0:.1f} min")
+        lines.append(
+            f"session duration   {st.duration_mean_min:.1f} ± {st.duration_sd_min or 0:.1f} min"
+        )
     lines += [
         "",
         "visitation: rows state GS/FE/PA (PA 1 = SCR present), columns action FD with DA "
         "(+ harder, - easier, = constant)",
     ]
     w0 = max(len(state_label(s)) for s in range(spaces.N_STATES))
-    lines.append(" " * w0 + "".join(action_label(a).rjust(6) for a in range(spaces.N_ACTIONS)) + "  total")
+    lines.append(
+        " " * w0 + "".join(action_label(a).rjust(6) for a in range(spaces.N_ACTIONS)) + "  total"
+    )
     for s in range(spaces.N_STATES):
         cells = "".join(str(int(v)).rjust(6) for v in st.visitation[s])
         lines.append(f"{state_label(s).ljust(w0)}{cells}  {int(st.visitation[s].sum()):5d}")

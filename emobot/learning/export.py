@@ -41,7 +41,9 @@ SIDECAR_SCHEMA = "emobot.policy"
 SIDECAR_VERSION = 1
 
 
-def choose_run(store: ResultsStore, algo: str, config_id: str | None, fold: int | None) -> dict[str, Any]:
+def choose_run(
+    store: ResultsStore, algo: str, config_id: str | None, fold: int | None
+) -> dict[str, Any]:
     """The run record to export (see the module docstring for the defaults).
 
     Raises:
@@ -57,11 +59,15 @@ def choose_run(store: ResultsStore, algo: str, config_id: str | None, fold: int 
     cand = [r for r in runs if r["config_id"] == config_id]
     if not cand:
         ids = sorted({r["config_id"] for r in runs})
-        raise UserInputError(f"--config {config_id}: no such configuration of {algo} (have: {', '.join(ids)})")
+        raise UserInputError(
+            f"--config {config_id}: no such configuration of {algo} (have: {', '.join(ids)})"
+        )
     if fold is not None:
         cand = [r for r in cand if r["fold"] == fold]
         if not cand:
-            raise UserInputError(f"--fold {fold}: no finished run of {algo}/{config_id} on that fold")
+            raise UserInputError(
+                f"--fold {fold}: no finished run of {algo}/{config_id} on that fold"
+            )
     scored = [r for r in cand if r["best"] is not None]
     if not scored:
         raise UserInputError(f"{algo}/{config_id}: no run with a finite V̂(s0) to export")
@@ -101,7 +107,9 @@ def export_policy(
     gamma = float(rec["schedule"]["gamma"])
     engine = get_engine(rec["engine"])
     train = data if full_data else data.subset(f.train_subjects)
-    _LOGGER.info("export.retrain", run=rec["run_id"], seed=rec["seed"], steps=n_steps, full_data=full_data)
+    _LOGGER.info(
+        "export.retrain", run=rec["run_id"], seed=rec["seed"], steps=n_steps, full_data=full_data
+    )
     model = engine.train_model(member, train, n_steps, gamma)
 
     check: dict[str, Any] = {"recorded_v_hat": rec["best"]["v_hat"], "ground_truth": f.ground_truth}
@@ -120,21 +128,33 @@ def export_policy(
     proto = model.qnet.to_onnx()
     onnx.save(proto, str(out_path))
     sidecar = {
-        "schema": SIDECAR_SCHEMA, "version": SIDECAR_VERSION,
+        "schema": SIDECAR_SCHEMA,
+        "version": SIDECAR_VERSION,
         "spaces_version": spaces.SPACES_VERSION,
-        "algorithm": algo, "algorithm_short": SHORT_NAMES[algo],
-        "config_id": hp.id, "hyper_parameters": hp.to_json(),
-        "seed": rec["seed"], "fold": rec["fold"], "n_steps": n_steps, "gamma": gamma,
+        "algorithm": algo,
+        "algorithm_short": SHORT_NAMES[algo],
+        "config_id": hp.id,
+        "hyper_parameters": hp.to_json(),
+        "seed": rec["seed"],
+        "fold": rec["fold"],
+        "n_steps": n_steps,
+        "gamma": gamma,
         "trained_on": "all subjects" if full_data else f"fold {rec['fold']} training subjects",
         "train_subjects": train.subjects,
         "dataset_sha256": manifest["protocol"]["dataset_sha256"],
-        "engine": rec["engine"], "run_id": rec["run_id"], "check": check,
+        "engine": rec["engine"],
+        "run_id": rec["run_id"],
+        "check": check,
         "greedy": model.qnet.greedy,
-        "inputs": {"obs": "float32 [N, 8] one-hot [GS(3), FE(3), PA(2)] (emobot.spaces.observation)"},
-        "outputs": {"q": "float32 [N, 9] Q(s, a), a = FD*3 + DA",
-                    "action": "int64 [N] the greedy action"},
+        "inputs": {
+            "obs": "float32 [N, 8] one-hot [GS(3), FE(3), PA(2)] (emobot.spaces.observation)"
+        },
+        "outputs": {
+            "q": "float32 [N, 9] Q(s, a), a = FD*3 + DA",
+            "action": "int64 [N] the greedy action",
+        },
         "onnx_sha256": hashlib.sha256(out_path.read_bytes()).hexdigest(),
         "emobot_version": __version__,
-    }  # fmt: skip
+    }
     out_path.with_name(out_path.name + ".json").write_text(json.dumps(sidecar, indent=2) + "\n")
     return out_path, sidecar, model

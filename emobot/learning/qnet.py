@@ -44,13 +44,19 @@ class Mlp:
         return h.astype(np.float32)
 
     def to_json(self) -> dict[str, Any]:
-        return {"activation": self.activation, "weights": [w.tolist() for w in self.weights],
-                "biases": [b.tolist() for b in self.biases]}  # fmt: skip
+        return {
+            "activation": self.activation,
+            "weights": [w.tolist() for w in self.weights],
+            "biases": [b.tolist() for b in self.biases],
+        }
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Mlp:
-        return cls([np.asarray(w, dtype=np.float32) for w in d["weights"]],
-                   [np.asarray(b, dtype=np.float32) for b in d["biases"]], d["activation"])  # fmt: skip
+        return cls(
+            [np.asarray(w, dtype=np.float32) for w in d["weights"]],
+            [np.asarray(b, dtype=np.float32) for b in d["biases"]],
+            d["activation"],
+        )
 
 
 @dataclass
@@ -102,13 +108,24 @@ class QNet:
             h = "obs"
             for i, (w, b) in enumerate(zip(net.weights, net.biases, strict=True)):
                 out = f"{prefix}_fc{i}"
-                nodes.append(helper.make_node(
-                    "Gemm", [h, const(f"{prefix}_w{i}", w.astype(np.float32)),
-                             const(f"{prefix}_b{i}", b.astype(np.float32))], [out], transB=1))  # fmt: skip
+                nodes.append(
+                    helper.make_node(
+                        "Gemm",
+                        [
+                            h,
+                            const(f"{prefix}_w{i}", w.astype(np.float32)),
+                            const(f"{prefix}_b{i}", b.astype(np.float32)),
+                        ],
+                        [out],
+                        transB=1,
+                    )
+                )
                 h = out
                 if i < len(net.weights) - 1:
                     act = f"{prefix}_act{i}"
-                    nodes.append(helper.make_node("Relu" if net.activation == "relu" else "Tanh", [h], [act]))
+                    nodes.append(
+                        helper.make_node("Relu" if net.activation == "relu" else "Tanh", [h], [act])
+                    )
                     h = act
             return h
 
@@ -126,25 +143,41 @@ class QNet:
                     helper.make_node("LogSoftmax", [logits], ["logp"], axis=1),
                     helper.make_node("ReduceMax", ["logp"], ["logp_max"], axes=[1], keepdims=1),
                     helper.make_node("Sub", ["logp", "logp_max"], ["ratio"]),
-                    helper.make_node("Greater", ["ratio", const("log_flex", np.array(
-                        math.log(self.action_flexibility), dtype=np.float32))], ["allowed"]),
+                    helper.make_node(
+                        "Greater",
+                        [
+                            "ratio",
+                            const(
+                                "log_flex",
+                                np.array(math.log(self.action_flexibility), dtype=np.float32),
+                            ),
+                        ],
+                        ["allowed"],
+                    ),
                     helper.make_node("Cast", ["allowed"], ["mask"], to=TensorProto.FLOAT),
                     helper.make_node("ReduceMin", ["q"], ["q_min"], axes=[1], keepdims=1),
                     helper.make_node("Sub", ["q", "q_min"], ["q_shift"]),
-                    helper.make_node("Add", ["q_shift", const("eps", np.array(1e-5, dtype=np.float32))],
-                                     ["q_norm"]),
+                    helper.make_node(
+                        "Add",
+                        ["q_shift", const("eps", np.array(1e-5, dtype=np.float32))],
+                        ["q_norm"],
+                    ),
                     helper.make_node("Mul", ["q_norm", "mask"], ["q_masked"]),
                     helper.make_node("ArgMax", ["q_masked"], ["action"], axis=1, keepdims=0),
                 ]
         graph = helper.make_graph(
-            nodes, "emobot_greedy_q",
+            nodes,
+            "emobot_greedy_q",
             [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", spaces.OBS_SIZE])],
-            [helper.make_tensor_value_info("q", TensorProto.FLOAT, ["N", spaces.N_ACTIONS]),
-             helper.make_tensor_value_info("action", TensorProto.INT64, ["N"])],
+            [
+                helper.make_tensor_value_info("q", TensorProto.FLOAT, ["N", spaces.N_ACTIONS]),
+                helper.make_tensor_value_info("action", TensorProto.INT64, ["N"]),
+            ],
             inits,
-        )  # fmt: skip
-        model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)],
-                                  producer_name="emobot")  # fmt: skip
+        )
+        model = helper.make_model(
+            graph, opset_imports=[helper.make_opsetid("", OPSET)], producer_name="emobot"
+        )
         model.ir_version = 8  # readable by every onnxruntime >= 1.11
         onnx.checker.check_model(model)
         return model

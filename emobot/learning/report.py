@@ -63,7 +63,11 @@ def config_scores(runs: list[dict[str, Any]], n_folds: int) -> tuple[list[Config
             continue
         v = float(np.mean([r["best"]["v_hat"] for r in good]))
         t = float(np.mean([r["ground_truth"] for r in good]))
-        scores.append(ConfigScore(algo, cid, rs[0]["config"], v, t, abs(v - t), sorted(rs, key=lambda r: r["fold"])))
+        scores.append(
+            ConfigScore(
+                algo, cid, rs[0]["config"], v, t, abs(v - t), sorted(rs, key=lambda r: r["fold"])
+            )
+        )
     return scores, diverged
 
 
@@ -78,9 +82,16 @@ def table2(scores: list[ConfigScore]) -> list[dict[str, Any]]:
     rows = []
     for algo in _algos_in(scores):
         v = np.array([s.v_hat for s in scores if s.algo == algo])
-        rows.append({"algorithm": SHORT_NAMES[algo], "n_configs": int(v.size), "mean": float(v.mean()),
-                     "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
-                     "min": float(v.min()), "max": float(v.max())})  # fmt: skip
+        rows.append(
+            {
+                "algorithm": SHORT_NAMES[algo],
+                "n_configs": int(v.size),
+                "mean": float(v.mean()),
+                "std": float(v.std(ddof=1)) if v.size > 1 else 0.0,
+                "min": float(v.min()),
+                "max": float(v.max()),
+            }
+        )
     return rows
 
 
@@ -90,10 +101,20 @@ def table3(scores: list[ConfigScore]) -> list[dict[str, Any]]:
     for algo in _algos_in(scores):
         best = min((s for s in scores if s.algo == algo), key=lambda s: (s.error, s.config_id))
         c = best.config
-        rows.append({"algorithm": SHORT_NAMES[algo], "lr": c["lr"], "batch_size": c["batch_size"],
-                     "layers": c["layers"], "units": c["units"], "activation": c["activation"],
-                     "v_hat": best.v_hat, "truth": best.truth, "error": best.error,
-                     "config_id": best.config_id})  # fmt: skip
+        rows.append(
+            {
+                "algorithm": SHORT_NAMES[algo],
+                "lr": c["lr"],
+                "batch_size": c["batch_size"],
+                "layers": c["layers"],
+                "units": c["units"],
+                "activation": c["activation"],
+                "v_hat": best.v_hat,
+                "truth": best.truth,
+                "error": best.error,
+                "config_id": best.config_id,
+            }
+        )
     return rows
 
 
@@ -112,9 +133,15 @@ def best_config(scores: list[ConfigScore], algo: str) -> ConfigScore:
 # --------------------------------------------------------------------------- rendering
 
 _T2 = [("algorithm", "Algorithm"), ("mean", "Mean"), ("std", "STD"), ("min", "Min"), ("max", "Max")]
-_T3 = [("algorithm", "Algorithm"), ("lr", "Learning rate"), ("batch_size", "Batch size"),
-       ("layers", "Hidden layers"), ("units", "Hidden units"), ("activation", "Activation"),
-       ("error", "Error")]  # fmt: skip
+_T3 = [
+    ("algorithm", "Algorithm"),
+    ("lr", "Learning rate"),
+    ("batch_size", "Batch size"),
+    ("layers", "Hidden layers"),
+    ("units", "Hidden units"),
+    ("activation", "Activation"),
+    ("error", "Error"),
+]
 
 
 def _fmt(key: str, v: Any) -> str:
@@ -128,15 +155,21 @@ def _fmt(key: str, v: Any) -> str:
 
 
 def to_markdown(rows: list[dict[str, Any]], cols: list[tuple[str, str]]) -> str:
-    out = ["| " + " | ".join(h for _, h in cols) + " |",
-           "|" + "|".join("---" if k == "algorithm" else "---:" for k, _ in cols) + "|"]  # fmt: skip
+    out = [
+        "| " + " | ".join(h for _, h in cols) + " |",
+        "|" + "|".join("---" if k == "algorithm" else "---:" for k, _ in cols) + "|",
+    ]
     out += ["| " + " | ".join(_fmt(k, r[k]) for k, _ in cols) + " |" for r in rows]
     return "\n".join(out) + "\n"
 
 
-def to_latex(rows: list[dict[str, Any]], cols: list[tuple[str, str]], caption: str, label: str) -> str:
+def to_latex(
+    rows: list[dict[str, Any]], cols: list[tuple[str, str]], caption: str, label: str
+) -> str:
     spec = "l" + "r" * (len(cols) - 1)
-    body = "\n".join(" & ".join(_fmt(k, r[k]).replace("_", r"\_") for k, _ in cols) + r" \\" for r in rows)
+    body = "\n".join(
+        " & ".join(_fmt(k, r[k]).replace("_", r"\_") for k, _ in cols) + r" \\" for r in rows
+    )
     head = " & ".join(rf"\multicolumn{{1}}{{c}}{{{h}}}" for _, h in cols) + r" \\ \hline"
     return (
         "\\begin{table}[htbp]\n\\centering\n"
@@ -157,7 +190,9 @@ def to_csv(rows: list[dict[str, Any]]) -> str:
 # --------------------------------------------------------------------------- figures
 
 
-def _figures(out: Path, ds: dsmod.TransitionsDataset, scores: list[ConfigScore], runs_truth: float) -> list[Path]:
+def _figures(
+    out: Path, ds: dsmod.TransitionsDataset, scores: list[ConfigScore], runs_truth: float
+) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")  # headless, whatever the user's backend
@@ -170,9 +205,20 @@ def _figures(out: Path, ds: dsmod.TransitionsDataset, scores: list[ConfigScore],
     im = ax.imshow(table, cmap="viridis", aspect="auto")
     for s in range(spaces.N_STATES):
         for a in range(spaces.N_ACTIONS):
-            ax.text(a, s, str(table[s, a]), ha="center", va="center", fontsize=7,
-                    color="white" if table[s, a] < table.max() / 2 else "black")  # fmt: skip
-    ax.set_xticks(range(spaces.N_ACTIONS), [dsmod.action_label(a) for a in range(spaces.N_ACTIONS)], rotation=45)
+            ax.text(
+                a,
+                s,
+                str(table[s, a]),
+                ha="center",
+                va="center",
+                fontsize=7,
+                color="white" if table[s, a] < table.max() / 2 else "black",
+            )
+    ax.set_xticks(
+        range(spaces.N_ACTIONS),
+        [dsmod.action_label(a) for a in range(spaces.N_ACTIONS)],
+        rotation=45,
+    )
     ax.set_yticks(range(spaces.N_STATES), [dsmod.state_label(s) for s in range(spaces.N_STATES)])
     ax.set_xlabel("action (face, difficulty + harder / - easier / = constant)")
     ax.set_ylabel("state (game situation / face / SCR present)")
@@ -188,7 +234,9 @@ def _figures(out: Path, ds: dsmod.TransitionsDataset, scores: list[ConfigScore],
     bottom = np.zeros(len(subjects))
     for key, color in (("negative", "tab:red"), ("zero", "tab:gray"), ("positive", "tab:green")):
         vals = np.array([st.reward_counts_by_subject[s][key] for s in subjects], dtype=float)
-        ax.bar(subjects, vals, bottom=bottom, color=color, label=f"{key} ({st.reward_pct[key]:.0f}%)")
+        ax.bar(
+            subjects, vals, bottom=bottom, color=color, label=f"{key} ({st.reward_pct[key]:.0f}%)"
+        )
         bottom += vals
     ax.set_ylabel("steps")
     ax.set_title("Reward distribution per subject")
@@ -223,22 +271,26 @@ def _figures(out: Path, ds: dsmod.TransitionsDataset, scores: list[ConfigScore],
     for ax, algo in zip(axes.flat, algos, strict=False):
         best = best_config(scores, algo)
         key = best.runs[0]["primary_loss"]
-        curves = [np.array([np.nan if v is None else v for v in r["losses"].get(key, [])], dtype=float)
-                  for r in best.runs]  # fmt: skip
+        curves = [
+            np.array([np.nan if v is None else v for v in r["losses"].get(key, [])], dtype=float)
+            for r in best.runs
+        ]
         length = min(len(c) for c in curves)
         if key is None or length == 0:
             continue
         c = np.stack([c[:length] for c in curves])
         steps = np.array(best.runs[0]["steps"][:length])
         ax.plot(steps, np.nanmean(c, axis=0), label=f"mean of {len(curves)} folds")
-        ax.fill_between(steps, np.nanmin(c, axis=0), np.nanmax(c, axis=0), alpha=0.3, label="fold range")
+        ax.fill_between(
+            steps, np.nanmin(c, axis=0), np.nanmax(c, axis=0), alpha=0.3, label="fold range"
+        )
         ax.set_title(f"{SHORT_NAMES[algo]}: {best.config_id}", fontsize=9)
         ax.set_xlabel("gradient step")
         ax.set_ylabel(key)
         if np.nanmax(c) > 100 * max(np.nanmin(np.abs(c)), 1e-6):
             ax.set_yscale("log")
         ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(algos):]:
+    for ax in list(axes.flat)[len(algos) :]:
         ax.axis("off")
     fig.suptitle("Training loss of each algorithm's best configuration")
     fig.tight_layout()
@@ -269,26 +321,41 @@ def write_report(study_dir: str | Path, out_dir: str | Path | None = None) -> di
     runs = store.runs()
     scores, diverged = config_scores(runs, n_folds)
     if not scores:
-        raise UserInputError(f"{store.root}: no configuration has all {n_folds} folds finished yet ({len(runs)} runs)")
+        raise UserInputError(
+            f"{store.root}: no configuration has all {n_folds} folds finished yet ({len(runs)} runs)"
+        )
     out = Path(out_dir) if out_dir is not None else store.root / "report"
     out.mkdir(parents=True, exist_ok=True)
     t2, t3 = table2(scores), table3(scores)
     files = []
     for name, rows, cols, caption in (
         ("table2", t2, _T2, r"Summary statistics of the average $\hat{V}(s_0)$ for each algorithm"),
-        ("table3", t3, _T3, "Best performance (lowest absolute error) for each algorithm with its hyper-parameters"),
+        (
+            "table3",
+            t3,
+            _T3,
+            "Best performance (lowest absolute error) for each algorithm with its hyper-parameters",
+        ),
     ):
-        for ext, text in (("md", to_markdown(rows, cols)), ("csv", to_csv(rows)),
-                          ("tex", to_latex(rows, cols, caption, f"tab:{name}"))):  # fmt: skip
+        for ext, text in (
+            ("md", to_markdown(rows, cols)),
+            ("csv", to_csv(rows)),
+            ("tex", to_latex(rows, cols, caption, f"tab:{name}")),
+        ):
             p = out / f"{name}.{ext}"
             p.write_text(text)
             files.append(p)
     truth = float(np.mean([f["ground_truth"] for f in manifest["folds"]]))
     files += _figures(out, store.dataset(), scores, truth)
     summary = {
-        "study": str(store.root), "runs": len(runs), "complete_configs": len(scores),
-        "diverged_runs": diverged, "ground_truth_mean": truth,
-        "protocol": manifest["protocol"], "table2": t2, "table3": t3,
+        "study": str(store.root),
+        "runs": len(runs),
+        "complete_configs": len(scores),
+        "diverged_runs": diverged,
+        "ground_truth_mean": truth,
+        "protocol": manifest["protocol"],
+        "table2": t2,
+        "table3": t3,
         "files": [str(p) for p in files],
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")

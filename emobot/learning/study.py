@@ -80,8 +80,10 @@ def grid_from_axes(axes: Mapping[str, Sequence[Any]]) -> list[HyperParams]:
     missing = [k for k in keys if k not in axes]
     if missing:
         raise UserInputError(f"grid: missing axes {missing} (need {', '.join(keys)})")
-    return [HyperParams.from_json(dict(zip(keys, vals, strict=True)))
-            for vals in itertools.product(*(axes[k] for k in keys))]  # fmt: skip
+    return [
+        HyperParams.from_json(dict(zip(keys, vals, strict=True)))
+        for vals in itertools.product(*(axes[k] for k in keys))
+    ]
 
 
 def paper_grid() -> list[HyperParams]:
@@ -103,7 +105,11 @@ def load_grid(path: str | Path) -> list[HyperParams]:
     except ValueError as err:
         raise UserInputError(f"--grid: {p}: not JSON: {err}") from None
     try:
-        grid = grid_from_axes(data) if isinstance(data, dict) else [HyperParams.from_json(d) for d in data]
+        grid = (
+            grid_from_axes(data)
+            if isinstance(data, dict)
+            else [HyperParams.from_json(d) for d in data]
+        )
     except (KeyError, TypeError, ValueError) as err:
         raise UserInputError(f"--grid: {p}: bad grid point: {err!r}") from None
     except UserInputError as err:
@@ -142,7 +148,9 @@ class Fold:
         return dict(self.__dict__)
 
 
-def make_folds(ds: TransitionsDataset, n_splits: int = 3, seed: int = 0, gamma: float = 0.99) -> list[Fold]:
+def make_folds(
+    ds: TransitionsDataset, n_splits: int = 3, seed: int = 0, gamma: float = 0.99
+) -> list[Fold]:
     """StratifiedGroupKFold over transitions: subjects as groups, stratified on the reward sign.
 
     Raises:
@@ -154,7 +162,9 @@ def make_folds(ds: TransitionsDataset, n_splits: int = 3, seed: int = 0, gamma: 
     if n_splits < 2:
         raise UserInputError(f"--folds must be at least 2, got {n_splits}")
     if len(subjects) < n_splits:
-        raise UserInputError(f"{len(subjects)} subjects cannot make {n_splits} subject-disjoint folds")
+        raise UserInputError(
+            f"{len(subjects)} subjects cannot make {n_splits} subject-disjoint folds"
+        )
     y = dsmod.reward_sign(ds.reward)
     groups = np.array([subjects.index(s) for s in ds.subject.tolist()])
     splitter = StratifiedGroupKFold(n_splits=n_splits, shuffle=True, random_state=seed)
@@ -203,7 +213,9 @@ def primary_loss(losses: Mapping[str, Sequence[float]]) -> str | None:
 
 def fold_data(ds: TransitionsDataset, fold: Fold) -> FoldData:
     test = ds.subset(fold.test_subjects)
-    return FoldData(fold.index, ds.subset(fold.train_subjects), initial_states(test), fold.ground_truth)
+    return FoldData(
+        fold.index, ds.subset(fold.train_subjects), initial_states(test), fold.ground_truth
+    )
 
 
 # --------------------------------------------------------------------------- results store
@@ -220,19 +232,35 @@ def run_record(result: MemberResult, fold: Fold, schedule: Schedule) -> dict[str
     best = None
     if i is not None:
         v = result.v_hat[i]
-        best = {"index": i, "step": result.steps[i], "v_hat": v,
-                "sq_error": (v - fold.ground_truth) ** 2, "abs_error": abs(v - fold.ground_truth)}  # fmt: skip
+        best = {
+            "index": i,
+            "step": result.steps[i],
+            "v_hat": v,
+            "sq_error": (v - fold.ground_truth) ** 2,
+            "abs_error": abs(v - fold.ground_truth),
+        }
     return {
-        "schema": STORE_SCHEMA + ".run", "version": STORE_VERSION,
-        "run_id": m.run_id, "algo": m.algo, "config_id": m.config.id, "config": m.config.to_json(),
-        "fold": m.fold, "seed": m.seed, "engine": result.engine,
-        "schedule": schedule.__dict__, "ground_truth": fold.ground_truth,
+        "schema": STORE_SCHEMA + ".run",
+        "version": STORE_VERSION,
+        "run_id": m.run_id,
+        "algo": m.algo,
+        "config_id": m.config.id,
+        "config": m.config.to_json(),
+        "fold": m.fold,
+        "seed": m.seed,
+        "engine": result.engine,
+        "schedule": schedule.__dict__,
+        "ground_truth": fold.ground_truth,
         "n_test_episodes": fold.n_test_episodes,
-        "steps": result.steps, "v_hat": [_finite_or_none(v) for v in result.v_hat],
+        "steps": result.steps,
+        "v_hat": [_finite_or_none(v) for v in result.v_hat],
         "losses": {k: [_finite_or_none(v) for v in vs] for k, vs in result.losses.items()},
-        "primary_loss": primary_loss(result.losses), "best": best,
-        "wall_s": result.wall_s, "extra": result.extra, "emobot_version": __version__,
-    }  # fmt: skip
+        "primary_loss": primary_loss(result.losses),
+        "best": best,
+        "wall_s": result.wall_s,
+        "extra": result.extra,
+        "emobot_version": __version__,
+    }
 
 
 class ResultsStore:
@@ -268,7 +296,9 @@ class ResultsStore:
         except ValueError as err:
             raise UserInputError(f"{self.manifest_path}: not JSON: {err}") from None
         if data.get("schema") != STORE_SCHEMA or data.get("version") != STORE_VERSION:
-            raise UserInputError(f"{self.manifest_path}: not an emobot study (version {STORE_VERSION})")
+            raise UserInputError(
+                f"{self.manifest_path}: not an emobot study (version {STORE_VERSION})"
+            )
         return data  # type: ignore[no-any-return]
 
     def write_json(self, path: Path, data: Any) -> None:
@@ -307,9 +337,15 @@ class StudyPlan:
     todo: list[Member]
 
 
-def plan_members(algos: Sequence[str], grid: Sequence[HyperParams], n_folds: int, seed: int) -> list[Member]:
-    return [Member(a, hp, k, member_seed(seed, a, hp.id, k))
-            for a in algos for hp in grid for k in range(n_folds)]  # fmt: skip
+def plan_members(
+    algos: Sequence[str], grid: Sequence[HyperParams], n_folds: int, seed: int
+) -> list[Member]:
+    return [
+        Member(a, hp, k, member_seed(seed, a, hp.id, k))
+        for a in algos
+        for hp in grid
+        for k in range(n_folds)
+    ]
 
 
 def _worker_init() -> None:
@@ -323,7 +359,9 @@ def _worker_init() -> None:
     log.configure(fmt="json", level="warning")
 
 
-def _work(engine_name: str, unit: list[Member], folds: dict[int, FoldData], schedule: Schedule) -> list[MemberResult]:
+def _work(
+    engine_name: str, unit: list[Member], folds: dict[int, FoldData], schedule: Schedule
+) -> list[MemberResult]:
     return get_engine(engine_name).train(unit, folds, schedule)
 
 
@@ -366,13 +404,22 @@ def run_study(
     dsmod.check_chained(data)
     sha = data.sha256()
     folds = make_folds(data, n_folds, seed, schedule.gamma)
-    protocol = {"schedule": schedule.__dict__, "n_folds": n_folds, "seed": seed, "dataset_sha256": sha}
+    protocol = {
+        "schedule": schedule.__dict__,
+        "n_folds": n_folds,
+        "seed": seed,
+        "dataset_sha256": sha,
+    }
     members = plan_members(algos, grid, n_folds, seed)
     manifest: dict[str, Any] = {
-        "schema": STORE_SCHEMA, "version": STORE_VERSION, "protocol": protocol,
-        "folds": [f.to_json() for f in folds], "spaces_version": spaces.SPACES_VERSION,
-        "dataset_sources": list(data.sources), "emobot_version": __version__,
-    }  # fmt: skip
+        "schema": STORE_SCHEMA,
+        "version": STORE_VERSION,
+        "protocol": protocol,
+        "folds": [f.to_json() for f in folds],
+        "spaces_version": spaces.SPACES_VERSION,
+        "dataset_sources": list(data.sources),
+        "emobot_version": __version__,
+    }
     if store.exists():
         old = store.manifest()
         if old["protocol"] != protocol:
@@ -400,8 +447,15 @@ def run_study(
         done = [m for m in members if store.run_path(m.algo, m.config.id, m.fold).exists()]
     todo = [m for m in members if m not in done]
     plan = StudyPlan(members, done, todo)
-    _LOGGER.info("study.plan", out=str(store.root), runs=len(members), done=len(done), todo=len(todo),
-                 engine=engine, workers=workers)  # fmt: skip
+    _LOGGER.info(
+        "study.plan",
+        out=str(store.root),
+        runs=len(members),
+        done=len(done),
+        todo=len(todo),
+        engine=engine,
+        workers=workers,
+    )
     if not todo:
         return plan
 
@@ -411,8 +465,15 @@ def run_study(
 
     from tqdm import tqdm
 
-    bar = tqdm(total=len(members), initial=len(done), desc="study", unit="run", disable=not progress,
-               dynamic_ncols=True, smoothing=0.1)  # fmt: skip
+    bar = tqdm(
+        total=len(members),
+        initial=len(done),
+        desc="study",
+        unit="run",
+        disable=not progress,
+        dynamic_ncols=True,
+        smoothing=0.1,
+    )
 
     def store_results(results: list[MemberResult]) -> None:
         for r in results:
@@ -439,12 +500,20 @@ def run_study(
             _run_pool(engine, units, fdata, schedule, workers, store_results)
     finally:
         bar.close()
-    _LOGGER.info("study.done", out=str(store.root), runs=len(todo), wall_s=round(time.perf_counter() - t0, 1))
+    _LOGGER.info(
+        "study.done", out=str(store.root), runs=len(todo), wall_s=round(time.perf_counter() - t0, 1)
+    )
     return plan
 
 
-def _run_pool(engine: str, units: list[list[Member]], fdata: dict[int, FoldData], schedule: Schedule,
-              workers: int, store_results: Callable[[list[MemberResult]], None]) -> None:  # fmt: skip
+def _run_pool(
+    engine: str,
+    units: list[list[Member]],
+    fdata: dict[int, FoldData],
+    schedule: Schedule,
+    workers: int,
+    store_results: Callable[[list[MemberResult]], None],
+) -> None:
     # spawn, not fork: torch's thread pools do not survive a fork of a process that used them
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init) as pool:
@@ -455,7 +524,11 @@ def _run_pool(engine: str, units: list[list[Member]], fdata: dict[int, FoldData]
             while queue or pending:
                 while queue and len(pending) < 2 * workers:
                     unit = queue.pop()
-                    pending.add(pool.submit(_work, engine, unit, {m.fold: fdata[m.fold] for m in unit}, schedule))
+                    pending.add(
+                        pool.submit(
+                            _work, engine, unit, {m.fold: fdata[m.fold] for m in unit}, schedule
+                        )
+                    )
                 finished, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in finished:
                     store_results(fut.result())

@@ -46,21 +46,36 @@ def synthetic_dataset(
                 action = int(rng.integers(spaces.N_ACTIONS))
                 da = spaces.action_components(action).da
                 level = max(0, min(7, level + {"harder": 1, "easier": -1, "constant": 0}[da]))
-                score += int(rng.choice([-1, 0, 1], p=[0.15 + 0.1 * level / 7, 0.6, 0.25 - 0.1 * level / 7]))
+                score += int(
+                    rng.choice([-1, 0, 1], p=[0.15 + 0.1 * level / 7, 0.6, 0.25 - 0.1 * level / 7])
+                )
                 gs = spaces.situation(score)
-                fe = str(rng.choice(["angry", "happy", "neutral"],
-                                    p=[p_angry, p_happy, 1 - p_happy - p_angry]))  # fmt: skip
+                fe = str(
+                    rng.choice(
+                        ["angry", "happy", "neutral"], p=[p_angry, p_happy, 1 - p_happy - p_angry]
+                    )
+                )
                 n_scr = int(rng.poisson(scr_rate))
                 next_state = spaces.state_index(gs, fe, n_scr >= 1)
                 out.append(
                     Transition(
-                        t_ns=0, source="synthetic", event_id=f"{subject}:{game}:{step}",
-                        subject=subject, game_id=game, step=step, state=state, action=action,
-                        reward=spaces.reward(gs, fe, n_scr), next_state=next_state,
-                        terminal=step == n_steps - 1, behaviour_prob=1 / spaces.N_ACTIONS,
-                        level=level, game_score=spaces.game_score(gs), fe_score=spaces.fe_score(fe),
+                        t_ns=0,
+                        source="synthetic",
+                        event_id=f"{subject}:{game}:{step}",
+                        subject=subject,
+                        game_id=game,
+                        step=step,
+                        state=state,
+                        action=action,
+                        reward=spaces.reward(gs, fe, n_scr),
+                        next_state=next_state,
+                        terminal=step == n_steps - 1,
+                        behaviour_prob=1 / spaces.N_ACTIONS,
+                        level=level,
+                        game_score=spaces.game_score(gs),
+                        fe_score=spaces.fe_score(fe),
                         n_scr=n_scr,
-                    )  # fmt: skip
+                    )
                 )
                 state = next_state
     return from_transitions(out, sources=[f"synthetic(seed={seed})"])

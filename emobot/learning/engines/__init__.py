@@ -32,9 +32,13 @@ from emobot.learning.qnet import QNet
 #: The six algorithms of the paper, by their d3rlpy names (Table II uses :data:`SHORT_NAMES`).
 ALGOS: tuple[str, ...] = ("NFQ", "DQN", "DoubleDQN", "DiscreteSAC", "DiscreteBCQ", "DiscreteCQL")
 SHORT_NAMES: dict[str, str] = {
-    "NFQ": "NFQ", "DQN": "DQN", "DoubleDQN": "DDQN",
-    "DiscreteSAC": "SAC", "DiscreteBCQ": "BCQ", "DiscreteCQL": "CQL",
-}  # fmt: skip
+    "NFQ": "NFQ",
+    "DQN": "DQN",
+    "DoubleDQN": "DDQN",
+    "DiscreteSAC": "SAC",
+    "DiscreteBCQ": "BCQ",
+    "DiscreteCQL": "CQL",
+}
 
 Activation = Literal["relu", "tanh"]
 
@@ -69,8 +73,13 @@ class HyperParams:
 
     @classmethod
     def from_json(cls, d: Mapping[str, Any]) -> HyperParams:
-        return cls(lr=float(d["lr"]), batch_size=int(d["batch_size"]), layers=int(d["layers"]),
-                   units=int(d["units"]), activation=d["activation"])  # fmt: skip
+        return cls(
+            lr=float(d["lr"]),
+            batch_size=int(d["batch_size"]),
+            layers=int(d["layers"]),
+            units=int(d["units"]),
+            activation=d["activation"],
+        )
 
 
 @dataclass(frozen=True)
@@ -188,7 +197,9 @@ def get_engine(name: str) -> Engine:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as err:
         if err.name is not None and module_name.startswith(err.name):
-            raise UserInputError(f"--engine {name}: not available in this version ({module_name})") from None
+            raise UserInputError(
+                f"--engine {name}: not available in this version ({module_name})"
+            ) from None
         raise
     factory = getattr(module, "engine", None)
     if factory is None:

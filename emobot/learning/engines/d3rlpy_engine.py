@@ -54,9 +54,12 @@ def make_config(algo: str, hp: Any, gamma: float = 0.99) -> Any:
     common = {"batch_size": hp.batch_size, "gamma": gamma}
     if algo == "DiscreteSAC":
         return d3rlpy.algos.DiscreteSACConfig(
-            actor_learning_rate=hp.lr, critic_learning_rate=hp.lr,
-            actor_encoder_factory=enc, critic_encoder_factory=enc, **common,
-        )  # fmt: skip
+            actor_learning_rate=hp.lr,
+            critic_learning_rate=hp.lr,
+            actor_encoder_factory=enc,
+            critic_encoder_factory=enc,
+            **common,
+        )
     classes = {
         "NFQ": d3rlpy.algos.NFQConfig,
         "DQN": d3rlpy.algos.DQNConfig,
@@ -109,8 +112,12 @@ def to_qnet(algo_name: str, algo: Any, activation: str) -> QNet:
         return QNet(critics, greedy="policy", actor=_mlp(pol._encoder, pol._fc, activation))
     if algo_name == "DiscreteBCQ":
         imi = modules.imitator
-        return QNet(critics, greedy="bcq", actor=_mlp(imi._encoder, imi._fc, activation),
-                    action_flexibility=float(algo.config.action_flexibility))  # fmt: skip
+        return QNet(
+            critics,
+            greedy="bcq",
+            actor=_mlp(imi._encoder, imi._fc, activation),
+            action_flexibility=float(algo.config.action_flexibility),
+        )
     return QNet(critics, greedy="argmax_q")
 
 
@@ -141,25 +148,52 @@ class D3rlpyEngine:
     ) -> list[MemberResult]:
         return [self._train_one(m, folds[m.fold], schedule) for m in members]
 
-    def _fit(self, member: Member, train: TransitionsDataset, n_steps: int, n_per_epoch: int,
-             gamma: float, evaluators: dict[str, Any] | None) -> tuple[Any, list[tuple[int, dict[str, float]]]]:  # fmt: skip
+    def _fit(
+        self,
+        member: Member,
+        train: TransitionsDataset,
+        n_steps: int,
+        n_per_epoch: int,
+        gamma: float,
+        evaluators: dict[str, Any] | None,
+    ) -> tuple[Any, list[tuple[int, dict[str, float]]]]:
+        import torch
+
         d3rlpy = import_d3rlpy()
         buffer = replay_buffer(d3rlpy_episodes(train))
         d3rlpy.seed(member.seed)
         algo = make_config(member.algo, member.config, gamma).create(device="cpu:0")
-        with quiet_d3rlpy():
-            history = algo.fit(
-                buffer, n_steps=n_steps, n_steps_per_epoch=n_per_epoch,
-                experiment_name=member.run_id.replace("/", "_"), with_timestamp=False,
-                logger_adapter=d3rlpy.logging.NoopAdapterFactory(), show_progress=False,
-                save_interval=n_steps + 1, evaluators=evaluators,
-            )  # fmt: skip
+        threads = torch.get_num_threads()
+        # networks of 8-32 units: extra intra-op threads only add contention (the study runs
+        # one process per core instead)
+        torch.set_num_threads(1)
+        try:
+            with quiet_d3rlpy():
+                history = algo.fit(
+                    buffer,
+                    n_steps=n_steps,
+                    n_steps_per_epoch=n_per_epoch,
+                    experiment_name=member.run_id.replace("/", "_"),
+                    with_timestamp=False,
+                    logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+                    show_progress=False,
+                    save_interval=n_steps + 1,
+                    evaluators=evaluators,
+                )
+        finally:
+            torch.set_num_threads(threads)
         return algo, history
 
     def _train_one(self, member: Member, fold: FoldData, schedule: Schedule) -> MemberResult:
         t0 = time.perf_counter()
-        _, history = self._fit(member, fold.train, schedule.n_steps, schedule.eval_every, schedule.gamma,
-                               {"v_hat": InitialValueEvaluator(fold.test_initial_states)})  # fmt: skip
+        _, history = self._fit(
+            member,
+            fold.train,
+            schedule.n_steps,
+            schedule.eval_every,
+            schedule.gamma,
+            {"v_hat": InitialValueEvaluator(fold.test_initial_states)},
+        )
         steps: list[int] = []
         v_hat: list[float] = []
         losses: dict[str, list[float]] = {}
@@ -169,8 +203,14 @@ class D3rlpyEngine:
             for k, v in metrics.items():
                 if k != "v_hat" and not k.startswith("time_"):
                     losses.setdefault(k, []).append(float(v))
-        return MemberResult(member=member, steps=steps, v_hat=v_hat, losses=losses,
-                            wall_s=time.perf_counter() - t0, engine=NAME)  # fmt: skip
+        return MemberResult(
+            member=member,
+            steps=steps,
+            v_hat=v_hat,
+            losses=losses,
+            wall_s=time.perf_counter() - t0,
+            engine=NAME,
+        )
 
     def train_model(
         self, member: Member, train: TransitionsDataset, n_steps: int, gamma: float
