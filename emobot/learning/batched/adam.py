@@ -26,16 +26,41 @@ import torch
 BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
 
 
-class StackedAdam:
-    """Adam for a flat ``(R, P)`` parameter tensor; ``lr`` has one value per row."""
+#: Smallest normal float32. ``sqrt`` of v is taken of max(v, FLT_MIN): sqrt(0) is ~20x slower
+#: than sqrt of a normal number on this CPU build, and the change cannot reach the result:
+#: sqrt(FLT_MIN)/sqrt(1 - b2) < 4e-18 vanishes when eps (1e-8, half an ulp 4e-16) is added.
+FLT_MIN = float(np.finfo(np.float32).tiny)
 
-    def __init__(self, params: torch.Tensor, lr: np.ndarray, real: torch.Tensor | None = None) -> None:
+
+class StackedAdam:
+    """Adam for a flat parameter buffer whose elements belong to rows with their own ``lr``.
+
+    Args:
+        params: the flat float32 buffer (updated in place), or a (rows, ...) tensor.
+        lr: learning rate per row.
+        segments: ``(start, end, first_row, end_row)`` per contiguous block of ``params``,
+            row-major (every row of the block owns ``(end - start) / (end_row - first_row)``
+            consecutive elements); None when ``params`` is (rows, ...) shaped.
+        real: bool mask of the real parameters (False = padding, see the module docstring).
+    """
+
+    def __init__(self, params: torch.Tensor, lr: np.ndarray,
+                 segments: list[tuple[int, int, int, int]] | None = None,
+                 real: torch.Tensor | None = None) -> None:  # fmt: skip
         self.params = params
-        self.lr = np.asarray(lr, dtype=np.float64).reshape(-1, 1)
+        self.lr = np.asarray(lr, dtype=np.float64)
         self.m = torch.zeros_like(params)
         self.v = torch.zeros_like(params) if real is None else (~real).to(params.dtype)
         self.t = 0
-        self._value = torch.empty((params.shape[0], 1), dtype=params.dtype)
+        self._tmp = torch.empty_like(params)
+        if segments is None:
+            segments = [(0, params.numel(), 0, len(self.lr))]
+            flat_m, flat_tmp = self.m.view(-1), self._tmp.view(-1)
+        else:
+            flat_m, flat_tmp = self.m, self._tmp
+        # (m block, tmp block, first row, end row), each viewed (rows, elements per row)
+        self._blocks = [(flat_m[a:b].view(r1 - r0, -1), flat_tmp[a:b].view(r1 - r0, -1), r0, r1)
+                        for a, b, r0, r1 in segments]  # fmt: skip
 
     def step(self, grad: torch.Tensor) -> None:
         self.t += 1
@@ -43,11 +68,9 @@ class StackedAdam:
         self.v.mul_(BETA2).addcmul_(grad, grad, value=1 - BETA2)
         bc1 = 1 - BETA1**self.t
         bc2_sqrt = (1 - BETA2**self.t) ** 0.5
-        denom = (self.v.sqrt() / bc2_sqrt).add_(EPS)
-        self._value.copy_(torch.from_numpy(-(self.lr / bc1)))
-        self.params.add_(torch.mul(self.m, self._value).div_(denom))
-
-    def state(self) -> dict[str, torch.Tensor | int]:
-        return {"m": self.m, "v": self.v, "t": self.t}
-
-
+        denom = torch.clamp_min(self.v, FLT_MIN).sqrt_().div_(bc2_sqrt).add_(EPS)
+        # torch rounds the python scalar -lr/bc1 to float32 once; so do we, per row
+        value = torch.from_numpy((-(self.lr / bc1)).astype(np.float32)).unsqueeze(1)
+        for m_blk, tmp_blk, r0, r1 in self._blocks:
+            torch.mul(m_blk, value[r0:r1], out=tmp_blk)
+        self.params.add_(self._tmp.div_(denom))

@@ -2,29 +2,31 @@
 
 Every network of the study maps a one-hot observation (8 floats) to 9 outputs through
 ``layers`` hidden layers of ``units`` each (d3rlpy's ``VectorEncoder`` + a linear head, the
-activation after every hidden layer). The observations are only ever the 18 one-hot states or
-the all-zero observation d3rlpy puts after a terminal step, so an :class:`MlpStack` evaluates
-every network on that fixed 19-row table (:data:`OBS_TABLE`) once per step and the algorithms
-gather minibatch rows from the result; gradients of a minibatch are scattered back onto the
-table rows they came from. The arithmetic per member is d3rlpy's, summed in another order.
+activation after every hidden layer). Its inputs are only ever the 18 one-hot states or the
+all-zero observation d3rlpy puts after a terminal step, so an :class:`MlpStack` evaluates every
+network on that fixed 19-row table once per step and the algorithms gather their minibatch rows
+from the result; gradients of a minibatch are scattered back onto the table. The arithmetic per
+member is d3rlpy's, summed in another order.
 
-``R`` networks ("rows": members, or members × critics) are stacked along a batch dimension and
-run with batched matmuls. Rows of one stack may differ in
+Tables are stored "transposed": activations (R, units, 19) and outputs (R, 9, 19), so reductions
+over the 9 actions run over a strided dimension with a contiguous inner loop (much faster on
+CPU than a last dimension of 9) and the first layer is one GEMM for all rows.
 
-* width: every row is padded to ``units`` (the widest row); padded units have zero weights in
-  and out, so they output exactly 0, receive exactly 0 gradient and never move (see
-  :class:`~emobot.learning.batched.adam.StackedAdam` for their optimiser state);
-* depth (1 or 2): a 1-layer row bypasses layer 2 exactly (``where`` on the layer's output, so
-  its layer-2 weights get exactly zero gradient);
-* activation (relu or tanh): selected per row with ``where``.
+``R`` networks ("rows") are stacked along a batch dimension. Rows of one stack may differ in
 
-The parameters of a stack live in one flat ``(R, P)`` tensor so one optimiser call updates
-them all; :class:`Layout` names the slices.
+* width: every row is padded to the widest; padded units have zero weights in and out, so they
+  output exactly 0, get exactly 0 gradient and never move (their Adam state: see
+  :mod:`~emobot.learning.batched.adam`);
+* depth (1 or 2): rows are ordered 1-layer first and layer 2 exists only for the 2-layer rows;
+* activation: relu/tanh run on contiguous runs of rows.
+
+All parameters of a stack live in one flat, block-per-layer buffer (each block contiguous), so
+one optimiser call updates everything and every matmul reads contiguous weights.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -32,7 +34,8 @@ import torch
 from emobot import spaces
 
 N_OBS_ROWS = spaces.N_STATES + 1  # 18 states + the zero observation after a terminal step
-ZERO_OBS = spaces.N_STATES  # row index of the zero observation
+ZERO_OBS = spaces.N_STATES  # index of the zero observation
+NA = spaces.N_ACTIONS
 
 
 def obs_table() -> torch.Tensor:
@@ -42,192 +45,223 @@ def obs_table() -> torch.Tensor:
     return torch.from_numpy(obs)
 
 
-@dataclass(frozen=True)
-class Layout:
-    """Names, shapes and offsets of the parameters of one stacked MLP within a flat row."""
-
-    units: int
-    layers: int
-    n_out: int
-    n_extra: int = 0  # a second head on the same encoder (BCQ's imitator), 0 for none
-    n_in: int = spaces.OBS_SIZE
-
-    @property
-    def shapes(self) -> list[tuple[str, tuple[int, ...]]]:
-        h = self.units
-        out: list[tuple[str, tuple[int, ...]]] = [("W1", (h, self.n_in)), ("b1", (h,))]
-        if self.layers == 2:
-            out += [("W2", (h, h)), ("b2", (h,))]
-        out += [("Wo", (self.n_out, h)), ("bo", (self.n_out,))]
-        if self.n_extra:
-            out += [("Wi", (self.n_extra, h)), ("bi", (self.n_extra,))]
-        return out
-
-    @property
-    def offsets(self) -> dict[str, tuple[int, int, tuple[int, ...]]]:
-        res = {}
-        off = 0
-        for name, shape in self.shapes:
-            n = int(np.prod(shape))
-            res[name] = (off, off + n, shape)
-            off += n
-        return res
-
-    @property
-    def size(self) -> int:
-        return sum(int(np.prod(s)) for _, s in self.shapes)
-
-    def views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Views of ``flat`` (R, P) per parameter, shaped (R, *shape)."""
-        r = flat.shape[0]
-        return {k: flat[:, a:b].view(r, *shape) for k, (a, b, shape) in self.offsets.items()}
-
-    def real_mask(self, units: np.ndarray, layers: np.ndarray) -> torch.Tensor:
-        """bool (R, P): which entries are real parameters of each row (False = padding)."""
-        r = len(units)
-        mask = np.zeros((r, self.size), dtype=bool)
-        for name, (a, b, shape) in self.offsets.items():
-            for i in range(r):
-                u, depth = int(units[i]), int(layers[i])
-                m = np.zeros(shape, dtype=bool)
-                if name == "W1":
-                    m[:u, :] = True
-                elif name in ("b1", "b2"):
-                    m[:u] = name == "b1" or depth == 2
-                elif name == "W2":
-                    m[:u, :u] = depth == 2
-                elif name in ("Wo", "Wi"):
-                    m[:, :u] = True
-                else:  # bo, bi
-                    m[:] = True
-                mask[i, a:b] = m.reshape(-1)
-        return torch.from_numpy(mask)
-
-    def pack(self, params: dict[str, np.ndarray]) -> np.ndarray:
-        """One row's flat parameters from unpadded arrays (d3rlpy's shapes), zero-padded.
-
-        ``params`` keys: ``W1, b1[, W2, b2], Wo, bo[, Wi, bi]``; a 1-layer network packed in a
-        2-layer layout leaves layer 2 at zero (it is bypassed).
-        """
-        row = np.zeros(self.size, dtype=np.float32)
-        for name, (a, b, shape) in self.offsets.items():
-            if name not in params:
-                continue
-            p = np.asarray(params[name], dtype=np.float32)
-            block = np.zeros(shape, dtype=np.float32)
-            block[tuple(slice(0, n) for n in p.shape)] = p
-            row[a:b] = block.reshape(-1)
-        return row
-
-    def unpack(self, row: np.ndarray, units: int, layers: int) -> dict[str, np.ndarray]:
-        """The unpadded parameters of one row (inverse of :meth:`pack`)."""
-        out = {}
-        for name, (a, b, shape) in self.offsets.items():
-            if layers == 1 and name in ("W2", "b2"):
-                continue
-            block = np.asarray(row[a:b], dtype=np.float32).reshape(shape)
-            if name in ("W1",):
-                block = block[:units, :]
-            elif name in ("b1", "b2"):
-                block = block[:units]
-            elif name == "W2":
-                block = block[:units, :units]
-            elif name in ("Wo", "Wi"):
-                block = block[:, :units]
-            out[name] = block.copy()
-        return out
-
-
 class Cache:
     """Intermediate values of a forward pass, kept for the backward pass."""
 
-    __slots__ = ("z1", "h1", "z2", "h2", "hd", "out", "extra")
+    __slots__ = ("z1", "h1", "z2", "hd", "out", "extra")
 
     def __init__(self) -> None:
-        self.z1 = self.h1 = self.z2 = self.h2 = self.hd = self.out = self.extra = None
+        self.z1 = self.h1 = self.z2 = self.hd = self.out = self.extra = None
+
+
+def _runs(flags: np.ndarray) -> list[tuple[int, int, bool]]:
+    """Contiguous runs of equal flags: (start, end, flag)."""
+    out = []
+    start = 0
+    for i in range(1, len(flags) + 1):
+        if i == len(flags) or flags[i] != flags[start]:
+            out.append((start, i, bool(flags[start])))
+            start = i
+    return out
 
 
 class MlpStack:
-    """``R`` MLPs of one :class:`Layout` (see the module docstring)."""
+    """``R`` MLPs: 8 → units (→ units) → ``n_out`` [and a second head ``n_extra`` on the encoder].
 
-    def __init__(self, layout: Layout, relu: np.ndarray, layers: np.ndarray) -> None:
-        self.layout = layout
-        self.rows = len(relu)
-        self.x = obs_table().expand(self.rows, N_OBS_ROWS, layout.n_in)
-        relu = np.asarray(relu, dtype=bool)
-        layers = np.asarray(layers)
-        self.all_relu = bool(relu.all())
-        self.all_tanh = bool((~relu).all())
-        self.relu = torch.from_numpy(relu).view(-1, 1, 1)
-        d1 = layers == 1
-        self.mixed_depth = layout.layers == 2 and bool(d1.any())
-        self.d1 = torch.from_numpy(d1).view(-1, 1, 1)
+    Args:
+        units, layers, relu: per row; rows must be ordered with every 1-layer row first.
+        n_out: outputs of the head (9).
+        n_extra: outputs of a second head on the same encoder (BCQ's imitator), 0 for none.
+    """
+
+    def __init__(self, units: Sequence[int], layers: Sequence[int], relu: Sequence[bool],
+                 n_out: int = NA, n_extra: int = 0) -> None:  # fmt: skip
+        units_a = np.asarray(units, dtype=np.int64)
+        layers_a = np.asarray(layers, dtype=np.int64)
+        relu_a = np.asarray(relu, dtype=bool)
+        if np.any(np.diff(layers_a) < 0) or not set(layers_a.tolist()) <= {1, 2}:
+            raise ValueError("rows must have 1 or 2 layers, the 1-layer rows first")
+        self.rows = r = len(units_a)
+        self.units, self.layers, self.relu_rows = units_a, layers_a, relu_a
+        self.h = h = int(units_a.max())
+        self.n1 = n1 = int((layers_a == 1).sum())
+        self.r2 = r - n1
+        self.n_out, self.n_extra = n_out, n_extra
+        self.xt = obs_table().t().contiguous()  # (8, 19)
+        self.x = obs_table()  # (19, 8)
+        self.runs_all = _runs(relu_a)
+        self.runs_1 = _runs(relu_a[:n1]) if n1 else []
+        self.runs_2 = [(a + n1, b + n1, f) for a, b, f in _runs(relu_a[n1:])] if self.r2 else []
+        n_in = spaces.OBS_SIZE
+        blocks: list[tuple[str, int, int, tuple[int, ...]]] = [("W1", 0, r, (h, n_in)), ("b1", 0, r, (h,))]
+        if self.r2:
+            blocks += [("W2", n1, r, (h, h)), ("b2", n1, r, (h,))]
+        blocks += [("Wo", 0, r, (n_out, h)), ("bo", 0, r, (n_out,))]
+        if n_extra:
+            blocks += [("Wi", 0, r, (n_extra, h)), ("bi", 0, r, (n_extra,))]
+        self.blocks = blocks
+        self._views: dict[tuple[int, int], tuple[torch.Tensor, dict[str, torch.Tensor]]] = {}
+        self.size = sum((b - a) * int(np.prod(s)) for _, a, b, s in blocks)
+
+    # -- the flat buffer
+    def views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Contiguous views of ``flat`` per block, shaped (rows of the block, *shape).
+
+        Cached per buffer: parameters are updated in place, so their views never go stale.
+        """
+        key = (flat.data_ptr(), flat.numel())
+        hit = self._views.get(key)
+        if hit is not None and hit[0] is flat:
+            return hit[1]
+        out = self._make_views(flat)
+        self._views[key] = (flat, out)
+        return out
+
+    def _make_views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
+        out = {}
+        off = 0
+        for name, a, b, shape in self.blocks:
+            n = (b - a) * int(np.prod(shape))
+            out[name] = flat[off : off + n].view(b - a, *shape)
+            off += n
+        return out
+
+    def segments(self) -> list[tuple[int, int, int, int]]:
+        """(start, end, first row, end row) of every block of the flat buffer (for the optimiser)."""
+        out = []
+        off = 0
+        for _, a, b, shape in self.blocks:
+            n = (b - a) * int(np.prod(shape))
+            out.append((off, off + n, a, b))
+            off += n
+        return out
+
+    def real_mask(self) -> torch.Tensor:
+        """bool (size,): True where the element is a real parameter (not width padding)."""
+        flat = torch.zeros(self.size, dtype=torch.bool)
+        v = self.views(flat)
+        for name, a, b, _ in self.blocks:
+            blk = v[name]
+            for j, row in enumerate(range(a, b)):
+                u = int(self.units[row])
+                if name == "W1":
+                    blk[j, :u, :] = True
+                elif name in ("b1", "b2"):
+                    blk[j, :u] = True
+                elif name == "W2":
+                    blk[j, :u, :u] = True
+                elif name in ("Wo", "Wi"):
+                    blk[j, :, :u] = True
+                else:
+                    blk[j] = True
+        return flat
+
+    def pack(self, params: Sequence[dict[str, np.ndarray]]) -> torch.Tensor:
+        """The flat buffer from one dict of unpadded arrays per row (d3rlpy's shapes)."""
+        flat = torch.zeros(self.size, dtype=torch.float32)
+        v = self.views(flat)
+        for name, a, b, _ in self.blocks:
+            for j, row in enumerate(range(a, b)):
+                p = torch.from_numpy(np.asarray(params[row][name], dtype=np.float32))
+                v[name][j][tuple(slice(0, n) for n in p.shape)] = p
+        return flat
+
+    def unpack(self, flat: torch.Tensor, row: int) -> dict[str, np.ndarray]:
+        """The unpadded parameters of one row (inverse of :meth:`pack`)."""
+        v = self.views(flat)
+        u = int(self.units[row])
+        out = {}
+        for name, a, b, _ in self.blocks:
+            if not a <= row < b:
+                continue
+            blk = v[name][row - a]
+            if name == "W1":
+                blk = blk[:u, :]
+            elif name in ("b1", "b2"):
+                blk = blk[:u]
+            elif name == "W2":
+                blk = blk[:u, :u]
+            elif name in ("Wo", "Wi"):
+                blk = blk[:, :u]
+            out[name] = blk.detach().numpy().copy()
+        return out
 
     # -- activation
-    def _act(self, z: torch.Tensor) -> torch.Tensor:
-        if self.all_relu:
-            return torch.relu(z)
-        if self.all_tanh:
-            return torch.tanh(z)
-        return torch.where(self.relu, torch.relu(z), torch.tanh(z))
+    @staticmethod
+    def _act(z: torch.Tensor, out: torch.Tensor, runs: list[tuple[int, int, bool]], base: int) -> None:
+        for a, b, relu in runs:
+            s = slice(a - base, b - base)
+            if relu:
+                torch.clamp_min(z[s], 0.0, out=out[s])  # relu (which has no out=)
+            else:
+                torch.tanh(z[s], out=out[s])
 
-    def _act_grad(self, dh: torch.Tensor, z: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        # relu: grad where output > 0 (torch's threshold_backward); tanh: grad * (1 - y^2)
-        if self.all_relu:
-            return dh * (z > 0)
-        if self.all_tanh:
-            return dh * (1 - h * h)
-        return dh * torch.where(self.relu, (z > 0).to(dh.dtype), 1 - h * h)
+    @staticmethod
+    def _act_bwd(dh: torch.Tensor, z: torch.Tensor, h: torch.Tensor, runs: list[tuple[int, int, bool]],
+                 base: int) -> torch.Tensor:  # fmt: skip
+        # autograd's own kernels: relu -> threshold_backward(grad, result, 0), tanh -> tanh_backward
+        if len(runs) == 1:
+            _, _, relu = runs[0]
+            return torch.ops.aten.threshold_backward(dh, h, 0) if relu else torch.ops.aten.tanh_backward(dh, h)
+        out = torch.empty_like(dh)
+        for a, b, relu in runs:
+            s = slice(a - base, b - base)
+            if relu:
+                out[s] = torch.ops.aten.threshold_backward(dh[s], h[s], 0)
+            else:
+                out[s] = torch.ops.aten.tanh_backward(dh[s], h[s])
+        return out
 
+    # -- passes
     def forward(self, flat: torch.Tensor, keep: bool = True) -> Cache:
-        """Outputs on the 19 observations: ``cache.out`` (R, 19, n_out), ``cache.extra``."""
-        p = self.layout.views(flat)
+        """Outputs on the 19 observations: ``out`` (R, n_out, 19) [and ``extra``]."""
+        p = self.views(flat)
+        r, h, n1 = self.rows, self.h, self.n1
         c = Cache()
-        z1 = torch.baddbmm(p["b1"].unsqueeze(1), self.x, p["W1"].transpose(1, 2))
-        h1 = self._act(z1)
-        hd = h1
-        if self.layout.layers == 2:
-            z2 = torch.baddbmm(p["b2"].unsqueeze(1), h1, p["W2"].transpose(1, 2))
-            h2 = self._act(z2)
-            hd = torch.where(self.d1, h1, h2) if self.mixed_depth else h2
-            c.z2, c.h2 = z2, h2
-        c.out = torch.baddbmm(p["bo"].unsqueeze(1), hd, p["Wo"].transpose(1, 2))
-        if self.layout.n_extra:
-            c.extra = torch.baddbmm(p["bi"].unsqueeze(1), hd, p["Wi"].transpose(1, 2))
+        z1 = torch.addmm(p["b1"].reshape(r * h, 1), p["W1"].reshape(r * h, -1), self.xt).view(r, h, N_OBS_ROWS)
+        hd = torch.empty_like(z1)
+        if self.r2:
+            # hd holds the encoder output: layer 1's for 1-layer rows, layer 2's for the others
+            h1 = torch.empty(self.r2, h, N_OBS_ROWS)
+            self._act(z1[:n1], hd[:n1], self.runs_1, 0)
+            self._act(z1[n1:], h1, self.runs_2, n1)
+            z2 = torch.baddbmm(p["b2"].unsqueeze(2), p["W2"], h1)
+            self._act(z2, hd[n1:], self.runs_2, n1)
+            c.h1, c.z2 = h1, z2
+        else:
+            self._act(z1, hd, self.runs_all, 0)
+        c.out = torch.baddbmm(p["bo"].unsqueeze(2), p["Wo"], hd)
+        if self.n_extra:
+            c.extra = torch.baddbmm(p["bi"].unsqueeze(2), p["Wi"], hd)
         if keep:
-            c.z1, c.h1, c.hd = z1, h1, hd
+            c.z1, c.hd = z1, hd
         return c
 
-    def backward(self, flat: torch.Tensor, c: Cache, d_out: torch.Tensor,
+    def backward(self, flat: torch.Tensor, c: Cache, d_out: torch.Tensor, grad: torch.Tensor,
                  d_extra: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
-        """Gradient (R, P) of sum(d_out * out) [+ sum(d_extra * extra)] w.r.t. ``flat``."""
-        p = self.layout.views(flat)
-        grads: dict[str, torch.Tensor] = {}
-        grads["Wo"] = torch.bmm(d_out.transpose(1, 2), c.hd)
-        grads["bo"] = d_out.sum(1)
-        dhd = torch.bmm(d_out, p["Wo"])
-        if self.layout.n_extra:
+        """Write into ``grad`` (flat) the gradient of sum(d_out*out) [+ sum(d_extra*extra)]."""
+        p = self.views(flat)
+        gv = self.views(grad)
+        r, h, n1 = self.rows, self.h, self.n1
+        torch.bmm(d_out, c.hd.transpose(1, 2), out=gv["Wo"])
+        torch.sum(d_out, 2, out=gv["bo"])
+        dhd = torch.bmm(p["Wo"].transpose(1, 2), d_out)
+        if self.n_extra:
             assert d_extra is not None
-            grads["Wi"] = torch.bmm(d_extra.transpose(1, 2), c.hd)
-            grads["bi"] = d_extra.sum(1)
-            dhd = dhd + torch.bmm(d_extra, p["Wi"])
-        if self.layout.layers == 2:
-            if self.mixed_depth:
-                zero = torch.zeros((), dtype=dhd.dtype)
-                dh2 = torch.where(self.d1, zero, dhd)
-                dh1_skip = torch.where(self.d1, dhd, zero)
-            else:
-                dh2, dh1_skip = dhd, None
-            dz2 = self._act_grad(dh2, c.z2, c.h2)
-            grads["W2"] = torch.bmm(dz2.transpose(1, 2), c.h1)
-            grads["b2"] = dz2.sum(1)
-            dh1 = torch.bmm(dz2, p["W2"])
-            if dh1_skip is not None:
-                dh1 = dh1 + dh1_skip
+            torch.bmm(d_extra, c.hd.transpose(1, 2), out=gv["Wi"])
+            torch.sum(d_extra, 2, out=gv["bi"])
+            dhd.baddbmm_(p["Wi"].transpose(1, 2), d_extra)
+        if self.r2:
+            dz2 = self._act_bwd(dhd[n1:], c.z2, c.hd[n1:], self.runs_2, n1)
+            torch.bmm(dz2, c.h1.transpose(1, 2), out=gv["W2"])
+            torch.sum(dz2, 2, out=gv["b2"])
+            dh1_2 = torch.bmm(p["W2"].transpose(1, 2), dz2)
+            dz1 = torch.empty_like(dhd)
+            if n1:
+                dz1[:n1] = self._act_bwd(dhd[:n1], c.z1[:n1], c.hd[:n1], self.runs_1, 0)
+            dz1[n1:] = self._act_bwd(dh1_2, c.z1[n1:], c.h1, self.runs_2, n1)
         else:
-            dh1 = dhd
-        dz1 = self._act_grad(dh1, c.z1, c.h1)
-        grads["W1"] = torch.bmm(dz1.transpose(1, 2), self.x)
-        grads["b1"] = dz1.sum(1)
-        r = self.rows
-        return torch.cat([grads[name].reshape(r, -1) for name, _ in self.layout.shapes], dim=1)
+            dz1 = self._act_bwd(dhd, c.z1, c.hd, self.runs_all, 0)
+        torch.mm(dz1.view(r * h, N_OBS_ROWS), self.x, out=gv["W1"].view(r * h, -1))
+        torch.sum(dz1, 2, out=gv["b1"])
+        return grad

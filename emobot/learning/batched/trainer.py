@@ -38,7 +38,7 @@ import torch
 from emobot import spaces
 from emobot.learning.batched.adam import StackedAdam
 from emobot.learning.batched.init import initial
-from emobot.learning.batched.net import N_OBS_ROWS, ZERO_OBS, Layout, MlpStack
+from emobot.learning.batched.net import N_OBS_ROWS, ZERO_OBS, MlpStack
 from emobot.learning.dataset import TransitionsDataset
 from emobot.learning.engines import Member
 
@@ -74,16 +74,16 @@ class MemberData:
 class Batch:
     """One step's minibatch for every member, padded to the largest batch size."""
 
-    sa: torch.Tensor  # long (M, Bmax): s*9 + a
-    sn: torch.Tensor  # long (M, Bmax): next observation row (ZERO_OBS after a terminal step)
+    i_sa: torch.Tensor  # long (M, Bmax): index a*19 + s into a flattened (9, 19) table
+    sn: torch.Tensor  # long (M, Bmax): next observation (ZERO_OBS after a terminal step)
     r: torch.Tensor  # float (M, Bmax)
     nt: torch.Tensor  # float (M, Bmax): 1 - terminal
-    cnt: torch.Tensor  # float (M, 19): sum of w over the items of each state
+    cnt: torch.Tensor  # float (M, 1, 19): per state, sum over its items of 1/batch_size
 
 
-def _first_argmax(x: torch.Tensor) -> torch.Tensor:
-    """argmax over the last dim (first index on ties), long with keepdim."""
-    return x.argmax(-1, keepdim=True)
+def _argmax_a(x: torch.Tensor) -> torch.Tensor:
+    """argmax over the actions (dim 1) of (R, 9, 19), first index on ties, keepdim."""
+    return torch.max(x, 1, keepdim=True).indices
 
 
 def _huber(y: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, inv_b: torch.Tensor,
@@ -98,16 +98,30 @@ def _huber(y: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, inv_b: torch.Te
     return mean, grad
 
 
+def _scatter(rows: int, index: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
+    """(rows, 9, 19) table of zeros with ``src`` added at the flat ``index`` (a*19 + s)."""
+    return torch.zeros(rows, NA * N_OBS_ROWS).scatter_add_(1, index, src).view(rows, NA, N_OBS_ROWS)
+
+
+def _sort_key(m: Member) -> tuple[Any, ...]:
+    hp = m.config
+    # 1-layer rows first (the stack's layout), then runs of equal activation
+    return (hp.layers, hp.activation != "relu", hp.units, hp.lr, hp.batch_size, m.fold, m.seed)
+
+
 class Group:
-    """Members of one algorithm sharing one padded shape, trained in lock step."""
+    """Members of one algorithm trained in lock step as one stack (ordered by :func:`_sort_key`)."""
 
     def __init__(self, members: Sequence[Member], data: Sequence[MemberData], gamma: float,
                  match_d3rlpy: bool) -> None:  # fmt: skip
-        self.members = list(members)
+        order = sorted(range(len(members)), key=lambda i: _sort_key(members[i]))
+        members = [members[i] for i in order]
+        data = [data[i] for i in order]
+        self.members = members
         self.algo = members[0].algo
         if any(m.algo != self.algo for m in members):
             raise ValueError("a group holds members of one algorithm")
-        self.m = m_count = len(members)
+        self.m = len(members)
         self.gamma32 = torch.tensor(gamma, dtype=torch.float32)
         hps = [m.config for m in members]
         self.units = np.array([h.units for h in hps])
@@ -119,30 +133,26 @@ class Group:
         ar = np.arange(self.bmax)
         self.mask = torch.from_numpy((ar[None, :] < self.bsz[:, None]).astype(np.float32))
         self.inv_b = torch.from_numpy((1.0 / self.bsz).astype(np.float32))
-        self.w = self.mask * self.inv_b[:, None]  # exact: batch sizes are powers of two here or not, 1/B rounds once
+        self.w = self.mask * self.inv_b[:, None]
 
-        # training rows of every member's fold, concatenated (index offsets per member)
-        self._data = list(data)
+        # training rows of every member's fold, concatenated once per distinct fold
+        self._data = data
         arrays = []
         offsets = []
         off = 0
-        cache: dict[int, int] = {}
+        seen: dict[int, int] = {}
         for d in data:
             key = id(d.train)
-            if key not in cache:
+            if key not in seen:
                 tr = d.train
+                st = tr.state.astype(np.int64)
                 nxt = np.where(tr.terminal, ZERO_OBS, tr.next_state).astype(np.int64)
-                arrays.append((tr.state.astype(np.int64) * NA + tr.action.astype(np.int64), nxt,
-                               tr.reward.astype(np.float32), (~tr.terminal.astype(bool)).astype(np.float32),
-                               tr.state.astype(np.int64)))  # fmt: skip
-                cache[key] = off
+                arrays.append((tr.action.astype(np.int64) * N_OBS_ROWS + st, nxt, tr.reward.astype(np.float32),
+                               (~tr.terminal.astype(bool)).astype(np.float32), st))  # fmt: skip
+                seen[key] = off
                 off += len(tr)
-            offsets.append(cache[key])
-        self._sa_all = np.concatenate([a[0] for a in arrays])
-        self._sn_all = np.concatenate([a[1] for a in arrays])
-        self._r_all = np.concatenate([a[2] for a in arrays])
-        self._nt_all = np.concatenate([a[3] for a in arrays])
-        self._s_all = np.concatenate([a[4] for a in arrays])
+            offsets.append(seen[key])
+        self._cols = [np.concatenate([a[j] for a in arrays]) for j in range(5)]
         self._offsets = np.array(offsets, dtype=np.int64)
         self._n = np.array([len(d.train) for d in data])
         if (self._n < 1).any():
@@ -150,26 +160,21 @@ class Group:
 
         inits = [initial(mem, int(n), gamma, match_d3rlpy) for mem, n in zip(members, self._n, strict=True)]
         self._rngs = [i[2] for i in inits]
-        self.h = int(self.units.max())
-        self.depth = int(self.layers.max())
         self.impl = _IMPLS[self.algo](self, [i[0] for i in inits], np.array([i[1] for i in inits]))
         self.step_count = 0
 
     # -- minibatches
     def draw(self, n_steps: int) -> list[Batch]:
-        """Minibatch indices for the next ``n_steps`` of every member, from its own stream."""
+        """Minibatches for the next ``n_steps`` of every member, each from its own stream."""
         idx = np.zeros((n_steps, self.m, self.bmax), dtype=np.int64)
         for i, rng in enumerate(self._rngs):
             b = int(self.bsz[i])
             idx[:, i, :b] = rng.randint(int(self._n[i]), size=(n_steps, b))
         gidx = idx + self._offsets[None, :, None]
-        sa = torch.from_numpy(self._sa_all[gidx])
-        sn = torch.from_numpy(self._sn_all[gidx])
-        r = torch.from_numpy(self._r_all[gidx])
-        nt = torch.from_numpy(self._nt_all[gidx])
-        s = torch.from_numpy(self._s_all[gidx])
-        cnt = torch.zeros(n_steps, self.m, N_OBS_ROWS).scatter_add_(2, s, self.w.expand(n_steps, -1, -1).contiguous())
-        return [Batch(sa[t], sn[t], r[t], nt[t], cnt[t]) for t in range(n_steps)]
+        i_sa, sn, r, nt, s = (torch.from_numpy(col[gidx]) for col in self._cols)
+        w = self.w.expand(n_steps, -1, -1).contiguous()
+        cnt = torch.zeros(n_steps, self.m, N_OBS_ROWS).scatter_add_(2, s, w).unsqueeze(2)
+        return [Batch(i_sa[t], sn[t], r[t], nt[t], cnt[t]) for t in range(n_steps)]
 
     def step(self, batch: Batch) -> dict[str, torch.Tensor]:
         out = self.impl.step(batch, self.step_count)
@@ -177,9 +182,8 @@ class Group:
         return out
 
     def values(self) -> np.ndarray:
-        """Q(s, greedy(s)) on the 19 observation rows, float32 (M, 19)."""
-        with torch.no_grad():
-            return self.impl.values().numpy()
+        """Q(s, greedy(s)) on the 19 observations, float32 (M, 19)."""
+        return self.impl.values().numpy()
 
     def v_hat(self) -> list[float]:
         vals = self.values()
@@ -190,9 +194,9 @@ class Group:
             out.append(float(np.mean(vals[i, s0])) if len(s0) else float("nan"))
         return out
 
-
-def _stack_params(layout: Layout, params: Sequence[dict[str, np.ndarray]]) -> torch.Tensor:
-    return torch.from_numpy(np.stack([layout.pack(p) for p in params]))
+    def export(self, i: int) -> dict[str, Any]:
+        """Unpadded parameters of member ``i`` (Group order)."""
+        return self.impl.export(i)
 
 
 class _QFamily:
@@ -202,10 +206,10 @@ class _QFamily:
         self.g = g
         self.algo = g.algo
         self.bcq = g.algo == "DiscreteBCQ"
-        self.layout = Layout(g.h, g.depth, NA, NA if self.bcq else 0)
-        self.net = MlpStack(self.layout, g.relu, g.layers)
-        self.theta = _stack_params(self.layout, [n["q"] for n in nets])
-        self.opt = StackedAdam(self.theta, g.lr, self.layout.real_mask(g.units, g.layers))
+        self.net = MlpStack(g.units, g.layers, g.relu, NA, NA if self.bcq else 0)
+        self.theta = self.net.pack([n["q"] for n in nets])
+        self.grad = torch.zeros_like(self.theta)
+        self.opt = StackedAdam(self.theta, g.lr, self.net.segments(), self.net.real_mask())
         self.targ = self.theta.clone()
         self._refresh_target()
 
@@ -214,154 +218,146 @@ class _QFamily:
             return
         t = self.net.forward(self.targ, keep=False).out
         self.t_table = t
-        self.t_max = t.amax(-1)
+        self.t_max = t.amax(1)
 
-    def _bcq_action(self, q: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
-        lp = logits - torch.logsumexp(logits, -1, keepdim=True)
-        ratio = lp - lp.amax(-1, keepdim=True)
-        allowed = ratio > math.log(BCQ_ACTION_FLEXIBILITY)
-        norm = q - q.amin(-1, keepdim=True) + 1e-5
-        return _first_argmax(norm * allowed)
+    @staticmethod
+    def _bcq_action(q: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        lp = logits - torch.logsumexp(logits, 1, keepdim=True)
+        allowed = (lp - lp.amax(1, keepdim=True)) > math.log(BCQ_ACTION_FLEXIBILITY)
+        norm = q - q.amin(1, keepdim=True) + 1e-5
+        return _argmax_a(norm * allowed)
 
     def step(self, b: Batch, k: int) -> dict[str, torch.Tensor]:
         g, m = self.g, self.g.m
         c = self.net.forward(self.theta)
-        q_tab = c.out
-        if self.algo == "NFQ":
-            tv_s = q_tab.amax(-1)
+        q_tab = c.out  # (M, 9, 19)
+        if self.algo == "NFQ":  # target network = the current one (synced every step)
+            tv_s = q_tab.amax(1)
         elif self.algo == "DQN":
             tv_s = self.t_max
         else:
-            a_star = self._bcq_action(q_tab, c.extra) if self.bcq else _first_argmax(q_tab)
-            tv_s = self.t_table.gather(2, a_star).squeeze(2)
-        y = b.r + self.gamma * tv_s.gather(1, b.sn) * b.nt
-        q_flat = q_tab.reshape(m, N_OBS_ROWS * NA)
-        q = q_flat.gather(1, b.sa)
+            a_star = self._bcq_action(q_tab, c.extra) if self.bcq else _argmax_a(q_tab)
+            tv_s = self.t_table.gather(1, a_star).squeeze(1)
+        y = b.r + g.gamma32 * tv_s.gather(1, b.sn) * b.nt
+        q = q_tab.reshape(m, -1).gather(1, b.i_sa)
         td, gq = _huber(y, q, g.mask, g.inv_b, g.w)
-        out: dict[str, torch.Tensor] = {}
         d_extra = None
         if self.algo == "DiscreteCQL":
-            lse = torch.logsumexp(q_tab, -1, keepdim=True)
-            cons = (b.cnt * lse.squeeze(2)).sum(1) - (q * g.w).sum(1)
-            d_flat = torch.zeros(m, N_OBS_ROWS * NA).scatter_add_(1, b.sa, gq - g.w)
-            d_q = d_flat.view(m, N_OBS_ROWS, NA).add_(b.cnt.unsqueeze(2) * torch.exp(q_tab - lse))
+            lse = torch.logsumexp(q_tab, 1, keepdim=True)
+            cons = (b.cnt * lse).sum((1, 2)) - (q * g.w).sum(1)
+            d_q = _scatter(m, b.i_sa, gq - g.w).add_(b.cnt * torch.exp(q_tab - lse))
             out = {"loss": td + CQL_ALPHA * cons, "td_loss": td, "conservative_loss": cons}
         else:
-            d_q = torch.zeros(m, N_OBS_ROWS * NA).scatter_add_(1, b.sa, gq).view(m, N_OBS_ROWS, NA)
+            d_q = _scatter(m, b.i_sa, gq)
             if self.bcq:
                 logits = c.extra
-                lp = logits - torch.logsumexp(logits, -1, keepdim=True)
+                lp = logits - torch.logsumexp(logits, 1, keepdim=True)
                 p = torch.exp(lp)
-                nll = -(lp.reshape(m, -1).gather(1, b.sa) * g.w).sum(1)
-                pen = BCQ_BETA / NA * (b.cnt * (lp * lp).sum(-1)).sum(1)
+                nll = -(lp.reshape(m, -1).gather(1, b.i_sa) * g.w).sum(1)
+                pen = (BCQ_BETA / NA) * (b.cnt * (lp * lp)).sum((1, 2))
                 imi = nll + pen
-                gl = (2 * BCQ_BETA / NA) * b.cnt.unsqueeze(2) * lp
-                gl = gl.view(m, -1).scatter_add_(1, b.sa, -g.w).view(m, N_OBS_ROWS, NA)
-                d_extra = gl - p * gl.sum(-1, keepdim=True)
+                gl = ((2 * BCQ_BETA / NA) * b.cnt * lp).view(m, -1).scatter_add_(1, b.i_sa, -g.w).view_as(lp)
+                d_extra = gl - p * gl.sum(1, keepdim=True)
                 out = {"loss": td + imi, "td_loss": td, "imitator_loss": imi}
             else:
                 out = {"loss": td}
-        grad = self.net.backward(self.theta, c, d_q, d_extra)
-        self.opt.step(grad)
+        self.opt.step(self.net.backward(self.theta, c, d_q, self.grad, d_extra))
         if self.algo != "NFQ" and k % TARGET_UPDATE_INTERVAL == 0:
             self.targ.copy_(self.theta)
             self._refresh_target()
         return out
 
-    @property
-    def gamma(self) -> torch.Tensor:
-        return self.g.gamma32
-
     def values(self) -> torch.Tensor:
         c = self.net.forward(self.theta, keep=False)
         if self.bcq:
-            return c.out.gather(2, self._bcq_action(c.out, c.extra)).squeeze(2)
-        return c.out.amax(-1)
+            return c.out.gather(1, self._bcq_action(c.out, c.extra)).squeeze(1)
+        return c.out.amax(1)
 
     def export(self, i: int) -> dict[str, Any]:
-        g = self.g
-        p = self.layout.unpack(self.theta[i].numpy(), int(g.units[i]), int(g.layers[i]))
-        return {"q": p}
+        return {"q": self.net.unpack(self.theta, i)}
 
 
 class _DiscreteSAC:
-    """Two critics (stacked as 2M rows), a categorical actor and a temperature per member."""
+    """Two critics (one stack of 2M rows), a categorical actor and a temperature per member."""
 
     def __init__(self, g: Group, nets: Sequence[dict[str, dict[str, np.ndarray]]], log_temp: np.ndarray) -> None:
         self.g = g
         m = g.m
-        self.layout = Layout(g.h, g.depth, NA)
-        two = np.concatenate
-        self.critic = MlpStack(self.layout, two([g.relu, g.relu]), two([g.layers, g.layers]))
-        self.policy = MlpStack(self.layout, g.relu, g.layers)
-        self.theta_c = _stack_params(self.layout, [n["critic0"] for n in nets] + [n["critic1"] for n in nets])
-        self.theta_p = _stack_params(self.layout, [n["policy"] for n in nets])
-        real_c = self.layout.real_mask(two([g.units, g.units]), two([g.layers, g.layers]))
-        self.opt_c = StackedAdam(self.theta_c, two([g.lr, g.lr]), real_c)
-        self.opt_p = StackedAdam(self.theta_p, g.lr, self.layout.real_mask(g.units, g.layers))
+        n1 = int((g.layers == 1).sum())
+        # critic rows: [critic0 of 1-layer members, critic1 of them, critic0 of 2-layer, critic1 of them]
+        members_of_rows = np.concatenate([np.arange(n1), np.arange(n1), np.arange(n1, m), np.arange(n1, m)])
+        which = np.concatenate([np.zeros(n1), np.ones(n1), np.zeros(m - n1), np.ones(m - n1)]).astype(int)
+        self.row_of = [torch.from_numpy(np.flatnonzero(which == k)[np.argsort(members_of_rows[which == k])])
+                       for k in (0, 1)]  # fmt: skip
+        rm = members_of_rows
+        self.row_member = torch.from_numpy(rm)
+        self.critic = MlpStack(g.units[rm], g.layers[rm], g.relu[rm])
+        self.policy = MlpStack(g.units, g.layers, g.relu)
+        self.theta_c = self.critic.pack([nets[i][f"critic{k}"] for i, k in zip(rm, which, strict=True)])
+        self.theta_p = self.policy.pack([n["policy"] for n in nets])
+        self.grad_c = torch.zeros_like(self.theta_c)
+        self.grad_p = torch.zeros_like(self.theta_p)
+        self.opt_c = StackedAdam(self.theta_c, g.lr[rm], self.critic.segments(), self.critic.real_mask())
+        self.opt_p = StackedAdam(self.theta_p, g.lr, self.policy.segments(), self.policy.real_mask())
         self.log_temp = torch.from_numpy(np.asarray(log_temp, dtype=np.float32).reshape(m, 1).copy())
         self.opt_t = StackedAdam(self.log_temp, np.full(m, SAC_TEMP_LR))
         self.targ_c = self.theta_c.clone()
-        self.w2 = torch.cat([g.w, g.w])
-        self.mask2 = torch.cat([g.mask, g.mask])
-        self.inv_b2 = torch.cat([g.inv_b, g.inv_b])
+        self.mask_r = g.mask[self.row_member]
+        self.inv_b_r = g.inv_b[self.row_member]
+        self.w_r = g.w[self.row_member]
         self._refresh_target()
 
+    def _pair(self, table: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return table.index_select(0, self.row_of[0]), table.index_select(0, self.row_of[1])
+
     def _refresh_target(self) -> None:
-        t = self.critic.forward(self.targ_c, keep=False).out
-        m = self.g.m
-        self.t_min = torch.minimum(t[:m], t[m:])
+        t0, t1 = self._pair(self.critic.forward(self.targ_c, keep=False).out)
+        self.t_min = torch.minimum(t0, t1)
 
     def step(self, b: Batch, k: int) -> dict[str, torch.Tensor]:
-        g, m = self.g, self.g.m
+        g = self.g
         cp = self.policy.forward(self.theta_p)
         logits = cp.out
-        lp = logits - torch.logsumexp(logits, -1, keepdim=True)
+        lp = logits - torch.logsumexp(logits, 1, keepdim=True)  # Categorical's normalised logits
         p = torch.exp(lp)
         temp0 = self.log_temp.exp().unsqueeze(2)
-        tv_s = (p * (self.t_min - temp0 * lp)).sum(-1)
-        y = b.r + self.g.gamma32 * tv_s.gather(1, b.sn) * b.nt
+        tv_s = (p * (self.t_min - temp0 * lp)).sum(1)
+        y = b.r + g.gamma32 * tv_s.gather(1, b.sn) * b.nt
         # critics
         cc = self.critic.forward(self.theta_c)
-        sa2 = torch.cat([b.sa, b.sa])
-        q = cc.out.reshape(2 * m, -1).gather(1, sa2)
-        td, gq = _huber(torch.cat([y, y]), q, self.mask2, self.inv_b2, self.w2)
-        critic_loss = td[:m] + td[m:]
-        d_q = torch.zeros(2 * m, N_OBS_ROWS * NA).scatter_add_(1, sa2, gq).view(2 * m, N_OBS_ROWS, NA)
-        self.opt_c.step(self.critic.backward(self.theta_c, cc, d_q))
-        # temperature (the actor's distribution before its update)
-        targ_temp = (b.cnt * ((p * lp).sum(-1) + SAC_TARGET_ENTROPY)).sum(1, keepdim=True)
-        temp_loss = -(self.log_temp.exp() * targ_temp)
-        self.opt_t.step(temp_loss)  # d/d log_temp of -exp(log_temp)*c is the loss itself
-        temp1 = self.log_temp.exp()
+        i_sa = b.i_sa.index_select(0, self.row_member)
+        rows = self.critic.rows
+        q = cc.out.reshape(rows, -1).gather(1, i_sa)
+        td, gq = _huber(y.index_select(0, self.row_member), q, self.mask_r, self.inv_b_r, self.w_r)
+        critic_loss = td.index_select(0, self.row_of[0]) + td.index_select(0, self.row_of[1])
+        self.opt_c.step(self.critic.backward(self.theta_c, cc, _scatter(rows, i_sa, gq), self.grad_c))
+        # temperature, with the actor's distribution before its update
+        targ_temp = (b.cnt * (p * lp).sum(1, keepdim=True)).sum((1, 2)).unsqueeze(1) + SAC_TARGET_ENTROPY
+        self.opt_t.step(-(self.log_temp.exp() * targ_temp))  # d/dx of -exp(x)*c is itself
+        temp1 = self.log_temp.exp().unsqueeze(2)
         # actor, against the updated critics and temperature
-        qn = self.critic.forward(self.theta_c, keep=False).out
-        q_t = torch.minimum(qn[:m], qn[m:])
-        f = temp1.unsqueeze(2) * lp - q_t
-        per_state = (p * f).sum(-1)
-        actor_loss = (b.cnt * per_state).sum(1)
-        d_logits = b.cnt.unsqueeze(2) * p * (f - per_state.unsqueeze(2))
-        self.opt_p.step(self.policy.backward(self.theta_p, cp, d_logits))
+        q0, q1 = self._pair(self.critic.forward(self.theta_c, keep=False).out)
+        f = temp1 * lp - torch.minimum(q0, q1)
+        per_state = (p * f).sum(1, keepdim=True)
+        actor_loss = (b.cnt * per_state).sum((1, 2))
+        d_logits = b.cnt * p * (f - per_state)
+        self.opt_p.step(self.policy.backward(self.theta_p, cp, d_logits, self.grad_p))
         if k % TARGET_UPDATE_INTERVAL == 0:
             self.targ_c.copy_(self.theta_c)
             self._refresh_target()
-        return {"critic_loss": critic_loss, "temp_loss": temp_loss.squeeze(1), "temp": temp1.squeeze(1),
-                "actor_loss": actor_loss}  # fmt: skip
+        return {"critic_loss": critic_loss, "actor_loss": actor_loss}
 
     def values(self) -> torch.Tensor:
-        m = self.g.m
-        qc = self.critic.forward(self.theta_c, keep=False).out
-        q_mean = (qc[:m] + qc[m:]) / 2
-        probs = torch.softmax(self.policy.forward(self.theta_p, keep=False).out, -1)
-        return q_mean.gather(2, _first_argmax(probs)).squeeze(2)
+        q0, q1 = self._pair(self.critic.forward(self.theta_c, keep=False).out)
+        q_mean = (q0 + q1) / 2
+        probs = torch.softmax(self.policy.forward(self.theta_p, keep=False).out, 1)
+        return q_mean.gather(1, _argmax_a(probs)).squeeze(1)
 
     def export(self, i: int) -> dict[str, Any]:
-        g, m = self.g, self.g.m
-        u, d = int(g.units[i]), int(g.layers[i])
         return {
-            "critic0": self.layout.unpack(self.theta_c[i].numpy(), u, d),
-            "critic1": self.layout.unpack(self.theta_c[m + i].numpy(), u, d),
-            "policy": self.layout.unpack(self.theta_p[i].numpy(), u, d),
+            "critic0": self.critic.unpack(self.theta_c, int(self.row_of[0][i])),
+            "critic1": self.critic.unpack(self.theta_c, int(self.row_of[1][i])),
+            "policy": self.policy.unpack(self.theta_p, i),
             "log_temp": float(self.log_temp[i, 0]),
         }
 
@@ -375,7 +371,7 @@ _IMPLS: dict[str, Any] = {
 @dataclass
 class GroupResult:
     steps: list[int]
-    v_hat: list[list[float]]  # per member
+    v_hat: list[list[float]]  # per member, Group order
     losses: list[dict[str, list[float]]]
     wall_s: float
 
@@ -389,13 +385,13 @@ def run_group(g: Group, n_steps: int, eval_every: int) -> GroupResult:
     losses: list[dict[str, list[float]]] = [{k: [] for k in names} for _ in g.members]
     with torch.no_grad():
         for start in range(0, n_steps, eval_every):
-            batches = g.draw(eval_every)
             logs: dict[str, list[torch.Tensor]] = {k: [] for k in names}
-            for b in batches:
+            for b in g.draw(eval_every):
                 out = g.step(b)
                 for k in names:
                     logs[k].append(out[k])
             steps.append(start + eval_every)
+            # d3rlpy logs float(loss) each step and reports np.mean of them per epoch
             means = {k: torch.stack(v).to(torch.float64).mean(0).tolist() for k, v in logs.items()}
             for i, v in enumerate(g.v_hat()):
                 v_hat[i].append(v)
@@ -404,9 +400,6 @@ def run_group(g: Group, n_steps: int, eval_every: int) -> GroupResult:
     return GroupResult(steps, v_hat, losses, time.perf_counter() - t0)
 
 
-def member_data(train: TransitionsDataset, initial_states: np.ndarray) -> MemberData:
-    return MemberData(train, np.asarray(initial_states, dtype=np.int64))
-
-
 def data_by_fold(folds: Mapping[int, Any]) -> dict[int, MemberData]:
-    return {k: member_data(f.train, f.test_initial_states) for k, f in folds.items()}
+    """:class:`MemberData` per fold index from the study's ``FoldData``."""
+    return {k: MemberData(f.train, np.asarray(f.test_initial_states, dtype=np.int64)) for k, f in folds.items()}
