@@ -22,6 +22,7 @@ import os
 import random
 import signal
 import socket
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -138,22 +139,24 @@ class App:
 
     # -- construction
 
-    def _context(self, name: str, source: str, index: int) -> Context:
-        seed = (self.settings.seed * 1_000_003 + index * 7919) % (2**31)
+    def _context(self, name: str, source: str) -> Context:
+        # Derived from the component's name, not its position, so a replay that runs only the
+        # handlers gives each of them the seed it had in the recorded run.
+        seed = (self.settings.seed * 1_000_003 + zlib.crc32(name.encode())) % (2**31)
         return Context(bus=self.bus, clock=self.clock, name=name, source=source, seed=seed,
                        run_info={"recording_dir": str(self.settings.recording.dir),
                                  "raw_frames": self.settings.recording.raw_frames,
                                  "master_seed": self.settings.seed, **self.run_info})
 
     def _build(self) -> None:
-        for index, p in enumerate(self.prepared):
+        for p in self.prepared:
             kind = "driver" if p.spec.group == "emobot.drivers" else "handler"
             source = f"{'drivers' if kind == 'driver' else 'plugins'}.{p.spec.name}"
-            ctx = self._context(p.spec.name, source, index)
+            ctx = self._context(p.spec.name, source)
             comp = p.cls(p.config, ctx)
             self._add(p.spec.name, kind, comp)
-        for offset, (name, factory) in enumerate(self.extra, start=len(self.prepared)):
-            comp = factory(self._context(name, f"extra.{name}", offset))
+        for name, factory in self.extra:
+            comp = factory(self._context(name, f"extra.{name}"))
             self._add(name, "driver" if comp.role == "sensor" else "handler", comp)
 
     def _add(self, name: str, kind: str, comp: Component) -> None:
@@ -209,7 +212,9 @@ class App:
             await asyncio.sleep(0)
 
     async def _watchdog(self) -> None:
-        interval = self.settings.runtime.watchdog_s / 2
+        # systemd tells us its WatchdogSec= through WATCHDOG_USEC; ping at half of it.
+        usec = os.environ.get("WATCHDOG_USEC", "")
+        interval = (int(usec) / 2e6) if usec.isdigit() and int(usec) > 0 else self.settings.runtime.watchdog_s / 2
         loop = asyncio.get_running_loop()
         while True:
             sd_notify("WATCHDOG=1")
@@ -251,7 +256,8 @@ class App:
                         r.tasks.append(t)
                     r.run_task = spawn(self._supervise(r), f"{r.kind}:{r.name}")
                     r.tasks.append(r.run_task)
-                    if r.kind == "driver":
+                    # Only producers end a run: actuators and bridges wait for work forever.
+                    if r.kind == "driver" and r.component.role == "sensor":
                         driver_tasks.append(r.run_task)
                 if settings.runtime.exit_when_drivers_done:
                     spawn(self._watch_drivers(driver_tasks), "watch:drivers")

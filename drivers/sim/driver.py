@@ -90,10 +90,11 @@ class SimConfig(PluginConfig):
     dropout_s: float = Field(default=20.0, gt=0)
     # cameras
     arm_fps_active: float = Field(default=2.0, gt=0)
-    arm_fps_idle: float = Field(default=0.1, gt=0)
-    arm_active_s: float = Field(default=4.0, ge=0)
-    arm_width: int = Field(default=640, ge=64)
-    arm_height: int = Field(default=480, ge=64)
+    arm_fps_idle: float = Field(default=0.05, gt=0)
+    arm_fps_occluded: float = Field(default=0.5, gt=0)
+    arm_active_s: float = Field(default=2.5, ge=0)
+    arm_width: int = Field(default=512, ge=64)
+    arm_height: int = Field(default=384, ge=64)
     arm_perspective: float = Field(default=0.4, ge=0, le=1)
     arm_noise: float = Field(default=3.0, ge=0)
     arm_blur: float = Field(default=0.8, ge=0)
@@ -223,7 +224,7 @@ class SimWorld(Component):
                 case GameStarted():
                     await self._on_game_started(event)
                 case GameStatus():
-                    self._on_status(event)
+                    await self._on_status(event)
                 case ShowFace():
                     self._spawn(self._show_face(event))
                 case ArmMove():
@@ -244,17 +245,22 @@ class SimWorld(Component):
         self.user_color = event.user_color
         self.robot_level = event.level
         self._user_ply = -1
-        if self.board != START_PIECES:
-            # The operator sets the pieces up again, hands over the board.
-            self._board_ready.clear()
-            self._set_occluder("hand")
-            await self.ctx.clock.sleep(self.cfg.board_reset_s)
-            self.board = START_PIECES
-            self._set_occluder(None)
-            self._board_ready.set()
 
-    def _on_status(self, status: GameStatus) -> None:
+    async def _set_up(self, pieces: str) -> None:
+        """The operator sets the pieces up for a new game, hands over the board."""
+        if self.board == pieces:
+            return
+        self._board_ready.clear()
+        self._set_occluder("hand")
+        await self.ctx.clock.sleep(self.cfg.board_reset_s)
+        self.board = pieces
+        self._set_occluder(None)
+        self._board_ready.set()
+
+    async def _on_status(self, status: GameStatus) -> None:
         prev, self.status = self.status, status
+        if prev is None or prev.game_id != status.game_id:
+            await self._set_up(Position.from_fen(status.fen).pieces())
         assert self.user is not None
         now = self.ctx.clock.now_s()
         self.robot_level = status.level
@@ -318,18 +324,26 @@ class SimWorld(Component):
                     continue
                 break
             if step.action == "pick":
-                assert step.square is not None
-                held = self.board[step.square - 1]
-                self.board = _put(self.board, step.square, ".")
+                # from the bin: a spare man to stack on a crowned one
+                held = "x" if step.square is None else self.board[step.square - 1]
+                if step.square is not None:
+                    self.board = _put(self.board, step.square, ".")
             elif not step.bin:
                 assert step.square is not None and held is not None
-                piece = held.upper() if plan.crown and step.square == plan.path[-1] else held
-                self.board = _put(self.board, step.square, piece)
+                here = self.board[step.square - 1]
+                if held == "x" and here in "bw":
+                    self.board = _put(self.board, step.square, here.upper())  # stacked: a king
+                elif held != "x":
+                    self.board = _put(self.board, step.square, held)
                 held = None
             else:
                 held = None
             self.ctx.emit(ArmStatus, move=plan.move, step_index=i, phase=step.action, ok=True,
                           cause_id=plan.event_id)
+        if plan.crown and not any(st.action == "pick" and st.square is None for st in plan.steps):
+            # crowning left to the operator (game crown_mode = "operator"): they stack it now
+            dest = plan.path[-1]
+            self.board = _put(self.board, dest, self.board[dest - 1].upper())
         self._set_occluder(None)
         self.ctx.emit(ArmStatus, move=plan.move, step_index=-1, phase="done", ok=True,
                       cause_id=plan.event_id)
@@ -341,52 +355,63 @@ class SimWorld(Component):
     # ------------------------------------------------------------------ devices
 
     async def _e4(self) -> None:
+        """The fake E4: one wake-up per EDA sample; faster streams arrive in packets of the
+        samples since the last one (as the real wristband's notifications do)."""
         c = self.cfg
         assert self._eda is not None and self.user is not None
         clock = self.ctx.clock
-        base_hz = max(c.eda_hz, c.bvp_hz, c.acc_hz, c.temp_hz)
-        tick_s = 1.0 / base_hz
-        every = {name: max(1, round(base_hz / hz)) for name, hz in
-                 (("eda", c.eda_hz), ("bvp", c.bvp_hz), ("acc", c.acc_hz), ("temp", c.temp_hz)) if hz > 0}
+        period_s = 1.0 / c.eda_hz
         t0 = clock.now_s()
         dropout_until = -1.0
         tick = 0
         rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 3])
+        counts = {"bvp": 0, "acc": 0, "temp": 0}
+        rates = {"bvp": c.bvp_hz, "acc": c.acc_hz, "temp": c.temp_hz}
         while True:
             now = clock.now_s()
             dev_t = now - t0
-            if tick % every["eda"] == 0:
-                dt = every["eda"] * tick_s
-                user = self.user
-                user.advance(now)
-                if rng.random() < user.scr_rate_per_s() * dt:
-                    self._eda.trigger(dev_t + t0, user.scr_amplitude())
-                if c.eda_dropouts_per_hour and rng.random() < c.eda_dropouts_per_hour * dt / 3600:
-                    dropout_until = now + c.dropout_s
-                self._eda.dropout = now < dropout_until
-                _, value = self._eda.next_sample()
-                self.ctx.emit(EdaSample, value_us=value, device_t_s=round(dev_t, 6))
-            if "bvp" in every and tick % every["bvp"] == 0:
-                hr = 1.1 + 0.3 * self.user.arousal  # beats per second
-                phase = 2 * np.pi * hr * dev_t
-                v = 40 * np.sin(phase) + 15 * np.sin(2 * phase + 0.8) + rng.normal(0, 2)
-                self.ctx.emit(BvpSample, value=round(float(v), 3), device_t_s=round(dev_t, 6))
-            if "acc" in every and tick % every["acc"] == 0:
-                x, y = rng.normal(0, 0.02, 2)
-                self.ctx.emit(AccSample, x_g=round(float(x), 4), y_g=round(float(y), 4),
-                              z_g=round(float(1 + rng.normal(0, 0.02)), 4), device_t_s=round(dev_t, 6))
-            if "temp" in every and tick % every["temp"] == 0:
-                self.ctx.emit(TempSample, value_c=round(33.0 + 0.3 * np.sin(dev_t / 600), 3),
-                              device_t_s=round(dev_t, 6))
+            user = self.user
+            user.advance(now)
+            if rng.random() < user.scr_rate_per_s() * period_s:
+                self._eda.trigger(now, user.scr_amplitude())
+            if c.eda_dropouts_per_hour and rng.random() < c.eda_dropouts_per_hour * period_s / 3600:
+                dropout_until = now + c.dropout_s
+            self._eda.dropout = now < dropout_until
+            _, value = self._eda.next_sample()
+            self.ctx.emit(EdaSample, value_us=value, device_t_s=round(dev_t, 6))
+            for name, hz in rates.items():
+                if hz <= 0:
+                    continue
+                due = int(dev_t * hz + 1e-9) + 1  # samples with device time <= now
+                for k in range(counts[name], due):
+                    self._e4_sample(name, k / hz, rng, user.arousal)
+                counts[name] = due
             tick += 1
-            await clock.sleep(t0 + tick * tick_s - clock.now_s())
+            await clock.sleep(t0 + tick * period_s - clock.now_s())
+
+    def _e4_sample(self, name: str, dev_t: float, rng: np.random.Generator, arousal: float) -> None:
+        t = round(dev_t, 6)
+        if name == "bvp":
+            phase = 2 * np.pi * (1.1 + 0.3 * arousal) * dev_t  # heart rate in beats per second
+            v = 40 * np.sin(phase) + 15 * np.sin(2 * phase + 0.8) + rng.normal(0, 2)
+            self.ctx.emit(BvpSample, value=round(float(v), 3), device_t_s=t)
+        elif name == "acc":
+            x, y, z = rng.normal(0, 0.02, 3)
+            self.ctx.emit(AccSample, x_g=round(float(x), 4), y_g=round(float(y), 4),
+                          z_g=round(float(1 + z), 4), device_t_s=t)
+        else:
+            self.ctx.emit(TempSample, value_c=round(33.0 + 0.3 * np.sin(dev_t / 600), 3), device_t_s=t)
 
     async def _arm_camera(self) -> None:
+        """Render the board when the scene changes, then at ``arm_fps_active`` while it settles
+        (``arm_active_s``), at ``arm_fps_occluded`` while a hand or the arm is over it, and at
+        ``arm_fps_idle`` otherwise. A real camera streams at 30 fps; a static board gives the
+        same reading, so the simulator spends no CPU rendering it again and again."""
         c = self.cfg
         clock = self.ctx.clock
         rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 4])
         while True:
-            now = clock.now_s()
+            scene = (self.board, self.occluder)
             image = await clock.run_blocking(lambda: render_board(
                 self.board, rng=rng, width=c.arm_width, height=c.arm_height,
                 perspective=c.arm_perspective, blur=c.arm_blur, noise=c.arm_noise,
@@ -394,14 +419,19 @@ class SimWorld(Component):
             self._arm_seq += 1
             self.ctx.emit(Frame, camera="arm", seq=self._arm_seq, width=c.arm_width,
                           height=c.arm_height, image=image)
-            active = now < self.active_until_s or self.occluder is not None
-            period = 1 / c.arm_fps_active if active else 1 / c.arm_fps_idle
-            # Wake early when something changes on the board.
+            now = clock.now_s()
+            if self.occluder is not None:
+                period = 1 / c.arm_fps_occluded
+            elif now < self.active_until_s:
+                period = 1 / c.arm_fps_active
+            else:
+                period = 1 / c.arm_fps_idle
             deadline = now + period
-            while clock.now_s() < deadline:
-                step = min(deadline - clock.now_s(), 1 / c.arm_fps_active)
-                await clock.sleep(step)
-                if not active and (self.active_until_s > clock.now_s() or self.occluder is not None):
+            tick = 1 / c.arm_fps_active
+            # Sleep in camera ticks so a change of scene is filmed at the next tick.
+            while clock.now_s() < deadline - 1e-9:
+                await clock.sleep(min(tick, deadline - clock.now_s()))
+                if (self.board, self.occluder) != scene:
                     break
 
     async def _head_camera(self) -> None:

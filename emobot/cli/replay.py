@@ -23,7 +23,7 @@ from emobot.recording.reader import read_recording
 
 SENSOR_KINDS = (
     "eda_sample", "bvp_sample", "acc_sample", "temp_sample", "frame", "arm_status", "shown_face",
-    "session_started", "session_ended", "driver_status", "session_control", "abort",
+    "driver_status", "session_control", "abort",
 )  # fmt: skip
 CHECKED = (StepStarted, RobotAction, Transition)
 IGNORED_FIELDS = {"event_id", "cause_id"}

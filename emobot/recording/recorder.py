@@ -17,7 +17,7 @@ import structlog
 from emobot import __version__
 from emobot.bus import Bus, Subscription
 from emobot.clock import Clock
-from emobot.events import Event, SessionEnded, SessionStarted, Transition
+from emobot.events import Event, SessionControl, SessionEnded, SessionStarted, Transition
 from emobot.recording.transitions import TransitionsCsv
 from emobot.recording.writer import RecordingWriter
 
@@ -49,6 +49,7 @@ class Recorder:
         self._daemon: RecordingWriter | None = None
         self._csv: TransitionsCsv | None = None
         self.files: list[Path] = []
+        self._pending: list[Event] = []
         self.events_written = 0
 
     def _header(self, **extra: Any) -> dict[str, Any]:
@@ -75,28 +76,47 @@ class Recorder:
         return writer
 
     def write(self, event: Event) -> None:
+        if isinstance(event, SessionControl) and event.action == "set_subject" and self._session is None:
+            # The command that starts a session belongs to that session's file (replay needs
+            # it); hold it until the session starts.
+            self._pending.append(event)
+            return
         if isinstance(event, SessionStarted):
             self._close_session()
             self._session = self._open(
                 f"{_safe(event.subject)}-{_safe(event.session_id)}.jsonl",
                 subject=event.subject, session_id=event.session_id, seeds=event.seeds,
             )
+            held, self._pending = self._pending, []
+            for cause in held:
+                if cause.event_id == event.cause_id:
+                    self._write_to(self._session, cause)
+                else:
+                    self._write_daemon(cause)
         if isinstance(event, Transition) and self.want_csv:
             if self._csv is None:
                 self._csv = TransitionsCsv(self.directory / "transitions.csv")
                 self.files.append(self._csv.path)
             self._csv.write(event)
-        if event.kind not in self.exclude:
-            target = self._session
-            if target is None:
-                if self._daemon is None:
-                    stamp = self.clock.wall_ns() // 1_000_000_000
-                    self._daemon = self._open(f"daemon-{stamp}.jsonl", subject=None)
-                target = self._daemon
-            target.write(event)
-            self.events_written += 1
+        if self._session is not None:
+            self._write_to(self._session, event)
+        else:
+            self._write_daemon(event)
         if isinstance(event, SessionEnded):
             self._close_session()
+
+    def _write_to(self, writer: RecordingWriter, event: Event) -> None:
+        if event.kind not in self.exclude:
+            writer.write(event)
+            self.events_written += 1
+
+    def _write_daemon(self, event: Event) -> None:
+        if event.kind in self.exclude:
+            return
+        if self._daemon is None:
+            stamp = self.clock.wall_ns() // 1_000_000_000
+            self._daemon = self._open(f"daemon-{stamp}.jsonl", subject=None)
+        self._write_to(self._daemon, event)
 
     def _close_session(self) -> None:
         if self._session is not None:
@@ -124,6 +144,9 @@ class Recorder:
         """Write what is queued, then flush and fsync every open file."""
         self.drain()
         self.subscription.close()
+        for held in self._pending:
+            self._write_daemon(held)
+        self._pending = []
         self._close_session()
         if self._daemon is not None:
             self._daemon.close()

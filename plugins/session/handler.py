@@ -25,6 +25,7 @@ Decision points
 from __future__ import annotations
 
 import asyncio
+import random
 from collections import Counter
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -58,10 +59,11 @@ from emobot.plugin import Component, PluginConfig
 
 
 class SessionConfig(PluginConfig):
-    games_per_session: int = Field(default=2, ge=1)
+    games_per_session: int = Field(default=1, ge=1)
     between_games_s: float = Field(default=20.0, ge=0)
     #: who moves first in each game: always the user, always the robot, or alternating
-    first_move: Literal["user", "robot", "alternate"] = "alternate"
+    #: "random": as if the user chose, seeded (the paper: participants chose the first player)
+    first_move: Literal["user", "robot", "alternate", "random"] = "random"
     start_level: int = Field(default=3, ge=0)
     #: keep the difficulty reached in a game for the next game of the same session
     carry_level: bool = True
@@ -124,6 +126,7 @@ class SessionMachine(Component):
         self._deferred: GameStatus | None = None
         self._next_game: asyncio.Task[None] | None = None
         self._mismatched: str | None = None
+        self._rng = random.Random(self.ctx.seed)
 
     # ------------------------------------------------------------------ events
 
@@ -185,7 +188,10 @@ class SessionMachine(Component):
     def _start_game(self) -> None:
         assert self.subject is not None
         n = self.games_played
-        user_first = {"user": True, "robot": False, "alternate": n % 2 == 0}[self.cfg.first_move]
+        if self.cfg.first_move == "random":
+            user_first = bool(self._rng.random() < 0.5)
+        else:
+            user_first = {"user": True, "robot": False, "alternate": n % 2 == 0}[self.cfg.first_move]
         user_color: Literal["black", "white"] = "black" if user_first else "white"
         self.game = _GameState(self.next_game_id, user_color)
         self.next_game_id += 1

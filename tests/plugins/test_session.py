@@ -58,7 +58,7 @@ def action(ctx, started, a):
 def machine():
     ctx = make_context("session", source="plugins.session")
     probe = EventProbe(ctx.bus)
-    return SessionMachine(SessionConfig(games_per_session=1, between_games_s=0), ctx), ctx, probe
+    return SessionMachine(SessionConfig(games_per_session=1, between_games_s=0, first_move="user"), ctx), ctx, probe
 
 
 async def test_session_start_opens_the_first_game(machine):
@@ -150,7 +150,7 @@ async def test_decision_points_state_reward_and_terminal_transition(machine):
 async def test_second_game_alternates_who_moves_first():
     ctx = make_context("session")
     probe = EventProbe(ctx.bus)
-    m = SessionMachine(SessionConfig(games_per_session=2, between_games_s=0), ctx)
+    m = SessionMachine(SessionConfig(games_per_session=2, between_games_s=0, first_move="alternate"), ctx)
     await m.handle(ctx.make(SessionControl, action="set_subject", subject="S01"))
     await m.handle(status(ctx, ply=0, turn="user", over=True, result="draw"))
     import asyncio
