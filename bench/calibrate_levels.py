@@ -31,7 +31,7 @@ from typing import Any
 
 from emobot.checkers import Game, Position
 from emobot.checkers.engine import Engine
-from emobot.checkers.levels import LEVELS, think
+from emobot.checkers.levels import LEVELS, Level, think
 
 
 def balanced_openings(balance: int, seed: int, node_budget: int = 600) -> list[list[str]]:
@@ -62,10 +62,10 @@ def _pieces_lead(pos: Position) -> int:
 
 
 def play_game(
-    task: tuple[int, int, list[str], int, int, int]
+    task: tuple[tuple[Level, ...], int, int, list[str], int, int, int]
 ) -> dict[str, Any]:
     """One game of level ``lower + 1`` against ``lower``; returns the upper level's points."""
-    lower, index, opening, seed, max_plies, adjudicate = task
+    ladder, lower, index, opening, seed, max_plies, adjudicate = task
     upper = lower + 1
     upper_is_black = index % 2 == 0
     rng = random.Random(seed * 1_000_003 + lower * 10_007 + index)
@@ -95,7 +95,7 @@ def play_game(
         level = upper if black_turn == upper_is_black else lower
         recent = game.positions[-(game.quiet_plies + 1) :]
         move, result = think(
-            game.position, LEVELS[level], rng, engine=engine, max_think_s=1e9, history=recent
+            game.position, ladder[level], rng, engine=engine, time_limit=False, history=recent
         )
         nodes[level] += result.nodes
         moves[level] += 1
@@ -160,32 +160,41 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", default="", help="lower levels to test, e.g. '0,3' (all)")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--max-plies", type=int, default=240)
-    parser.add_argument("--adjudicate", type=int, default=4, help="piece lead that ends a game")
-    parser.add_argument("--balance", type=int, default=40, help="opening balance, 1/100 man")
+    parser.add_argument("--adjudicate", type=int, default=3, help="piece lead that ends a game")
+    parser.add_argument("--balance", type=int, default=25, help="opening balance, 1/100 man")
     parser.add_argument("--games-out", default="", help="also write every game as JSON here")
+    parser.add_argument(
+        "--ladder", default="", help="JSON list of Level fields to try instead of LEVELS"
+    )
     args = parser.parse_args(argv)
+    ladder = LEVELS
+    if args.ladder:
+        with open(args.ladder, encoding="utf-8") as fh:
+            ladder = tuple(Level(index=i, **{k: v for k, v in d.items() if k != "index"})
+                           for i, d in enumerate(json.load(fh)))
     if args.games < 2 or args.games % 2:
         parser.error("--games must be an even number >= 2")
     steps = (
         [int(s) for s in args.steps.split(",") if s.strip()]
         if args.steps
-        else list(range(len(LEVELS) - 1))
+        else list(range(len(ladder) - 1))
     )
     for s in steps:
-        if not 0 <= s < len(LEVELS) - 1:
-            parser.error(f"step {s} outside 0..{len(LEVELS) - 2}")
+        if not 0 <= s < len(ladder) - 1:
+            parser.error(f"step {s} outside 0..{len(ladder) - 2}")
     started = time.perf_counter()
     openings = balanced_openings(args.balance, args.seed)
     needed = args.games // 2
     if len(openings) < needed:
         print(f"only {len(openings)} balanced openings; reusing some", file=sys.stderr)
     tasks = [
-        (s, i, openings[(i // 2) % len(openings)], args.seed, args.max_plies, args.adjudicate)
+        (ladder, s, i, openings[(i // 2) % len(openings)], args.seed, args.max_plies,
+         args.adjudicate)
         for s in steps
         for i in range(args.games)
     ]
     # Expensive steps first so the pool stays busy to the end.
-    tasks.sort(key=lambda t: -t[0])
+    tasks.sort(key=lambda t: -t[1])
     with ProcessPoolExecutor(max_workers=max(1, args.workers)) as pool:
         results = list(pool.map(play_game, tasks, chunksize=1))
     by_step: dict[int, list[dict[str, Any]]] = {}
@@ -193,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
         by_step.setdefault(r["lower"], []).append(r)
     table = [summarise(s, sorted(by_step[s], key=lambda g: g["index"])) for s in sorted(by_step)]
     cumulative = [0.0]
-    if steps == list(range(len(LEVELS) - 1)):
+    if steps == list(range(len(ladder) - 1)):
         for row in table:
             cumulative.append(round(cumulative[-1] + row["elo_gap"], 1))
     out = {
@@ -202,9 +211,9 @@ def main(argv: list[str] | None = None) -> int:
         "adjudicate_pieces": args.adjudicate,
         "max_plies": args.max_plies,
         "balanced_openings": len(openings),
-        "levels": [asdict(lv) for lv in LEVELS],
+        "levels": [asdict(lv) for lv in ladder],
         "steps": table,
-        "elo_vs_level0": cumulative if len(cumulative) == len(LEVELS) else None,
+        "elo_vs_level0": cumulative if len(cumulative) == len(ladder) else None,
         "all_steps_at_least_60pct": all(row["upper_score"] >= 0.6 for row in table),
         "wall_s": round(time.perf_counter() - started, 1),
     }

@@ -78,6 +78,7 @@ def think(
     engine: Engine | None = None,
     node_budget: int | None = None,
     max_think_s: float | None = None,
+    time_limit: bool = True,
     history: Iterable[Position] = (),
 ) -> tuple[Move, SearchResult]:
     """The move ``level`` plays in ``position`` and the search behind it.
@@ -90,6 +91,8 @@ def think(
         engine: reuse a searcher (saves allocations); a new one otherwise.
         node_budget: lower the level's node budget (never raises it).
         max_think_s: lower the level's time limit (never raises it).
+        time_limit: False drops the wall-time limit, leaving only the node budget, so the
+            move depends on nothing but the inputs (virtual-clock simulation, calibration).
         history: earlier positions of the game, for repetition awareness.
 
     Raises:
@@ -98,7 +101,11 @@ def think(
     lv = level if isinstance(level, Level) else LEVELS[clamp_level(level)]
     engine = engine or Engine()
     nodes = lv.node_budget if node_budget is None else min(lv.node_budget, node_budget)
-    think_s = lv.max_think_s if max_think_s is None else min(lv.max_think_s, max_think_s)
+    think_s: float | None = (
+        lv.max_think_s if max_think_s is None else min(lv.max_think_s, max_think_s)
+    )
+    if not time_limit:
+        think_s = None
     history = list(history)
     if lv.temperature is None:
         result = engine.search(

@@ -12,7 +12,8 @@ and the current level, and talks to the rest of the system only through events:
   nothing changes. Legal: applied, then ``GameStatus``.
 * ``SetDifficulty`` — harder +1, easier -1, constant 0, clamped. Then, if it is the robot's
   turn, the move at the current level is chosen within its budget (off the loop through
-  ``ctx.clock.run_blocking``) and sent as ``ArmMove``. A move still pending from a failed
+  ``ctx.clock.run_blocking``) and sent as ``ArmMove``. On a virtual clock only the node
+  budget bounds the search (a wall-time limit would make simulations irreproducible). A move still pending from a failed
   arm run is sent again unchanged (the position has not changed, so neither has the move).
 * ``ArmStatus`` for the whole plan (``step_index == -1``) of the pending move: ``ok`` with
   ``phase == "done"`` applies the move and emits ``GameStatus``; ``ok=False`` emits
@@ -80,6 +81,9 @@ class GameControlConfig(PluginConfig):
     node_budget: int | None = Field(default=None, ge=10)
     #: start every game from this set-up position (FEN) instead of the initial one
     start_fen: str | None = None
+    #: adjudicate a game still running after this many plies by material (None: never) —
+    #: sessions must end in bounded time; weak levels can shuffle kings for a long while
+    max_plies: int | None = Field(default=None, ge=1)
 
     @field_validator("start_fen")
     @classmethod
@@ -311,6 +315,12 @@ class GameControl(Component):
         self.last_move = str(move)
         self.last_mover = mover
         self.last_captured = len(move.captures)
+        game = self.game
+        if game is not None and not game.over and self.cfg.max_plies and game.ply >= self.cfg.max_plies:
+            user = self._side_score(self.user_color)[1]
+            robot = self._side_score(self.robot_color)[1]
+            winner = self.user_color if user > robot else self.robot_color if robot > user else "draw"
+            game.declare(winner, f"adjudicated after {game.ply} plies")  # type: ignore[arg-type]
 
     async def _set_difficulty(self, event: SetDifficulty) -> None:
         self.level = clamp_level(self.level + _DELTA[event.change])
@@ -332,6 +342,9 @@ class GameControl(Component):
             engine=self._engine,
             node_budget=self.cfg.node_budget,
             max_think_s=self.cfg.max_think_s,
+            # On the virtual clock a wall-time limit would make runs irreproducible (the
+            # search runs inline there); the node budget alone bounds the work.
+            time_limit=not self.ctx.clock.virtual,
             history=recent,
         )
         move, result = await self.ctx.clock.run_blocking(fn)

@@ -169,3 +169,14 @@ def test_stronger_level_beats_the_weakest() -> None:
         strong_lead = lead if strong_is_black else -lead
         points += 1.0 if strong_lead > 0 else 0.5 if strong_lead == 0 else 0.0
     assert points >= 1.5
+
+
+def test_time_limit_can_be_dropped_for_determinism() -> None:
+    """time_limit=False leaves only the node budget, whatever the wall clock does."""
+    ticks = iter(range(10**9))
+    engine = Engine(time_fn=lambda: next(ticks) * 100.0)  # every clock read: 100 s later
+    pos = midgame(6)
+    _, limited = think(pos, LEVELS[7], engine=engine, node_budget=3000)
+    _, free = think(pos, LEVELS[7], engine=engine, node_budget=3000, time_limit=False)
+    assert limited.stopped_by == "time" and free.stopped_by == "nodes"
+    assert free.move == Engine().search(pos, max_depth=LEVELS[7].depth, node_budget=3000).move
