@@ -197,3 +197,31 @@ def test_exported_onnx_equals_the_trained_torch_model(
     assert q_onnx.shape == (18, 9) and q_onnx.dtype == np.float32
     np.testing.assert_allclose(q_onnx, q_torch, rtol=1e-5, atol=1e-6)
     assert np.array_equal(a_onnx, algo_obj.predict(obs))
+
+
+@pytest.mark.slow  # a simulated game through the real interpreters: ≈ 20-45 s
+def test_a_session_with_the_exported_policy_takes_its_greedy_actions(
+    study_run: dict, tmp_path: Path
+) -> None:
+    """The loop: study → export → `emobot run --policy onnx`; every logged action is argmax q."""
+    import os
+
+    import onnxruntime as ort
+
+    from emobot.learning import dataset
+    from emobot.learning.export import export_policy
+
+    onnx_path, sidecar, _ = export_policy(study_run["out"], "DDQN", tmp_path / "policy.onnx")
+    assert sidecar["greedy"] == "argmax_q"
+    config = Path(__file__).resolve().parents[2] / "config.toml"
+    env = {**os.environ, "EMOBOT__SESSION__GAMES_PER_SESSION": "1"}
+    cmd = [sys.executable, "-m", "emobot.cli", "--log-level", "warning", "run", "--config", str(config),
+           "--out", str(tmp_path / "run"), "--subjects", "1", "--seed", "3", "--policy", "onnx",
+           "--policy-model", str(onnx_path), "--quiet"]  # fmt: skip
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, check=False)
+    assert done.returncode == 0, done.stderr[-2000:]
+    ds = dataset.load(tmp_path / "run" / "transitions.csv")
+    assert len(ds) > 3
+    sess = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    q, _ = sess.run(None, {"obs": spaces.all_observations()})
+    np.testing.assert_array_equal(ds.action, np.argmax(q[ds.state], axis=1))
