@@ -349,8 +349,16 @@ def plan_members(
 
 
 def _worker_init() -> None:
-    """One torch thread per worker process (two 1-thread processes beat one 2-thread one)."""
+    """One torch thread per worker process (two 1-thread processes beat one 2-thread one).
+
+    Workers ignore SIGINT: Ctrl-C reaches the whole process group, and the parent alone
+    decides (it stops the pool and keeps every finished run).
+    """
+    import signal
+
     import torch
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     torch.set_num_threads(1)
     torch.set_num_interop_threads(1)
@@ -535,5 +543,11 @@ def _run_pool(
         except BaseException:
             for fut in pending:
                 fut.cancel()
+            # The runs in flight are lost either way (a resume reruns them): stop the workers
+            # now instead of waiting up to a run's length. ProcessPoolExecutor has no public
+            # terminate(); _processes has been its worker table since Python 3.2.
+            procs = list(getattr(pool, "_processes", {}).values())
             pool.shutdown(wait=False, cancel_futures=True)
+            for proc in procs:
+                proc.terminate()
             raise
