@@ -453,7 +453,15 @@ def run_study(
         done: list[Member] = []
     else:
         done = [m for m in members if store.run_path(m.algo, m.config.id, m.fold).exists()]
-    todo = [m for m in members if m not in done]
+    # configuration-major order (config, fold, algorithm): an interrupted study then holds
+    # complete configurations of every algorithm, which is what the report can use
+    rank_hp = {hp.id: i for i, hp in enumerate(grid)}
+    rank_algo = {a: i for i, a in enumerate(algos)}
+    done_set = set(done)
+    todo = sorted(
+        (m for m in members if m not in done_set),
+        key=lambda m: (rank_hp[m.config.id], m.fold, rank_algo[m.algo]),
+    )
     plan = StudyPlan(members, done, todo)
     _LOGGER.info(
         "study.plan",
