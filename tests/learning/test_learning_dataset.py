@@ -173,3 +173,26 @@ def test_stats_json_output(synthetic_csv: Path, capsys: pytest.CaptureFixture[st
     assert main(["dataset", "stats", "--json", str(synthetic_csv)]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["n_subjects"] == 5 and np.array(data["visitation"]).shape == (18, 9)
+
+
+def test_importing_d3rlpy_keeps_emobot_logging() -> None:
+    """`import d3rlpy` reconfigures structlog; our import puts the CLI's configuration back."""
+    import subprocess
+    import sys
+
+    code = (
+        "import structlog\n"
+        "from emobot import log\n"
+        "log.configure(fmt='json', level='warning')\n"
+        "before = structlog.get_config()\n"
+        "from emobot.learning._d3rlpy import import_d3rlpy\n"
+        "import_d3rlpy()\n"
+        "after = structlog.get_config()\n"
+        "assert type(after['processors'][-1]).__name__ == 'JSONRenderer', after['processors']\n"
+        "assert after == before\n"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert done.returncode == 0, done.stderr[-1500:]
+    assert "Gym has been unmaintained" not in done.stderr
