@@ -431,9 +431,13 @@ def run_study(
     if store.exists():
         old = store.manifest()
         if old["protocol"] != protocol:
+            diff = ", ".join(
+                f"{k}: {old['protocol'].get(k)} there, {v} here"
+                for k, v in protocol.items()
+                if old["protocol"].get(k) != v
+            )
             raise UserInputError(
-                f"{store.root} holds a study with a different dataset or protocol "
-                f"({old['protocol']} vs {protocol}); use another -o DIR"
+                f"{store.root} holds a different study ({diff}); use another -o DIR"
             )
         algos_all = list(dict.fromkeys([*old["algos"], *algos]))
         grid_all = {c["id"]: c for c in old["grid"]}
