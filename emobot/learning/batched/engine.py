@@ -6,14 +6,11 @@ checked against d3rlpy.
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
-import torch
-
 from emobot.errors import UserInputError
 from emobot.learning.batched.trainer import Group, MemberData, data_by_fold, run_group
 from emobot.learning.dataset import TransitionsDataset
@@ -25,17 +22,6 @@ Grouping = Literal["all", "shape", "units"]
 
 #: Relative cost per step, used to hand the heaviest algorithm out first (2 workers, 6 units).
 _COST = {"DiscreteSAC": 3.0, "DiscreteBCQ": 1.6, "DiscreteCQL": 1.4, "DoubleDQN": 1.1, "DQN": 1.0, "NFQ": 1.0}
-
-
-@contextlib.contextmanager
-def _torch_settings() -> Iterator[None]:
-    """Flush denormals while training (decaying Adam moments), restore afterwards."""
-    flushed = torch.set_flush_denormal(True)
-    try:
-        yield
-    finally:
-        if flushed:
-            torch.set_flush_denormal(False)
 
 
 def _group_key(member: Member, grouping: Grouping) -> tuple[Any, ...]:
@@ -91,26 +77,24 @@ class BatchedEngine:
     ) -> list[MemberResult]:
         data = data_by_fold(folds)
         results: dict[str, MemberResult] = {}
-        with _torch_settings():
-            for g in self.groups(members, data, schedule.gamma):
-                t0 = time.perf_counter()
-                res = run_group(g, schedule.n_steps, schedule.eval_every)
-                wall = time.perf_counter() - t0
-                for i, m in enumerate(g.members):
-                    results[m.run_id] = MemberResult(
-                        member=m, steps=res.steps, v_hat=res.v_hat[i], losses=res.losses[i],
-                        wall_s=wall / len(g.members), engine=NAME,
-                        extra={"stack_size": len(g.members), "stack_wall_s": round(wall, 3),
-                               "match_d3rlpy": self.match_d3rlpy},
-                    )  # fmt: skip
+        for g in self.groups(members, data, schedule.gamma):
+            t0 = time.perf_counter()
+            res = run_group(g, schedule.n_steps, schedule.eval_every)
+            wall = time.perf_counter() - t0
+            for i, m in enumerate(g.members):
+                results[m.run_id] = MemberResult(
+                    member=m, steps=res.steps, v_hat=res.v_hat[i], losses=res.losses[i],
+                    wall_s=wall / len(g.members), engine=NAME,
+                    extra={"stack_size": len(g.members), "stack_wall_s": round(wall, 3),
+                           "match_d3rlpy": self.match_d3rlpy},
+                )  # fmt: skip
         return [results[m.run_id] for m in members]
 
     def train_model(
         self, member: Member, train: TransitionsDataset, n_steps: int, gamma: float
     ) -> TrainedModel:
         (g,) = self.groups([member], [MemberData(train, np.zeros(0, dtype=np.int64))], gamma)
-        with _torch_settings():
-            run_group(g, n_steps, n_steps)
+        run_group(g, n_steps, n_steps)
         return TrainedModel(qnet=to_qnet(member, g.impl.export(0)), native=None)
 
 

@@ -26,9 +26,10 @@ argmax; SAC's actor argmax) — d3rlpy's ``predict``/``predict_value``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -376,6 +377,26 @@ class GroupResult:
     wall_s: float
 
 
+@contextlib.contextmanager
+def cpu_settings() -> Iterator[None]:
+    """One torch thread and denormals flushed while training, restored afterwards.
+
+    Tensors of a few hundred kB gain nothing from intra-op threads and lose a lot when the
+    cores are shared (the study runs one single-threaded process per core instead); tiny Adam
+    moments turn denormal and are ~100x slower. Flushing goes back to torch's default (off),
+    as torch cannot report the previous mode.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    supported = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if supported:
+            torch.set_flush_denormal(False)
+        torch.set_num_threads(threads)
+
+
 def run_group(g: Group, n_steps: int, eval_every: int) -> GroupResult:
     """Train ``g`` for ``n_steps``, evaluating after every ``eval_every`` steps."""
     t0 = time.perf_counter()
@@ -383,7 +404,7 @@ def run_group(g: Group, n_steps: int, eval_every: int) -> GroupResult:
     steps: list[int] = []
     v_hat: list[list[float]] = [[] for _ in g.members]
     losses: list[dict[str, list[float]]] = [{k: [] for k in names} for _ in g.members]
-    with torch.no_grad():
+    with torch.no_grad(), cpu_settings():
         for start in range(0, n_steps, eval_every):
             logs: dict[str, list[torch.Tensor]] = {k: [] for k in names}
             for b in g.draw(eval_every):

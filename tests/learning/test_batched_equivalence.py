@@ -1,0 +1,124 @@
+"""The batched engine against d3rlpy 2.8.1, run for run, and the exactness of its padding.
+
+Seed-for-seed mode: each member is trained by d3rlpy ``fit()`` (the reference engine's own
+``_fit``) and by the batched engine inside a stack of members of other shapes; after a few
+hundred steps their Q tables over the 18 states, their V̂(s0) curves and their losses must
+agree to float32 rounding (1e-4 relative to |Q| is the bar; we see ~1e-6).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from emobot import spaces
+from emobot.events import Transition
+from emobot.learning import study
+from emobot.learning.batched.engine import BatchedEngine, to_qnet
+from emobot.learning.batched.trainer import LOSS_NAMES, MemberData, run_group
+from emobot.learning.dataset import TransitionsDataset, from_transitions
+from emobot.learning.engines import ALGOS, HyperParams, Member, member_seed
+
+STEPS = 200
+EVAL_EVERY = 100
+REL_TOL = 1e-4
+#: |Q| beyond the largest return a reward in [-1, 1] allows (1/(1-γ) = 100): a diverging run,
+#: where float32 rounding differences grow chaotically (NFQ at lr 1e-2 does this).
+DIVERGED = 100.0
+
+#: Mixed shapes in one stack: both activations, depths, learning rates and batch sizes, and
+#: every width.
+CONFIGS = [
+    HyperParams(1e-2, 8, 2, 16, "relu"),
+    HyperParams(1e-3, 16, 1, 8, "tanh"),
+    HyperParams(1e-3, 8, 2, 32, "tanh"),
+]
+
+
+def make_dataset(n_subjects: int = 6, games: int = 3, seed: int = 11) -> TransitionsDataset:
+    """Games over the 18 one-hot states and 9 actions: random walks, rewards in [-1, 1]."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for si in range(n_subjects):
+        for game in range(games):
+            n = int(rng.integers(3, 8))
+            state = int(rng.integers(spaces.N_STATES))
+            for step in range(n):
+                nxt = int(rng.integers(spaces.N_STATES))
+                out.append(Transition(
+                    t_ns=0, source="test", event_id=f"{si}:{game}:{step}", subject=f"P{si:02d}",
+                    game_id=game, step=step, state=state, action=int(rng.integers(spaces.N_ACTIONS)),
+                    reward=float(np.round(rng.uniform(-1, 1), 3)), next_state=nxt, terminal=step == n - 1,
+                    behaviour_prob=1 / 9, level=3, game_score=0, fe_score=0, n_scr=0,
+                ))  # fmt: skip
+                state = nxt
+    return from_transitions(out, sources=["test"])
+
+
+@pytest.fixture(scope="module")
+def folds() -> dict[int, study.FoldData]:
+    ds = make_dataset()
+    return {f.index: study.fold_data(ds, f) for f in study.make_folds(ds, 3, seed=0)}
+
+
+def _members(algo: str) -> list[Member]:
+    return [Member(algo, hp, k % 3, member_seed(7, algo, hp.id, k % 3)) for k, hp in enumerate(CONFIGS)]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("algo", ALGOS)
+def test_seed_for_seed_equals_d3rlpy(algo: str, folds: dict[int, study.FoldData]) -> None:
+    from emobot.learning.engines.d3rlpy_engine import D3rlpyEngine, InitialValueEvaluator
+    from emobot.learning.engines.d3rlpy_engine import to_qnet as d3rlpy_qnet
+
+    members = _members(algo)
+    eng = BatchedEngine(match_d3rlpy=True)
+    data = [MemberData(folds[m.fold].train, folds[m.fold].test_initial_states) for m in members]
+    (group,) = eng.groups(members, data, 0.99)
+    res = run_group(group, STEPS, EVAL_EVERY)
+    reference = D3rlpyEngine()
+    compared, diverged = [], []
+    for i, m in enumerate(group.members):
+        fold = folds[m.fold]
+        ev = {"v_hat": InitialValueEvaluator(fold.test_initial_states)}
+        d_algo, history = reference._fit(m, fold.train, STEPS, EVAL_EVERY, 0.99, ev)
+        q_ref = d3rlpy_qnet(algo, d_algo, m.config.activation).q_table()
+        q_ours = to_qnet(m, group.export(i)).q_table()
+        scale = max(1.0, float(np.abs(q_ref).max()))
+        v_ref = np.array([h[1]["v_hat"] for h in history])
+        if scale > DIVERGED:
+            # chaotic: rounding differences grow without bound; the curves still start together
+            diverged.append((m.config.id, scale))
+            assert abs(res.v_hat[i][0] - v_ref[0]) <= REL_TOL * max(1.0, abs(v_ref[0])), m.run_id
+            continue
+        rel = float(np.abs(q_ref - q_ours).max()) / scale
+        assert rel <= REL_TOL, f"{m.run_id}: max|dQ|/|Q| = {rel:.2e}"
+        np.testing.assert_allclose(res.v_hat[i], v_ref, rtol=0, atol=REL_TOL * scale)
+        ref_losses = {k for k in history[0][1] if k != "v_hat" and not k.startswith("time_")}
+        assert ref_losses == set(LOSS_NAMES[algo])
+        for k in ref_losses:
+            np.testing.assert_allclose(res.losses[i][k], [h[1][k] for h in history], rtol=REL_TOL, atol=1e-6)
+        compared.append(rel)
+    # only NFQ diverges in this set-up (its lr=1e-2 member); the others are all compared
+    assert algo == "NFQ" or not diverged, diverged
+    assert len(compared) >= (len(members) - 1 if algo == "NFQ" else len(members)), (compared, diverged)
+
+
+@pytest.mark.parametrize("algo", ["DQN", "DiscreteBCQ", "DiscreteSAC"])
+def test_padding_is_exact(algo: str, folds: dict[int, study.FoldData]) -> None:
+    """A member alone (no padding) equals itself in a stack of other widths, depths, activations."""
+    grid = study.paper_grid()
+    others = [Member(algo, hp, k % 3, member_seed(1, algo, hp.id, k % 3)) for k, hp in enumerate(grid[::3])]
+    eng = BatchedEngine(match_d3rlpy=False)
+
+    def data(ms: list[Member]) -> list[MemberData]:
+        return [MemberData(folds[m.fold].train, folds[m.fold].test_initial_states) for m in ms]
+
+    (stack,) = eng.groups(others, data(others), 0.99)
+    run_group(stack, 150, 150)
+    tables = {m.run_id: to_qnet(m, stack.export(i)).q_table() for i, m in enumerate(stack.members)}
+    for m in others[::5]:
+        (alone,) = eng.groups([m], data([m]), 0.99)
+        run_group(alone, 150, 150)
+        q_alone = to_qnet(m, alone.export(0)).q_table()
+        np.testing.assert_allclose(tables[m.run_id], q_alone, rtol=2e-6, atol=2e-6 * np.abs(q_alone).max())
