@@ -74,7 +74,7 @@ class SimConfig(PluginConfig):
     subject: list[dict[str, Any]] = Field(default_factory=list)
     subject_spread: float = Field(default=0.25, ge=0, le=2)
     #: skill levels cycled over the subjects (before jitter); empty: all use defaults
-    skill_levels: tuple[int, ...] = (2, 3, 4, 3, 2)
+    skill_levels: tuple[int, ...] = (1, 4, 2, 5, 3)
     pseudonym_prefix: str = Field(default="S", pattern=r"^[A-Za-z][A-Za-z0-9_-]{0,8}$")
     between_subjects_s: float = Field(default=300.0, ge=0)
     max_session_s: float = Field(default=3 * 3600.0, gt=0)

@@ -60,6 +60,8 @@ from emobot.plugin import Component, PluginConfig
 
 class SessionConfig(PluginConfig):
     games_per_session: int = Field(default=1, ge=1)
+    #: no new game starts once the session has lasted this long (None: play all the games)
+    session_budget_s: float | None = Field(default=None, gt=0)
     between_games_s: float = Field(default=20.0, ge=0)
     #: who moves first in each game: always the user, always the robot, or alternating
     #: "random": as if the user chose, seeded (the paper: participants chose the first player)
@@ -116,6 +118,7 @@ class SessionMachine(Component):
         self.subject: str | None = None
         self.session_id = ""
         self.games_played = 0
+        self.session_started_s = 0.0
         self.next_game_id = 0
         self.level = self.cfg.start_level
         self.game: _GameState | None = None
@@ -167,6 +170,7 @@ class SessionMachine(Component):
         stamp = datetime.fromtimestamp(self.ctx.clock.wall_ns() / 1e9, tz=UTC).strftime("%Y%m%dT%H%M%S")
         self.session_id = f"{stamp}"
         self.games_played = 0
+        self.session_started_s = self.ctx.clock.now_s()
         self.level = self.cfg.start_level
         self.window = _Window()
         self.last_face = None
@@ -287,7 +291,9 @@ class SessionMachine(Component):
         self.games_played += 1
         if not self.cfg.carry_level:
             self.level = self.cfg.start_level
-        if self.games_played >= self.cfg.games_per_session:
+        budget = self.cfg.session_budget_s
+        out_of_time = budget is not None and self.ctx.clock.now_s() - self.session_started_s >= budget
+        if self.games_played >= self.cfg.games_per_session or out_of_time:
             self._end_session("completed")
         else:
             self._next_game = asyncio.get_running_loop().create_task(

@@ -164,3 +164,17 @@ async def test_second_game_alternates_who_moves_first():
 async def test_session_conformance():
     await check_component(SessionMachine, {"games_per_session": 1},
                           feed=[lambda c: c.make(SessionControl, action="set_subject", subject="S01")])
+
+
+async def test_session_budget_stops_starting_new_games():
+    from emobot.clock import VirtualClock
+
+    clock = VirtualClock()
+    ctx = make_context("session", clock=clock)
+    probe = EventProbe(ctx.bus)
+    m = SessionMachine(SessionConfig(games_per_session=3, session_budget_s=600, between_games_s=0), ctx)
+    await m.handle(ctx.make(SessionControl, action="set_subject", subject="S01"))
+    clock._advance_ns(700 * 10**9)  # the first game took longer than the budget
+    await m.handle(status(ctx, ply=0, turn="user", over=True, result="draw"))
+    assert len(probe.of(GameStarted)) == 1
+    assert probe.of(SessionEnded)[0].reason == "completed"
