@@ -197,20 +197,15 @@ class MlpStack:
                 torch.tanh(z[s], out=out[s])
 
     @staticmethod
-    def _act_bwd(dh: torch.Tensor, z: torch.Tensor, h: torch.Tensor, runs: list[tuple[int, int, bool]],
-                 base: int) -> torch.Tensor:  # fmt: skip
+    def _act_bwd(dh: torch.Tensor, h: torch.Tensor, out: torch.Tensor, runs: list[tuple[int, int, bool]],
+                 base: int) -> None:  # fmt: skip
         # autograd's own kernels: relu -> threshold_backward(grad, result, 0), tanh -> tanh_backward
-        if len(runs) == 1:
-            _, _, relu = runs[0]
-            return torch.ops.aten.threshold_backward(dh, h, 0) if relu else torch.ops.aten.tanh_backward(dh, h)
-        out = torch.empty_like(dh)
         for a, b, relu in runs:
             s = slice(a - base, b - base)
             if relu:
-                out[s] = torch.ops.aten.threshold_backward(dh[s], h[s], 0)
+                torch.ops.aten.threshold_backward.grad_input(dh[s], h[s], 0, grad_input=out[s])
             else:
-                out[s] = torch.ops.aten.tanh_backward(dh[s], h[s])
-        return out
+                torch.ops.aten.tanh_backward.grad_input(dh[s], h[s], grad_input=out[s])
 
     # -- passes
     def forward(self, flat: torch.Tensor, keep: bool = True) -> Cache:
@@ -251,17 +246,18 @@ class MlpStack:
             torch.bmm(d_extra, c.hd.transpose(1, 2), out=gv["Wi"])
             torch.sum(d_extra, 2, out=gv["bi"])
             dhd.baddbmm_(p["Wi"].transpose(1, 2), d_extra)
+        dz1 = torch.empty_like(dhd)
         if self.r2:
-            dz2 = self._act_bwd(dhd[n1:], c.z2, c.hd[n1:], self.runs_2, n1)
+            dz2 = torch.empty_like(c.z2)
+            self._act_bwd(dhd[n1:], c.hd[n1:], dz2, self.runs_2, n1)
             torch.bmm(dz2, c.h1.transpose(1, 2), out=gv["W2"])
             torch.sum(dz2, 2, out=gv["b2"])
             dh1_2 = torch.bmm(p["W2"].transpose(1, 2), dz2)
-            dz1 = torch.empty_like(dhd)
             if n1:
-                dz1[:n1] = self._act_bwd(dhd[:n1], c.z1[:n1], c.hd[:n1], self.runs_1, 0)
-            dz1[n1:] = self._act_bwd(dh1_2, c.z1[n1:], c.h1, self.runs_2, n1)
+                self._act_bwd(dhd[:n1], c.hd[:n1], dz1[:n1], self.runs_1, 0)
+            self._act_bwd(dh1_2, c.h1, dz1[n1:], self.runs_2, n1)
         else:
-            dz1 = self._act_bwd(dhd, c.z1, c.hd, self.runs_all, 0)
+            self._act_bwd(dhd, c.hd, dz1, self.runs_all, 0)
         torch.mm(dz1.view(r * h, N_OBS_ROWS), self.x, out=gv["W1"].view(r * h, -1))
         torch.sum(dz1, 2, out=gv["b1"])
         return grad

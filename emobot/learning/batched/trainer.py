@@ -284,13 +284,13 @@ class _DiscreteSAC:
     def __init__(self, g: Group, nets: Sequence[dict[str, dict[str, np.ndarray]]], log_temp: np.ndarray) -> None:
         self.g = g
         m = g.m
-        n1 = int((g.layers == 1).sum())
-        # critic rows: [critic0 of 1-layer members, critic1 of them, critic0 of 2-layer, critic1 of them]
-        members_of_rows = np.concatenate([np.arange(n1), np.arange(n1), np.arange(n1, m), np.arange(n1, m)])
-        which = np.concatenate([np.zeros(n1), np.ones(n1), np.zeros(m - n1), np.ones(m - n1)]).astype(int)
-        self.row_of = [torch.from_numpy(np.flatnonzero(which == k)[np.argsort(members_of_rows[which == k])])
-                       for k in (0, 1)]  # fmt: skip
-        rm = members_of_rows
+        # critic rows: (member, critic k) sorted by (layers, activation, k, member), so 1-layer
+        # rows come first and each activation is one run per depth (as in a member stack)
+        pairs = sorted(((i, k) for i in range(m) for k in (0, 1)),
+                       key=lambda ik: (g.layers[ik[0]], not g.relu[ik[0]], ik[1], ik[0]))  # fmt: skip
+        rm = np.array([i for i, _ in pairs])
+        which = np.array([k for _, k in pairs])
+        self.row_of = [torch.from_numpy(np.flatnonzero(which == k)[np.argsort(rm[which == k])]) for k in (0, 1)]
         self.row_member = torch.from_numpy(rm)
         self.critic = MlpStack(g.units[rm], g.layers[rm], g.relu[rm])
         self.policy = MlpStack(g.units, g.layers, g.relu)
