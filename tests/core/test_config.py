@@ -19,6 +19,13 @@ def test_default_config_file_is_valid():
     prepare(cfg)  # every configured plugin loads and validates
 
 
+def test_lab_config_file_is_valid():
+    cfg = load(REPO / "config.lab.toml", environ={})
+    assert cfg.settings.clock.mode == "real"
+    names = {p.spec.name for p in prepare(cfg)}
+    assert {"e4", "baxter", "head_camera", "arm_camera", "mqtt", "session", "policy", "game"} <= names
+
+
 def test_env_overrides_parse_toml_values():
     raw = apply_env_overrides({"clock": {"mode": "virtual"}},
                               {"EMOBOT__CLOCK__MODE": "real", "EMOBOT__DRIVERS__SIM__SUBJECTS": "3",
