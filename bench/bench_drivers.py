@@ -8,29 +8,16 @@ measured here without TCP_NODELAY: ~90 ms per QoS 1 round trip; with it on both 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-
-
-def _load(name: str):
-    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
-    assert spec and spec.loader
-    spec.loader.exec_module(module)
-    return module
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _combine import run_parts  # noqa: E402
 
 
 def main() -> None:
-    out = {}
-    for part in ("drivers_baxter", "drivers_mqtt"):
-        try:
-            out[part.removeprefix("drivers_")] = _load(part).run()
-        except Exception as err:
-            out[part.removeprefix("drivers_")] = {"error": repr(err)}
+    out = run_parts(["drivers_baxter", "drivers_mqtt"], "drivers_")
     json.dump(out, sys.stdout, indent=2)
     print()
 
