@@ -22,7 +22,7 @@ from emobot.learning.engines import ALGOS, HyperParams, Member, member_seed
 STEPS = 200
 EVAL_EVERY = 100
 REL_TOL = 1e-4
-#: |Q| beyond the largest return a reward in [-1, 1] allows (1/(1-γ) = 100): a diverging run,
+#: |Q| beyond the largest return a reward in [-1, 1] allows (1/(1-gamma) = 100): a diverging run,
 #: where float32 rounding differences grow chaotically (NFQ at lr 1e-2 does this).
 DIVERGED = 100.0
 
@@ -45,12 +45,26 @@ def make_dataset(n_subjects: int = 6, games: int = 3, seed: int = 11) -> Transit
             state = int(rng.integers(spaces.N_STATES))
             for step in range(n):
                 nxt = int(rng.integers(spaces.N_STATES))
-                out.append(Transition(
-                    t_ns=0, source="test", event_id=f"{si}:{game}:{step}", subject=f"P{si:02d}",
-                    game_id=game, step=step, state=state, action=int(rng.integers(spaces.N_ACTIONS)),
-                    reward=float(np.round(rng.uniform(-1, 1), 3)), next_state=nxt, terminal=step == n - 1,
-                    behaviour_prob=1 / 9, level=3, game_score=0, fe_score=0, n_scr=0,
-                ))  # fmt: skip
+                out.append(
+                    Transition(
+                        t_ns=0,
+                        source="test",
+                        event_id=f"{si}:{game}:{step}",
+                        subject=f"P{si:02d}",
+                        game_id=game,
+                        step=step,
+                        state=state,
+                        action=int(rng.integers(spaces.N_ACTIONS)),
+                        reward=float(np.round(rng.uniform(-1, 1), 3)),
+                        next_state=nxt,
+                        terminal=step == n - 1,
+                        behaviour_prob=1 / 9,
+                        level=3,
+                        game_score=0,
+                        fe_score=0,
+                        n_scr=0,
+                    )
+                )
                 state = nxt
     return from_transitions(out, sources=["test"])
 
@@ -62,7 +76,9 @@ def folds() -> dict[int, study.FoldData]:
 
 
 def _members(algo: str) -> list[Member]:
-    return [Member(algo, hp, k % 3, member_seed(7, algo, hp.id, k % 3)) for k, hp in enumerate(CONFIGS)]
+    return [
+        Member(algo, hp, k % 3, member_seed(7, algo, hp.id, k % 3)) for k, hp in enumerate(CONFIGS)
+    ]
 
 
 @pytest.mark.timeout(120)
@@ -97,18 +113,26 @@ def test_seed_for_seed_equals_d3rlpy(algo: str, folds: dict[int, study.FoldData]
         ref_losses = {k for k in history[0][1] if k != "v_hat" and not k.startswith("time_")}
         assert ref_losses == set(LOSS_NAMES[algo])
         for k in ref_losses:
-            np.testing.assert_allclose(res.losses[i][k], [h[1][k] for h in history], rtol=REL_TOL, atol=1e-6)
+            np.testing.assert_allclose(
+                res.losses[i][k], [h[1][k] for h in history], rtol=REL_TOL, atol=1e-6
+            )
         compared.append(rel)
     # only NFQ diverges in this set-up (its lr=1e-2 member); the others are all compared
     assert algo == "NFQ" or not diverged, diverged
-    assert len(compared) >= (len(members) - 1 if algo == "NFQ" else len(members)), (compared, diverged)
+    assert len(compared) >= (len(members) - 1 if algo == "NFQ" else len(members)), (
+        compared,
+        diverged,
+    )
 
 
 @pytest.mark.parametrize("algo", ["DQN", "DiscreteBCQ", "DiscreteSAC"])
 def test_padding_is_exact(algo: str, folds: dict[int, study.FoldData]) -> None:
     """A member alone (no padding) equals itself in a stack of other widths, depths, activations."""
     grid = study.paper_grid()
-    others = [Member(algo, hp, k % 3, member_seed(1, algo, hp.id, k % 3)) for k, hp in enumerate(grid[::3])]
+    others = [
+        Member(algo, hp, k % 3, member_seed(1, algo, hp.id, k % 3))
+        for k, hp in enumerate(grid[::3])
+    ]
     eng = BatchedEngine(match_d3rlpy=False)
 
     def data(ms: list[Member]) -> list[MemberData]:
@@ -121,4 +145,6 @@ def test_padding_is_exact(algo: str, folds: dict[int, study.FoldData]) -> None:
         (alone,) = eng.groups([m], data([m]), 0.99)
         run_group(alone, 150, 150)
         q_alone = to_qnet(m, alone.export(0)).q_table()
-        np.testing.assert_allclose(tables[m.run_id], q_alone, rtol=2e-6, atol=2e-6 * np.abs(q_alone).max())
+        np.testing.assert_allclose(
+            tables[m.run_id], q_alone, rtol=2e-6, atol=2e-6 * np.abs(q_alone).max()
+        )

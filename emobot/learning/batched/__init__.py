@@ -1,6 +1,6 @@
 """The batched study engine (``--engine batched``, DESIGN §10, issue 8).
 
-For each algorithm, every member of the study (grid point × fold) trains in one process with
+For each algorithm, every member of the study (grid point x fold) trains in one process with
 its weights stacked along a batch dimension: one batched matmul per layer serves all 144
 members, and each network is evaluated once per step on the 19 possible observations instead
 of per minibatch row (:mod:`.net`). Widths 8/16/32, depths 1/2 and relu/tanh share a stack by

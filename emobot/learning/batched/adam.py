@@ -19,7 +19,6 @@ normal numbers on this CPU build; 0.999**t keeps it normal for ~80k steps.
 
 from __future__ import annotations
 
-
 import numpy as np
 import torch
 
@@ -44,9 +43,13 @@ class StackedAdam:
         real: bool mask of the real parameters (False = padding, see the module docstring).
     """
 
-    def __init__(self, params: torch.Tensor, lr: np.ndarray,
-                 segments: list[tuple[int, int, int, int]] | None = None,
-                 real: torch.Tensor | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        params: torch.Tensor,
+        lr: np.ndarray,
+        segments: list[tuple[int, int, int, int]] | None = None,
+        real: torch.Tensor | None = None,
+    ) -> None:
         self.params = params
         self.lr = np.asarray(lr, dtype=np.float64)
         self.m = torch.zeros_like(params)
@@ -59,8 +62,10 @@ class StackedAdam:
         else:
             flat_m, flat_tmp = self.m, self._tmp
         # (m block, tmp block, first row, end row), each viewed (rows, elements per row)
-        self._blocks = [(flat_m[a:b].view(r1 - r0, -1), flat_tmp[a:b].view(r1 - r0, -1), r0, r1)
-                        for a, b, r0, r1 in segments]  # fmt: skip
+        self._blocks = [
+            (flat_m[a:b].view(r1 - r0, -1), flat_tmp[a:b].view(r1 - r0, -1), r0, r1)
+            for a, b, r0, r1 in segments
+        ]
 
     def step(self, grad: torch.Tensor) -> None:
         self.t += 1

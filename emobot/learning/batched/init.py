@@ -63,7 +63,9 @@ def _mlp_params(encoder_layers: Any, head: Any) -> Params:
     return out
 
 
-def d3rlpy_initial(member: Member, n_transitions: int, gamma: float) -> tuple[dict[str, Params], float, Any]:
+def d3rlpy_initial(
+    member: Member, n_transitions: int, gamma: float
+) -> tuple[dict[str, Params], float, Any]:
     """Initial parameters, initial log-temperature and numpy RNG state, as d3rlpy's ``fit()``.
 
     Returns ``({network: params}, log_temp, RandomState)`` where the RandomState continues the
@@ -124,7 +126,9 @@ def own_initial(member: Member) -> tuple[dict[str, Params], float, Any]:
     return nets, 0.0, np.random.RandomState(member.seed)
 
 
-def initial(member: Member, n_transitions: int, gamma: float, match_d3rlpy: bool) -> tuple[dict[str, Params], float, Any]:
+def initial(
+    member: Member, n_transitions: int, gamma: float, match_d3rlpy: bool
+) -> tuple[dict[str, Params], float, Any]:
     """Dispatch to :func:`d3rlpy_initial` or :func:`own_initial`."""
     if match_d3rlpy:
         return d3rlpy_initial(member, n_transitions, gamma)

@@ -48,7 +48,7 @@ def obs_table() -> torch.Tensor:
 class Cache:
     """Intermediate values of a forward pass, kept for the backward pass."""
 
-    __slots__ = ("z1", "h1", "z2", "hd", "out", "extra")
+    __slots__ = ("extra", "h1", "hd", "out", "z1", "z2")
 
     def __init__(self) -> None:
         self.z1 = self.h1 = self.z2 = self.hd = self.out = self.extra = None
@@ -74,8 +74,14 @@ class MlpStack:
         n_extra: outputs of a second head on the same encoder (BCQ's imitator), 0 for none.
     """
 
-    def __init__(self, units: Sequence[int], layers: Sequence[int], relu: Sequence[bool],
-                 n_out: int = NA, n_extra: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        units: Sequence[int],
+        layers: Sequence[int],
+        relu: Sequence[bool],
+        n_out: int = NA,
+        n_extra: int = 0,
+    ) -> None:
         units_a = np.asarray(units, dtype=np.int64)
         layers_a = np.asarray(layers, dtype=np.int64)
         relu_a = np.asarray(relu, dtype=bool)
@@ -93,7 +99,10 @@ class MlpStack:
         self.runs_1 = _runs(relu_a[:n1]) if n1 else []
         self.runs_2 = [(a + n1, b + n1, f) for a, b, f in _runs(relu_a[n1:])] if self.r2 else []
         n_in = spaces.OBS_SIZE
-        blocks: list[tuple[str, int, int, tuple[int, ...]]] = [("W1", 0, r, (h, n_in)), ("b1", 0, r, (h,))]
+        blocks: list[tuple[str, int, int, tuple[int, ...]]] = [
+            ("W1", 0, r, (h, n_in)),
+            ("b1", 0, r, (h,)),
+        ]
         if self.r2:
             blocks += [("W2", n1, r, (h, h)), ("b2", n1, r, (h,))]
         blocks += [("Wo", 0, r, (n_out, h)), ("bo", 0, r, (n_out,))]
@@ -127,7 +136,7 @@ class MlpStack:
         return out
 
     def segments(self) -> list[tuple[int, int, int, int]]:
-        """(start, end, first row, end row) of every block of the flat buffer (for the optimiser)."""
+        """(start, end, first row, end row) of each block of the flat buffer (for Adam)."""
         out = []
         off = 0
         for _, a, b, shape in self.blocks:
@@ -188,7 +197,9 @@ class MlpStack:
 
     # -- activation
     @staticmethod
-    def _act(z: torch.Tensor, out: torch.Tensor, runs: list[tuple[int, int, bool]], base: int) -> None:
+    def _act(
+        z: torch.Tensor, out: torch.Tensor, runs: list[tuple[int, int, bool]], base: int
+    ) -> None:
         for a, b, relu in runs:
             s = slice(a - base, b - base)
             if relu:
@@ -197,8 +208,13 @@ class MlpStack:
                 torch.tanh(z[s], out=out[s])
 
     @staticmethod
-    def _act_bwd(dh: torch.Tensor, h: torch.Tensor, out: torch.Tensor, runs: list[tuple[int, int, bool]],
-                 base: int) -> None:  # fmt: skip
+    def _act_bwd(
+        dh: torch.Tensor,
+        h: torch.Tensor,
+        out: torch.Tensor,
+        runs: list[tuple[int, int, bool]],
+        base: int,
+    ) -> None:
         # autograd's own kernels: relu -> threshold_backward(grad, result, 0), tanh -> tanh_backward
         for a, b, relu in runs:
             s = slice(a - base, b - base)
@@ -213,7 +229,9 @@ class MlpStack:
         p = self.views(flat)
         r, h, n1 = self.rows, self.h, self.n1
         c = Cache()
-        z1 = torch.addmm(p["b1"].reshape(r * h, 1), p["W1"].reshape(r * h, -1), self.xt).view(r, h, N_OBS_ROWS)
+        z1 = torch.addmm(p["b1"].reshape(r * h, 1), p["W1"].reshape(r * h, -1), self.xt).view(
+            r, h, N_OBS_ROWS
+        )
         hd = torch.empty_like(z1)
         if self.r2:
             # hd holds the encoder output: layer 1's for 1-layer rows, layer 2's for the others
@@ -232,8 +250,14 @@ class MlpStack:
             c.z1, c.hd = z1, hd
         return c
 
-    def backward(self, flat: torch.Tensor, c: Cache, d_out: torch.Tensor, grad: torch.Tensor,
-                 d_extra: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+    def backward(
+        self,
+        flat: torch.Tensor,
+        c: Cache,
+        d_out: torch.Tensor,
+        grad: torch.Tensor,
+        d_extra: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Write into ``grad`` (flat) the gradient of sum(d_out*out) [+ sum(d_extra*extra)]."""
         p = self.views(flat)
         gv = self.views(grad)

@@ -5,7 +5,7 @@ Every algorithm works on Q tables: each network is evaluated on the 19 observati
 member's loss with respect to the table is scattered back and pushed through the network by a
 hand-written backward pass. The losses are d3rlpy's:
 
-* TD error: Huber (beta 1) between Q(s, a) and r + γ·(1 - terminal)·target, mean over the
+* TD error: Huber (beta 1) between Q(s, a) and r + gamma·(1 - terminal)·target, mean over the
   minibatch; the target of NFQ is the current network (d3rlpy syncs NFQ's target every step),
   of DQN max_a Q_target(s', a), of DoubleDQN/CQL Q_target(s', argmax_a Q(s', a)), of BCQ
   Q_target(s', BCQ's greedy action); targets are hard-synced after the update of every grad
@@ -15,9 +15,9 @@ hand-written backward pass. The losses are d3rlpy's:
   NLL of the data action plus beta·mean(logp²) (beta 0.5) on the normalised log-probabilities;
   its greedy action is argmax of (Q - min Q + 1e-5) over the actions with
   logp - max logp > log(0.3).
-* DiscreteSAC: two critics (target: E_π[min_k Q_target,k(s', ·) - α log π(·|s')]), then the
-  temperature (log α, initial 0, lr 3e-4, loss -α·mean(E_π[log π] + 0.98·log 9)), then the
-  actor (mean E_π[α log π - min_k Q_k(s, ·)] with the just-updated critics and α).
+* DiscreteSAC: two critics (target: E_pi[min_k Q_target,k(s', ·) - alpha log pi(·|s')]), then the
+  temperature (log alpha, initial 0, lr 3e-4, loss -alpha·mean(E_pi[log pi] + 0.98·log 9)), then the
+  actor (mean E_pi[alpha log pi - min_k Q_k(s, ·)] with the just-updated critics and alpha).
 
 Evaluation: V̂(s0) = mean over the member's test-fold initial states of Q(s0, greedy(s0)),
 Q being the mean of the critics, greedy the algorithm's own rule (argmax Q; BCQ's masked
@@ -87,8 +87,9 @@ def _argmax_a(x: torch.Tensor) -> torch.Tensor:
     return torch.max(x, 1, keepdim=True).indices
 
 
-def _huber(y: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, inv_b: torch.Tensor,
-           w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+def _huber(
+    y: torch.Tensor, q: torch.Tensor, mask: torch.Tensor, inv_b: torch.Tensor, w: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """(mean Huber loss per row, d loss / d q) — d3rlpy's ``compute_huber_loss`` + mean."""
     diff = y - q
     ad = diff.abs()
@@ -113,8 +114,13 @@ def _sort_key(m: Member) -> tuple[Any, ...]:
 class Group:
     """Members of one algorithm trained in lock step as one stack (ordered by :func:`_sort_key`)."""
 
-    def __init__(self, members: Sequence[Member], data: Sequence[MemberData], gamma: float,
-                 match_d3rlpy: bool) -> None:  # fmt: skip
+    def __init__(
+        self,
+        members: Sequence[Member],
+        data: Sequence[MemberData],
+        gamma: float,
+        match_d3rlpy: bool,
+    ) -> None:
         order = sorted(range(len(members)), key=lambda i: _sort_key(members[i]))
         members = [members[i] for i in order]
         data = [data[i] for i in order]
@@ -148,8 +154,15 @@ class Group:
                 tr = d.train
                 st = tr.state.astype(np.int64)
                 nxt = np.where(tr.terminal, ZERO_OBS, tr.next_state).astype(np.int64)
-                arrays.append((tr.action.astype(np.int64) * N_OBS_ROWS + st, nxt, tr.reward.astype(np.float32),
-                               (~tr.terminal.astype(bool)).astype(np.float32), st))  # fmt: skip
+                arrays.append(
+                    (
+                        tr.action.astype(np.int64) * N_OBS_ROWS + st,
+                        nxt,
+                        tr.reward.astype(np.float32),
+                        (~tr.terminal.astype(bool)).astype(np.float32),
+                        st,
+                    )
+                )
                 seen[key] = off
                 off += len(tr)
             offsets.append(seen[key])
@@ -159,7 +172,10 @@ class Group:
         if (self._n < 1).any():
             raise ValueError("a member has no training transitions")
 
-        inits = [initial(mem, int(n), gamma, match_d3rlpy) for mem, n in zip(members, self._n, strict=True)]
+        inits = [
+            initial(mem, int(n), gamma, match_d3rlpy)
+            for mem, n in zip(members, self._n, strict=True)
+        ]
         self._rngs = [i[2] for i in inits]
         self.impl = _IMPLS[self.algo](self, [i[0] for i in inits], np.array([i[1] for i in inits]))
         self.step_count = 0
@@ -203,7 +219,9 @@ class Group:
 class _QFamily:
     """NFQ, DQN, DoubleDQN, DiscreteCQL and DiscreteBCQ (one Q network, one Adam)."""
 
-    def __init__(self, g: Group, nets: Sequence[dict[str, dict[str, np.ndarray]]], log_temp: np.ndarray) -> None:
+    def __init__(
+        self, g: Group, nets: Sequence[dict[str, dict[str, np.ndarray]]], log_temp: np.ndarray
+    ) -> None:
         self.g = g
         self.algo = g.algo
         self.bcq = g.algo == "DiscreteBCQ"
@@ -257,7 +275,12 @@ class _QFamily:
                 nll = -(lp.reshape(m, -1).gather(1, b.i_sa) * g.w).sum(1)
                 pen = (BCQ_BETA / NA) * (b.cnt * (lp * lp)).sum((1, 2))
                 imi = nll + pen
-                gl = ((2 * BCQ_BETA / NA) * b.cnt * lp).view(m, -1).scatter_add_(1, b.i_sa, -g.w).view_as(lp)
+                gl = (
+                    ((2 * BCQ_BETA / NA) * b.cnt * lp)
+                    .view(m, -1)
+                    .scatter_add_(1, b.i_sa, -g.w)
+                    .view_as(lp)
+                )
                 d_extra = gl - p * gl.sum(1, keepdim=True)
                 out = {"loss": td + imi, "td_loss": td, "imitator_loss": imi}
             else:
@@ -281,26 +304,40 @@ class _QFamily:
 class _DiscreteSAC:
     """Two critics (one stack of 2M rows), a categorical actor and a temperature per member."""
 
-    def __init__(self, g: Group, nets: Sequence[dict[str, dict[str, np.ndarray]]], log_temp: np.ndarray) -> None:
+    def __init__(
+        self, g: Group, nets: Sequence[dict[str, dict[str, np.ndarray]]], log_temp: np.ndarray
+    ) -> None:
         self.g = g
         m = g.m
         # critic rows: (member, critic k) sorted by (layers, activation, k, member), so 1-layer
         # rows come first and each activation is one run per depth (as in a member stack)
-        pairs = sorted(((i, k) for i in range(m) for k in (0, 1)),
-                       key=lambda ik: (g.layers[ik[0]], not g.relu[ik[0]], ik[1], ik[0]))  # fmt: skip
+        pairs = sorted(
+            ((i, k) for i in range(m) for k in (0, 1)),
+            key=lambda ik: (g.layers[ik[0]], not g.relu[ik[0]], ik[1], ik[0]),
+        )
         rm = np.array([i for i, _ in pairs])
         which = np.array([k for _, k in pairs])
-        self.row_of = [torch.from_numpy(np.flatnonzero(which == k)[np.argsort(rm[which == k])]) for k in (0, 1)]
+        self.row_of = [
+            torch.from_numpy(np.flatnonzero(which == k)[np.argsort(rm[which == k])]) for k in (0, 1)
+        ]
         self.row_member = torch.from_numpy(rm)
         self.critic = MlpStack(g.units[rm], g.layers[rm], g.relu[rm])
         self.policy = MlpStack(g.units, g.layers, g.relu)
-        self.theta_c = self.critic.pack([nets[i][f"critic{k}"] for i, k in zip(rm, which, strict=True)])
+        self.theta_c = self.critic.pack(
+            [nets[i][f"critic{k}"] for i, k in zip(rm, which, strict=True)]
+        )
         self.theta_p = self.policy.pack([n["policy"] for n in nets])
         self.grad_c = torch.zeros_like(self.theta_c)
         self.grad_p = torch.zeros_like(self.theta_p)
-        self.opt_c = StackedAdam(self.theta_c, g.lr[rm], self.critic.segments(), self.critic.real_mask())
-        self.opt_p = StackedAdam(self.theta_p, g.lr, self.policy.segments(), self.policy.real_mask())
-        self.log_temp = torch.from_numpy(np.asarray(log_temp, dtype=np.float32).reshape(m, 1).copy())
+        self.opt_c = StackedAdam(
+            self.theta_c, g.lr[rm], self.critic.segments(), self.critic.real_mask()
+        )
+        self.opt_p = StackedAdam(
+            self.theta_p, g.lr, self.policy.segments(), self.policy.real_mask()
+        )
+        self.log_temp = torch.from_numpy(
+            np.asarray(log_temp, dtype=np.float32).reshape(m, 1).copy()
+        )
         self.opt_t = StackedAdam(self.log_temp, np.full(m, SAC_TEMP_LR))
         self.targ_c = self.theta_c.clone()
         self.mask_r = g.mask[self.row_member]
@@ -331,9 +368,13 @@ class _DiscreteSAC:
         q = cc.out.reshape(rows, -1).gather(1, i_sa)
         td, gq = _huber(y.index_select(0, self.row_member), q, self.mask_r, self.inv_b_r, self.w_r)
         critic_loss = td.index_select(0, self.row_of[0]) + td.index_select(0, self.row_of[1])
-        self.opt_c.step(self.critic.backward(self.theta_c, cc, _scatter(rows, i_sa, gq), self.grad_c))
+        self.opt_c.step(
+            self.critic.backward(self.theta_c, cc, _scatter(rows, i_sa, gq), self.grad_c)
+        )
         # temperature, with the actor's distribution before its update
-        targ_temp = (b.cnt * (p * lp).sum(1, keepdim=True)).sum((1, 2)).unsqueeze(1) + SAC_TARGET_ENTROPY
+        targ_temp = (b.cnt * (p * lp).sum(1, keepdim=True)).sum((1, 2)).unsqueeze(
+            1
+        ) + SAC_TARGET_ENTROPY
         self.opt_t.step(-(self.log_temp.exp() * targ_temp))  # d/dx of -exp(x)*c is itself
         temp1 = self.log_temp.exp().unsqueeze(2)
         # actor, against the updated critics and temperature
@@ -364,9 +405,13 @@ class _DiscreteSAC:
 
 
 _IMPLS: dict[str, Any] = {
-    "NFQ": _QFamily, "DQN": _QFamily, "DoubleDQN": _QFamily, "DiscreteCQL": _QFamily,
-    "DiscreteBCQ": _QFamily, "DiscreteSAC": _DiscreteSAC,
-}  # fmt: skip
+    "NFQ": _QFamily,
+    "DQN": _QFamily,
+    "DoubleDQN": _QFamily,
+    "DiscreteCQL": _QFamily,
+    "DiscreteBCQ": _QFamily,
+    "DiscreteSAC": _DiscreteSAC,
+}
 
 
 @dataclass
@@ -423,4 +468,7 @@ def run_group(g: Group, n_steps: int, eval_every: int) -> GroupResult:
 
 def data_by_fold(folds: Mapping[int, Any]) -> dict[int, MemberData]:
     """:class:`MemberData` per fold index from the study's ``FoldData``."""
-    return {k: MemberData(f.train, np.asarray(f.test_initial_states, dtype=np.int64)) for k, f in folds.items()}
+    return {
+        k: MemberData(f.train, np.asarray(f.test_initial_states, dtype=np.int64))
+        for k, f in folds.items()
+    }

@@ -1,0 +1,117 @@
+"""The batched engine inside the study: `emobot study --engine batched`, records, report, export."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from emobot import spaces
+from emobot.cli import main
+from emobot.learning import dataset, study
+from emobot.learning.batched import BatchedEngine
+from emobot.learning.batched.trainer import LOSS_NAMES, MemberData, run_group
+from emobot.learning.engines import ALGOS, HyperParams, Member, get_engine, member_seed
+from emobot.learning.report import write_report
+
+GRID = [
+    {"lr": 0.01, "batch_size": 8, "layers": 1, "units": 8, "activation": "relu"},
+    {"lr": 0.001, "batch_size": 16, "layers": 2, "units": 32, "activation": "tanh"},
+]
+
+
+@pytest.fixture(scope="module")
+def batched_study(synthetic_csv: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("batched")
+    grid = root / "grid.json"
+    grid.write_text(json.dumps(GRID))
+    out = root / "out"
+    args = [
+        "--log-level",
+        "warning",
+        "study",
+        str(synthetic_csv),
+        "-o",
+        str(out),
+        "--grid",
+        str(grid),
+        "--steps",
+        "400",
+        "--eval-every",
+        "200",
+        "--engine",
+        "batched",
+        "--no-progress",
+    ]
+    assert main(args) == 0
+    return out
+
+
+def test_study_with_the_batched_engine_stores_every_run(batched_study: Path) -> None:
+    store = study.ResultsStore(batched_study)
+    runs = store.runs()
+    assert len(runs) == len(ALGOS) * len(GRID) * 3
+    for r in runs:
+        assert r["engine"] == "batched"
+        assert r["seed"] == member_seed(0, r["algo"], r["config_id"], r["fold"])
+        assert r["steps"] == [200, 400]
+        assert set(r["losses"]) == set(LOSS_NAMES[r["algo"]])
+        assert r["primary_loss"] in r["losses"]
+        assert r["best"] is not None and np.isfinite(r["best"]["v_hat"])
+        # one stack per algorithm: all its members of the study trained together
+        assert r["extra"]["stack_size"] == len(GRID) * 3
+
+
+def test_report_renders_a_batched_study(batched_study: Path, tmp_path: Path) -> None:
+    write_report(batched_study, tmp_path / "report")
+    assert any((tmp_path / "report").rglob("*.md"))
+    assert any((tmp_path / "report").rglob("*.png"))
+
+
+def test_plan_hands_out_one_stack_per_algorithm_heaviest_first() -> None:
+    members = study.plan_members(list(ALGOS), study.paper_grid()[:2], 3, 0)
+    units = get_engine("batched").plan(members)
+    assert units[0][0].algo == "DiscreteSAC"
+    assert sorted(len(u) for u in units) == [6] * len(ALGOS)
+    assert all(len({m.algo for m in u}) == 1 for u in units)
+
+
+def test_member_streams_are_its_own(synthetic_csv: Path) -> None:
+    """Non-matching mode: a member's run depends on its seed alone, not on its stack-mates."""
+    ds = dataset.load(synthetic_csv)
+    f = study.fold_data(ds, study.make_folds(ds, 3, 0)[1])
+    hp = HyperParams(1e-2, 8, 2, 16, "relu")
+    a, b = Member("DoubleDQN", hp, 1, 5), Member("DoubleDQN", hp, 1, 6)
+    eng = BatchedEngine()
+    res = {}
+    for ms in ([a], [a, b], [b]):
+        (g,) = eng.groups(ms, [MemberData(f.train, f.test_initial_states)] * len(ms), 0.99)
+        out = run_group(g, 200, 100)
+        for i, m in enumerate(g.members):
+            res.setdefault(m.seed, []).append(out.v_hat[i])
+    np.testing.assert_allclose(res[5][0], res[5][1], rtol=1e-6)
+    np.testing.assert_allclose(res[6][0], res[6][1], rtol=1e-6)
+    assert res[5][0] != res[6][0]
+
+
+def test_train_model_exports_the_greedy_network(synthetic_csv: Path) -> None:
+    """train_model (policy export) gives the network the stack trains, for every greedy rule."""
+    ds = dataset.load(synthetic_csv)
+    for algo in ("DQN", "DiscreteBCQ", "DiscreteSAC"):
+        m = Member(algo, HyperParams(1e-3, 16, 1, 16, "tanh"), 0, 3)
+        model = BatchedEngine().train_model(m, ds, 200, 0.99)
+        (g,) = BatchedEngine().groups([m], [MemberData(ds, np.zeros(0, np.int64))], 0.99)
+        run_group(g, 200, 200)
+        values = g.values()[0, :18]
+        q = model.qnet.q_table()
+        greedy = model.qnet.action(spaces.all_observations())
+        np.testing.assert_allclose(q[np.arange(18), greedy], values, rtol=1e-6, atol=1e-7)
+
+
+def test_unknown_grouping_is_a_user_error() -> None:
+    from emobot.errors import UserInputError
+
+    with pytest.raises(UserInputError, match="grouping"):
+        BatchedEngine(grouping="bogus")  # type: ignore[arg-type]
