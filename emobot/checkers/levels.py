@@ -45,14 +45,14 @@ class Level:
 
 
 LEVELS: tuple[Level, ...] = (
-    Level(0, "beginner", depth=1, temperature=250.0, node_budget=200),
-    Level(1, "novice", depth=2, temperature=120.0, node_budget=1_000),
-    Level(2, "casual", depth=2, temperature=50.0, node_budget=1_500),
+    Level(0, "beginner", depth=2, temperature=55.0, node_budget=1_500),
+    Level(1, "novice", depth=2, temperature=40.0, node_budget=1_500),
+    Level(2, "casual", depth=2, temperature=20.0, node_budget=1_500),
     Level(3, "club", depth=3, temperature=25.0, node_budget=3_000),
     Level(4, "intermediate", depth=4, temperature=10.0, node_budget=5_000),
     Level(5, "advanced", depth=5, temperature=None, node_budget=5_000),
-    Level(6, "strong", depth=64, temperature=None, node_budget=2_500),
-    Level(7, "expert", depth=64, temperature=None, node_budget=10_000),
+    Level(6, "strong", depth=7, temperature=None, node_budget=9_000),
+    Level(7, "expert", depth=8, temperature=None, node_budget=12_000),
 )
 
 

@@ -153,7 +153,7 @@ def test_budget_overrides_only_lower_a_level() -> None:
 
 
 def test_stronger_level_beats_the_weakest() -> None:
-    """Level 3 scores well against level 0 over two games (colours swapped)."""
+    """Level 4 beats level 0 in two games (colours swapped; a 3-piece lead decides)."""
     engine = Engine()
     points = 0.0
     for strong_is_black in (True, False):
@@ -161,14 +161,14 @@ def test_stronger_level_beats_the_weakest() -> None:
         game = Game()
         while not game.over and game.ply < 200:
             lead = game.position.black.bit_count() - game.position.white.bit_count()
-            if abs(lead) >= 4:
+            if abs(lead) >= 3:
                 break
-            level = 3 if game.position.black_to_move == strong_is_black else 0
+            level = 4 if game.position.black_to_move == strong_is_black else 0
             game.play(choose_move(game.position, level, rng, engine=engine))
         lead = game.position.black.bit_count() - game.position.white.bit_count()
         strong_lead = lead if strong_is_black else -lead
         points += 1.0 if strong_lead > 0 else 0.5 if strong_lead == 0 else 0.0
-    assert points >= 1.5
+    assert points == 2.0
 
 
 def test_time_limit_can_be_dropped_for_determinism() -> None:

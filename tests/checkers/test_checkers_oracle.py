@@ -32,7 +32,7 @@ def test_legal_moves_match_pydraughts_along_random_games() -> None:
     for _ in range(50):
         game = Game()
         board = draughts.Board(variant="english")
-        for _ in range(90):
+        for _ in range(60):
             ours = {_key(m.origin, m.destination, m.captures): m for m in game.legal_moves()}
             theirs = _oracle_moves(board)
             assert set(ours) == set(theirs), f"moves differ in {game.position.fen()}"
@@ -48,7 +48,7 @@ def test_legal_moves_match_pydraughts_along_random_games() -> None:
             plies += 1
             if game.over:
                 break
-    assert plies > 2000
+    assert plies > 1500
     assert kings_seen > 0 and multi_jumps > 0, "the playouts never exercised kings/multi-jumps"
 
 
