@@ -383,24 +383,30 @@ class SimWorld(Component):
                 if hz <= 0:
                     continue
                 due = int(dev_t * hz + 1e-9) + 1  # samples with device time <= now
-                for k in range(counts[name], due):
-                    self._e4_sample(name, k / hz, rng, user.arousal)
+                if due > counts[name]:
+                    self._e4_packet(name, np.arange(counts[name], due) / hz, rng, user.arousal)
                 counts[name] = due
             tick += 1
             await clock.sleep(t0 + tick * period_s - clock.now_s())
 
-    def _e4_sample(self, name: str, dev_t: float, rng: np.random.Generator, arousal: float) -> None:
-        t = round(dev_t, 6)
+    def _e4_packet(self, name: str, dev_t: np.ndarray, rng: np.random.Generator, arousal: float) -> None:
+        """Publish one packet of a fast E4 stream (values computed for the packet at once)."""
+        emit = self.ctx.emit
+        times = np.round(dev_t, 6).tolist()
         if name == "bvp":
             phase = 2 * np.pi * (1.1 + 0.3 * arousal) * dev_t  # heart rate in beats per second
-            v = 40 * np.sin(phase) + 15 * np.sin(2 * phase + 0.8) + rng.normal(0, 2)
-            self.ctx.emit(BvpSample, value=round(float(v), 3), device_t_s=t)
+            values = np.round(40 * np.sin(phase) + 15 * np.sin(2 * phase + 0.8)
+                              + rng.normal(0, 2, dev_t.size), 3).tolist()
+            for t, v in zip(times, values, strict=True):
+                emit(BvpSample, value=v, device_t_s=t)
         elif name == "acc":
-            x, y, z = rng.normal(0, 0.02, 3)
-            self.ctx.emit(AccSample, x_g=round(float(x), 4), y_g=round(float(y), 4),
-                          z_g=round(float(1 + z), 4), device_t_s=t)
+            xyz = np.round(rng.normal(0, 0.02, (dev_t.size, 3)) + [0.0, 0.0, 1.0], 4).tolist()
+            for t, (x, y, z) in zip(times, xyz, strict=True):
+                emit(AccSample, x_g=x, y_g=y, z_g=z, device_t_s=t)
         else:
-            self.ctx.emit(TempSample, value_c=round(33.0 + 0.3 * np.sin(dev_t / 600), 3), device_t_s=t)
+            values = np.round(33.0 + 0.3 * np.sin(dev_t / 600), 3).tolist()
+            for t, v in zip(times, values, strict=True):
+                emit(TempSample, value_c=v, device_t_s=t)
 
     async def _arm_camera(self) -> None:
         """Render the board when the scene changes, then at ``arm_fps_active`` while it settles
