@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+from typing import Any
+
+from emobot.errors import UserInputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -42,7 +45,24 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         help="(re)run only this run, e.g. DQN/lr1e-02_b8_l1_u8_relu/fold0; repeatable",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--match-d3rlpy",
+        action="store_true",
+        help="with --engine batched: initialise and sample every run exactly as "
+        "d3rlpy.seed(seed) + fit() (V-hat curves equal to the d3rlpy engine's)",
+    )
     p.set_defaults(func=_run)
+
+
+def _engine(args: argparse.Namespace) -> Any:
+    """The engine name, or the configured batched engine for ``--match-d3rlpy``."""
+    if not args.match_d3rlpy:
+        return args.engine
+    if args.engine != "batched":
+        raise UserInputError(f"--match-d3rlpy needs --engine batched (got --engine {args.engine})")
+    from emobot.learning.batched import BatchedEngine
+
+    return BatchedEngine(match_d3rlpy=True)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -65,7 +85,7 @@ def _run(args: argparse.Namespace) -> int:
         schedule=schedule,
         n_folds=args.folds,
         seed=args.seed,
-        engine=args.engine,
+        engine=_engine(args),
         workers=args.workers,
         only=args.only,
         progress=not args.no_progress,

@@ -48,6 +48,7 @@ from emobot.learning.dataset import TransitionsDataset
 from emobot.learning.engines import (
     ALGOS,
     SHORT_NAMES,
+    Engine,
     FoldData,
     HyperParams,
     Member,
@@ -368,9 +369,10 @@ def _worker_init() -> None:
 
 
 def _work(
-    engine_name: str, unit: list[Member], folds: dict[int, FoldData], schedule: Schedule
+    engine_name: str | Engine, unit: list[Member], folds: dict[int, FoldData], schedule: Schedule
 ) -> list[MemberResult]:
-    return get_engine(engine_name).train(unit, folds, schedule)
+    eng = get_engine(engine_name) if isinstance(engine_name, str) else engine_name
+    return eng.train(unit, folds, schedule)
 
 
 def run_study(
@@ -382,7 +384,7 @@ def run_study(
     schedule: Schedule | None = None,
     n_folds: int = 3,
     seed: int = 0,
-    engine: str = "d3rlpy",
+    engine: str | Engine = "d3rlpy",
     workers: int = 1,
     only: Iterable[str] | None = None,
     progress: bool = True,
@@ -394,7 +396,8 @@ def run_study(
         data: the transitions.
         out_dir: the results store; an existing one is resumed.
         algos, grid, schedule, n_folds, seed: the protocol (defaults: the paper's).
-        engine: training engine name (``d3rlpy``; ``batched`` once available).
+        engine: training engine name (``d3rlpy``, ``batched``) or an engine object (pickled
+            to the workers, e.g. ``BatchedEngine(match_d3rlpy=True)``).
         workers: worker processes (each with one torch thread); 1 runs in this process.
         only: run ids (``ALGO/CONFIG_ID/foldK``) to restrict to; finished ones are rerun.
         progress: show a tqdm bar on stderr.
@@ -407,7 +410,8 @@ def run_study(
     schedule = schedule or Schedule()
     if workers < 1:
         raise UserInputError(f"--workers must be >= 1, got {workers}")
-    eng = get_engine(engine)  # fail fast on an unknown engine
+    # fail fast on an unknown engine
+    eng = get_engine(engine) if isinstance(engine, str) else engine
     store = ResultsStore(out_dir)
     dsmod.check_chained(data)
     sha = data.sha256()
@@ -445,7 +449,7 @@ def run_study(
         algos_all, grid_all = list(algos), {}
         dsmod.write_csv(data, store.dataset_path)
     grid_all.update({hp.id: {"id": hp.id, **hp.to_json()} for hp in grid})
-    manifest.update(algos=algos_all, grid=list(grid_all.values()), engine_last=engine)
+    manifest.update(algos=algos_all, grid=list(grid_all.values()), engine_last=eng.name)
     store.write_json(store.manifest_path, manifest)
 
     if only is not None:
@@ -473,7 +477,7 @@ def run_study(
         runs=len(members),
         done=len(done),
         todo=len(todo),
-        engine=engine,
+        engine=eng.name,
         workers=workers,
     )
     if not todo:
@@ -527,7 +531,7 @@ def run_study(
 
 
 def _run_pool(
-    engine: str,
+    engine: str | Engine,
     units: list[list[Member]],
     fdata: dict[int, FoldData],
     schedule: Schedule,

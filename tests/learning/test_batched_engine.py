@@ -115,3 +115,48 @@ def test_unknown_grouping_is_a_user_error() -> None:
 
     with pytest.raises(UserInputError, match="grouping"):
         BatchedEngine(grouping="bogus")  # type: ignore[arg-type]
+
+
+def test_cli_match_d3rlpy_reproduces_the_d3rlpy_run(synthetic_csv: Path, tmp_path: Path) -> None:
+    """`--engine batched --match-d3rlpy` stores the run the d3rlpy engine stores, to rounding."""
+    run_id = "DoubleDQN/lr1e-02_b8_l2_u16_relu/fold1"
+    records = {}
+    for name, extra in (("d3rlpy", []), ("batched", ["--match-d3rlpy"])):
+        out = tmp_path / name
+        args = [
+            "--log-level",
+            "warning",
+            "study",
+            str(synthetic_csv),
+            "-o",
+            str(out),
+            "--steps",
+            "400",
+            "--eval-every",
+            "200",
+            "--engine",
+            name,
+            "--only",
+            run_id,
+            "--no-progress",
+            *extra,
+        ]
+        assert main(args) == 0
+        (records[name],) = study.ResultsStore(out).runs()
+    ref, ours = records["d3rlpy"], records["batched"]
+    assert ours["extra"]["match_d3rlpy"] is True and ours["seed"] == ref["seed"]
+    np.testing.assert_allclose(ours["v_hat"], ref["v_hat"], rtol=1e-5)
+    np.testing.assert_allclose(ours["losses"]["loss"], ref["losses"]["loss"], rtol=1e-5)
+    assert ours["best"]["step"] == ref["best"]["step"]
+
+
+def test_cli_match_d3rlpy_needs_the_batched_engine(synthetic_csv: Path, tmp_path: Path) -> None:
+    args = [
+        "study",
+        str(synthetic_csv),
+        "-o",
+        str(tmp_path / "x"),
+        "--match-d3rlpy",
+        "--no-progress",
+    ]
+    assert main(args) == 2
