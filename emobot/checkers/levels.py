@@ -45,7 +45,7 @@ class Level:
 
 
 LEVELS: tuple[Level, ...] = (
-    Level(0, "beginner", depth=2, temperature=55.0, node_budget=1_500),
+    Level(0, "beginner", depth=2, temperature=65.0, node_budget=1_500),
     Level(1, "novice", depth=2, temperature=40.0, node_budget=1_500),
     Level(2, "casual", depth=2, temperature=20.0, node_budget=1_500),
     Level(3, "club", depth=3, temperature=25.0, node_budget=3_000),

@@ -10,7 +10,8 @@ and the current level, and talks to the rest of the system only through events:
 * ``UserMoved`` — validated against the legal moves of the current position. Illegal, out of
   turn, for another game or while a robot move is pending: ``Fault(code="illegal_move")`` and
   nothing changes. Legal: applied, then ``GameStatus``.
-* ``SetDifficulty`` — harder +1, easier -1, constant 0, clamped. Then, if it is the robot's
+* ``SetDifficulty`` — harder +1, easier -1, constant 0, clamped (a level change alone emits
+  no ``GameStatus``; the next one carries it). Then, if it is the robot's
   turn, the move at the current level is chosen within its budget (off the loop through
   ``ctx.clock.run_blocking``) and sent as ``ArmMove``. On a virtual clock only the node
   budget bounds the search (a wall-time limit would make simulations irreproducible). A move still pending from a failed
