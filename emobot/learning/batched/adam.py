@@ -41,6 +41,8 @@ class StackedAdam:
             row-major (every row of the block owns ``(end - start) / (end_row - first_row)``
             consecutive elements); None when ``params`` is (rows, ...) shaped.
         real: bool mask of the real parameters (False = padding, see the module docstring).
+        fused: use torch's fused Adam kernel (``Adam(fused=True)``: the same formula in one
+            pass; its rounding may differ from the single-tensor sequence by an ulp).
     """
 
     def __init__(
@@ -49,6 +51,7 @@ class StackedAdam:
         lr: np.ndarray,
         segments: list[tuple[int, int, int, int]] | None = None,
         real: torch.Tensor | None = None,
+        fused: bool = False,
     ) -> None:
         self.params = params
         self.lr = np.asarray(lr, dtype=np.float64)
@@ -62,12 +65,52 @@ class StackedAdam:
         else:
             flat_m, flat_tmp = self.m, self._tmp
         # (m block, tmp block, first row, end row), each viewed (rows, elements per row)
+        self.fused = fused
+        if fused:
+            self._init_fused(segments, flat_m is self.m)
         self._blocks = [
             (flat_m[a:b].view(r1 - r0, -1), flat_tmp[a:b].view(r1 - r0, -1), r0, r1)
             for a, b, r0, r1 in segments
         ]
 
+    def _init_fused(self, segments: list[tuple[int, int, int, int]], flat: bool) -> None:
+        # torch's fused Adam takes one lr per call: one call per distinct lr, over the
+        # contiguous runs of rows that share it within every block
+        def view(t: torch.Tensor) -> torch.Tensor:
+            return t if flat else t.view(-1)
+
+        by_lr: dict[float, list[tuple[int, int]]] = {}
+        for a, b, r0, r1 in segments:
+            per_row = (b - a) // (r1 - r0)
+            start = r0
+            for r in range(r0 + 1, r1 + 1):
+                if r == r1 or self.lr[r] != self.lr[start]:
+                    by_lr.setdefault(float(self.lr[start]), []).append(
+                        (a + (start - r0) * per_row, a + (r - r0) * per_row)
+                    )
+                    start = r
+        p, m, v = view(self.params), view(self.m), view(self.v)
+        self._fused_groups = [
+            (lr, [p[a:b] for a, b in sl], [m[a:b] for a, b in sl], [v[a:b] for a, b in sl], sl)
+            for lr, sl in by_lr.items()
+        ]
+        self._step_t = torch.zeros(())
+        self._view = view
+
+    def _step_fused(self, grad: torch.Tensor) -> None:
+        self._step_t += 1
+        g = self._view(grad)
+        for lr, ps, ms, vs, sl in self._fused_groups:
+            torch._fused_adam_(
+                ps, [g[a:b] for a, b in sl], ms, vs, [], [self._step_t] * len(ps), lr=lr,
+                beta1=BETA1, beta2=BETA2, weight_decay=0.0, eps=EPS, amsgrad=False, maximize=False,
+            )  # fmt: skip
+
     def step(self, grad: torch.Tensor) -> None:
+        if self.fused:
+            self.t += 1
+            self._step_fused(grad)
+            return
         self.t += 1
         self.m.lerp_(grad, 1 - BETA1)
         self.v.mul_(BETA2).addcmul_(grad, grad, value=1 - BETA2)
@@ -78,4 +121,4 @@ class StackedAdam:
         value = torch.from_numpy((-(self.lr / bc1)).astype(np.float32)).unsqueeze(1)
         for m_blk, tmp_blk, r0, r1 in self._blocks:
             torch.mul(m_blk, value[r0:r1], out=tmp_blk)
-        self.params.add_(self._tmp.div_(denom))
+        self.params.addcdiv_(self._tmp, denom)  # p + (1 * tmp) / denom: the same rounding

@@ -108,7 +108,8 @@ def _scatter(rows: int, index: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
 def _sort_key(m: Member) -> tuple[Any, ...]:
     hp = m.config
     # 1-layer rows first (the stack's layout), then runs of equal activation
-    return (hp.layers, hp.activation != "relu", hp.units, hp.lr, hp.batch_size, m.fold, m.seed)
+    # and runs of equal learning rate (one fused-Adam call per learning rate)
+    return (hp.layers, hp.activation != "relu", hp.lr, hp.units, hp.batch_size, m.fold, m.seed)
 
 
 class Group:
@@ -177,6 +178,9 @@ class Group:
             for mem, n in zip(members, self._n, strict=True)
         ]
         self._rngs = [i[2] for i in inits]
+        # seed for seed: the single-tensor Adam sequence d3rlpy runs; otherwise torch's fused
+        # Adam kernel (same formula in one pass, rounding may differ by an ulp)
+        self.fused_adam = not match_d3rlpy
         self.impl = _IMPLS[self.algo](self, [i[0] for i in inits], np.array([i[1] for i in inits]))
         self.step_count = 0
 
@@ -228,7 +232,9 @@ class _QFamily:
         self.net = MlpStack(g.units, g.layers, g.relu, NA, NA if self.bcq else 0)
         self.theta = self.net.pack([n["q"] for n in nets])
         self.grad = torch.zeros_like(self.theta)
-        self.opt = StackedAdam(self.theta, g.lr, self.net.segments(), self.net.real_mask())
+        self.opt = StackedAdam(
+            self.theta, g.lr, self.net.segments(), self.net.real_mask(), g.fused_adam
+        )
         self.targ = self.theta.clone()
         self._refresh_target()
 
@@ -330,15 +336,15 @@ class _DiscreteSAC:
         self.grad_c = torch.zeros_like(self.theta_c)
         self.grad_p = torch.zeros_like(self.theta_p)
         self.opt_c = StackedAdam(
-            self.theta_c, g.lr[rm], self.critic.segments(), self.critic.real_mask()
+            self.theta_c, g.lr[rm], self.critic.segments(), self.critic.real_mask(), g.fused_adam
         )
         self.opt_p = StackedAdam(
-            self.theta_p, g.lr, self.policy.segments(), self.policy.real_mask()
+            self.theta_p, g.lr, self.policy.segments(), self.policy.real_mask(), g.fused_adam
         )
         self.log_temp = torch.from_numpy(
             np.asarray(log_temp, dtype=np.float32).reshape(m, 1).copy()
         )
-        self.opt_t = StackedAdam(self.log_temp, np.full(m, SAC_TEMP_LR))
+        self.opt_t = StackedAdam(self.log_temp, np.full(m, SAC_TEMP_LR), fused=g.fused_adam)
         self.targ_c = self.theta_c.clone()
         self.mask_r = g.mask[self.row_member]
         self.inv_b_r = g.inv_b[self.row_member]
