@@ -26,6 +26,7 @@ import os
 import platform
 import tempfile
 import time
+from typing import Any
 
 import numpy as np
 
@@ -33,16 +34,20 @@ PAPER_STEPS = 10_000
 EVAL_EVERY = 200
 
 
-def _timed_study(data, steps: int, workers: int, match: bool) -> float:  # type: ignore[no-untyped-def]
+def _timed_study(data: Any, steps: int, workers: int) -> float:
     from emobot.learning import study
     from emobot.learning.engines import Schedule
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         study.run_study(
-            data, tmp, schedule=Schedule(steps, EVAL_EVERY), engine="batched", workers=workers,
+            data,
+            tmp,
+            schedule=Schedule(steps, EVAL_EVERY),
+            engine="batched",
+            workers=workers,
             progress=False,
-        )  # fmt: skip
+        )
         return time.perf_counter() - t0
 
 
@@ -89,18 +94,25 @@ def main() -> None:
         (g,) = eng.groups(members, data_by_fold(fdata), 0.99)
         init_s = time.perf_counter() - t0
         run_group(g, EVAL_EVERY, EVAL_EVERY)  # warm-up: first-call allocations
+        c0 = time.process_time()
         res = run_group(g, args.stack_steps, EVAL_EVERY)
+        cpu_ms = 1000 * (time.process_time() - c0) / args.stack_steps
         ms = 1000 * res.wall_s / args.stack_steps
-        per_algo[algo] = {"members": len(members), "ms_per_step": round(ms, 3),
-                          "init_s": round(init_s, 3), "s_per_stack_paper": round(ms * PAPER_STEPS / 1000 + init_s, 1)}  # fmt: skip
+        per_algo[algo] = {
+            "members": len(members),
+            "ms_per_step": round(ms, 3),
+            "cpu_ms_per_step": round(cpu_ms, 3),
+            "init_s": round(init_s, 3),
+            "s_per_stack_paper": round(ms * PAPER_STEPS / 1000 + init_s, 1),
+        }
 
     # 2. the study itself
     if args.full:
-        wall = _timed_study(data, PAPER_STEPS, args.workers, False)
+        wall = _timed_study(data, PAPER_STEPS, args.workers)
         full = {"wall_s": round(wall, 1), "how": "measured: full 864-run study, 10,000 steps"}
     else:
-        t_short = _timed_study(data, EVAL_EVERY, args.workers, False)
-        t_long = _timed_study(data, args.study_steps, args.workers, False)
+        t_short = _timed_study(data, EVAL_EVERY, args.workers)
+        t_long = _timed_study(data, args.study_steps, args.workers)
         slope = (t_long - t_short) / (args.study_steps - EVAL_EVERY)
         intercept = t_short - slope * EVAL_EVERY
         wall = intercept + slope * PAPER_STEPS
@@ -140,25 +152,53 @@ def main() -> None:
         per_step = (float(np.mean(walls)) - t200) / (args.d3rlpy_steps - EVAL_EVERY)
         fixed = max(0.0, t200 - EVAL_EVERY * per_step)
         s_run = fixed + per_step * PAPER_STEPS
-        d3[algo] = {"sampled_runs": len(walls), "ms_per_step": round(1000 * per_step, 3),
-                    "fixed_s_per_run": round(fixed, 3), "s_per_run_paper": round(s_run, 1),
-                    "speedup_per_member_step": round(1000 * per_step / (per_algo[algo]["ms_per_step"] / per_algo[algo]["members"]), 1)}  # fmt: skip
+        d3[algo] = {
+            "sampled_runs": len(walls),
+            "ms_per_step": round(1000 * per_step, 3),
+            "fixed_s_per_run": round(fixed, 3),
+            "s_per_run_paper": round(s_run, 1),
+            "speedup_per_member_step": round(
+                1000 * per_step / (per_algo[algo]["ms_per_step"] / per_algo[algo]["members"]), 1
+            ),
+        }
     d3_cfg_fold = sum(v["s_per_run_paper"] for v in d3.values())
     d3_full = d3_cfg_fold * len(grid) * 3 / args.workers
 
-    print(json.dumps({
-        "engine": "batched",
-        "protocol": {"steps": PAPER_STEPS, "eval_every": EVAL_EVERY, "grid": len(grid), "folds": 3, "runs": n_runs},
-        "per_algorithm_batched": per_algo,
-        "full_study_batched": full,
-        "d3rlpy_sample": {"configs": [hp.id for hp in picks], "steps": args.d3rlpy_steps, "per_algorithm": d3,
-                          "s_per_config_fold_all_algos": round(d3_cfg_fold, 1),
-                          "projected_full_study_s": round(d3_full, 1)},
-        "ratio_d3rlpy_to_batched_full_study": round(d3_full / full["wall_s"], 1),
-        "baseline_from_issue": {"s_per_config_fold_all_algos": 102, "full_study_h_workers_2": 2.1},
-        "machine": {"cpus": os.cpu_count(), "loadavg_1m": round(os.getloadavg()[0], 2),
-                    "python": platform.python_version(), "torch": torch.__version__},
-    }, indent=1))  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "engine": "batched",
+                "protocol": {
+                    "steps": PAPER_STEPS,
+                    "eval_every": EVAL_EVERY,
+                    "grid": len(grid),
+                    "folds": 3,
+                    "runs": n_runs,
+                },
+                "per_algorithm_batched": per_algo,
+                "full_study_batched": full,
+                "d3rlpy_sample": {
+                    "configs": [hp.id for hp in picks],
+                    "steps": args.d3rlpy_steps,
+                    "per_algorithm": d3,
+                    "s_per_config_fold_all_algos": round(d3_cfg_fold, 1),
+                    "projected_full_study_s": round(d3_full, 1),
+                },
+                "ratio_d3rlpy_to_batched_full_study": round(d3_full / full["wall_s"], 1),
+                "baseline_from_issue": {
+                    "s_per_config_fold_all_algos": 102,
+                    "full_study_h_workers_2": 2.1,
+                },
+                "machine": {
+                    "cpus": os.cpu_count(),
+                    "loadavg_1m": round(os.getloadavg()[0], 2),
+                    "python": platform.python_version(),
+                    "torch": torch.__version__,
+                },
+            },
+            indent=1,
+        )
+    )
 
 
 if __name__ == "__main__":
