@@ -55,7 +55,7 @@ from emobot.events import (
     Transition,
     UserMoved,
 )
-from emobot.plugin import Component, PluginConfig
+from emobot.plugin import Component, Context, PluginConfig
 
 
 class SessionConfig(PluginConfig):
@@ -112,8 +112,8 @@ class SessionMachine(Component):
     )
     queue_size = 4096
 
-    def __init__(self, config: PluginConfig, ctx: object) -> None:
-        super().__init__(config, ctx)  # type: ignore[arg-type]
+    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+        super().__init__(config, ctx)
         self.cfg: SessionConfig = config  # type: ignore[assignment]
         self.subject: str | None = None
         self.session_id = ""
