@@ -3,7 +3,9 @@
 * ``random`` — uniform and seeded: the data-collection mode; behaviour probability 1/9.
 * ``table`` — greedy over an 18×9 Q table from JSON (``{"q": [[...9 floats...] × 18]}``).
 * ``onnx`` — greedy over a model taking the one-hot 8 observation (``[N, 8]`` float32) and
-  returning 9 Q values; runs on onnxruntime, no torch.
+  returning 9 Q values (output ``q``, or the first output); when the model also has an
+  ``action`` output (``emobot policy export`` writes one) that is the greedy action — BCQ and
+  DiscreteSAC do not act by argmax Q. Runs on onnxruntime, no torch.
 
 Greedy policies may explore with ``epsilon`` (uniform with that probability); the logged
 behaviour probability is then the true probability of the chosen action. Ties go to the
@@ -60,7 +62,13 @@ class _Greedy:
     def _load(self, path: Path) -> np.ndarray:
         raise NotImplementedError
 
+    #: the model's own greedy action per state, when it provides one (BCQ and SAC do not act
+    #: by argmax Q: BCQ masks unlikely actions, SAC acts by its actor)
+    actions: np.ndarray | None = None
+
     def greedy(self, state: int) -> int:
+        if self.actions is not None:
+            return int(self.actions[state])
         return int(np.argmax(self.q[state]))
 
     def act(self, state: int) -> tuple[int, float]:
@@ -110,6 +118,13 @@ class OnnxPolicy(_Greedy):
         inp = sess.get_inputs()[0]
         if inp.shape[-1] not in (spaces.OBS_SIZE, "8"):
             raise UserInputError(f"{path}: input must have {spaces.OBS_SIZE} features, got {inp.shape}")
-        (q,) = sess.run(None, {inp.name: spaces.all_observations()})[:1]
+        names = [o.name for o in sess.get_outputs()]
         # The network is a pure function of 18 possible inputs: evaluate it once.
+        outputs = dict(zip(names, sess.run(None, {inp.name: spaces.all_observations()}), strict=True))
+        q = outputs.get("q", outputs[names[0]])
+        if "action" in outputs:
+            actions = np.asarray(outputs["action"]).reshape(-1).astype(np.int64)
+            if actions.shape != (spaces.N_STATES,) or actions.min() < 0 or actions.max() >= spaces.N_ACTIONS:
+                raise UserInputError(f"{path}: output 'action' must hold one action 0..8 per state")
+            self.actions = actions
         return np.asarray(q, dtype=np.float64).reshape(spaces.N_STATES, -1)

@@ -134,3 +134,25 @@ def test_mirror_policy_shows_the_users_face_back():
 
 async def test_policy_handler_conformance():
     await check_component(PolicyHandler, {"policy": "random"}, feed=[lambda c: step(c)])
+
+
+def test_onnx_policy_prefers_the_models_own_action_output(tmp_path):
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    w = np.eye(8, 9, dtype=np.float32)
+    chosen = np.array([(s * 7) % 9 for s in range(18)], dtype=np.int64)  # not argmax q
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["obs", "w"], ["q"]),
+         helper.make_node("Constant", [], ["action"],
+                          value=numpy_helper.from_array(chosen, "action_value"))],
+        "p",
+        [helper.make_tensor_value_info("obs", TensorProto.FLOAT, ["N", 8])],
+        [helper.make_tensor_value_info("q", TensorProto.FLOAT, ["N", 9]),
+         helper.make_tensor_value_info("action", TensorProto.INT64, [18])],
+        initializer=[numpy_helper.from_array(w, "w")])
+    path = tmp_path / "p.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
+    pol = load("emobot.policies", "onnx")
+    p = pol(pol.Config(model=str(path)), seed=0)
+    assert [p.act(s)[0] for s in range(18)] == chosen.tolist()
