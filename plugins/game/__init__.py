@@ -1,0 +1,1 @@
+"""plugins.game: the game-control handler (entry point ``game``); see ``handler.py``."""
