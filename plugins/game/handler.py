@@ -21,6 +21,8 @@ and the current level, and talks to the rest of the system only through events:
   ``Fault(code="arm_failed")`` and keeps the move pending. With ``confirm_arm_moves = false``
   the move is applied as soon as ``ArmMove`` is emitted.
 * ``Abort`` — the game is over with result ``aborted``.
+* ``max_plies`` (optional): a game still running after that many plies ends, decided by
+  material (reason ``max_plies``).
 
 ``ArmMove`` plans, in board squares: pick the mover at ``path[0]``, place it at ``path[-1]``,
 then for every captured square pick it and place it in the bin. When a man is crowned,
@@ -82,6 +84,9 @@ class GameControlConfig(PluginConfig):
     node_budget: int | None = Field(default=None, ge=10)
     #: start every game from this set-up position (FEN) instead of the initial one
     start_fen: str | None = None
+    #: end a game still running after this many plies, decided by material (the sign of
+    #: the score: kings weighted by ``king_weight``); None plays on until the rules end it
+    max_plies: int | None = Field(default=None, ge=1)
     #: adjudicate a game still running after this many plies by material (None: never) —
     #: sessions must end in bounded time; weak levels can shuffle kings for a long while
     max_plies: int | None = Field(default=None, ge=1)
@@ -316,6 +321,18 @@ class GameControl(Component):
         self.last_move = str(move)
         self.last_mover = mover
         self.last_captured = len(move.captures)
+        game = self.game
+        assert game is not None
+        limit = self.cfg.max_plies
+        if limit is not None and not game.over and game.ply >= limit:
+            # Adjudication by material: whoever is ahead on the score wins, level is a draw.
+            _, user_v = self._side_score(self.user_color)
+            _, robot_v = self._side_score(self.robot_color)
+            if user_v == robot_v:
+                game.declare("draw", "max_plies")
+            else:
+                winner = self.user_color if user_v > robot_v else self.robot_color
+                game.declare(winner, "max_plies")
         game = self.game
         if game is not None and not game.over and self.cfg.max_plies and game.ply >= self.cfg.max_plies:
             user = self._side_score(self.user_color)[1]

@@ -372,3 +372,24 @@ def test_bad_config_is_refused() -> None:
         GameControl.Config.model_validate({"repetitions": 1})
     with pytest.raises(ValidationError):
         GameControl.Config.model_validate({"crown_mode": "magic"})
+
+
+@pytest.mark.parametrize(
+    "fen,result",
+    [("B:WK32:BK1,5", "user_win"), ("B:WK32,28:BK1", "robot_win"), ("B:WK32:BK1", "draw")],
+)
+def test_max_plies_adjudicates_by_material(fen: str, result: str) -> None:
+    """With max_plies set, the game ends at that ply: more material wins, equal is a draw."""
+
+    async def main(clock: Clock) -> None:
+        h = Harness(clock, start_fen=fen, max_plies=2, confirm_arm_moves=False,
+                    repetitions=0)
+        await h.start(user_color="black")
+        moves = Position.from_fen(h.status().fen).legal_moves()
+        await h.user(str(moves[0]))
+        assert not h.status().over
+        await h.difficulty()
+        st = h.status()
+        assert st.ply == 2 and st.over and st.result == result and st.reason == "max_plies"
+
+    virtual(main)
