@@ -87,9 +87,6 @@ class GameControlConfig(PluginConfig):
     #: end a game still running after this many plies, decided by material (the sign of
     #: the score: kings weighted by ``king_weight``); None plays on until the rules end it
     max_plies: int | None = Field(default=None, ge=1)
-    #: adjudicate a game still running after this many plies by material (None: never) —
-    #: sessions must end in bounded time; weak levels can shuffle kings for a long while
-    max_plies: int | None = Field(default=None, ge=1)
 
     @field_validator("start_fen")
     @classmethod
@@ -333,12 +330,6 @@ class GameControl(Component):
             else:
                 winner = self.user_color if user_v > robot_v else self.robot_color
                 game.declare(winner, "max_plies")
-        game = self.game
-        if game is not None and not game.over and self.cfg.max_plies and game.ply >= self.cfg.max_plies:
-            user = self._side_score(self.user_color)[1]
-            robot = self._side_score(self.robot_color)[1]
-            winner = self.user_color if user > robot else self.robot_color if robot > user else "draw"
-            game.declare(winner, f"adjudicated after {game.ply} plies")  # type: ignore[arg-type]
 
     async def _set_difficulty(self, event: SetDifficulty) -> None:
         self.level = clamp_level(self.level + _DELTA[event.change])

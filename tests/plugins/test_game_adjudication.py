@@ -35,7 +35,7 @@ async def play(max_plies, fen="B:W21,22,23,24,25:B1,2,3"):
 async def test_the_game_is_adjudicated_by_material_at_the_limit():
     statuses = await play(max_plies=4)
     final = statuses[-1]
-    assert final.over and final.ply == 4 and "adjudicated" in (final.reason or "")
+    assert final.over and final.ply == 4 and final.reason == "max_plies"
     expected = "user_win" if final.score > 0 else "robot_win" if final.score < 0 else "draw"
     assert final.result == expected
     assert sum(s.over for s in statuses) == 1
@@ -43,4 +43,4 @@ async def test_the_game_is_adjudicated_by_material_at_the_limit():
 
 async def test_no_limit_by_default():
     statuses = await play(max_plies=None)
-    assert not any("adjudicated" in (s.reason or "") for s in statuses)
+    assert not any(s.reason == "max_plies" for s in statuses)
