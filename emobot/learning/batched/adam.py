@@ -96,15 +96,35 @@ class StackedAdam:
         ]
         self._step_t = torch.zeros(())
         self._view = view
+        self._grad_key: torch.Tensor | None = None
+        self._grad_lists: list[list[torch.Tensor]] = []
+
+    def _grad_views(self, grad: torch.Tensor) -> list[list[torch.Tensor]]:
+        # the stacks pass the same gradient buffer every step: slice it once
+        if self._grad_key is not grad:
+            g = self._view(grad)
+            self._grad_key = grad
+            self._grad_lists = [[g[a:b] for a, b in grp[4]] for grp in self._fused_groups]
+        return self._grad_lists
 
     def _step_fused(self, grad: torch.Tensor) -> None:
         self._step_t += 1
-        g = self._view(grad)
-        for lr, ps, ms, vs, sl in self._fused_groups:
+        for (lr, ps, ms, vs, _), gs in zip(self._fused_groups, self._grad_views(grad), strict=True):
             torch._fused_adam_(
-                ps, [g[a:b] for a, b in sl], ms, vs, [], [self._step_t] * len(ps), lr=lr,
-                beta1=BETA1, beta2=BETA2, weight_decay=0.0, eps=EPS, amsgrad=False, maximize=False,
-            )  # fmt: skip
+                ps,
+                gs,
+                ms,
+                vs,
+                [],
+                [self._step_t] * len(ps),
+                lr=lr,
+                beta1=BETA1,
+                beta2=BETA2,
+                weight_decay=0.0,
+                eps=EPS,
+                amsgrad=False,
+                maximize=False,
+            )
 
     def step(self, grad: torch.Tensor) -> None:
         if self.fused:
