@@ -35,6 +35,9 @@ def main() -> None:
     ap.add_argument("--config", type=Path, default=REPO / "config.toml")
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args()
+    from emobot import log
+
+    log.configure("console", "warning")  # logs to stderr, and only what matters
     out = Path(tempfile.mkdtemp(prefix="emobot-bench-sim-"))
     loaded = load(args.config, overrides={"drivers.sim.subjects": args.subjects, "seed": args.seed,
                                           "recording.dir": str(out)})

@@ -91,8 +91,9 @@ class SimConfig(PluginConfig):
     # cameras
     arm_fps_active: float = Field(default=2.0, gt=0)
     arm_fps_idle: float = Field(default=0.05, gt=0)
-    arm_fps_occluded: float = Field(default=0.5, gt=0)
-    arm_active_s: float = Field(default=2.5, ge=0)
+    arm_fps_occluded: float = Field(default=0.34, gt=0)
+    #: long enough for the reader's stable_frames (3) at arm_fps_active, plus one frame
+    arm_active_s: float = Field(default=1.6, ge=0)
     arm_width: int = Field(default=512, ge=64)
     arm_height: int = Field(default=384, ge=64)
     arm_perspective: float = Field(default=0.4, ge=0, le=1)

@@ -17,7 +17,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("inputs", nargs="+", metavar="DATASET", help="dataset CSV(s) or recordings")
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="results store")
-    p.add_argument("--engine", default="d3rlpy", help="training engine (default: d3rlpy)")
+    p.add_argument("--engine", default="batched",
+                   help="training engine: batched (default; all members of an algorithm at once, "
+                   "equal to d3rlpy run for run) or d3rlpy (the reference, one run at a time)")
     p.add_argument(
         "--algos",
         default="all",

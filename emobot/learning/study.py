@@ -384,7 +384,7 @@ def run_study(
     schedule: Schedule | None = None,
     n_folds: int = 3,
     seed: int = 0,
-    engine: str | Engine = "d3rlpy",
+    engine: str | Engine = "batched",
     workers: int = 1,
     only: Iterable[str] | None = None,
     progress: bool = True,

@@ -156,6 +156,8 @@ def test_cli_match_d3rlpy_needs_the_batched_engine(synthetic_csv: Path, tmp_path
         str(synthetic_csv),
         "-o",
         str(tmp_path / "x"),
+        "--engine",
+        "d3rlpy",
         "--match-d3rlpy",
         "--no-progress",
     ]

@@ -41,6 +41,8 @@ def _args(csv_path: Path, out: Path, grid: Path) -> list[str]:
         "--eval-every",
         "200",
         "--no-progress",
+        "--engine",
+        "d3rlpy",  # the reference engine of issue 7 (batched is the default)
     ]
 
 

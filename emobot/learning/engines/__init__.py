@@ -7,9 +7,10 @@ results store, the worker pool), so two engines give results :mod:`emobot.learni
 cannot tell apart.
 
 Engines:
+    ``batched``  :mod:`emobot.learning.batched` (the default): every member of an algorithm at
+                 once with stacked weights, equal to d3rlpy run for run (``--match-d3rlpy``
+                 for seed-for-seed curves). It plugs in by exposing ``engine() -> Engine``.
     ``d3rlpy``   :mod:`emobot.learning.engines.d3rlpy_engine`, the reference: one member at a time.
-    ``batched``  ``emobot.learning.batched`` (a later package): every member of an algorithm at
-                 once with stacked weights. It plugs in by exposing ``engine() -> Engine``.
 
 An engine chooses how members are grouped onto workers (:meth:`Engine.plan`): the d3rlpy engine
 hands out single members, a batched engine hands out whole algorithms.
