@@ -56,6 +56,8 @@ async def realistic(seconds: float) -> dict[str, float]:
     bus = Bus()
     lat_us: list[float] = []
     burst_us: list[float] = []
+    # publish time per event id, stamped right before publish(): the bus, not event building
+    sent_ns: dict[str, int] = {}
     catch_all = bus.subscribe(Event, maxsize=100_000, overflow="never")
     eda_sub = bus.subscribe(EdaSample, maxsize=1024)
     head = bus.subscribe(Frame, maxsize=4)
@@ -64,7 +66,7 @@ async def realistic(seconds: float) -> dict[str, float]:
     async def consume(sub, measure: bool) -> None:
         async for e in sub:
             if measure:
-                dt = (time.perf_counter_ns() - e.t_ns) / 1e3
+                dt = (time.perf_counter_ns() - sent_ns[e.event_id]) / 1e3
                 (burst_us if e.source == "burst" else lat_us).append(dt)
 
     tasks = [asyncio.create_task(consume(s, m)) for s, m in
@@ -92,7 +94,9 @@ async def realistic(seconds: float) -> dict[str, float]:
         nxt = time.perf_counter()
         end = nxt + seconds
         while nxt < end:
-            bus.publish(make(kind))
+            e = make(kind)
+            sent_ns[e.event_id] = time.perf_counter_ns()
+            bus.publish(e)
             nxt += period
             await asyncio.sleep(max(0.0, nxt - time.perf_counter()))
 
@@ -100,10 +104,10 @@ async def realistic(seconds: float) -> dict[str, float]:
         end = time.perf_counter() + seconds
         while time.perf_counter() < end:
             await asyncio.sleep(1.0)
-            burst = [make("eda") for _ in range(200)]
+            burst = [make("eda").model_copy(update={"source": "burst"}) for _ in range(200)]
             for e in burst:
-                # stamped at publish: we measure the bus, not pydantic construction
-                bus.publish(e.model_copy(update={"t_ns": time.perf_counter_ns(), "source": "burst"}))
+                sent_ns[e.event_id] = time.perf_counter_ns()
+                bus.publish(e)
 
     await asyncio.gather(stream("eda", 4), stream("bvp", 64), stream("acc", 32), stream("temp", 4),
                          stream("head", 30), stream("arm", 30), bursts())
