@@ -41,10 +41,11 @@ from bleak.backends.client import BaseBleakClient
 from bleak.backends.device import BLEDevice
 from bleak.backends.scanner import AdvertisementData, BaseBleakScanner
 from bleak.exc import BleakError
-from pydantic import Field, field_validator
+from pydantic import Field
 
 from drivers.e4 import protocol as p
 from drivers.e4._backoff import Backoff
+from drivers.e4.config import E4LinkConfig
 from emobot.errors import DeviceUnavailable, QueueFull
 from emobot.events import AccSample, BvpSample, DriverStatus, EdaSample, Event, TempSample
 from emobot.plugin import Component, Context, PluginConfig
@@ -52,7 +53,7 @@ from emobot.plugin import Component, Context, PluginConfig
 _LINK_LOST: Final = object()
 
 
-class E4BleConfig(PluginConfig):
+class E4BleConfig(E4LinkConfig):
     """``[drivers.e4]`` with ``plugin = "e4_ble"``."""
 
     #: Bluetooth address (a CoreBluetooth UUID on macOS); None: scan by ``name``
@@ -68,27 +69,10 @@ class E4BleConfig(PluginConfig):
     send_start_command: bool = True
     #: factor applied to decoded GSR values (1.0 assumes the packets carry µS)
     eda_scale: float = Field(default=1.0, gt=0)
-    #: connected but no notification for this long: reconnect (and say so)
-    stale_after_s: float = Field(default=10.0, gt=0)
     #: log every notification's hex at debug level (protocol verification on a real device)
     log_raw_packets: bool = False
     queue_size: int = Field(default=2048, ge=16)
     backoff_initial_s: float = Field(default=1.0, gt=0)
-    backoff_max_s: float = Field(default=30.0, gt=0)
-    #: consecutive failed attempts before reporting ``failed`` and raising (0 = retry forever)
-    max_attempts: int = Field(default=0, ge=0)
-    low_battery: float = Field(default=0.1, ge=0, le=1)
-
-    @field_validator("streams")
-    @classmethod
-    def _unique_streams(cls, value: tuple[str, ...]) -> tuple[str, ...]:
-        if not value:
-            raise ValueError("enable at least one stream")
-        if len(set(value)) != len(value):
-            raise ValueError(
-                f"streams listed twice: {sorted({s for s in value if value.count(s) > 1})}"
-            )
-        return value
 
 
 class E4BleDriver(Component):

@@ -32,10 +32,11 @@ import asyncio
 import contextlib
 from typing import Any, ClassVar
 
-from pydantic import Field, field_validator
+from pydantic import Field
 
 from drivers.e4 import protocol as p
 from drivers.e4._backoff import Backoff
+from drivers.e4.config import E4LinkConfig
 from emobot.errors import DeviceUnavailable, QueueFull
 from emobot.events import AccSample, BvpSample, DriverStatus, EdaSample, Event, TempSample
 from emobot.plugin import Component, Context, PluginConfig
@@ -43,7 +44,7 @@ from emobot.plugin import Component, Context, PluginConfig
 _DATA_STREAMS = frozenset({"gsr", "bvp", "acc", "tmp", "ibi"})
 
 
-class E4TcpConfig(PluginConfig):
+class E4TcpConfig(E4LinkConfig):
     """``[drivers.e4]`` with ``plugin = "e4_tcp"``."""
 
     host: str = "127.0.0.1"
@@ -57,27 +58,9 @@ class E4TcpConfig(PluginConfig):
     btle_timeout_min: int | None = Field(default=None, ge=0, le=254)
     connect_timeout_s: float = Field(default=5.0, gt=0)
     response_timeout_s: float = Field(default=5.0, gt=0)
-    #: subscribed to sample streams but no data line for this long: reconnect
-    stale_after_s: float = Field(default=10.0, gt=0)
     #: after "connection lost to device", wait this long for "re-established" before reconnecting
     btle_loss_timeout_s: float = Field(default=30.0, gt=0)
     backoff_initial_s: float = Field(default=0.5, gt=0)
-    backoff_max_s: float = Field(default=30.0, gt=0)
-    #: consecutive failed attempts before reporting ``failed`` and raising (0 = retry forever)
-    max_attempts: int = Field(default=0, ge=0)
-    #: battery level (0-1) under which the driver reports ``degraded``
-    low_battery: float = Field(default=0.1, ge=0, le=1)
-
-    @field_validator("streams")
-    @classmethod
-    def _unique_streams(cls, value: tuple[str, ...]) -> tuple[str, ...]:
-        if not value:
-            raise ValueError("subscribe at least one stream")
-        if len(set(value)) != len(value):
-            raise ValueError(
-                f"streams listed twice: {sorted({s for s in value if value.count(s) > 1})}"
-            )
-        return value
 
 
 class E4TcpDriver(Component):

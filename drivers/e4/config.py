@@ -1,0 +1,30 @@
+"""Options both E4 links share (streaming server and BLE)."""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator
+
+from emobot.plugin import PluginConfig
+
+
+class E4LinkConfig(PluginConfig):
+    """Staleness, reconnect backoff, giving up and the battery warning of an E4 link."""
+
+    #: connected but no sample for this long: reconnect (and say so)
+    stale_after_s: float = Field(default=10.0, gt=0)
+    backoff_max_s: float = Field(default=30.0, gt=0)
+    #: consecutive failed attempts before reporting ``failed`` and raising (0 = retry forever)
+    max_attempts: int = Field(default=0, ge=0)
+    #: battery level (0-1) under which the driver reports ``degraded``
+    low_battery: float = Field(default=0.1, ge=0, le=1)
+
+    @field_validator("streams", check_fields=False)
+    @classmethod
+    def _unique_streams(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        if not value:
+            raise ValueError("enable at least one stream")
+        if len(set(value)) != len(value):
+            raise ValueError(
+                f"streams listed twice: {sorted({s for s in value if value.count(s) > 1})}"
+            )
+        return value
