@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import random
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from emobot.errors import DeviceUnavailable
 
 
 class Backoff:
@@ -30,3 +34,41 @@ class Backoff:
     def reset(self) -> None:
         """A connection succeeded: the next failure starts from ``initial_s`` again."""
         self.attempt = 0
+
+
+async def reconnect_forever(
+    session: Callable[[Backoff], Awaitable[None]],
+    backoff: Backoff,
+    *,
+    max_attempts: int,
+    target: str,
+    status: Callable[..., None],
+    sleep: Callable[[float], Awaitable[None]],
+    log: Any,
+    log_event: str,
+) -> None:
+    """Run ``session`` again after each ``DeviceUnavailable``, waiting out ``backoff``.
+
+    Each retry is reported (``restarting`` with the attempt and delay); after ``max_attempts``
+    consecutive failures (0: never) it reports ``failed`` and raises ``DeviceUnavailable``,
+    handing over to the runtime's own restart.
+    """
+    while True:
+        try:
+            await session(backoff)
+        except DeviceUnavailable as err:
+            delay = backoff.next_delay()
+            if max_attempts and backoff.attempt >= max_attempts:
+                status(
+                    "failed",
+                    f"giving up after {backoff.attempt} attempt(s): {err}",
+                    attempt=backoff.attempt,
+                )
+                raise DeviceUnavailable(
+                    f"{target}: gave up after {backoff.attempt} attempt(s): {err}"
+                ) from err
+            log.warning(
+                log_event, reason=str(err), attempt=backoff.attempt, delay_s=round(delay, 3)
+            )
+            status("restarting", f"{err}; retrying in {delay:.1f} s", attempt=backoff.attempt)
+            await sleep(delay)

@@ -44,7 +44,7 @@ from bleak.exc import BleakError
 from pydantic import Field
 
 from drivers.e4 import protocol as p
-from drivers.e4._backoff import Backoff
+from drivers.e4._backoff import Backoff, reconnect_forever
 from drivers.e4.config import E4LinkConfig
 from emobot.errors import DeviceUnavailable, QueueFull
 from emobot.events import AccSample, BvpSample, DriverStatus, EdaSample, Event, TempSample
@@ -126,31 +126,16 @@ class E4BleDriver(Component):
         self._loop_thread = threading.get_ident()
         backoff = Backoff(self.cfg.backoff_initial_s, self.cfg.backoff_max_s, seed=self.ctx.seed)
         self._status("starting", f"looking for {self._target()}")
-        while True:
-            try:
-                await self._session(backoff)
-            except DeviceUnavailable as err:
-                delay = backoff.next_delay()
-                if self.cfg.max_attempts and backoff.attempt >= self.cfg.max_attempts:
-                    self._status(
-                        "failed",
-                        f"giving up after {backoff.attempt} attempt(s): {err}",
-                        attempt=backoff.attempt,
-                    )
-                    raise DeviceUnavailable(
-                        f"{self.ctx.name}: {self._target()}: "
-                        f"gave up after {backoff.attempt} attempt(s): {err}"
-                    ) from err
-                self.log.warning(
-                    "driver.e4.ble.reconnect",
-                    reason=str(err),
-                    attempt=backoff.attempt,
-                    delay_s=round(delay, 3),
-                )
-                self._status(
-                    "restarting", f"{err}; retrying in {delay:.1f} s", attempt=backoff.attempt
-                )
-                await self.ctx.clock.sleep(delay)
+        await reconnect_forever(
+            self._session,
+            backoff,
+            max_attempts=self.cfg.max_attempts,
+            target=f"{self.ctx.name}: {self._target()}",
+            status=self._status,
+            sleep=self.ctx.clock.sleep,
+            log=self.log,
+            log_event="driver.e4.ble.reconnect",
+        )
 
     def _target(self) -> str:
         return (

@@ -35,7 +35,7 @@ from typing import Any, ClassVar
 from pydantic import Field
 
 from drivers.e4 import protocol as p
-from drivers.e4._backoff import Backoff
+from drivers.e4._backoff import Backoff, reconnect_forever
 from drivers.e4.config import E4LinkConfig
 from emobot.errors import DeviceUnavailable, QueueFull
 from emobot.events import AccSample, BvpSample, DriverStatus, EdaSample, Event, TempSample
@@ -97,31 +97,16 @@ class E4TcpDriver(Component):
     async def run(self) -> None:
         backoff = Backoff(self.cfg.backoff_initial_s, self.cfg.backoff_max_s, seed=self.ctx.seed)
         self._status("starting", f"connecting to {self.cfg.host}:{self.cfg.port}")
-        while True:
-            try:
-                await self._session(backoff)
-            except DeviceUnavailable as err:
-                delay = backoff.next_delay()
-                if self.cfg.max_attempts and backoff.attempt >= self.cfg.max_attempts:
-                    self._status(
-                        "failed",
-                        f"giving up after {backoff.attempt} attempt(s): {err}",
-                        attempt=backoff.attempt,
-                    )
-                    raise DeviceUnavailable(
-                        f"{self.ctx.name}: E4 streaming server {self.cfg.host}:{self.cfg.port}: "
-                        f"gave up after {backoff.attempt} attempt(s): {err}"
-                    ) from err
-                self.log.warning(
-                    "driver.e4.reconnect",
-                    reason=str(err),
-                    attempt=backoff.attempt,
-                    delay_s=round(delay, 3),
-                )
-                self._status(
-                    "restarting", f"{err}; retrying in {delay:.1f} s", attempt=backoff.attempt
-                )
-                await self.ctx.clock.sleep(delay)
+        await reconnect_forever(
+            self._session,
+            backoff,
+            max_attempts=self.cfg.max_attempts,
+            target=f"{self.ctx.name}: E4 streaming server {self.cfg.host}:{self.cfg.port}",
+            status=self._status,
+            sleep=self.ctx.clock.sleep,
+            log=self.log,
+            log_event="driver.e4.reconnect",
+        )
 
     async def _session(self, backoff: Backoff) -> None:
         cfg = self.cfg
