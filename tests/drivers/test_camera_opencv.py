@@ -145,9 +145,11 @@ async def test_slow_loop_gets_the_newest_frames_not_a_backlog(tmp_path: Path) ->
     path = write_video(tmp_path / "fast.avi", n=60)
     async with running(source=str(path), fps=500, queue_size=2) as (driver, probe, task):
         await probe.wait_for(Frame, 1, timeout_s=5)
-        time.sleep(
-            0.15
-        )  # the loop is busy (blocking on purpose): ~75 frames are captured meanwhile
+        # The loop is busy (blocking on purpose) until the thread has captured the whole file.
+        deadline = time.monotonic() + 10
+        while driver.stats["captured"] < 60 and time.monotonic() < deadline:
+            time.sleep(0.002)
+        assert driver.stats["captured"] == 60, "the capture thread stalled while the loop was blocked"
         await asyncio.wait_for(task, 10)
     assert driver.stats["dropped"] > 0
     seqs = [f.seq for f in probe.of(Frame)]

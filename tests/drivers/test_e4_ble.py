@@ -14,7 +14,6 @@ import math
 import os
 import stat
 import threading
-import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -287,8 +286,7 @@ async def test_notifications_from_another_thread_and_overflow_drop_oldest(
 
         thread = threading.Thread(target=flood)
         thread.start()
-        thread.join()
-        time.sleep(0.05)  # hold the loop so every posted callback lands before the consumer runs
+        thread.join()  # every _put is now on the loop's ready queue, ahead of the consumer's wake-up
         last = await probe.wait_for(
             EdaSamples, where=lambda e: abs(e.values_us[0] - 1.99) < 1e-4, timeout_s=5
         )
@@ -307,7 +305,6 @@ async def test_raw_capture_is_private_and_decodes_offline_with_either_layout(
     async with running(air, streams=["gsr", "bvp"], log_raw_packets=True,
                        capture_path=str(path)) as (_, probe, _):  # fmt: skip
         await probe.wait_for(EdaSamples, 2, timeout_s=6)
-        await asyncio.sleep(0.05)
         live_eda = flat(probe.of(EdaSamples), "values_us")
         live_bvp = flat(probe.of(BvpSamples))
     assert stat.S_IMODE(path.stat().st_mode) == 0o600

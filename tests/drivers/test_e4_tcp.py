@@ -14,7 +14,7 @@ import pytest
 from drivers.e4.tcp import E4TcpConfig, E4TcpDriver
 from emobot.errors import DeviceUnavailable
 from emobot.events import AccSamples, BvpSamples, DriverStatus, EdaSamples, Fault, TempSamples
-from emobot.testing import EventProbe, make_context
+from emobot.testing import EventProbe, make_context, until
 from emobot.testing.conformance import check_component
 from emobot.testing.fake_e4_server import FakeE4Device, FakeE4Server
 
@@ -66,9 +66,8 @@ def flat(packets: list[Any], field: str = "values") -> list[float]:
 
 
 async def wait_samples(probe: EventProbe, cls: type[Any], n: int, timeout_s: float = 5) -> None:
-    async with asyncio.timeout(timeout_s):
-        while sum(len(e) for e in probe.of(cls)) < n:
-            await asyncio.sleep(0.005)
+    await until(lambda: sum(len(e) for e in probe.of(cls)) >= n, timeout_s=timeout_s,
+                what=f"{n} samples of {cls.__name__}")
 
 
 def contiguous(values: list[float]) -> bool:
@@ -117,9 +116,13 @@ async def test_split_segments_garbage_and_comma_decimals_lose_no_sample(
     async with running(server.port, streams=["gsr", "bvp"]) as (driver, probe, _):
         await wait_samples(probe, BvpSamples, 70, timeout_s=8)
         server.devices[0].streaming = False  # stop the source, let everything in flight land
-        await asyncio.sleep(0.5)
         sent_bvp = server.lines_sent["E4_Bvp"]
         sent_gsr = server.lines_sent["E4_Gsr"]
+        await until(lambda: len(flat(probe.of(BvpSamples))) >= sent_bvp
+                    and len(flat(probe.of(EdaSamples), "values_us")) >= sent_gsr
+                    and driver.stats["bad_input"] + driver.stats["late"]
+                    + driver.stats["duplicates"] >= server.garbage_sent,
+                    timeout_s=10, what="every line sent has been decoded")
     bvp = flat(probe.of(BvpSamples))
     gsr = flat(probe.of(EdaSamples), "values_us")
     assert len(bvp) == sent_bvp and contiguous(bvp)
@@ -236,8 +239,7 @@ async def test_shutdown_unbinds_from_the_device(server: FakeE4Server) -> None:
     """Cancelling run() sends device_disconnect so the server frees the wristband."""
     async with running(server.port, streams=["gsr"]) as (_, probe, _):
         await probe.wait_for(DriverStatus, where=lambda e: e.status == "running", timeout_s=5)
-    await asyncio.sleep(0.1)
-    assert server.commands[-1] == "device_disconnect"
+    await until(lambda: server.commands[-1] == "device_disconnect", what="device_disconnect")
 
 
 async def test_fake_answers_unknown_commands_and_pause(server: FakeE4Server) -> None:
@@ -317,9 +319,8 @@ async def test_unsolicited_responses_are_not_queued(server: FakeE4Server) -> Non
         await probe.wait_for(DriverStatus, where=lambda e: e.status == "running", timeout_s=5)
         for _ in range(5_000):
             server.send_raw("R device_subscribe acc OK")
-        async with asyncio.timeout(30):  # generous: the test machine is shared
-            while driver.stats["unsolicited"] < 5_000:
-                await asyncio.sleep(0.01)
+        await until(lambda: driver.stats["unsolicited"] >= 5_000, timeout_s=30,  # shared machine
+                    what="5,000 unsolicited lines counted")
         n = len(probe.of(BvpSamples))
         await probe.wait_for(BvpSamples, n + 2, timeout_s=5)
         assert len(driver.link._responses) == 0

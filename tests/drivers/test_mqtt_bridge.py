@@ -28,7 +28,7 @@ from emobot.events import (
 )
 from emobot.plugin import Component, Context, register, unregister
 from emobot.runtime import App
-from emobot.testing import EventProbe, make_context
+from emobot.testing import EventProbe, make_context, until
 from emobot.testing.conformance import check_component
 from emobot.testing.mosquitto import LinkProxy, Mosquitto, MqttUser, mosquitto_fixture
 
@@ -109,10 +109,10 @@ async def subscriber(
             await asyncio.gather(task, return_exceptions=True)
 
 
-async def until(pred: Any, timeout_s: float = 5.0) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not pred():
-            await asyncio.sleep(0.005)
+async def subscribed(probe: EventProbe) -> None:
+    """Connected *and* subscribed to commands: the bridge says "running" only after the SUBACK
+    (``bridge.connected`` turns true at the CONNACK, before it subscribes)."""
+    await probe.wait_for(DriverStatus, where=lambda e: e.status == "running", timeout_s=5)
 
 
 def transition(ctx: Context, step: int) -> Transition:
@@ -200,7 +200,7 @@ async def test_acl_is_enforced(broker: Mosquitto, tmp_path: Path) -> None:
         "password_file": str(secret),
     }
     async with running_bridge(cfg) as (bridge, probe, _):
-        await until(lambda: bridge.connected)
+        await subscribed(probe)
         async with aiomqtt.Client(
             "127.0.0.1", broker.port, username="viewer", password="viewer-pw"
         ) as viewer:
@@ -210,7 +210,8 @@ async def test_acl_is_enforced(broker: Mosquitto, tmp_path: Path) -> None:
         ) as op:
             await op.publish(f"{BASE}/cmd/abort", b'{"reason": "operator"}', qos=1)
         aborts = await probe.wait_for(Abort)
-        await asyncio.sleep(0.05)
+        # No wait for a viewer abort: its PUBLISH was acknowledged before the operator connected,
+        # and mosquitto forwards to the bridge's one connection in order, so it would be first.
         assert [a.reason for a in probe.of(Abort)] == ["operator"]
         assert aborts[0].source == "drivers.mqtt"
 
@@ -263,27 +264,27 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
             identifier="checker",
             clean_session=False,
         )
-        subscribed = False
         while True:
             try:
                 async with client:
-                    if not subscribed:
+                    if not subscribed.is_set():
                         await client.subscribe(f"{BASE}/transition", qos=1)
-                        subscribed = True
+                        subscribed.set()
                     async for m in client.messages:
                         got.append(m)
             except aiomqtt.MqttError:
                 await asyncio.sleep(0.02)
 
+    subscribed = asyncio.Event()
     checker = asyncio.create_task(check())
     try:
         async with running_bridge(bridge_config(broker)) as (bridge, probe, ctx):
-            await until(lambda: bridge.connected and len(got) == 0)
-            await asyncio.sleep(0.1)  # let the checker subscribe
+            await until(lambda: bridge.connected and subscribed.is_set(), what="bridge and checker up")
             for step in range(300):
                 sent.append(transition(ctx, step).event_id)
                 if step == 100:
-                    await asyncio.sleep(0.01)  # some in flight, some queued
+                    # some delivered, the rest in flight or queued when the broker goes down
+                    await until(lambda: len(got) > 0, what="first transitions delivered")
                     await asyncio.to_thread(broker.restart, 0.3)
                 elif step % 20 == 0:
                     await asyncio.sleep(0)
@@ -294,7 +295,7 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
                 return [e for e in sent if e not in seen]
 
             with contextlib.suppress(TimeoutError):
-                await until(lambda: not missing(), 5.0)
+                await until(lambda: not missing(), timeout_s=5.0)
             assert not missing(), (missing(), bridge.stats, broker.log_text()[-3000:])
             assert bridge.connections >= 2
             assert bridge.stats["dropped_qos1"] == 0
@@ -313,7 +314,10 @@ async def test_outbox_overflow_is_counted_and_reported(tmp_path: Path) -> None:
         for v in range(10):
             ctx.emit(EdaSamples, t0_ns=0, rate_hz=4.0, values_us=(float(v),))
         await until(lambda: any(f.code == "mqtt_outbox_overflow" for f in probe.of(Fault)))
-        await asyncio.sleep(0.05)
+        # settled: every event above (and the Faults they caused) has been through the bridge
+        await until(lambda: bridge.stats["dropped_qos0"] >= 7
+                    and all(q["queued"] == 0 for q in ctx.bus.stats().values()),
+                    what="the bridge's queue drained")
         # Fault events are bridged too and sit in the same bounded outbox.
         stats = bridge.stats
         assert stats["dropped_qos0"] == 7
@@ -341,7 +345,7 @@ async def test_inbound_commands_whitelisted_and_validated(broker: Mosquitto) -> 
         await op.publish(f"{BASE}/cmd/session_control", b'{"action": "pause"}', qos=1, retain=True)
     cfg = bridge_config(broker, accept_commands=True, command_kinds=["session_control"])
     async with running_bridge(cfg) as (bridge, probe, _):
-        await until(lambda: bridge.connected)
+        await subscribed(probe)
         async with aiomqtt.Client(
             "127.0.0.1", broker.port, username="operator", password="operator-pw"
         ) as op:
@@ -372,12 +376,14 @@ async def test_inbound_commands_whitelisted_and_validated(broker: Mosquitto) -> 
         assert bridge.connected, "bad commands must not cost the connection"
     # Commands off: nothing is subscribed, nothing reaches the bus.
     async with running_bridge(bridge_config(broker)) as (bridge, probe, _):
-        await until(lambda: bridge.connected)
-        async with aiomqtt.Client(
-            "127.0.0.1", broker.port, username="operator", password="operator-pw"
-        ) as op:
-            await op.publish(f"{BASE}/cmd/session_control", b'{"action": "pause"}', qos=1)
-        await asyncio.sleep(0.1)
+        await subscribed(probe)
+        async with subscriber(broker, f"{BASE}/cmd/#", user="operator") as witness:
+            async with aiomqtt.Client(
+                "127.0.0.1", broker.port, username="operator", password="operator-pw"
+            ) as op:
+                await op.publish(f"{BASE}/cmd/session_control", b'{"action": "pause"}', qos=1)
+            # the broker has routed it (to the bridge too, were the bridge subscribed)
+            await until(lambda: len(witness) >= 1, what="the witness got the command")
         assert not probe.of(SessionControl) and bridge.commands_rejected == 0
 
 
@@ -397,7 +403,7 @@ async def test_hostile_command_payloads_cost_nothing(broker: Mosquitto) -> None:
     """Every hostile payload is one Fault; the connection survives; the next command works."""
     cfg = bridge_config(broker, accept_commands=True)
     async with running_bridge(cfg) as (bridge, probe, _):
-        await until(lambda: bridge.connected)
+        await subscribed(probe)
         connections = bridge.connections
         async with aiomqtt.Client(
             "127.0.0.1", broker.port, username="operator", password="operator-pw"
