@@ -166,6 +166,8 @@ class FakeRosbridge:
         #: what the real server would write to rosout (errors and warnings)
         self.log: deque[str] = deque(maxlen=1000)
         self.dropped_publishes = 0
+        #: service calls that ``service_delay_s`` held back (read when the call is handled)
+        self.calls_delayed = 0
         self.drop_reasons: deque[str] = deque(maxlen=100)
         self.connections = 0
         #: (start, seconds) of every stall, for tests and benches
@@ -509,6 +511,7 @@ class FakeRosbridge:
             return
         delay = self.service_delay_s.get(name, self.service_delay_s.get("*", 0.0))
         if delay > 0:
+            self.calls_delayed += 1
             await asyncio.sleep(delay)
         handler = self.services.get(name)
         reply: dict[str, Any] = {"op": "service_response", "service": service}
@@ -615,6 +618,8 @@ class SimulatedBaxter:
         self.ik_calls = 0
         self.ik_empty_calls = 0
         self.joint_commands = 0
+        #: simulation steps taken (~joint_state_hz a second): tests count these, not wall time
+        self.ticks = 0
         #: (receive time s, targets) of every joint command, for gap measurements
         self.joint_command_log: deque[tuple[float, tuple[float, ...]]] = deque(maxlen=100_000)
         self.server: FakeRosbridge | None = None
@@ -884,6 +889,7 @@ class SimulatedBaxter:
             now = self._now()
             self.tick(now - last)
             last = now
+            self.ticks += 1
             if self.stop_publishing:
                 continue
             self.server.publish(

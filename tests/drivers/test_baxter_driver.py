@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from drivers.baxter.driver import BaxterConfig, BaxterDriver
+from drivers.ros.client import ServiceFailed
 from emobot.bus import Bus
 from emobot.clock import RealClock
 from emobot.display import render_face
@@ -26,6 +27,7 @@ from emobot.events import (
     ShownFace,
 )
 from emobot.plugin import Context
+from emobot.testing import until as _until
 from emobot.testing.fake_rosbridge import FakeRosbridge, SimulatedBaxter
 
 pytestmark = pytest.mark.timeout(30)
@@ -43,15 +45,16 @@ class Probe:
             self.events.append(e)
 
     async def wait(self, pred: Callable[[Event], bool], timeout_s: float = 5.0) -> Event:
-        async with asyncio.timeout(timeout_s):
-            seen = 0
-            while True:
-                self._drain()
-                for e in self.events[seen:]:
-                    if pred(e):
-                        return e
-                seen = len(self.events)
-                await asyncio.sleep(0.01)
+        seen = 0
+
+        def found() -> Event | None:
+            nonlocal seen
+            self._drain()
+            hit = next((e for e in self.events[seen:] if pred(e)), None)
+            seen = len(self.events)
+            return hit
+
+        return await _until(found, timeout_s=timeout_s, what="the awaited driver event")
 
     def of(self, cls: type[Any]) -> list[Any]:
         self._drain()
@@ -173,15 +176,35 @@ async def test_face_is_published_only_on_change(fake: FakeRosbridge) -> None:
             await driver.handle(cmd(ShowFace, face=face, message=text))
         await probe.wait(lambda e: len(probe.of(ShownFace)) == 4)
         await until(lambda: len(fake.robot.display_images) >= 2)
-        await asyncio.sleep(0.1)
+        await barrier(driver)
     assert len(fake.robot.display_images) == 2
     assert len(fake.client_frames("publish", "/robot/xdisplay")) == 2
 
 
 async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not cond():
-            await asyncio.sleep(0.01)
+    await _until(cond, timeout_s=timeout_s)
+
+
+async def barrier(driver: BaxterDriver) -> None:
+    """Every frame the driver sent before this call has been handled by the fake: the fake
+    handles one frame at a time, in order, and answers this (unknown) service after them."""
+    with contextlib.suppress(ServiceFailed):
+        await driver.client.call_service("/emobot_test/barrier", timeout_s=5.0)
+
+
+async def robot_ticks(robot: SimulatedBaxter, n: int) -> None:
+    """Let the simulated robot take ``n`` more steps (an observation window in robot time)."""
+    start = robot.ticks
+    await _until(lambda: robot.ticks >= start + n, timeout_s=10.0, what=f"{n} robot ticks")
+
+
+def marker_joints(robot: SimulatedBaxter, head_pan: float) -> dict[str, Any]:
+    """A valid ``/robot/joint_states`` with a recognisable ``head_pan``: once the driver has it,
+    it has handled everything the fake sent before (one websocket, in order)."""
+    pos = [head_pan if k == "head_pan" else robot.positions[k] for k in robot.names]
+    return {"header": {"seq": 0, "stamp": {"secs": 0, "nsecs": 0}, "frame_id": ""},
+            "name": list(robot.names), "position": pos, "velocity": [0.0] * len(pos),
+            "effort": [0.0] * len(pos)}
 
 
 def faults(probe: Probe, code: str) -> list[Fault]:
@@ -213,7 +236,7 @@ async def test_estop_mid_move_stops_it_and_refuses_moves_while_the_face_still_sh
         await until(lambda: len(robot.display_images) == 1)
         # Released but not re-enabled by the driver (reenable_after_estop is off by default).
         robot.release_estop()
-        await asyncio.sleep(0.1)
+        await until(lambda: driver.state is not None and driver.state.estop_button == 0)
         third = simple_move()
         await driver.handle(third)
         assert not (await probe.wait(is_done(third))).ok
@@ -302,7 +325,7 @@ async def test_ik_retry_succeeds_when_the_second_call_is_answered(fake: FakeRosb
         await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
         move = simple_move()
         await driver.handle(move)
-        await until(lambda: bool(fake.client_frames("call_service")))
+        await until(lambda: fake.calls_delayed == 1)  # the first call is being held back
         fake.service_delay_s.clear()
         done = await probe.wait(is_done(move), timeout_s=10)
     assert done.ok, probe.of(Fault)
@@ -365,9 +388,10 @@ async def test_abort_cancels_the_running_move_and_reports_queued_ones(fake: Fake
         await driver.handle(cmd(Abort, reason="operator"))
         assert not (await probe.wait(is_done(first))).ok
         assert not (await probe.wait(is_done(second))).ok
-        await asyncio.sleep(0.3)
+        # the limb controller holds 0.2 s after the last command: wait past that in robot steps
+        await robot_ticks(fake.robot, 30)
         frozen = dict(fake.robot.positions)
-        await asyncio.sleep(0.2)
+        await robot_ticks(fake.robot, 20)
         assert fake.robot.positions == frozen
         # the driver still works afterwards
         third = simple_move()
@@ -474,13 +498,15 @@ async def test_hostile_robot_messages_are_refused_and_the_driver_keeps_going(
     async with running(fake) as (driver, probe):
         await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
         fake.robot.stop_publishing = True
-        await asyncio.sleep(0.1)
+        fake.publish("/robot/joint_states", marker_joints(fake.robot, 0.4242))
+        await until(lambda: driver.joints.get("head_pan") == 0.4242)  # in-flight state landed
         state, gripper = driver.state, driver.gripper
         fake.publish("/robot/state", {"enabled": "", "stopped": "no"})  # bool("no") is True
         fake.publish("/robot/state", {"enabled": True, "estop_button": float("inf")})
         fake.publish("/robot/joint_states", {"name": ["left_s0"], "position": ["x"]})
         fake.publish("/robot/end_effector/left_gripper/state", {"id": 10**40})
-        await asyncio.sleep(0.2)
+        fake.publish("/robot/joint_states", marker_joints(fake.robot, 0.4343))
+        await until(lambda: driver.joints.get("head_pan") == 0.4343)  # the hostile ones too
         assert driver.state == state and driver.gripper == gripper
         assert driver.client.connections == 1
         fake.robot.stop_publishing = False
