@@ -19,6 +19,7 @@ from drivers.ros.client import (
     ServiceTimeout,
 )
 from emobot.clock import RealClock
+from emobot.testing import until as _until
 from emobot.testing.fake_rosbridge import FakeRosbridge, FakeServiceError
 
 pytestmark = pytest.mark.timeout(30)
@@ -45,9 +46,14 @@ async def client_of(fake: FakeRosbridge, **kw: Any) -> AsyncIterator[RosbridgeCl
 
 
 async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not cond():
-            await asyncio.sleep(0.01)
+    await _until(cond, timeout_s=timeout_s)
+
+
+async def barrier(c: RosbridgeClient) -> None:
+    """A round trip: the fake handles frames one at a time in order and answers this (unknown)
+    service after everything sent before; its answer comes after every frame it sent before."""
+    with contextlib.suppress(ServiceFailed):
+        await c.call_service("/emobot_test/barrier", timeout_s=5.0)
 
 
 async def test_publish_reaches_the_robot_and_subscription_delivers_state(
@@ -73,7 +79,7 @@ async def test_bad_publish_gets_no_answer_at_all(fake: FakeRosbridge) -> None:
         assert await c.wait_connected(2)
         await c.publish("/robot/set_super_enable", {"data": "yes"})
         await until(lambda: fake.dropped_publishes == 1)
-        await asyncio.sleep(0.1)
+        await barrier(c)  # an error frame, had the server sent one, has arrived by now
         assert c.bad_frames == 0 and not fake.robot.enabled
 
 
@@ -169,9 +175,11 @@ async def test_unsubscribe_stops_delivery(fake: FakeRosbridge) -> None:
         await until(lambda: len(got) > 2)
         await c.unsubscribe(sid)
         await until(lambda: fake.subscribers("/robot/joint_states") == 0)
-        await asyncio.sleep(0.05)
+        await barrier(c)  # whatever was sent before the unsubscribe has landed
         n = len(got)
-        await asyncio.sleep(0.1)
+        start = fake.robot.ticks
+        await until(lambda: fake.robot.ticks >= start + 10)  # ten more joint_states published
+        await barrier(c)
         assert len(got) == n
     assert fake.client_frames("unsubscribe", "/robot/joint_states")
 
@@ -300,7 +308,7 @@ async def test_run_survives_every_hostile_frame_and_reconnects_after_an_oversize
             await ws.send("x" * 10_000)  # over the client's max frame size: it must reconnect
         await ws.send('{"op":"publish","topic":"/img","msg":{"height":1,"width":1,"step":3,'
                       '"encoding":"bgr8","data":"AAEC"}}')
-        await asyncio.sleep(5)
+        await ws.wait_closed()  # hold the connection until the client drops it
 
     got: list[Any] = []
 
