@@ -7,6 +7,7 @@ against the real server's behaviour, not against our client's assumptions.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import math
 from collections.abc import AsyncIterator, Callable
@@ -16,6 +17,7 @@ import pytest
 from websockets.asyncio.client import ClientConnection, connect
 
 from emobot.testing import ros_schema
+from emobot.testing import until as _until
 from emobot.testing.fake_rosbridge import FakeRosbridge
 
 pytestmark = pytest.mark.timeout(30)
@@ -28,24 +30,33 @@ async def fake() -> AsyncIterator[FakeRosbridge]:
 
 
 async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not cond():
-            await asyncio.sleep(0.005)
+    await _until(cond, timeout_s=timeout_s)
+
+
+_BARRIERS = itertools.count()
+
+
+async def roundtrip(ws: ClientConnection) -> list[dict[str, Any]]:
+    """Every frame the server sent before it handled a barrier call; the fake (like the real
+    server's reactor) handles one client frame at a time, in order, and answers an unknown
+    service with ``result: false``, so its answer comes after anything caused by earlier frames.
+    The answer may arrive in fragments (a connection-wide ``fragment_size``)."""
+    bid = f"barrier{next(_BARRIERS)}"
+    await send(ws, {"op": "call_service", "id": bid, "service": "/emobot_test/barrier"})
+    before: list[dict[str, Any]] = []
+    while True:
+        frame = await recv_json(ws, timeout_s=5.0)
+        if frame.get("id") == bid and (
+            frame["op"] == "service_response" or frame.get("num") == math.floor(frame["total"]) - 1
+        ):
+            return before
+        if frame.get("id") != bid:
+            before.append(frame)
 
 
 async def recv_json(ws: ClientConnection, timeout_s: float = 2.0) -> dict[str, Any]:
     async with asyncio.timeout(timeout_s):
         return json.loads(await ws.recv())  # type: ignore[no-any-return]
-
-
-async def silent(ws: ClientConnection, seconds: float) -> bool:
-    """True if nothing arrives on ``ws`` for ``seconds``."""
-    try:
-        async with asyncio.timeout(seconds):
-            await ws.recv()
-    except TimeoutError:
-        return True
-    return False
 
 
 async def send(ws: ClientConnection, frame: dict[str, Any]) -> None:
@@ -70,7 +81,7 @@ async def test_fragments_carry_a_true_division_total_and_integer_id_zero(
         parts = [first] + [await recv_json(ws) for _ in range(math.floor(first["total"]) - 1)]
         assert [p["num"] for p in parts] == list(range(len(parts)))
         assert "".join(p["data"] for p in parts) == text
-        assert await silent(ws, 0.1)
+        assert await roundtrip(ws) == []
 
 
 async def test_fragment_size_in_any_frame_is_connection_wide_service_responses_included(
@@ -81,9 +92,7 @@ async def test_fragment_size_in_any_frame_is_connection_wide_service_responses_i
     async with connect(fake.url) as ws:
         await send(ws, {"op": "subscribe", "topic": "/robot/state", "fragment_size": 50})
         await send(ws, {"op": "unsubscribe", "topic": "/robot/state"})
-        await asyncio.sleep(0.05)
-        while not await silent(ws, 0.05):
-            pass  # drop state messages sent before the unsubscribe
+        await roundtrip(ws)  # drops the state messages sent before the unsubscribe
         await send(ws, {"op": "call_service", "id": "c7", "service": "/echo", "args": {}})
         frag = await recv_json(ws)
         assert frag["op"] == "fragment" and frag["id"] == "c7"
@@ -118,7 +127,7 @@ async def test_bad_publishes_get_no_frame_only_the_real_log_texts(fake: FakeRosb
         await send(ws, {"op": "publish", "topic": "/nobody/knows", "msg": {}})
         await send(ws, {"op": "no_such_op"})
         await until(lambda: fake.dropped_publishes == 3)
-        assert await silent(ws, 0.2)  # no status frame, ever
+        assert await roundtrip(ws) == []  # no status frame, ever
     log = "\n".join(fake.log)
     assert (
         "baxter_core_msgs/JointCommand message requires a float64 for field command, "
@@ -179,11 +188,10 @@ async def test_latched_value_outlives_a_disconnect_by_unregister_timeout() -> No
             await send(ws, {"op": "subscribe", "topic": topic})
             got = await recv_json(ws)
             assert got["msg"] == {"data": 0.5}
-        await asyncio.sleep(0.6)
-        assert fake.latched(topic) is None
+        await until(lambda: fake.latched(topic) is None)  # gone once unregister_timeout passed
         async with connect(fake.url) as ws:
             await send(ws, {"op": "subscribe", "topic": topic})
-            assert await silent(ws, 0.2)
+            assert await roundtrip(ws) == []
 
 
 async def test_a_publish_without_latch_on_a_latched_topic_logs_the_warning(
@@ -194,7 +202,7 @@ async def test_a_publish_without_latch_on_a_latched_topic_logs_the_warning(
         await send(ws, {"op": "advertise", "topic": "/robot/xdisplay",
                         "type": "sensor_msgs/Image", "latch": True})
         await send(ws, {"op": "publish", "topic": "/robot/xdisplay", "msg": {}, "latch": True})
-        await asyncio.sleep(0.05)
+        await roundtrip(ws)
         assert not any("non-latched" in line for line in fake.log)
         await send(ws, {"op": "publish", "topic": "/robot/xdisplay", "msg": {}})
         await until(lambda: any("New non-latched publisher registration" in x for x in fake.log))
@@ -218,13 +226,14 @@ async def test_large_text_frames_stall_every_client_in_proportion_to_size() -> N
         async with connect(fake.url, max_size=None) as a, connect(fake.url) as b:
             await send(b, {"op": "advertise", "topic": "/robot/set_super_enable",
                            "type": "std_msgs/Bool"})
-            await asyncio.sleep(0.05)
+            await roundtrip(b)
             big = json.dumps({"op": "publish", "topic": "/elsewhere",
                               "msg": {"data": "x" * 2_000_000}})
             loop = asyncio.get_running_loop()
             t0 = loop.time()
+            stalls = len(fake.stalls)
             await a.send(big)
-            await asyncio.sleep(0.02)  # the big frame is in first
+            await until(lambda: len(fake.stalls) > stalls)  # the big frame is in first
             await send(b, {"op": "publish", "topic": "/robot/set_super_enable",
                            "msg": {"data": True}})
             await until(lambda: fake.robot.enabled)
