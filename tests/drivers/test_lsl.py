@@ -33,6 +33,7 @@ from emobot.events import (
     Transition,
 )
 from emobot.testing import EventProbe, make_context
+from emobot.testing import until as _until
 from plugins.lsl_outlet.handler import LslConfig, LslOutlets
 
 
@@ -67,7 +68,11 @@ async def test_outlets_are_read_back_with_values_and_times_within_1ms() -> None:
     scr_in = _inlet("emobot-SCR")
     mark_in = _inlet(lsl.MARKER_STREAM)
     # Let the inlets' feeds connect before the first push (an outlet keeps no history by default).
-    await asyncio.sleep(0.5)
+    read = {"emobot-E4-EDA", "emobot-E4-ACC", "emobot-SCR", lsl.MARKER_STREAM}
+    outlets = [o for o in out._outlets.values() if o.get_info().name() in read]
+    assert len(outlets) == 4
+    await _until(lambda: all(o.have_consumers() for o in outlets), timeout_s=10,
+                 what="each outlet read here has its inlet")
     t0 = ctx.clock.now_ns()
     eda = ctx.make(EdaSamples, t0_ns=t0, rate_hz=4.0, values_us=(0.51, 0.52, 0.6, 0.58))
     acc = ctx.make(AccSamples, t0_ns=t0, rate_hz=32.0, x_g=(0.0, 0.5), y_g=(1.0, -1.0), z_g=(0.25, 2.0))
@@ -112,7 +117,7 @@ def _outlet(name: str, type_: str, channels: int, rate: float, fmt: str) -> pyls
     return pylsl.StreamOutlet(info)
 
 
-async def _run_inlet(cfg: LslInletConfig, push, until) -> EventProbe:
+async def _run_inlet(cfg: LslInletConfig, outlet: pylsl.StreamOutlet, push, until) -> EventProbe:
     ctx = make_context("lsl_in")
     probe = EventProbe(ctx.bus)
     driver = LslInlet(cfg, ctx)
@@ -123,11 +128,10 @@ async def _run_inlet(cfg: LslInletConfig, push, until) -> EventProbe:
             where=lambda e: e.status == "running",
             timeout_s=10,
         )
-        await asyncio.sleep(0.3)
+        # the driver's inlet is connected to our outlet (it keeps no history for a late inlet)
+        await _until(outlet.have_consumers, timeout_s=10, what="the driver's inlet connected")
         push()
-        async with asyncio.timeout(10):
-            while not until(probe):
-                await asyncio.sleep(0.02)
+        await _until(lambda: until(probe), timeout_s=10, what="the pushed samples arrived")
     finally:
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
@@ -144,7 +148,7 @@ async def test_inlet_driver_publishes_eda_packets_with_mapped_times() -> None:
     stamps = [now + i * 0.25 for i in range(4)]
     cfg = LslInletConfig(kind="eda", stream_name=name, channel=0, scale=0.001)
     probe = await _run_inlet(
-        cfg,
+        cfg, outlet,
         lambda: outlet.push_chunk(data, stamps),
         lambda p: sum(len(e) for e in p.of(EdaSamples)) >= 4,
     )
@@ -162,7 +166,7 @@ async def test_inlet_driver_face_and_markers() -> None:
     face_out = _outlet(fname, "FacialEmotion", 3, 0.0, "float32")
     cfg = LslInletConfig(kind="face", stream_name=fname, face_labels=("happy", "neutral", "angry"))
     probe = await _run_inlet(
-        cfg,
+        cfg, face_out,
         lambda: face_out.push_sample([0.7, 0.2, 0.1]),
         lambda p: bool(p.of(FaceEmotion)),
     )
@@ -173,7 +177,7 @@ async def test_inlet_driver_face_and_markers() -> None:
     mname = f"ext-markers-{uuid.uuid4().hex[:6]}"
     mark_out = _outlet(mname, "Markers", 1, 0.0, "string")
     probe = await _run_inlet(
-        LslInletConfig(kind="markers", stream_name=mname),
+        LslInletConfig(kind="markers", stream_name=mname), mark_out,
         lambda: mark_out.push_sample(["block 2 start"]),
         lambda p: bool(p.of(ExternalMarker)),
     )
@@ -212,7 +216,7 @@ _PROBE = textwrap.dedent(
     out = pylsl.StreamOutlet(info)
     found = pylsl.resolve_byprop("name", "loopcheck", 1, 5.0)
     inlet = pylsl.StreamInlet(found[0]); inlet.open_stream(5.0)
-    time.sleep(0.3)
+    out.wait_for_consumers(5.0)
     out.push_chunk([[1.0], [2.0]])
     print(len(inlet.pull_chunk(timeout=2.0)[0]))
     pylsl.resolve_streams(wait_time=1.0)

@@ -18,6 +18,7 @@ from emobot.events import DriverStatus, Frame
 from emobot.testing import EventProbe, make_context
 from emobot.testing.conformance import check_component
 from emobot.testing.fake_rosbridge import FakeRosbridge
+from emobot.testing import until as _until
 
 pytestmark = pytest.mark.timeout(30)
 TOPIC = "/cameras/head_camera/image"
@@ -54,9 +55,7 @@ async def camera(
 
 
 async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not cond():
-            await asyncio.sleep(0.01)
+    await _until(cond, timeout_s=timeout_s)
 
 
 def picture(h: int = 80, w: int = 128) -> np.ndarray:
