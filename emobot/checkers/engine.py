@@ -211,6 +211,11 @@ class Engine:
         weights: evaluation weights.
         time_fn: seconds clock for the optional time budget (``time.perf_counter``).
         tt_max_entries: the transposition table is cleared when it grows past this.
+        eval_cache_max_entries: the static-score cache, which lives across searches, is cleared
+            when it grows past this. It is bounded on its own and well below the table: one
+            entry costs ~250 bytes and a daemon's engine lives for months, so at the table's
+            400,000 it held ~100 MB after a day of games (issue 11); 65,536 (~16 MB) still
+            holds several of the largest searches (12,000 nodes).
     """
 
     def __init__(
@@ -219,10 +224,12 @@ class Engine:
         *,
         time_fn: Callable[[], float] = time.perf_counter,
         tt_max_entries: int = 400_000,
+        eval_cache_max_entries: int = 65_536,
     ) -> None:
         self.weights = weights
         self.time_fn = time_fn
         self.tt_max_entries = tt_max_entries
+        self.eval_cache_max_entries = eval_cache_max_entries
         self._tt: dict[tuple[int, int, int, bool], tuple[int, int, int, bb.RawMove | None]] = {}
         # Static scores are pure functions of the position: safe to keep across searches.
         self._eval_cache: dict[tuple[int, int, int, bool], int] = {}
@@ -449,7 +456,7 @@ class Engine:
                     s = evaluate_black(b, w, k, self.weights)
                     if not btm:
                         s = -s
-                    if len(cache) >= self.tt_max_entries:
+                    if len(cache) >= self.eval_cache_max_entries:
                         cache.clear()
                     cache[key] = s
                 return s

@@ -180,3 +180,22 @@ def test_time_limit_can_be_dropped_for_determinism() -> None:
     _, free = think(pos, LEVELS[7], engine=engine, node_budget=3000, time_limit=False)
     assert limited.stopped_by == "time" and free.stopped_by == "nodes"
     assert free.move == Engine().search(pos, max_depth=LEVELS[7].depth, node_budget=3000).move
+
+
+def test_eval_cache_is_bounded_across_searches_and_changes_no_result() -> None:
+    """A daemon's engine lives for months (issue 11): its static-score cache, kept across
+    searches, stays under its own bound, and a tiny bound plays exactly the same moves."""
+    rng = random.Random(5)
+    game = Game()
+    small, default = Engine(eval_cache_max_entries=64), Engine()
+    for _ in range(40):
+        moves = game.position.legal_moves()
+        if not moves:
+            break
+        a = small.search(game.position, node_budget=3000)
+        b = default.search(game.position, node_budget=3000)
+        assert (a.move, a.score, a.nodes) == (b.move, b.score, b.nodes)
+        assert len(small._eval_cache) <= 64
+        assert len(default._eval_cache) <= default.eval_cache_max_entries
+        game.play(rng.choice(moves))
+    assert default.eval_cache_max_entries == 65_536 < default.tt_max_entries

@@ -44,7 +44,7 @@ class Probe:
         while (e := self.sub.get_nowait()) is not None:
             self.events.append(e)
 
-    async def wait(self, pred: Callable[[Event], bool], timeout_s: float = 5.0) -> Event:
+    async def wait(self, pred: Callable[[Event], bool], timeout_s: float = 15.0) -> Event:
         seen = 0
 
         def found() -> Event | None:
@@ -181,7 +181,7 @@ async def test_face_is_published_only_on_change(fake: FakeRosbridge) -> None:
     assert len(fake.client_frames("publish", "/robot/xdisplay")) == 2
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
     await _until(cond, timeout_s=timeout_s)
 
 

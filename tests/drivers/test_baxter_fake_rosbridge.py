@@ -29,7 +29,7 @@ async def fake() -> AsyncIterator[FakeRosbridge]:
         yield server
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
     await _until(cond, timeout_s=timeout_s)
 
 

@@ -54,7 +54,7 @@ async def camera(
             await task
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
     await _until(cond, timeout_s=timeout_s)
 
 

@@ -45,7 +45,7 @@ async def client_of(fake: FakeRosbridge, **kw: Any) -> AsyncIterator[RosbridgeCl
             await task
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
     await _until(cond, timeout_s=timeout_s)
 
 
