@@ -1,40 +1,39 @@
 """``emobot doctor``: check that what the configuration names is there and answers.
 
-:func:`build_checks` turns a loaded configuration into a list of :class:`Check` — only for the
-components it enables, each with its own options — and :func:`run_checks` runs them
+The doctor owns no device knowledge. :func:`build_checks` discovers the checks of a loaded
+configuration — only for the sections it enables — and :func:`run_checks` runs them
 concurrently, each under a timeout, into :class:`CheckResult` rows of ``OK`` / ``FAIL`` /
-``SKIP`` with a fix for every failure. What is checked:
+``SKIP`` with a fix for every failure:
 
-* every enabled plugin loads and accepts its section (the same validation ``emobot run`` does);
-* the clock is real when real hardware is configured;
-* ``e4_ble``: a BLE adapter answers a scan and the E4 (address, or name prefix) is in range;
-* ``e4_tcp``: the E4 streaming server accepts a connection and answers ``device_list``;
-* ``camera``: ``cv2.VideoCapture`` opens the source and reads a frame;
-* ``baxter`` / ``ros_camera``: rosbridge accepts a websocket and publishes ``/robot/state``
-  (enabled, stopped, e-stop) — spoken as rosbridge v2 JSON here, without the driver;
-* ``[mqtt]``: the broker accepts the configured credentials (and TLS);
-* the face model (``interpreters.facial_emotion.model_path`` or the cached mini-Xception in
-  ``$EMOBOT_MODEL_DIR`` / ``~/.cache/emobot/models``) and a policy model load;
-* the recordings folder is writable.
+* :func:`plugin_checks`: every enabled plugin loads and accepts its section (the validation
+  ``emobot run`` does);
+* :func:`clock_checks`: the clock is real when a driver with ``hardware = True`` is enabled;
+* :func:`component_checks`: each component's own checks, from its
+  :meth:`~emobot.plugin.Component.doctor_checks` hook, called on the class with a
+  :class:`DoctorContext` (its validated config, the timeout) — the component is never started.
+  The E4 drivers scan BLE / ask the streaming server, the camera grabs a frame, the rosbridge
+  drivers read ``/robot/state``, the MQTT bridge logs in, the face interpreter and the policy
+  load their models (:func:`check_onnx_model`), and a lab's own driver brings its own;
+* :func:`recording_check`: the recordings folder is writable.
 
-Checks never import ``drivers``: they read plugin options from the validated config object
-(``getattr``) and talk to the devices with the same third-party libraries the drivers use.
-The table is for people; :func:`results_as_json` is for scripts.
+This module holds the check vocabulary (:class:`Check`, :class:`Outcome`, :func:`ok`,
+:func:`fail`, :func:`skip`) and the generic probes (files, models, folders) the hooks use; it
+never imports ``drivers`` or ``plugins``. The table is for people; :func:`results_as_json` is
+for scripts.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
+import functools
 import json
 import os
 import shutil
-import ssl
 import tempfile
 import threading
 import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
@@ -44,9 +43,6 @@ from emobot.errors import EmobotError
 Status = Literal["OK", "FAIL", "SKIP"]
 T = TypeVar("T")
 
-#: drivers that need no hardware (and may run on the virtual clock)
-SOFT_DRIVERS = frozenset({"sim", "replay"})
-MODEL_FILENAME = "mini_xception_fer.onnx"
 
 
 @dataclass(frozen=True)
@@ -94,7 +90,7 @@ class CheckResult:
 # ---------------------------------------------------------------------------- helpers
 
 
-def _in_daemon_thread(fn: Callable[[], T]) -> asyncio.Future[T]:
+def in_daemon_thread(fn: Callable[[], T]) -> asyncio.Future[T]:
     """Run blocking ``fn`` in a daemon thread. A hung driver call (a camera that never answers)
     then cannot keep the process alive the way a pool thread would at interpreter exit."""
     loop = asyncio.get_running_loop()
@@ -121,7 +117,8 @@ def _settle(fut: asyncio.Future[T], result: T | None, err: BaseException | None)
         fut.set_result(result)  # type: ignore[arg-type]
 
 
-def _err(err: BaseException) -> str:
+def describe_error(err: BaseException) -> str:
+    """``Type: message`` (or just the type) for a check's detail line."""
     text = str(err)
     return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
@@ -147,248 +144,6 @@ async def check_plugin(spec: ComponentSpec, loaded: LoadedConfig) -> Outcome:
     return ok(f"{spec.plugin} ({cls.__module__}.{cls.__name__}) accepts [{spec.where}]")
 
 
-async def check_ble(
-    *, address: str | None, name: str, adapter: str | None, scan_s: float, backend: Any = None
-) -> Outcome:
-    """A BLE scan works (adapter present) and finds the E4 by address or name prefix."""
-    from bleak import BleakScanner
-
-    kwargs: dict[str, Any] = {}
-    if backend is not None:
-        kwargs["backend"] = backend
-    if adapter:
-        kwargs["bluez"] = {"adapter": adapter}
-    try:
-        found = await BleakScanner.discover(timeout=scan_s, return_adv=True, **kwargs)
-    except Exception as err:  # bleak raises BleakError, D-Bus and OS errors depending on the host
-        return fail(
-            f"no BLE adapter usable: {_err(err)}",
-            "check `bluetoothctl show` (adapter powered?), that bluetoothd runs, and that the "
-            "user is in group 'bluetooth' (the service unit adds it)",
-        )
-    want = address.lower() if address else None
-    for device, adv in found.values():
-        dev_name = adv.local_name or device.name or ""
-        if (want and device.address.lower() == want) or (not want and dev_name.startswith(name)):
-            return ok(f"found {dev_name or '?'} {device.address} (RSSI {adv.rssi} dBm)")
-    wanted = f"address {address}" if address else f"a device named {name!r}*"
-    return fail(
-        f"adapter works ({len(found)} device(s) heard) but no {wanted} within {scan_s:g}s",
-        "wake the E4 (hold its button until the LED blinks blue), keep it within a few metres, "
-        "and disconnect it from E4 realtime / E4 streaming server on other hosts",
-    )
-
-
-async def check_e4_server(host: str, port: int, timeout_s: float) -> Outcome:
-    """The E4 streaming server accepts TCP and answers ``device_list``."""
-    try:
-        reader, writer = await asyncio.wait_for(asyncio.open_connection(host, port), timeout_s)
-    except (OSError, TimeoutError) as err:
-        return fail(
-            f"{host}:{port} unreachable: {_err(err)}",
-            "start the E4 streaming server on its Windows PC, check host/port (default 28000) "
-            "and that its firewall lets this machine in",
-        )
-    try:
-        writer.write(b"device_list\r\n")
-        await writer.drain()
-        while True:
-            line = (
-                (await asyncio.wait_for(reader.readline(), timeout_s))
-                .decode(errors="replace")
-                .strip()
-            )
-            if not line:
-                return fail("the server closed the connection", "restart the E4 streaming server")
-            if line.startswith("R device_list"):
-                rest = line[len("R device_list") :].strip()
-                count = rest.split("|")[0].strip() or "0"
-                if count == "0":
-                    return fail(
-                        "server answers but lists no E4",
-                        "pair the E4 in the streaming server (BTLE dongle plugged in, E4 awake)",
-                    )
-                return ok(f"server answers; {count} E4 listed")
-    except (OSError, TimeoutError) as err:
-        return fail(f"no answer to device_list: {_err(err)}", "restart the E4 streaming server")
-    finally:
-        writer.close()
-        with contextlib.suppress(OSError):
-            await writer.wait_closed()
-
-
-async def check_camera(source: int | str, api: str = "any") -> Outcome:
-    """``cv2.VideoCapture`` opens ``source`` and reads one frame."""
-    import cv2
-
-    api_pref = getattr(cv2, f"CAP_{api.upper()}", cv2.CAP_ANY) if api != "any" else cv2.CAP_ANY
-
-    def grab() -> tuple[bool, tuple[int, ...] | None]:
-        cap = cv2.VideoCapture(source, api_pref)
-        try:
-            if not cap.isOpened():
-                return False, None
-            ok_, frame = cap.read()
-            return True, (frame.shape if ok_ and frame is not None else None)
-        finally:
-            cap.release()
-
-    opened, shape = await _in_daemon_thread(grab)
-    if not opened:
-        return fail(
-            f"cannot open {source!r}",
-            "list cameras with `v4l2-ctl --list-devices`; check the index/path, that the user "
-            "is in group 'video', and that no other program holds the camera",
-        )
-    if shape is None:
-        return fail(
-            f"{source!r} opens but gives no frame",
-            "replug the camera; try another fourcc (e.g. MJPG) or resolution in the config",
-        )
-    return ok(f"{source!r} gives {shape[1]}x{shape[0]} frames")
-
-
-_ESTOP = {0: "released", 1: "PRESSED", 2: "unknown", 3: "released"}
-
-
-async def check_rosbridge(url: str, timeout_s: float) -> Outcome:
-    """rosbridge accepts a websocket and publishes ``/robot/state`` (rosbridge v2 JSON)."""
-    from websockets.asyncio.client import connect
-
-    try:
-        ws = await asyncio.wait_for(connect(url, open_timeout=timeout_s, max_size=None), timeout_s)
-    except (OSError, TimeoutError, EmobotError) as err:
-        return fail(
-            f"{url} unreachable: {_err(err)}",
-            "on the robot PC: `roslaunch rosbridge_server rosbridge_websocket.launch`; check the "
-            "url (default port 9090) and that both hosts share the network",
-        )
-    except Exception as err:  # websockets' handshake errors (InvalidStatus, InvalidURI, ...)
-        return fail(
-            f"{url} refused the websocket: {_err(err)}", "check the url; is it really rosbridge?"
-        )
-    try:
-        sub_id = "emobot-doctor"
-        await ws.send(
-            json.dumps(
-                {
-                    "op": "subscribe",
-                    "id": sub_id,
-                    "topic": "/robot/state",
-                    "type": "baxter_core_msgs/AssemblyState",
-                }
-            )
-        )
-        async with asyncio.timeout(timeout_s):
-            while True:
-                frame = json.loads(await ws.recv())
-                if frame.get("op") == "publish" and frame.get("topic") == "/robot/state":
-                    state = frame.get("msg") or {}
-                    break
-        with contextlib.suppress(Exception):
-            await ws.send(json.dumps({"op": "unsubscribe", "id": sub_id, "topic": "/robot/state"}))
-    except TimeoutError:
-        return fail(
-            f"{url} connected but no /robot/state within {timeout_s:g}s",
-            "is the Baxter on and its ROS master up? "
-            "try `rostopic echo /robot/state` on the robot PC",
-        )
-    except Exception as err:
-        return fail(f"{url}: {_err(err)}", "restart rosbridge_websocket on the robot PC")
-    finally:
-        await ws.close()
-    estop = _ESTOP.get(int(state.get("estop_button", 2)), "unknown")
-    detail = (
-        f"robot state: enabled={bool(state.get('enabled'))} stopped={bool(state.get('stopped'))} "
-        f"error={bool(state.get('error'))} e-stop {estop}"
-    )
-    if estop == "PRESSED":
-        return fail(
-            detail, "release the e-stop; emobot re-enables the robot via /robot/set_super_enable"
-        )
-    if state.get("error"):
-        return fail(
-            detail, "clear the robot error (`rosrun baxter_tools enable_robot.py -r`), then retry"
-        )
-    return ok(detail)
-
-
-async def check_broker(section: Mapping[str, Any], timeout_s: float) -> Outcome:
-    """The MQTT broker accepts a connection with the ``[mqtt]`` credentials and TLS."""
-    import aiomqtt
-
-    host = str(section.get("host", "localhost"))
-    port = int(section.get("port", 1883))
-    username = section.get("username")
-    password = section.get("password")
-    try:
-        if section.get("password_file"):
-            password = Path(section["password_file"]).read_text(encoding="utf-8").rstrip("\r\n")
-        tls = (
-            bool(section.get("tls"))
-            or bool(section.get("ca_file"))
-            or bool(section.get("cert_file"))
-        )
-        context = None
-        if tls:
-            context = ssl.create_default_context(cafile=section.get("ca_file"))
-            if section.get("cert_file"):
-                context.load_cert_chain(section["cert_file"], section.get("key_file"))
-            if section.get("tls_insecure"):
-                context.check_hostname = False
-    except OSError as err:
-        return fail(
-            f"cannot read a credential/TLS file: {_err(err)}",
-            "check the paths in [mqtt] and that the service user may read them",
-        )
-    station = section.get("station", "station1")
-    client = aiomqtt.Client(
-        host,
-        port,
-        username=username,
-        password=password,
-        timeout=timeout_s,
-        identifier=f"emobot-doctor-{station}-{os.getpid()}",
-        tls_context=context,
-    )
-    try:
-        async with asyncio.timeout(timeout_s + 1):
-            async with client:
-                pass
-    except aiomqtt.MqttCodeError as err:
-        if err.rc in (4, 5, 134, 135):
-            return fail(
-                f"{host}:{port} refused the credentials: {err}",
-                "check username and password(_file) in [mqtt] against the broker's password_file "
-                "(`mosquitto_passwd -b FILE USER PASS`, then reload mosquitto)",
-            )
-        return fail(f"{host}:{port} refused the connection: {err}", "see the broker's log")
-    except (aiomqtt.MqttError, OSError, TimeoutError) as err:
-        return fail(
-            f"{host}:{port} unreachable: {_err(err)}",
-            "is the broker running (`systemctl status mosquitto`)? check host/port, and ca_file "
-            "if the broker speaks TLS",
-        )
-    return ok(f"{host}:{port}{' (TLS)' if tls else ''} accepts {username or 'anonymous'}")
-
-
-def default_model_dir(environ: Mapping[str, str] | None = None) -> Path:
-    """``$EMOBOT_MODEL_DIR``, else ``$XDG_CACHE_HOME/emobot/models``, else the home cache.
-
-    The same rule as ``emobot.perception.facemodel.default_model_dir`` (not imported here: it
-    pulls in the converter's dependencies), ending in ``~/.cache/emobot/models``.
-    """
-    env = os.environ if environ is None else environ
-    if env.get("EMOBOT_MODEL_DIR"):
-        return Path(env["EMOBOT_MODEL_DIR"]).expanduser()
-    base = (
-        Path(env["XDG_CACHE_HOME"]).expanduser()
-        if env.get("XDG_CACHE_HOME")
-        else Path.home() / ".cache"
-    )
-    return base / "emobot" / "models"
-
-
 async def check_onnx_model(path: Path, fix: str) -> Outcome:
     """``path`` exists and onnxruntime can load it."""
     if not path.is_file():
@@ -402,9 +157,9 @@ async def check_onnx_model(path: Path, fix: str) -> Outcome:
         return f"input {inp.name} {list(inp.shape)}"
 
     try:
-        info = await _in_daemon_thread(load)
+        info = await in_daemon_thread(load)
     except Exception as err:  # onnxruntime raises its own Fail/InvalidGraph classes
-        return fail(f"{path} does not load: {_err(err)}".splitlines()[0], fix)
+        return fail(f"{path} does not load: {describe_error(err)}".splitlines()[0], fix)
     return ok(f"{path} loads ({info})")
 
 
@@ -427,7 +182,7 @@ async def check_writable_dir(path: Path) -> Outcome:
             pass
     except OSError as err:
         return fail(
-            f"{probe} is not writable: {_err(err)}",
+            f"{probe} is not writable: {describe_error(err)}",
             "run as the user that owns it, or use the service's StateDirectory "
             "(EMOBOT__RECORDING__DIR=/var/lib/emobot/recordings)",
         )
@@ -443,14 +198,33 @@ async def check_writable_dir(path: Path) -> Outcome:
 # ---------------------------------------------------------------------------- building
 
 
-def _validated(spec: ComponentSpec) -> Any | None:
-    """The plugin's validated config object, or None when loading or validating fails."""
-    from emobot.plugin import load
+@dataclass(frozen=True)
+class DoctorContext:
+    """What a component's :meth:`~emobot.plugin.Component.doctor_checks` gets: its section, its
+    validated config (``None`` when the section does not validate: the plugin check reports
+    why), the device timeout, the environment and test seams (``options``, e.g. a BLE backend)."""
 
-    try:
-        return load(spec.group, spec.plugin).Config.model_validate(spec.raw)
-    except Exception:  # reported by the plugin check; device checks then SKIP
-        return None
+    spec: ComponentSpec
+    config: Any | None
+    timeout_s: float
+    environ: Mapping[str, str]
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    @property
+    def where(self) -> str:
+        return self.spec.where
+
+    def check(
+        self, kind: str, target: str, probe: Callable[[], Awaitable[Outcome]], *, device: bool
+    ) -> Check:
+        """A check named ``<kind> <where>``. Device checks get the device timeout; file checks
+        (model loading) at least 10 s whatever it is."""
+        timeout = self.timeout_s if device else max(self.timeout_s, 10.0)
+        return Check(f"{kind} {self.where}", target, probe, timeout)
+
+    def invalid(self, kind: str) -> Check:
+        """The SKIP row for a device check whose config did not validate."""
+        return self.check(kind, "?", _skip_invalid, device=False)
 
 
 def build_checks(
@@ -458,126 +232,121 @@ def build_checks(
     *,
     timeout_s: float = 5.0,
     environ: Mapping[str, str] | None = None,
+    options: Mapping[str, Any] | None = None,
     ble_backend: Any = None,
 ) -> list[Check]:
-    """The checks for everything ``loaded`` enables (see the module docstring)."""
+    """The checks for everything ``loaded`` enables (see the module docstring).
+
+    ``options`` are handed to every component's hook (test seams); ``ble_backend`` is kept as a
+    shorthand for ``options={"ble_backend": ...}``.
+    """
     env = os.environ if environ is None else environ
-    checks: list[Check] = []
+    opts = dict(options or {})
+    if ble_backend is not None:
+        opts.setdefault("ble_backend", ble_backend)
     specs = loaded.components()
-    s = loaded.settings
-
-    def add(
-        name: str, target: str, probe: Callable[[], Awaitable[Outcome]], device: bool = False
-    ) -> None:
-        # File checks (model loading) get at least 10 s whatever the device timeout.
-        checks.append(Check(name, target, probe, timeout_s if device else max(timeout_s, 10.0)))
-
-    for spec in specs:
-        add(f"plugin {spec.where}", spec.plugin, lambda spec=spec: check_plugin(spec, loaded))
-
-    hardware = [
-        sp for sp in specs if sp.group == "emobot.drivers" and sp.plugin not in SOFT_DRIVERS
+    classes = {spec.where: _load_class(spec) for spec in specs}
+    return [
+        *plugin_checks(loaded, specs, timeout_s),
+        *clock_checks(loaded, specs, classes, timeout_s),
+        *component_checks(specs, classes, timeout_s, env, opts),
+        recording_check(loaded, timeout_s),
     ]
-    if hardware:
-        names = ", ".join(sp.where for sp in hardware)
 
-        async def clock() -> Outcome:
-            if s.clock.mode == "real":
-                return ok("real clock for " + names)
-            return fail(
-                f"clock.mode = 'virtual' with real devices ({names})",
-                'set [clock] mode = "real" (the service unit forces it with EMOBOT__CLOCK__MODE)',
-            )
 
-        add("clock", s.clock.mode, clock)
-
-    for spec in specs:
-        cfg = _validated(spec)
-        where = spec.where
-        if spec.plugin == "e4_ble":
-            address = getattr(cfg, "address", None)
-            target = address or repr(getattr(cfg, "name", "Empatica E4")) + "*"
-            if cfg is None:
-                add(f"ble {where}", "?", lambda: _skip_invalid())
-            else:
-                scan_s = min(float(cfg.scan_timeout_s), timeout_s)
-                add(
-                    f"ble {where}",
-                    target,
-                    lambda cfg=cfg, scan_s=scan_s: check_ble(
-                        address=cfg.address,
-                        name=cfg.name,
-                        adapter=cfg.adapter,
-                        scan_s=scan_s,
-                        backend=ble_backend,
-                    ),
-                    device=True,
-                )
-        elif spec.plugin == "e4_tcp":
-            if cfg is None:
-                add(f"e4 server {where}", "?", lambda: _skip_invalid())
-            else:
-                add(
-                    f"e4 server {where}",
-                    f"{cfg.host}:{cfg.port}",
-                    lambda cfg=cfg: check_e4_server(cfg.host, cfg.port, timeout_s),
-                    device=True,
-                )
-        elif spec.plugin == "camera":
-            if cfg is None:
-                add(f"camera {where}", "?", lambda: _skip_invalid())
-            else:
-                add(
-                    f"camera {where}",
-                    repr(cfg.source),
-                    lambda cfg=cfg: check_camera(cfg.source, getattr(cfg, "api", "any")),
-                    device=True,
-                )
-        elif spec.plugin in ("baxter", "ros_camera"):
-            url = getattr(cfg, "url", None) if cfg is not None else None
-            if url is None:
-                add(f"rosbridge {where}", "?", lambda: _skip_invalid())
-            else:
-                add(
-                    f"rosbridge {where}",
-                    url,
-                    lambda url=url: check_rosbridge(url, timeout_s),
-                    device=True,
-                )
-        elif spec.plugin == "facial_emotion":
-            add(f"face model {where}", "", lambda cfg=cfg: _face_model(cfg, env))
-        elif spec.plugin == "policy":
-            model = getattr(cfg, "model", None) if cfg is not None else None
-            if model:
-                path = Path(model).expanduser()
-                fix = "export a policy (`emobot policy export ...`) or fix [policy] model"
-                add(
-                    f"policy model {where}",
-                    str(path),
-                    lambda path=path, fix=fix: (
-                        check_onnx_model(path, fix)
-                        if path.suffix == ".onnx"
-                        else check_file(path, fix)
-                    ),
-                )
-
-    if s.mqtt is not None:
-        section = {k: v for k, v in s.mqtt.items() if k != "plugin"}
-        if section.get("enabled", True) is False:
-            add("broker mqtt", "", lambda: _skip("[mqtt] enabled = false"))
-        else:
-            target = f"{section.get('host', 'localhost')}:{section.get('port', 1883)}"
-            add("broker mqtt", target, lambda: check_broker(section, timeout_s), device=True)
-
-    if s.recording.enabled:
-        add(
-            "recordings",
-            str(s.recording.dir),
-            lambda: check_writable_dir(Path(s.recording.dir).expanduser()),
+def plugin_checks(
+    loaded: LoadedConfig, specs: Sequence[ComponentSpec], timeout_s: float
+) -> list[Check]:
+    """One ``plugin <where>`` check per enabled section: it loads and its config validates."""
+    return [
+        Check(
+            f"plugin {spec.where}",
+            spec.plugin,
+            functools.partial(check_plugin, spec, loaded),
+            max(timeout_s, 10.0),
         )
-    else:
-        add("recordings", "", lambda: _skip("[recording] enabled = false"))
+        for spec in specs
+    ]
+
+
+def clock_checks(
+    loaded: LoadedConfig,
+    specs: Sequence[ComponentSpec],
+    classes: Mapping[str, type[Any] | None],
+    timeout_s: float,
+) -> list[Check]:
+    """``clock``: the real clock when a driver that talks to real devices is enabled (a class
+    that does not load counts as real hardware)."""
+    hardware = [
+        sp
+        for sp in specs
+        if sp.group == "emobot.drivers" and getattr(classes[sp.where], "hardware", True)
+    ]
+    if not hardware:
+        return []
+    names = ", ".join(sp.where for sp in hardware)
+    mode = loaded.settings.clock.mode
+
+    async def clock() -> Outcome:
+        if mode == "real":
+            return ok("real clock for " + names)
+        return fail(
+            f"clock.mode = 'virtual' with real devices ({names})",
+            'set [clock] mode = "real" (the service unit forces it with EMOBOT__CLOCK__MODE)',
+        )
+
+    return [Check("clock", mode, clock, max(timeout_s, 10.0))]
+
+
+def component_checks(
+    specs: Sequence[ComponentSpec],
+    classes: Mapping[str, type[Any] | None],
+    timeout_s: float,
+    environ: Mapping[str, str],
+    options: Mapping[str, Any],
+) -> list[Check]:
+    """Every enabled component's own checks, from its ``doctor_checks`` hook (none when the
+    class does not load: the plugin check reports that)."""
+    checks: list[Check] = []
+    for spec in specs:
+        cls = classes[spec.where]
+        hook = getattr(cls, "doctor_checks", None)
+        if hook is None:
+            continue
+        ctx = DoctorContext(spec, _validated(cls, spec), timeout_s, environ, options)
+        checks.extend(hook(ctx))
     return checks
+
+
+def recording_check(loaded: LoadedConfig, timeout_s: float) -> Check:
+    """``recordings``: the recordings folder is writable (SKIP when recording is off)."""
+    rec = loaded.settings.recording
+    if not rec.enabled:
+        return Check("recordings", "", functools.partial(_skip, "[recording] enabled = false"))
+    path = Path(rec.dir).expanduser()
+    return Check(
+        "recordings", str(rec.dir), functools.partial(check_writable_dir, path),
+        max(timeout_s, 10.0),
+    )  # fmt: skip
+
+
+def _load_class(spec: ComponentSpec) -> type[Any] | None:
+    from emobot.plugin import load
+
+    try:
+        return load(spec.group, spec.plugin)
+    except EmobotError:  # reported by the plugin check
+        return None
+
+
+def _validated(cls: type[Any] | None, spec: ComponentSpec) -> Any | None:
+    """The plugin's validated config object, or None when it does not validate."""
+    if cls is None:
+        return None
+    try:
+        return cls.Config.model_validate(spec.raw)
+    except Exception:  # reported by the plugin check; device checks then SKIP
+        return None
 
 
 async def _skip(why: str) -> Outcome:
@@ -587,21 +356,6 @@ async def _skip(why: str) -> Outcome:
 async def _skip_invalid() -> Outcome:
     return skip("its config is invalid (see the plugin check)")
 
-
-async def _face_model(cfg: Any, env: Mapping[str, str]) -> Outcome:
-    if cfg is None:
-        return skip("its config is invalid (see the plugin check)")
-    if getattr(cfg, "mode", "model") != "model":
-        return skip(f"mode = {cfg.mode!r}: no model needed")
-    explicit = getattr(cfg, "model_path", None)
-    path = Path(explicit).expanduser() if explicit else default_model_dir(env) / MODEL_FILENAME
-    fix = (
-        "fix interpreters.facial_emotion.model_path"
-        if explicit
-        else "run `emobot models fetch` as the user that runs emobot (or set EMOBOT_MODEL_DIR to "
-        "where the model is; the service unit uses /var/lib/emobot/models)"
-    )
-    return await check_onnx_model(path, fix)
 
 
 # ---------------------------------------------------------------------------- running
@@ -619,7 +373,7 @@ async def run_checks(checks: Sequence[Check]) -> list[CheckResult]:
         except TimeoutError:
             out = fail(f"no answer within {check.timeout_s:g}s", "is the device on and reachable?")
         except Exception as err:  # a check must report, never crash the doctor
-            out = fail(f"check crashed: {_err(err)}", "report this as an emobot bug")
+            out = fail(f"check crashed: {describe_error(err)}", "report this as an emobot bug")
         return CheckResult(
             check.name,
             check.target,

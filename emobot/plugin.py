@@ -32,11 +32,10 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-from collections.abc import Mapping
+from collections.abc import Coroutine, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from collections.abc import Coroutine
-from typing import Any, ClassVar, Literal, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol, TypeVar
 
 import structlog
 from pydantic import BaseModel, ConfigDict, ValidationError
@@ -47,6 +46,9 @@ from emobot.config import TomlModel
 from emobot.errors import PluginError
 from emobot.events import Event
 from emobot.retry import Backoff, derive_rng
+
+if TYPE_CHECKING:
+    from emobot.doctor import Check, DoctorContext
 
 Group = Literal["emobot.drivers", "emobot.handlers", "emobot.policies"]
 GROUPS: tuple[Group, ...] = ("emobot.drivers", "emobot.handlers", "emobot.policies")
@@ -148,6 +150,19 @@ class Component:
     role: ClassVar[Literal["sensor", "handler", "actuator"]] = "handler"
     #: handlers only: rebuilt (fresh state, per-session seed) at every ``SessionStarted``
     session_scoped: ClassVar[bool] = True
+    #: drivers only: talks to real devices, so ``emobot doctor`` wants the real clock when it is
+    #: enabled (the simulator and replay set False)
+    hardware: ClassVar[bool] = True
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """The checks ``emobot doctor`` runs for this component, built without starting it.
+
+        ``doctor.config`` is the validated ``Config`` (``None`` when the section is invalid:
+        return ``doctor.invalid(kind)`` rows so the table shows what was not checked); build each
+        check with ``doctor.check(kind, target, probe, device=...)``. Default: none.
+        """
+        return ()
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         self.config = config

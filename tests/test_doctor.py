@@ -13,17 +13,22 @@ from onnx import TensorProto, helper
 
 from emobot.cli import main
 from emobot.config import parse
+from drivers.camera.doctor import check_camera
+from drivers.e4.doctor import check_ble, check_e4_server
+from drivers.mqtt.doctor import check_broker
+from drivers.ros.doctor import check_rosbridge
 from emobot.doctor import (
+    Check,
+    DoctorContext,
+    Outcome,
     build_checks,
-    check_ble,
-    check_broker,
-    check_camera,
-    check_e4_server,
-    check_rosbridge,
     check_writable_dir,
+    fail,
     format_table,
+    ok,
     run_checks,
 )
+from emobot.plugin import Component, PluginConfig, register, unregister
 from emobot.testing.fake_e4 import FakeBleAir, FakeE4Peripheral, FakeE4Server
 from emobot.testing.fake_rosbridge import FakeRosbridge
 from emobot.testing.mosquitto import Mosquitto, MqttUser, free_port, mosquitto_fixture
@@ -96,7 +101,7 @@ enabled = false
     assert by_name(results, "plugin drivers.e4").status == "FAIL"
     assert "drivers.e4.port" in by_name(results, "plugin drivers.e4").detail
     assert by_name(results, "e4 server drivers.e4").status == "SKIP"
-    assert by_name(results, "broker").status == "SKIP"
+    assert not [r for r in results if r.name.startswith("broker")]  # [mqtt] is disabled
     clock = by_name(results, "clock")
     assert clock.status == "FAIL" and "mode" in clock.fix
     table = format_table(results)
@@ -223,3 +228,87 @@ async def test_broker_over_tls(tmp_path: Path) -> None:
         }
         res = await check_broker(section, 2.0)
         assert res.status == "OK" and "(TLS)" in res.detail
+
+
+class _GaugeConfig(PluginConfig):
+    port: int
+    hardware_ok: bool = True
+
+
+class _GaugeDriver(Component):
+    """A lab's own driver: it declares its check; the doctor knows nothing about it."""
+
+    Config = _GaugeConfig
+    calls: list[str] = []
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> list[Check]:
+        cfg = doctor.config
+        if not isinstance(cfg, _GaugeConfig):
+            return [doctor.invalid("gauge")]
+
+        async def probe() -> Outcome:
+            cls.calls.append(doctor.where)
+            if cfg.hardware_ok:
+                return ok(f"gauge on port {cfg.port} answers")
+            return fail(f"gauge on port {cfg.port} is silent", "power the gauge")
+
+        return [doctor.check("gauge", f"port {cfg.port}", probe, device=True)]
+
+
+@pytest.fixture
+def gauge_plugin():  # type: ignore[no-untyped-def]
+    register("emobot.drivers", "test_gauge", _GaugeDriver)
+    _GaugeDriver.calls.clear()
+    yield _GaugeDriver
+    unregister("emobot.drivers", "test_gauge")
+
+
+def test_a_registered_plugin_brings_its_own_check(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], gauge_plugin: type[_GaugeDriver]
+) -> None:
+    """`emobot doctor` runs the hook of a plugin it has never heard of, with its options, without
+    starting it; a failing check fails the run; an invalid section SKIPs the device check."""
+    cfg = tmp_path / "c.toml"
+    cfg.write_text(
+        f'[recording]\ndir = "{tmp_path}"\n[clock]\nmode = "real"\n'
+        '[drivers.g1]\nplugin = "test_gauge"\nport = 7\n'
+        '[drivers.g2]\nplugin = "test_gauge"\nport = 8\nhardware_ok = false\n'
+    )
+    assert main(["doctor", "--config", str(cfg), "--json"]) == 1
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    assert rows["gauge drivers.g1"]["status"] == "OK"
+    assert rows["gauge drivers.g1"]["detail"] == "gauge on port 7 answers"
+    assert rows["gauge drivers.g2"]["status"] == "FAIL"
+    assert rows["gauge drivers.g2"]["fix"] == "power the gauge"
+    assert rows["clock"]["status"] == "OK"  # a plugin is real hardware unless it says not
+    assert sorted(gauge_plugin.calls) == ["drivers.g1", "drivers.g2"]
+    cfg.write_text(
+        f'[recording]\ndir = "{tmp_path}"\n[drivers.g1]\nplugin = "test_gauge"\nport = "x"\n'
+    )
+    assert main(["doctor", "--config", str(cfg), "--json"]) == 1
+    rows = {r["name"]: r for r in json.loads(capsys.readouterr().out)}
+    assert rows["plugin drivers.g1"]["status"] == "FAIL"
+    assert rows["gauge drivers.g1"]["status"] == "SKIP"
+    assert rows["clock"]["status"] == "FAIL"  # virtual clock with a hardware driver
+
+
+def test_doctor_has_no_plugin_switches() -> None:
+    """The doctor discovers checks; it names no plugin and keeps no model-directory rule."""
+    text = (REPO / "emobot" / "doctor.py").read_text()
+    for name in ("e4_ble", "e4_tcp", '"camera"', "baxter", "ros_camera", "facial_emotion",
+                 "XDG_CACHE_HOME", "EMOBOT_MODEL_DIR", "spec.plugin =="):
+        assert name not in text, name
+
+
+def test_model_dir_is_platformdirs_cache(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """emobot.paths: $EMOBOT_MODEL_DIR wins, else platformdirs' user cache (XDG on Linux)."""
+    import platformdirs
+
+    from emobot import paths
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert paths.cache_dir() == Path(platformdirs.user_cache_dir("emobot", appauthor=False))
+    assert paths.model_dir({}) == paths.cache_dir() / "models"
+    assert paths.model_dir({"EMOBOT_MODEL_DIR": str(tmp_path / "m")}) == tmp_path / "m"
+    assert paths.face_model_path({"EMOBOT_MODEL_DIR": "/x"}) == Path("/x/mini_xception_fer.onnx")

@@ -56,7 +56,9 @@ are absolute, so repeating one is safe); a second loss fails the plan.
 from __future__ import annotations
 
 import asyncio
+import functools
 import contextlib
+from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
 from pydantic import Field
@@ -77,7 +79,9 @@ from drivers.ros.client import (
     ServiceFailed,
     ServiceTimeout,
 )
+from drivers.ros.doctor import check_rosbridge
 from emobot.display import render_face
+from emobot.doctor import Check, DoctorContext
 from emobot.events import (
     Abort,
     ArmMove,
@@ -154,6 +158,15 @@ class BaxterDriver(Component):
     emits = (ShownFace, ArmStatus, Fault, DriverStatus)
     overflow = "never"
     role = "actuator"
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``rosbridge <where>``: rosbridge answers and publishes ``/robot/state``."""
+        cfg = doctor.config
+        if not isinstance(cfg, BaxterConfig):
+            return [doctor.invalid("rosbridge")]
+        probe = functools.partial(check_rosbridge, cfg.url, doctor.timeout_s)
+        return [doctor.check("rosbridge", cfg.url, probe, device=True)]
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)

@@ -28,18 +28,22 @@ that ignore the request) are resized so consumers get the configured size.
 from __future__ import annotations
 
 import asyncio
+import functools
 import collections
 import contextlib
 import os
 import random
 import threading
 import time
+from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import cv2
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from drivers.camera.doctor import check_camera
+from emobot.doctor import Check, DoctorContext
 from emobot.errors import DeviceUnavailable, QueueFull
 from emobot.events import DriverStatus, Event, Frame
 from emobot.plugin import Component, Context, PluginConfig
@@ -115,6 +119,15 @@ class CameraDriver(Component):
     Config: ClassVar[type[PluginConfig]] = CameraConfig
     emits: ClassVar[tuple[type[Event], ...]] = (Frame, DriverStatus)
     role = "sensor"
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``camera <where>``: the source opens and gives a frame."""
+        cfg = doctor.config
+        if not isinstance(cfg, CameraConfig):
+            return [doctor.invalid("camera")]
+        probe = functools.partial(check_camera, cfg.source, cfg.api)
+        return [doctor.check("camera", repr(cfg.source), probe, device=True)]
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)

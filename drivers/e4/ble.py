@@ -40,6 +40,7 @@ import contextlib
 import functools
 import itertools
 import threading
+from collections.abc import Sequence
 from typing import Any, ClassVar, Final
 
 from bleak import BleakClient, BleakScanner
@@ -52,10 +53,12 @@ from pydantic import Field, model_validator
 from drivers.e4 import ble_packets as b
 from drivers.e4.capture import Capture
 from drivers.e4.config import E4LinkConfig
+from drivers.e4.doctor import check_ble
 from drivers.e4.driver import E4Driver, Packet, PacketSink
 from drivers.e4.guard import implausible
 from drivers.e4.protocol import RATE_HZ, ProtocolError
 from drivers.e4.timing import PacketCounter, StreamClock
+from emobot.doctor import Check, DoctorContext
 from emobot.errors import DeviceUnavailable
 from emobot.plugin import PluginConfig
 from emobot.retry import Backoff
@@ -419,6 +422,19 @@ class E4BleDriver(E4Driver):
     Link = BleLink
     link_name = "ble"
     plugin_name = "e4_ble"
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``ble <where>``: a scan (bounded by the doctor's timeout) finds this E4."""
+        cfg = doctor.config
+        if not isinstance(cfg, E4BleConfig):
+            return [doctor.invalid("ble")]
+        scan_s = min(cfg.scan_timeout_s, doctor.timeout_s)
+        probe = functools.partial(
+            check_ble, address=cfg.address, name=cfg.name, adapter=cfg.adapter, scan_s=scan_s,
+            backend=doctor.options.get("ble_backend"),
+        )  # fmt: skip
+        return [doctor.check("ble", cfg.address or f"{cfg.name!r}*", probe, device=True)]
 
     @property
     def address(self) -> str | None:

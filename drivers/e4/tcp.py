@@ -35,9 +35,10 @@ cannot grow memory.
 from __future__ import annotations
 
 import asyncio
+import functools
 import contextlib
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
 
 from pydantic import Field
@@ -45,8 +46,10 @@ from pydantic import Field
 from drivers.e4 import protocol as p
 from drivers.e4.capture import Capture
 from drivers.e4.config import E4LinkConfig
+from drivers.e4.doctor import check_e4_server
 from drivers.e4.driver import E4Driver, Packet, PacketSink
 from drivers.e4.guard import implausible
+from emobot.doctor import Check, DoctorContext
 from emobot.errors import DeviceUnavailable
 from emobot.plugin import PluginConfig
 from emobot.retry import Backoff
@@ -472,6 +475,15 @@ class E4TcpDriver(E4Driver):
     Link = TcpLink
     link_name = "tcp"
     plugin_name = "e4_tcp"
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``e4 server <where>``: the streaming server answers ``device_list``."""
+        cfg = doctor.config
+        if not isinstance(cfg, E4TcpConfig):
+            return [doctor.invalid("e4 server")]
+        probe = functools.partial(check_e4_server, cfg.host, cfg.port, doctor.timeout_s)
+        return [doctor.check("e4 server", f"{cfg.host}:{cfg.port}", probe, device=True)]
 
     @property
     def device_id(self) -> str | None:

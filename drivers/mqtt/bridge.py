@@ -34,17 +34,20 @@ Topics, payloads and a broker set-up: drivers/mqtt/README.md.
 from __future__ import annotations
 
 import asyncio
+import functools
 import contextlib
 import random
 import socket
 import ssl
 import traceback
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
 import aiomqtt
 from pydantic import Field, field_validator, model_validator
 
+from drivers.mqtt.doctor import check_broker
 from drivers.mqtt.outbox import Outbox, OutMessage
 from drivers.mqtt.protocol import (
     COMMANDS,
@@ -58,6 +61,7 @@ from drivers.mqtt.protocol import (
     parse_command,
     status_topic,
 )
+from emobot.doctor import Check, DoctorContext
 from emobot.errors import QueueFull
 from emobot.events import EVENT_TYPES, Abort, DriverStatus, Event, Fault, SessionControl, to_json
 from emobot.plugin import Component, Context, PluginConfig
@@ -227,6 +231,16 @@ class MqttBridge(Component):
     # queue is large and never drops; the bounded outbox applies the QoS-specific policy.
     queue_size: ClassVar[int] = 65_536
     overflow: ClassVar[Literal["drop_oldest", "never"]] = "never"
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``broker mqtt``: the broker accepts the configured credentials (and TLS)."""
+        cfg = doctor.config
+        if not isinstance(cfg, MqttConfig):
+            return [doctor.invalid("broker")]
+        section = cfg.model_dump()
+        probe = functools.partial(check_broker, section, doctor.timeout_s)
+        return [doctor.check("broker", f"{cfg.host}:{cfg.port}", probe, device=True)]
     # Stops after the bus has drained, so the last transitions and faults still go out.
     role: ClassVar[Literal["sensor", "handler", "actuator"]] = "handler"
 

@@ -142,6 +142,7 @@ class SimWorld(Component):
         DriverStatus, Fault, Abort,
     )
     role = "sensor"
+    hardware = False
     #: the cameras whose frames it emits (checked against the interpreters' ``camera``)
     cameras: ClassVar[tuple[str, ...]] = ("arm", "head")
 

@@ -39,6 +39,7 @@ class ReplayDriver(Component):
     Config: ClassVar[type[PluginConfig]] = ReplayConfig
     emits: ClassVar[tuple[type[Event], ...]] = (Event,)
     role = "sensor"
+    hardware = False
 
     async def run(self) -> None:
         cfg: ReplayConfig = self.config  # type: ignore[assignment]
@@ -108,10 +109,10 @@ def _sha256(path: Path) -> str:
 
 
 def model_dir() -> Path:
-    """``$EMOBOT_MODEL_DIR``, else ``$XDG_CACHE_HOME/emobot/models`` (as ``emobot.doctor``)."""
-    from emobot.doctor import default_model_dir
+    """:func:`emobot.paths.model_dir` (``$EMOBOT_MODEL_DIR``, else the user cache's ``models``)."""
+    from emobot.paths import model_dir as _model_dir
 
-    return default_model_dir()
+    return _model_dir()
 
 
 def resolve_models(header: dict[str, Any], recording: str | os.PathLike[str]) -> dict[str, str]:

@@ -43,12 +43,16 @@ from __future__ import annotations
 import zlib
 
 import asyncio
+import functools
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
 
+from emobot import paths
+from emobot.doctor import Check, DoctorContext, Outcome, check_onnx_model, skip
 from emobot.errors import EmobotError
 from emobot.events import Event, FaceEmotion, Fault, Frame
 from emobot.perception.face import (
@@ -111,6 +115,27 @@ class FacialEmotion(Component):
     # A short queue: under load we skip to the newest frames instead of lagging behind.
     queue_size: ClassVar[int] = 4
     overflow: ClassVar[Literal["drop_oldest", "never"]] = "drop_oldest"
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``face model <where>``: the configured (or fetched) model loads; SKIP in sim mode."""
+        cfg = doctor.config
+        if not isinstance(cfg, FacialEmotionConfig):
+            return [doctor.invalid("face model")]
+        if cfg.mode != "model":
+            probe = functools.partial(_skip, f"mode = {cfg.mode!r}: no model needed")
+            return [doctor.check("face model", "", probe, device=False)]
+        if cfg.model_path is not None:
+            path = cfg.model_path.expanduser()
+            fix = "fix interpreters.facial_emotion.model_path"
+        else:
+            path = paths.face_model_path(doctor.environ)
+            fix = (
+                "run `emobot models fetch` as the user that runs emobot (or set EMOBOT_MODEL_DIR "
+                "to where the model is; the service unit uses /var/lib/emobot/models)"
+            )
+        probe = functools.partial(check_onnx_model, path, fix)
+        return [doctor.check("face model", str(path), probe, device=False)]
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
@@ -201,3 +226,7 @@ class FacialEmotion(Component):
         if message not in self._warned:
             self._warned.add(message)
             self.ctx.log.warning(event, error=message, **fields)
+
+
+async def _skip(why: str) -> Outcome:
+    return skip(why)

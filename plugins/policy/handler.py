@@ -23,7 +23,10 @@ and ``emobot dataset build --exclude-operator`` drops them.
 from __future__ import annotations
 
 import asyncio
+import functools
 import threading
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, ClassVar
 
 from pydantic import Field, model_validator
@@ -39,6 +42,7 @@ from emobot.events import (
     ShowFace,
     StepStarted,
 )
+from emobot.doctor import Check, DoctorContext, check_file, check_onnx_model
 from emobot.errors import PluginError
 from emobot.plugin import Component, Context, PluginConfig, load
 
@@ -88,6 +92,18 @@ class PolicyHandler(Component):
     Config: ClassVar[type[PluginConfig]] = PolicyHandlerConfig
     consumes: ClassVar[tuple[type[Event], ...]] = (StepStarted,)
     emits: ClassVar[tuple[type[Event], ...]] = (RobotAction, ActionProposed, ShowFace, SetDifficulty)
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``policy model <where>``: the configured model file is there (and loads, if ONNX)."""
+        cfg = doctor.config
+        if not isinstance(cfg, PolicyHandlerConfig) or not cfg.model:
+            return []
+        path = Path(cfg.model).expanduser()
+        fix = "export a policy (`emobot policy export ...`) or fix [policy] model"
+        check = check_onnx_model if path.suffix == ".onnx" else check_file
+        probe = functools.partial(check, path, fix)
+        return [doctor.check("policy model", str(path), probe, device=False)]
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
