@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -11,12 +12,12 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 
-from emobot.cli import main
-from emobot.config import parse
 from drivers.camera.doctor import check_camera
 from drivers.e4.doctor import check_ble, check_e4_server
 from drivers.mqtt.doctor import check_broker
 from drivers.ros.doctor import check_rosbridge
+from emobot.cli import main
+from emobot.config import parse
 from emobot.doctor import (
     Check,
     DoctorContext,
@@ -239,7 +240,7 @@ class _GaugeDriver(Component):
     """A lab's own driver: it declares its check; the doctor knows nothing about it."""
 
     Config = _GaugeConfig
-    calls: list[str] = []
+    calls: ClassVar[list[str]] = []
 
     @classmethod
     def doctor_checks(cls, doctor: DoctorContext) -> list[Check]:

@@ -77,7 +77,9 @@ async def check_e4_server(host: str, port: int, timeout_s: float) -> Outcome:
                     )
                 return ok(f"server answers; {count} E4 listed")
     except (OSError, TimeoutError) as err:
-        return fail(f"no answer to device_list: {describe_error(err)}", "restart the E4 streaming server")
+        return fail(
+            f"no answer to device_list: {describe_error(err)}", "restart the E4 streaming server"
+        )
     finally:
         writer.close()
         with contextlib.suppress(OSError):

@@ -27,7 +27,8 @@ async def check_rosbridge(url: str, timeout_s: float) -> Outcome:
         )
     except Exception as err:  # websockets' handshake errors (InvalidStatus, InvalidURI, ...)
         return fail(
-            f"{url} refused the websocket: {describe_error(err)}", "check the url; is it really rosbridge?"
+            f"{url} refused the websocket: {describe_error(err)}",
+            "check the url; is it really rosbridge?",
         )
     try:
         sub_id = "emobot-doctor"

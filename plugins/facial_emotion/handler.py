@@ -40,10 +40,9 @@ deliberately imperfect stand-in that a lab should replace with its own measured 
 
 from __future__ import annotations
 
-import zlib
-
 import asyncio
 import functools
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal

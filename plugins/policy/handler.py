@@ -32,6 +32,8 @@ from typing import Any, ClassVar
 from pydantic import Field, model_validator
 
 from emobot import spaces
+from emobot.doctor import Check, DoctorContext, check_file, check_onnx_model
+from emobot.errors import PluginError
 from emobot.events import (
     ActionProposed,
     Event,
@@ -42,8 +44,6 @@ from emobot.events import (
     ShowFace,
     StepStarted,
 )
-from emobot.doctor import Check, DoctorContext, check_file, check_onnx_model
-from emobot.errors import PluginError
 from emobot.plugin import Component, Context, PluginConfig, load
 
 DEFAULT_MESSAGES = {
