@@ -82,7 +82,13 @@ class Backoff:
     def next_delay(self) -> float:
         """Count one more failed attempt and draw how long to wait before the next try."""
         self.attempt += 1
-        return self._rng.uniform(0.0, self.ceiling())
+        return self.delay_for(self.attempt)
+
+    def delay_for(self, attempt: int) -> float:
+        """Draw the delay after failed ``attempt`` (1, 2, …) without counting it: for a loop
+        that keeps its own attempt count (e.g. in a worker thread). Same draws as
+        :meth:`next_delay`."""
+        return self._rng.uniform(0.0, self.ceiling(attempt))
 
     async def wait(self, clock: _Sleeper) -> float:
         """:meth:`next_delay`, then sleep it on ``clock``; returns the delay slept."""

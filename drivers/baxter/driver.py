@@ -182,9 +182,7 @@ class BaxterDriver(Component):
             config.url,
             clock=ctx.clock,
             name=ctx.name,
-            backoff_initial_s=config.backoff_initial_s,
-            backoff_max_s=config.backoff_max_s,
-            seed=ctx.seed,
+            backoff=ctx.backoff(config.backoff_initial_s, config.backoff_max_s),
             on_link=self._on_link,
         )
         self.state: protocol.AssemblyState | None = None

@@ -32,7 +32,6 @@ import functools
 import collections
 import contextlib
 import os
-import random
 import threading
 import time
 from collections.abc import Sequence
@@ -147,7 +146,9 @@ class CameraDriver(Component):
         self._wake: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outcome: BaseException | str | None = None
-        self._rng = random.Random(ctx.seed)
+        #: the reopen schedule (emobot.retry, jitter from the run's seed); the worker thread
+        #: counts its own attempts and waits on its stop event, not on the loop's clock
+        self.backoff = ctx.backoff(config.backoff_initial_s, config.backoff_max_s)
 
     # ------------------------------------------------------------------ loop side
 
@@ -269,8 +270,7 @@ class CameraDriver(Component):
         return image
 
     def _backoff(self, attempt: int) -> float:
-        cap = min(self.cfg.backoff_max_s, self.cfg.backoff_initial_s * 2 ** min(attempt - 1, 30))
-        return self._rng.uniform(cap / 2, cap)
+        return self.backoff.delay_for(attempt)
 
     def _worker(self) -> None:
         try:

@@ -95,9 +95,7 @@ class RosImageCamera(Component):
             config.url,
             clock=ctx.clock,
             name=ctx.name,
-            backoff_initial_s=config.backoff_initial_s,
-            backoff_max_s=config.backoff_max_s,
-            seed=ctx.seed,
+            backoff=ctx.backoff(config.backoff_initial_s, config.backoff_max_s),
             on_link=self._on_link,
             fragment_size=config.fragment_size,
         )

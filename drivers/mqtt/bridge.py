@@ -36,7 +36,6 @@ from __future__ import annotations
 import asyncio
 import functools
 import contextlib
-import random
 import socket
 import ssl
 import traceback
@@ -257,7 +256,8 @@ class MqttBridge(Component):
         self._inflight: dict[int, OutMessage] = {}
         self._idle = asyncio.Event()
         self._idle.set()
-        self._rng = random.Random(f"{ctx.seed}:{ctx.source}:mqtt")
+        #: the reconnect schedule (emobot.retry: full jitter from the run's seed, clock's sleep)
+        self.backoff = ctx.backoff(self.cfg.reconnect_initial_s, self.cfg.reconnect_max_s)
         self._log = ctx.log.bind(driver="mqtt", broker=f"{config.host}:{config.port}")
         self.connected = False
         self.connections = 0
@@ -384,7 +384,7 @@ class MqttBridge(Component):
             self._kinds = frozenset()  # stop buffering what can never be sent
             return
         self._status("starting", self._detail())
-        attempt = 0
+        backoff = self.backoff
         try:
             while True:
                 try:
@@ -398,15 +398,12 @@ class MqttBridge(Component):
                         _close_orphan_sockets(leaf)
                     reason = self._on_connection_error(leaf)
                 if self._had_session:
-                    attempt = 0  # the last connection worked: start the backoff over
-                attempt += 1
-                delay = min(
-                    self.cfg.reconnect_max_s, self.cfg.reconnect_initial_s * 2 ** (attempt - 1)
-                )
-                delay = self._rng.uniform(delay / 2, delay)
+                    backoff.reset()  # the last connection worked: start the backoff over
+                delay = backoff.next_delay()
                 self._status(
-                    "restarting", f"{reason}; retry in {delay:.2f}s; {self._detail()}", attempt
-                )
+                    "restarting", f"{reason}; retry in {delay:.2f}s; {self._detail()}",
+                    backoff.attempt,
+                )  # fmt: skip
                 await self.ctx.clock.sleep(delay)
         finally:
             self._report_drops(force=True)

@@ -4,6 +4,7 @@ One :class:`RosbridgeClient` owns one websocket to a rosbridge server (``rosbrid
 ``rosbridge_websocket``, port 9090 by default). It keeps a registry of what the application
 asked for — advertised topics (with the last message of latched ones), subscriptions, pending
 service calls — so that after the socket drops it reconnects with jittered exponential backoff
+(:class:`emobot.retry.Backoff`, full jitter on the injected clock)
 and restores every advertisement, the latched messages and every subscription before it reports
 itself connected again. Pending service calls fail with :class:`ConnectionLost`; a ROS 1
 rosbridge server never answers a call sent over a socket that has since closed.
@@ -43,7 +44,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import itertools
-import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -55,6 +55,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from drivers.ros import protocol
 from emobot.clock import Clock
 from emobot.errors import DeviceUnavailable
+from emobot.retry import Backoff, derive_rng
 
 MessageCallback = Callable[[dict[str, Any]], None]
 LinkCallback = Callable[[Literal["connected", "disconnected"], str, int], None]
@@ -133,6 +134,7 @@ class RosbridgeClient:
         backoff_max_s: float = 10.0,
         ping_interval_s: float | None = 10.0,
         seed: int = 0,
+        backoff: Backoff | None = None,
         on_link: LinkCallback | None = None,
         fragment_size: int | None = None,
         max_frame_bytes: int = protocol.MAX_FRAME_BYTES,
@@ -145,6 +147,9 @@ class RosbridgeClient:
                 sent with every subscription, so it holds again after a reconnect.
             max_frame_bytes: the largest inbound frame (and reassembled message) accepted; a
                 larger frame closes the socket (the client reconnects).
+            backoff: the reconnect schedule (a component passes ``ctx.backoff(...)``); default
+                an :class:`~emobot.retry.Backoff` over ``backoff_initial_s``/``backoff_max_s``
+                with jitter from :func:`~emobot.retry.derive_rng` of ``seed`` and ``name``.
         """
         if fragment_size is not None and fragment_size < 1:
             raise ValueError(f"fragment_size must be >= 1, got {fragment_size}")
@@ -158,7 +163,9 @@ class RosbridgeClient:
         self.backoff_max_s = backoff_max_s
         self.ping_interval_s = ping_interval_s
         self.on_link = on_link
-        self._rng = random.Random(seed)
+        self.backoff = backoff or Backoff(
+            backoff_initial_s, backoff_max_s, rng=derive_rng(seed, name)
+        )
         self._ids = itertools.count(1)
         self._ws: ClientConnection | None = None
         self._connected = asyncio.Event()
@@ -200,7 +207,7 @@ class RosbridgeClient:
 
     async def run(self) -> None:
         """Connect, serve, reconnect with jittered backoff — until cancelled."""
-        attempt = 0
+        backoff = self.backoff
         try:
             while True:
                 try:
@@ -212,7 +219,7 @@ class RosbridgeClient:
                         ping_timeout=self.ping_interval_s,
                         close_timeout=1.0,
                     ) as ws:
-                        attempt = 0
+                        backoff.reset()
                         await self._serve(ws)
                     reason = "server closed the connection"
                 except asyncio.CancelledError:
@@ -225,13 +232,8 @@ class RosbridgeClient:
                 finally:
                     self._link_down()
                 self.last_error = reason
-                attempt += 1
-                # "Equal jitter": a uniform draw from the upper half of an exponential ceiling
-                # (never below half of it, so a dead server is not hammered).
-                ceiling = min(
-                    self.backoff_max_s, self.backoff_initial_s * 2 ** min(attempt - 1, 16)
-                )
-                delay = self._rng.uniform(ceiling / 2, ceiling)
+                delay = backoff.next_delay()
+                attempt = backoff.attempt
                 self._log.warning(
                     "rosbridge.disconnected",
                     reason=reason,
@@ -240,7 +242,7 @@ class RosbridgeClient:
                 )
                 if self.on_link is not None:
                     self.on_link("disconnected", reason, attempt)
-                await self.clock.sleep(delay)
+                await self.clock.sleep(delay)  # the injected clock (virtual in tests)
         finally:
             self._link_down()
 
