@@ -305,8 +305,30 @@ class BoardObserved(Event):
     method: Literal["aruco", "chessboard", "yolo", "sim"] = "aruco"
 
 
+class BoardVerdict(Event):
+    """Game control's judgement of a stable board reading on the user's turn.
+
+    Game control alone owns the rules: it matches ``pieces`` (the ``BoardObserved`` reading,
+    the cause) against the legal moves of the confirmed position ``fen``:
+
+    * ``legal`` — a legal user move leads to the reading (``move``; several moves can only do so
+      when they end identically, e.g. a king's jumps around a ring, and the first is taken);
+      ``UserMoved`` and ``GameStatus`` follow;
+    * ``illegal`` — no legal move does: the session reports a ``board_mismatch``;
+    * ``unchanged`` — the reading is the confirmed position.
+    """
+
+    kind: Literal["board_verdict"] = "board_verdict"
+    game_id: int = Field(ge=0)
+    verdict: Literal["legal", "illegal", "unchanged"]
+    pieces: str = Field(min_length=32, max_length=32, pattern=r"^[.bBwW]{32}$")
+    fen: str
+    move: str | None = None
+
+
 class UserMoved(Event):
-    """A legal user move recognised from the board (standard notation, e.g. ``22x15``)."""
+    """A legal user move (standard notation, e.g. ``22x15``): from game control when a board
+    reading is a legal move, or from another source (an operator) for game control to check."""
 
     kind: Literal["user_moved"] = "user_moved"
     game_id: int = Field(ge=0)
@@ -622,6 +644,7 @@ AnyEvent = Annotated[
     | ArousalState
     | FaceEmotion
     | BoardObserved
+    | BoardVerdict
     | UserMoved
     | GameStatus
     | SessionStarted
@@ -656,7 +679,7 @@ EVENT_TYPES: dict[str, type[Event]] = {
     for cls in (
         EdaSample, BvpSample, AccSample, TempSample, EdaSamples, BvpSamples, AccSamples,
         TempSamples, Frame, ScrPeak, ArousalState,
-        FaceEmotion, BoardObserved, UserMoved, GameStatus, SessionStarted, SessionEnded,
+        FaceEmotion, BoardObserved, BoardVerdict, UserMoved, GameStatus, SessionStarted, SessionEnded,
         GameStarted, StepStarted, RobotAction, ActionProposed, Transition, DriverStatus, Fault,
         BusStats, ArmStatus, ShownFace, ExternalMarker, ShowFace, SetDifficulty, ArmMove, Abort,
         SessionControl, OperatorDecision, SetWizardMode, ConsoleAction,

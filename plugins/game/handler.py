@@ -7,9 +7,16 @@ and the current level, and talks to the rest of the system only through events:
   (clamped to the ladder). Black moves first (or the side to move of ``start_fen``);
   ``robot_first`` must agree with the colours (a warning ``Fault`` otherwise, and the colours
   win). The initial ``GameStatus`` follows.
-* ``UserMoved`` — validated against the legal moves of the current position. Illegal, out of
-  turn, for another game or while a robot move is pending: ``Fault(code="illegal_move")`` and
-  nothing changes. Legal: applied, then ``GameStatus``.
+* ``BoardObserved`` — game control alone owns the rules: on the user's turn (no robot move
+  pending) a stable reading is matched against the legal moves of the confirmed position and
+  judged in a ``BoardVerdict`` (``legal`` / ``illegal`` / ``unchanged``). A legal one is then
+  played: ``UserMoved`` (move, FEN before and after), then ``GameStatus``. The session reacts to
+  the verdict (a ``board_mismatch`` for ``illegal``) and never re-derives moves itself.
+* ``UserMoved`` from another source (an operator, a test) — validated against the legal moves
+  of the current position. Illegal, out of turn, for another game or while a robot move is
+  pending: ``Fault(code="illegal_move")`` and nothing changes. Legal: applied, then
+  ``GameStatus``; a ``fen_before`` other than the game's is a warning ``fen_mismatch`` (the move
+  is applied: the game's position wins). Game control's own ``UserMoved`` is not re-read.
 * ``SetDifficulty`` — harder +1, easier -1, constant 0, clamped (a level change alone emits
   no ``GameStatus``; the next one carries it). Then, if it is the robot's
   turn, the move at the current level is chosen within its budget (off the loop through
@@ -50,6 +57,8 @@ from emobot.events import (
     ArmMove,
     ArmStatus,
     ArmStep,
+    BoardObserved,
+    BoardVerdict,
     Event,
     Fault,
     GameStarted,
@@ -131,12 +140,13 @@ class GameControl(Component):
     Config: ClassVar[type[PluginConfig]] = GameControlConfig
     consumes: ClassVar[tuple[type[Event], ...]] = (
         GameStarted,
+        BoardObserved,
         UserMoved,
         SetDifficulty,
         ArmStatus,
         Abort,
     )
-    emits: ClassVar[tuple[type[Event], ...]] = (GameStatus, ArmMove, Fault)
+    emits: ClassVar[tuple[type[Event], ...]] = (GameStatus, BoardVerdict, UserMoved, ArmMove, Fault)
     overflow = "never"
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
@@ -155,6 +165,8 @@ class GameControl(Component):
         self.last_captured = 0
         self._engine = Engine()
         self._rng = random.Random(ctx.seed)
+        #: the id of the last UserMoved this handler emitted itself (already played)
+        self._own_move_id: str | None = None
 
     # ------------------------------------------------------------------ state helpers
 
@@ -225,8 +237,11 @@ class GameControl(Component):
     async def handle(self, event: Event) -> None:
         if isinstance(event, GameStarted):
             self._start(event)
+        elif isinstance(event, BoardObserved):
+            self._board(event)
         elif isinstance(event, UserMoved):
-            self._user_moved(event)
+            if event.event_id != self._own_move_id:  # our own is played already
+                self._user_moved(event)
         elif isinstance(event, SetDifficulty):
             await self._set_difficulty(event)
         elif isinstance(event, ArmStatus):
@@ -269,6 +284,33 @@ class GameControl(Component):
             )
         self._status(event)
 
+    def _board(self, obs: BoardObserved) -> None:
+        """Judge a stable reading (see the module docstring); play it when it is a legal move."""
+        game = self.game
+        if game is None or not self._active() or self._turn() != "user" or self.pending:
+            return
+        before = game.position
+        fen = before.fen()
+        if obs.pieces == before.pieces():
+            self.ctx.emit(BoardVerdict, cause_id=obs.event_id, game_id=self.game_id,
+                          verdict="unchanged", pieces=obs.pieces, fen=fen)
+            return
+        # Two moves can only match if they end identically (same captures): take the first.
+        move = next((m for m in before.legal_moves() if before.apply(m).pieces() == obs.pieces),
+                    None)
+        if move is None:
+            self.ctx.emit(BoardVerdict, cause_id=obs.event_id, game_id=self.game_id,
+                          verdict="illegal", pieces=obs.pieces, fen=fen)
+            return
+        verdict = self.ctx.emit(BoardVerdict, cause_id=obs.event_id, game_id=self.game_id,
+                                verdict="legal", pieces=obs.pieces, fen=fen, move=str(move))
+        game.play(move)
+        moved = self.ctx.emit(UserMoved, cause_id=verdict.event_id, game_id=self.game_id,
+                              move=str(move), fen_before=fen, fen_after=game.position.fen())
+        self._own_move_id = moved.event_id
+        self._moved(move, "user")
+        self._status(moved)
+
     def _user_moved(self, event: UserMoved) -> None:
         game = self.game
         if game is None:
@@ -294,20 +336,11 @@ class GameControl(Component):
         except NotationError as err:
             self._fault(event, "illegal_move", f"user move rejected: {err}")
             return
-        before = game.position
-        after = before.apply(move)
-        if event.fen_before and event.fen_before != before.fen():
+        if event.fen_before and event.fen_before != (fen := game.position.fen()):
             self._fault(
                 event,
                 "fen_mismatch",
-                f"UserMoved.fen_before {event.fen_before} differs from the game {before.fen()}",
-                severity="warning",
-            )
-        elif event.fen_after and event.fen_after != after.fen():
-            self._fault(
-                event,
-                "fen_mismatch",
-                f"UserMoved.fen_after {event.fen_after} differs from {after.fen()}",
+                f"UserMoved.fen_before {event.fen_before} differs from the game {fen}",
                 severity="warning",
             )
         game.play(move)

@@ -7,9 +7,9 @@ Sessions and games
     ``first_move`` (the user plays Black when moving first: Black always moves first).
 
 User moves
-    On the user's turn, a stable arm-camera reading (``BoardObserved``) that differs from the
-    confirmed position is matched against the user's legal moves; exactly one match becomes
-    ``UserMoved``. A reading that matches no legal move is a ``Fault(code="board_mismatch")``:
+    Game control owns the rules: it judges every stable arm-camera reading on the user's turn
+    (``BoardVerdict``) and plays a legal one (``UserMoved``, ``GameStatus``). The session only
+    reacts to the verdict: ``illegal`` is a ``Fault(code="board_mismatch")`` (once per reading):
     the robot shows neutral, asks for the board to be checked, and never acts on it.
 
 Decision points
@@ -34,11 +34,10 @@ from typing import ClassVar, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from emobot import belief, spaces
-from emobot.checkers import Position
 from emobot.events import (
     Abort,
     ArousalState,
-    BoardObserved,
+    BoardVerdict,
     Event,
     FaceEmotion,
     FaceLabel,
@@ -53,7 +52,6 @@ from emobot.events import (
     ShowFace,
     StepStarted,
     Transition,
-    UserMoved,
 )
 from emobot.plugin import Component, Context, PluginConfig
 
@@ -127,15 +125,15 @@ class _Window:
 
 
 class SessionMachine(Component):
-    """Sessions, games, user-move acceptance and decision points."""
+    """Sessions, games, board-mismatch reports and decision points."""
 
     Config: ClassVar[type[PluginConfig]] = SessionConfig
     consumes: ClassVar[tuple[type[Event], ...]] = (
-        SessionControl, Abort, GameStatus, BoardObserved, FaceEmotion, ScrPeak, ArousalState,
+        SessionControl, Abort, GameStatus, BoardVerdict, FaceEmotion, ScrPeak, ArousalState,
         RobotAction,
     )
     emits: ClassVar[tuple[type[Event], ...]] = (
-        SessionStarted, SessionEnded, GameStarted, UserMoved, StepStarted, Transition, Fault,
+        SessionStarted, SessionEnded, GameStarted, StepStarted, Transition, Fault,
         ShowFace,
     )
     queue_size = 4096
@@ -191,8 +189,8 @@ class SessionMachine(Component):
                 self._end_session("aborted")
             case GameStatus():
                 self._on_status(event)
-            case BoardObserved():
-                self._on_board(event)
+            case BoardVerdict():
+                self._on_verdict(event)
             case RobotAction():
                 if self.game and self.game.step and event.step == self.game.step.index:
                     self.game.step.action = event
@@ -351,30 +349,22 @@ class SessionMachine(Component):
 
     # ------------------------------------------------------------------ board readings
 
-    def _on_board(self, obs: BoardObserved) -> None:
+    def _on_verdict(self, verdict: BoardVerdict) -> None:
+        """Game control's judgement of a reading: a mismatch is reported once per reading."""
         g = self.game
-        if g is None or g.status is None or g.status.over or g.status.turn != "user":
+        if g is None or verdict.game_id != g.game_id:
             return
-        pos = Position.from_fen(g.status.fen)
-        if obs.pieces == pos.pieces():
+        if verdict.verdict != "illegal":
             self._mismatched = None
             return
-        matches = [m for m in pos.legal_moves() if pos.apply(m).pieces() == obs.pieces]
-        if len(matches) >= 1:
-            move = matches[0]  # two moves can only match if they end identically (same captures)
-            after = pos.apply(move)
-            self._mismatched = None
-            self.ctx.emit(UserMoved, game_id=g.game_id, move=str(move), fen_before=pos.fen(),
-                          fen_after=after.fen(), cause_id=obs.event_id)
-            return
-        if self._mismatched == obs.pieces:
+        if self._mismatched == verdict.pieces:
             return  # already reported this reading
-        self._mismatched = obs.pieces
+        self._mismatched = verdict.pieces
         self.ctx.emit(Fault, code="board_mismatch", severity="warning", component="session",
-                      message=f"board reading matches no legal move from {pos.fen()}",
-                      cause_id=obs.event_id)
+                      message=f"board reading matches no legal move from {verdict.fen}",
+                      cause_id=verdict.event_id)
         self.ctx.emit(ShowFace, face="neutral", message=self.cfg.mismatch_message,
-                      cause_id=obs.event_id)
+                      cause_id=verdict.event_id)
 
     async def safe_stop(self) -> None:
         if self._next_game is not None:

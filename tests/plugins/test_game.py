@@ -16,6 +16,8 @@ from emobot.events import (
     ArmMove,
     ArmStatus,
     ArmStep,
+    BoardObserved,
+    BoardVerdict,
     Fault,
     GameStarted,
     GameStatus,
@@ -50,6 +52,9 @@ class Harness:
 
     async def user(self, move: str, game_id: int = 1) -> None:
         await self.send(UserMoved, game_id=game_id, move=move, fen_before="", fen_after="")
+
+    async def board(self, pieces: str) -> None:
+        await self.send(BoardObserved, pieces=pieces, confidence=(0.99,) * 32)
 
     async def difficulty(self, change: str = "constant") -> None:
         await self.send(SetDifficulty, change=change)
@@ -391,5 +396,72 @@ def test_max_plies_adjudicates_by_material(fen: str, result: str) -> None:
         await h.difficulty()
         st = h.status()
         assert st.ply == 2 and st.over and st.result == result and st.reason == "max_plies"
+
+    virtual(main)
+
+
+def test_a_stable_reading_is_judged_and_a_legal_one_played() -> None:
+    """Game control owns the rules: unchanged, legal (played: UserMoved, GameStatus) and
+    illegal readings get a BoardVerdict; the robot's turn gets none."""
+
+    async def main(clock: Clock) -> None:
+        h = Harness(clock)
+        await h.start()
+        start = Position.initial()
+        await h.board(start.pieces())
+        assert [v.verdict for v in h.probe.of(BoardVerdict)] == ["unchanged"]
+        assert h.probe.of(UserMoved)[1:] == [] and h.status().ply == 0
+        after = start.play("11-15")
+        await h.board(after.pieces())
+        v = h.probe.of(BoardVerdict)[-1]
+        obs = h.probe.of(BoardObserved)[-1]
+        assert (v.verdict, v.move, v.fen, v.cause_id) == ("legal", "11-15", start.fen(),
+                                                          obs.event_id)
+        moved = [m for m in h.probe.of(UserMoved) if m.source == h.ctx.source]
+        assert len(moved) == 1 and moved[0].cause_id == v.event_id
+        assert (moved[0].move, moved[0].fen_before, moved[0].fen_after) == (
+            "11-15", start.fen(), after.fen())
+        st = h.status()
+        assert st.ply == 1 and st.turn == "robot" and st.fen == after.fen()
+        assert st.cause_id == moved[0].event_id
+        # game control's own UserMoved, fed back as the runtime would, is not played twice
+        await h.game.handle(moved[0])
+        assert h.status().ply == 1 and h.faults("illegal_move") == []
+        # the robot's turn: readings are not judged
+        n = len(h.probe.of(BoardVerdict))
+        await h.board(start.pieces())
+        assert len(h.probe.of(BoardVerdict)) == n
+
+    virtual(main)
+
+
+def test_a_reading_no_legal_move_explains_is_illegal_and_changes_nothing() -> None:
+    async def main(clock: Clock) -> None:
+        h = Harness(clock)
+        await h.start()
+        bad = list(Position.initial().pieces())
+        bad[8], bad[16] = ".", "b"
+        bad[9], bad[17] = ".", "b"
+        await h.board("".join(bad))
+        v = h.probe.of(BoardVerdict)[-1]
+        assert (v.verdict, v.move, v.pieces) == ("illegal", None, "".join(bad))
+        assert h.status().ply == 0 and h.probe.of(UserMoved) == []
+
+    virtual(main)
+
+
+def test_a_capture_reading_is_played_with_its_captures() -> None:
+    """A jump seen on the board is matched (captured piece gone) and played."""
+
+    async def main(clock: Clock) -> None:
+        fen = "B:W6,30:B1"
+        h = Harness(clock, start_fen=fen)
+        await h.start()
+        pos = Position.from_fen(fen)
+        (jump,) = pos.legal_moves()
+        await h.board(pos.apply(jump).pieces())
+        v = h.probe.of(BoardVerdict)[-1]
+        assert v.verdict == "legal" and v.move == str(jump) and "x" in v.move
+        assert h.status().robot_pieces == 1 and h.status().ply == 1
 
     virtual(main)

@@ -10,6 +10,7 @@ from emobot import spaces
 from emobot.checkers import Position
 from emobot.events import (
     BoardObserved,
+    BoardVerdict,
     FaceEmotion,
     Fault,
     GameStarted,
@@ -37,10 +38,6 @@ def status(ctx, *, ply, turn, fen=START.fen(), score=0.0, over=False, result=Non
     return ctx.make(GameStatus, game_id=game_id, fen=fen, turn=turn, user_color="black",
                     user_pieces=12, robot_pieces=12, score=score, situation=spaces.situation(score),
                     level=level, ply=ply, over=over, result=result, last_mover=last_mover)
-
-
-def board(ctx, pieces):
-    return ctx.make(BoardObserved, pieces=pieces, confidence=(0.99,) * 32)
 
 
 def face(ctx, label, seq=0):
@@ -73,41 +70,43 @@ async def test_session_start_opens_the_first_game(machine):
     assert game.user_color == "black" and not game.robot_first and game.level == 3
 
 
-async def test_a_stable_board_matching_one_legal_move_becomes_user_moved(machine):
-    m, ctx, probe = machine
-    await m.handle(ctx.make(SessionControl, action="set_subject", subject="S01"))
-    await m.handle(status(ctx, ply=0, turn="user"))
-    await m.handle(board(ctx, START.pieces()))  # unchanged: nothing
-    assert probe.of(UserMoved) == []
-    after = START.play("11-15")
-    obs = board(ctx, after.pieces())
-    await m.handle(obs)
-    moved = probe.of(UserMoved)
-    assert len(moved) == 1 and moved[0].move == "11-15" and moved[0].cause_id == obs.event_id
-    assert moved[0].fen_after == after.fen()
+def verdict(ctx, verdict, pieces, *, game_id=0, move=None):
+    return ctx.make(BoardVerdict, game_id=game_id, verdict=verdict, pieces=pieces,
+                    fen=START.fen(), move=move)
 
 
-async def test_a_board_matching_no_legal_move_is_a_fault_and_never_a_move(machine):
+async def test_an_illegal_verdict_is_a_fault_and_never_a_move(machine):
+    """The session reports game control's ``illegal`` verdict once per reading; it never
+    matches moves itself (it emits no UserMoved, consumes no BoardObserved)."""
     m, ctx, probe = machine
+    assert BoardObserved not in SessionMachine.consumes
+    assert UserMoved not in SessionMachine.emits
     await m.handle(ctx.make(SessionControl, action="set_subject", subject="S01"))
     await m.handle(status(ctx, ply=0, turn="user"))
     bad = list(START.pieces())
-    bad[8], bad[16] = ".", "b"  # a man jumped two rows
-    bad[9], bad[17] = ".", "b"  # and another one: no single legal move does this
+    bad[8], bad[16] = ".", "b"
+    bad[9], bad[17] = ".", "b"
+    bad = "".join(bad)
     for _ in range(3):
-        await m.handle(board(ctx, "".join(bad)))
+        await m.handle(verdict(ctx, "illegal", bad))
     faults = probe.of(Fault)
     assert [f.code for f in faults] == ["board_mismatch"]  # reported once per reading
+    assert START.fen() in faults[0].message
     assert probe.of(ShowFace)[0].face == "neutral"
-    assert probe.of(UserMoved) == [] and probe.of(StepStarted) == []
+    assert probe.of(StepStarted) == []
+    # the board was put right (unchanged), then the same wrong reading again: reported again
+    await m.handle(verdict(ctx, "unchanged", START.pieces()))
+    await m.handle(verdict(ctx, "illegal", bad))
+    assert [f.code for f in probe.of(Fault)] == ["board_mismatch"] * 2
 
 
-async def test_board_readings_on_the_robots_turn_are_ignored(machine):
+async def test_verdicts_for_another_game_or_legal_ones_make_no_fault(machine):
     m, ctx, probe = machine
     await m.handle(ctx.make(SessionControl, action="set_subject", subject="S01"))
-    await m.handle(status(ctx, ply=1, turn="robot", fen=START.play("11-15").fen(), last_mover="user"))
-    await m.handle(board(ctx, START.pieces()))
-    assert probe.of(UserMoved) == [] and probe.of(Fault) == []
+    await m.handle(status(ctx, ply=0, turn="user"))
+    await m.handle(verdict(ctx, "illegal", "." * 32, game_id=5))
+    await m.handle(verdict(ctx, "legal", START.play("11-15").pieces(), move="11-15"))
+    assert probe.of(Fault) == [] and probe.of(ShowFace) == []
 
 
 async def test_decision_points_state_reward_and_terminal_transition(machine):
