@@ -28,53 +28,37 @@ import asyncio
 import functools
 import json
 import os
-import shutil
-import tempfile
-import threading
 import time
-from collections.abc import Awaitable, Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Any
 
+from emobot.checks import (
+    Check,
+    DoctorContext,
+    Outcome,
+    Status,
+    check_file,
+    check_onnx_model,
+    check_writable_dir,
+    describe_error,
+    fail,
+    in_daemon_thread,
+    ok,
+    skip,
+)
 from emobot.config import ComponentSpec, LoadedConfig
 from emobot.errors import EmobotError
 
-Status = Literal["OK", "FAIL", "SKIP"]
-T = TypeVar("T")
+__all__ = [
+    "Check", "CheckResult", "DoctorContext", "Outcome", "Status", "build_checks",
+    "check_file", "check_onnx_model", "check_plugin", "check_writable_dir", "clock_checks",
+    "component_checks", "describe_error", "fail", "format_table", "in_daemon_thread", "ok",
+    "plugin_checks", "recording_check", "results_as_json", "run_checks", "skip",
+]  # fmt: skip
 
 
-
-@dataclass(frozen=True)
-class Outcome:
-    """What one check found: its status, a one-line detail, and how to fix a failure."""
-
-    status: Status
-    detail: str
-    fix: str = ""
-
-
-def ok(detail: str) -> Outcome:
-    return Outcome("OK", detail)
-
-
-def fail(detail: str, fix: str) -> Outcome:
-    return Outcome("FAIL", detail, fix)
-
-
-def skip(detail: str) -> Outcome:
-    return Outcome("SKIP", detail)
-
-
-@dataclass(frozen=True)
-class Check:
-    """One check: a name (``kind where``), what it targets, and the coroutine that runs it."""
-
-    name: str
-    target: str
-    probe: Callable[[], Awaitable[Outcome]]
-    #: the probe applies it to its device I/O; run_checks adds slack and enforces it
-    timeout_s: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -85,42 +69,6 @@ class CheckResult:
     detail: str
     fix: str
     duration_s: float
-
-
-# ---------------------------------------------------------------------------- helpers
-
-
-def in_daemon_thread(fn: Callable[[], T]) -> asyncio.Future[T]:
-    """Run blocking ``fn`` in a daemon thread. A hung driver call (a camera that never answers)
-    then cannot keep the process alive the way a pool thread would at interpreter exit."""
-    loop = asyncio.get_running_loop()
-    fut: asyncio.Future[T] = loop.create_future()
-
-    def work() -> None:
-        try:
-            result = fn()
-        except BaseException as err:
-            loop.call_soon_threadsafe(_settle, fut, None, err)
-        else:
-            loop.call_soon_threadsafe(_settle, fut, result, None)
-
-    threading.Thread(target=work, name="doctor-blocking", daemon=True).start()
-    return fut
-
-
-def _settle(fut: asyncio.Future[T], result: T | None, err: BaseException | None) -> None:
-    if fut.done():
-        return  # the awaiting check already timed out
-    if err is not None:
-        fut.set_exception(err)
-    else:
-        fut.set_result(result)  # type: ignore[arg-type]
-
-
-def describe_error(err: BaseException) -> str:
-    """``Type: message`` (or just the type) for a check's detail line."""
-    text = str(err)
-    return f"{type(err).__name__}: {text}" if text else type(err).__name__
 
 
 # ---------------------------------------------------------------------------- checks
@@ -144,87 +92,7 @@ async def check_plugin(spec: ComponentSpec, loaded: LoadedConfig) -> Outcome:
     return ok(f"{spec.plugin} ({cls.__module__}.{cls.__name__}) accepts [{spec.where}]")
 
 
-async def check_onnx_model(path: Path, fix: str) -> Outcome:
-    """``path`` exists and onnxruntime can load it."""
-    if not path.is_file():
-        return fail(f"{path} not found", fix)
-
-    def load() -> str:
-        import onnxruntime as ort
-
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        inp = sess.get_inputs()[0]
-        return f"input {inp.name} {list(inp.shape)}"
-
-    try:
-        info = await in_daemon_thread(load)
-    except Exception as err:  # onnxruntime raises its own Fail/InvalidGraph classes
-        return fail(f"{path} does not load: {describe_error(err)}".splitlines()[0], fix)
-    return ok(f"{path} loads ({info})")
-
-
-async def check_file(path: Path, fix: str) -> Outcome:
-    if path.is_file():
-        return ok(f"{path} present ({path.stat().st_size} bytes)")
-    return fail(f"{path} not found", fix)
-
-
-async def check_writable_dir(path: Path) -> Outcome:
-    """``path`` (or the nearest existing parent, which the recorder would create it in) is a
-    writable folder; reports the free space."""
-    probe = path
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    if not probe.is_dir():
-        return fail(f"{probe} is not a folder", f"point [recording] dir somewhere else than {path}")
-    try:
-        with tempfile.NamedTemporaryFile(dir=probe, prefix=".emobot-doctor-"):
-            pass
-    except OSError as err:
-        return fail(
-            f"{probe} is not writable: {describe_error(err)}",
-            "run as the user that owns it, or use the service's StateDirectory "
-            "(EMOBOT__RECORDING__DIR=/var/lib/emobot/recordings)",
-        )
-    free_gb = shutil.disk_usage(probe).free / 1e9
-    where = str(path) if probe == path else f"{path} (would be created in {probe})"
-    if free_gb < 1.0:
-        return fail(
-            f"{where} writable but only {free_gb:.2f} GB free", "free disk space before a session"
-        )
-    return ok(f"{where} writable, {free_gb:.1f} GB free")
-
-
 # ---------------------------------------------------------------------------- building
-
-
-@dataclass(frozen=True)
-class DoctorContext:
-    """What a component's :meth:`~emobot.plugin.Component.doctor_checks` gets: its section, its
-    validated config (``None`` when the section does not validate: the plugin check reports
-    why), the device timeout, the environment and test seams (``options``, e.g. a BLE backend)."""
-
-    spec: ComponentSpec
-    config: Any | None
-    timeout_s: float
-    environ: Mapping[str, str]
-    options: Mapping[str, Any] = field(default_factory=dict)
-
-    @property
-    def where(self) -> str:
-        return self.spec.where
-
-    def check(
-        self, kind: str, target: str, probe: Callable[[], Awaitable[Outcome]], *, device: bool
-    ) -> Check:
-        """A check named ``<kind> <where>``. Device checks get the device timeout; file checks
-        (model loading) at least 10 s whatever it is."""
-        timeout = self.timeout_s if device else max(self.timeout_s, 10.0)
-        return Check(f"{kind} {self.where}", target, probe, timeout)
-
-    def invalid(self, kind: str) -> Check:
-        """The SKIP row for a device check whose config did not validate."""
-        return self.check(kind, "?", _skip_invalid, device=False)
 
 
 def build_checks(
@@ -351,11 +219,6 @@ def _validated(cls: type[Any] | None, spec: ComponentSpec) -> Any | None:
 
 async def _skip(why: str) -> Outcome:
     return skip(why)
-
-
-async def _skip_invalid() -> Outcome:
-    return skip("its config is invalid (see the plugin check)")
-
 
 
 # ---------------------------------------------------------------------------- running

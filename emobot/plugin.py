@@ -48,7 +48,7 @@ from emobot.events import Event
 from emobot.retry import Backoff, derive_rng
 
 if TYPE_CHECKING:
-    from emobot.doctor import Check, DoctorContext
+    from emobot.checks import Check, DoctorContext
 
 Group = Literal["emobot.drivers", "emobot.handlers", "emobot.policies"]
 GROUPS: tuple[Group, ...] = ("emobot.drivers", "emobot.handlers", "emobot.policies")

@@ -56,8 +56,8 @@ are absolute, so repeating one is safe); a second loss fails the plan.
 from __future__ import annotations
 
 import asyncio
-import functools
 import contextlib
+import functools
 from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
@@ -80,8 +80,8 @@ from drivers.ros.client import (
     ServiceTimeout,
 )
 from drivers.ros.doctor import check_rosbridge
+from emobot.checks import Check, DoctorContext
 from emobot.display import render_face
-from emobot.doctor import Check, DoctorContext
 from emobot.events import (
     Abort,
     ArmMove,

@@ -23,6 +23,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from emobot.checkers.squares import square_cell
 from emobot.events import ArmStep
 
 _Metres = Annotated[float, Field(ge=-10, le=10)]  # Baxter reaches ~1.2 m; 10 m is a typo
@@ -82,12 +83,9 @@ class OutsideWorkspace(ValueError):
 
 
 def square_rc(square: int) -> tuple[int, int]:
-    """(row, column) of a playable square 1..32 in the board frame."""
-    if not 1 <= square <= 32:
-        raise ValueError(f"square must be 1..32, got {square}")
-    row = (square - 1) // 4
-    col = 2 * ((square - 1) % 4) + (1 if row % 2 == 0 else 0)
-    return row, col
+    """(row, column) of a playable square 1..32 in the board frame
+    (:func:`emobot.checkers.squares.square_cell`, the one square geometry)."""
+    return square_cell(square)
 
 
 def board_to_base(calib: BoardCalibration, bx: float, by: float, height: float) -> Vec3:

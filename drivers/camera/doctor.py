@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from emobot.doctor import Outcome, fail, in_daemon_thread, ok
+from emobot.checks import Outcome, fail, in_daemon_thread, ok
 
 
 async def check_camera(source: int | str, api: str = "any") -> Outcome:

@@ -28,9 +28,9 @@ that ignore the request) are resized so consumers get the configured size.
 from __future__ import annotations
 
 import asyncio
-import functools
 import collections
 import contextlib
+import functools
 import os
 import threading
 import time
@@ -42,7 +42,7 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from drivers.camera.doctor import check_camera
-from emobot.doctor import Check, DoctorContext
+from emobot.checks import Check, DoctorContext
 from emobot.errors import DeviceUnavailable, QueueFull
 from emobot.events import DriverStatus, Event, Frame
 from emobot.plugin import Component, Context, PluginConfig

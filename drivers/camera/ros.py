@@ -32,7 +32,7 @@ from pydantic import Field
 from drivers.ros import protocol
 from drivers.ros.client import RosbridgeClient
 from drivers.ros.doctor import check_rosbridge
-from emobot.doctor import Check, DoctorContext
+from emobot.checks import Check, DoctorContext
 from emobot.events import DriverStatus, Frame
 from emobot.plugin import Component, Context, PluginConfig
 

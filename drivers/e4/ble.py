@@ -58,7 +58,7 @@ from drivers.e4.driver import E4Driver, Packet, PacketSink
 from drivers.e4.guard import implausible
 from drivers.e4.protocol import RATE_HZ, ProtocolError
 from drivers.e4.timing import PacketCounter, StreamClock
-from emobot.doctor import Check, DoctorContext
+from emobot.checks import Check, DoctorContext
 from emobot.errors import DeviceUnavailable
 from emobot.plugin import PluginConfig
 from emobot.retry import Backoff

@@ -11,7 +11,7 @@ import asyncio
 import contextlib
 from typing import Any
 
-from emobot.doctor import Outcome, describe_error, fail, ok
+from emobot.checks import Outcome, describe_error, fail, ok
 
 
 async def check_ble(

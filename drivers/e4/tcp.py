@@ -35,8 +35,8 @@ cannot grow memory.
 from __future__ import annotations
 
 import asyncio
-import functools
 import contextlib
+import functools
 from collections import deque
 from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
@@ -49,7 +49,7 @@ from drivers.e4.config import E4LinkConfig
 from drivers.e4.doctor import check_e4_server
 from drivers.e4.driver import E4Driver, Packet, PacketSink
 from drivers.e4.guard import implausible
-from emobot.doctor import Check, DoctorContext
+from emobot.checks import Check, DoctorContext
 from emobot.errors import DeviceUnavailable
 from emobot.plugin import PluginConfig
 from emobot.retry import Backoff

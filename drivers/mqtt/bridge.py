@@ -34,13 +34,13 @@ Topics, payloads and a broker set-up: drivers/mqtt/README.md.
 from __future__ import annotations
 
 import asyncio
-import functools
 import contextlib
+import functools
 import socket
 import ssl
 import traceback
-from pathlib import Path
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import aiomqtt
@@ -60,7 +60,7 @@ from drivers.mqtt.protocol import (
     parse_command,
     status_topic,
 )
-from emobot.doctor import Check, DoctorContext
+from emobot.checks import Check, DoctorContext
 from emobot.errors import QueueFull
 from emobot.events import EVENT_TYPES, Abort, DriverStatus, Event, Fault, SessionControl, to_json
 from emobot.plugin import Component, Context, PluginConfig

@@ -10,7 +10,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from emobot.doctor import Outcome, describe_error, fail, ok
+from emobot.checks import Outcome, describe_error, fail, ok
 
 
 async def check_broker(section: Mapping[str, Any], timeout_s: float) -> Outcome:

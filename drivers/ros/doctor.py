@@ -7,7 +7,7 @@ import asyncio
 import contextlib
 import json
 
-from emobot.doctor import Outcome, describe_error, fail, ok
+from emobot.checks import Outcome, describe_error, fail, ok
 from emobot.errors import EmobotError
 
 _ESTOP = {0: "released", 1: "PRESSED", 2: "unknown", 3: "released"}

@@ -39,7 +39,8 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import Field
 
-from emobot.checkers import Position
+from drivers.sim.user import SubjectParams, UserModel, jitter
+from emobot.checkers import Position, squares
 from emobot.checkers.levels import choose_move
 from emobot.events import (
     Abort,
@@ -64,9 +65,7 @@ from emobot.perception.board_render import BoardLook, render_board
 from emobot.perception.eda_synth import EdaStream
 from emobot.plugin import Component, Context, PluginConfig
 
-from drivers.sim.user import SubjectParams, UserModel, jitter
-
-START_PIECES = "b" * 12 + "." * 8 + "w" * 12
+START_PIECES = squares.START_PIECES
 #: rendered scenes kept per subject (a static scene's frames come one after another)
 _SCENE_CACHE = 4
 

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 from typing import Final
 
+from emobot.checkers.squares import cell_square, square_cell
+
 FULL: Final = 0xFFFFFFFF
 #: the far rows: Black crowns on 29..32, White on 1..4
 BLACK_CROWN_ROW: Final = 0xF0000000
@@ -34,14 +36,12 @@ _DIRS: Final = ((1, -1), (1, 1), (-1, -1), (-1, 1))
 
 
 def _coords(i: int) -> tuple[int, int]:
-    r, k = divmod(i, 4)
-    return r, 2 * k + (1 if r % 2 == 0 else 0)
+    return square_cell(i + 1)
 
 
 def _index(r: int, c: int) -> int | None:
-    if 0 <= r < 8 and 0 <= c < 8 and (r + c) % 2 == 1:
-        return r * 4 + c // 2
-    return None
+    s = cell_square(r, c)
+    return None if s is None else s - 1
 
 
 def _neighbour(i: int, d: tuple[int, int]) -> int | None:

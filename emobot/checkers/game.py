@@ -64,17 +64,6 @@ class Game:
     def from_fen(cls, fen: str, *, rules: DrawRules | None = None) -> Game:
         return cls(Position.from_fen(fen), rules=rules)
 
-    @classmethod
-    def from_pdn(cls, text: str, *, rules: DrawRules | None = None) -> Game:
-        from emobot.checkers.notation import parse_pdn
-
-        return parse_pdn(text, rules)
-
-    def to_pdn(self) -> str:
-        from emobot.checkers.notation import to_pdn
-
-        return to_pdn(self)
-
     @property
     def position(self) -> Position:
         return self.positions[-1]

@@ -1,8 +1,5 @@
-"""FEN and PDN for American checkers.
-
-FEN: ``<side>:W<white squares>:B<black squares>``, e.g. ``B:W21,22:BK1,5`` — side to move
-``B`` or ``W``, kings prefixed with ``K``, ranges such as ``1-12`` accepted on input, the two
-colour fields in either order, an optional trailing ``.``.
+"""PDN for American checkers (FEN lives in :mod:`emobot.checkers.position`; its names are
+re-exported here).
 
 PDN: ``[Tag "value"]`` pairs, then movetext ``1. 11-15 23-19 2. 8-11 ...`` and a result
 (``1-0`` Black won, ``0-1`` White won, ``1/2-1/2`` draw, ``*`` unfinished; the draughts forms
@@ -15,106 +12,21 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from typing import TYPE_CHECKING
 
-from emobot.checkers import board as bb
-from emobot.checkers.position import NotationError, Position
+from emobot.checkers.game import DrawRules, Game
+from emobot.checkers.position import (
+    START_FEN,
+    NotationError,
+    Position,
+    parse_fen,
+    read_fen,
+    to_fen,
+)
 
-if TYPE_CHECKING:
-    from emobot.checkers.game import DrawRules, Game
-
-START_FEN = "B:W21,22,23,24,25,26,27,28,29,30,31,32:B1,2,3,4,5,6,7,8,9,10,11,12"
-
-
-def _parse_field(field: str, fen: str) -> tuple[int, int]:
-    """Pieces of one colour field (without its colour letter): (all bits, king bits)."""
-    pieces = kings = 0
-    if not field:
-        return 0, 0
-    for item in field.split(","):
-        token = item.strip().upper()
-        if not token:
-            continue
-        king = token.startswith("K")
-        if king:
-            token = token[1:]
-        try:
-            if "-" in token:
-                lo_s, hi_s = token.split("-", 1)
-                lo, hi = int(lo_s), int(hi_s)
-                squares = range(lo, hi + 1)
-                if lo > hi:
-                    raise ValueError
-            else:
-                squares = range(int(token), int(token) + 1)
-        except ValueError:
-            raise NotationError(f"FEN {fen!r}: cannot read square {item.strip()!r}") from None
-        for s in squares:
-            if not 1 <= s <= 32:
-                raise NotationError(f"FEN {fen!r}: square {s} is outside 1..32")
-            bit = 1 << (s - 1)
-            if pieces & bit:
-                raise NotationError(f"FEN {fen!r}: square {s} is listed twice")
-            pieces |= bit
-            if king:
-                kings |= bit
-    return pieces, kings
-
-
-def parse_fen(fen: str) -> Position:
-    """The position a FEN describes.
-
-    Raises:
-        NotationError: malformed text, a square outside 1..32 or listed twice, a square held by
-            both colours, more than 12 pieces of a colour, or an uncrowned man on its crown row.
-    """
-    text = fen.strip().rstrip(".").strip()
-    if text.startswith('"') and text.endswith('"'):
-        text = text[1:-1]
-    parts = [p.strip() for p in text.split(":")]
-    if len(parts) != 3 or parts[0].upper() not in ("B", "W"):
-        raise NotationError(
-            f"FEN {fen!r}: expected '<B|W>:W<squares>:B<squares>', e.g. 'B:W21,22:BK1,5'"
-        )
-    fields: dict[str, tuple[int, int]] = {}
-    for part in parts[1:]:
-        if not part or part[0].upper() not in ("B", "W"):
-            raise NotationError(f"FEN {fen!r}: field {part!r} must start with W or B")
-        color = part[0].upper()
-        if color in fields:
-            raise NotationError(f"FEN {fen!r}: colour {color} appears twice")
-        fields[color] = _parse_field(part[1:], fen)
-    black, bk = fields["B"]
-    white, wk = fields["W"]
-    both = black & white
-    if both:
-        raise NotationError(
-            f"FEN {fen!r}: square(s) {bb.squares(both)} hold both a black and a white piece"
-        )
-    for name, own in (("black", black), ("white", white)):
-        if own.bit_count() > 12:
-            raise NotationError(f"FEN {fen!r}: {name} has {own.bit_count()} pieces (max 12)")
-    bad = (black & ~bk & bb.BLACK_CROWN_ROW) | (white & ~wk & bb.WHITE_CROWN_ROW)
-    if bad:
-        raise NotationError(
-            f"FEN {fen!r}: uncrowned man on its crown row at square(s) {bb.squares(bad)}"
-        )
-    return Position(black, white, bk | wk, parts[0].upper() == "B")
-
-
-def _field(own: int, kings: int) -> str:
-    return ",".join(
-        ("K" if kings & (1 << (s - 1)) else "") + str(s) for s in bb.squares(own)
-    )
-
-
-def to_fen(position: Position) -> str:
-    """FEN of ``position``: side, White's field, Black's field (squares ascending)."""
-    side = "B" if position.black_to_move else "W"
-    return (
-        f"{side}:W{_field(position.white, position.kings)}"
-        f":B{_field(position.black, position.kings)}"
-    )
+__all__ = [
+    "START_FEN", "NotationError", "parse_fen", "parse_pdn", "read_fen", "result_token",
+    "split_games", "to_fen", "to_pdn",
+]  # fmt: skip
 
 
 # --------------------------------------------------------------------------- PDN
@@ -179,8 +91,6 @@ def parse_pdn(text: str, rules: DrawRules | None = None) -> Game:
         NotationError: no game, a malformed FEN tag, or a move that is unreadable or illegal
             (the message names the move number).
     """
-    from emobot.checkers.game import Game
-
     games = list(split_games(text))
     if not games:
         raise NotationError("PDN: no game found")

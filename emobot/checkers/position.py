@@ -1,4 +1,12 @@
-"""Positions and moves: the immutable public face of :mod:`emobot.checkers.board`."""
+"""Positions and moves: the immutable public face of :mod:`emobot.checkers.board`; FEN.
+
+FEN: ``<side>:W<white squares>:B<black squares>``, e.g. ``B:W21,22:BK1,5`` — side to move
+``B`` or ``W``, kings prefixed with ``K``, ranges such as ``1-12`` accepted on input, the two
+colour fields in either order, an optional trailing ``.``. :func:`parse_fen` reads it (with the
+rules' checks), :func:`to_fen` / :meth:`Position.fen` write it (through
+:func:`emobot.checkers.squares.pieces_to_fen`, the one FEN writer). PDN is in
+:mod:`emobot.checkers.notation`.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +14,7 @@ from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
 from emobot.checkers import board as bb
+from emobot.checkers import squares
 from emobot.errors import UserInputError
 
 Color = Literal["black", "white"]
@@ -93,15 +102,11 @@ class Position:
     @classmethod
     def from_fen(cls, fen: str) -> Position:
         """Parse a FEN such as ``B:W21,22:BK1,5`` (raises :class:`NotationError`)."""
-        from emobot.checkers.notation import parse_fen
-
         return parse_fen(fen)
 
     def fen(self) -> str:
         """This position as FEN (``B:W21,...:B1,...``, kings prefixed with ``K``)."""
-        from emobot.checkers.notation import to_fen
-
-        return to_fen(self)
+        return squares.pieces_to_fen(self.pieces(), "B" if self.black_to_move else "W")
 
     @property
     def turn(self) -> Color:
@@ -114,16 +119,7 @@ class Position:
 
     def pieces(self) -> str:
         """One character per square 1..32: ``.`` empty, ``b``/``B`` black man/king, ``w``/``W``."""
-        out = []
-        for i in range(32):
-            bit = 1 << i
-            if self.black & bit:
-                out.append("B" if self.kings & bit else "b")
-            elif self.white & bit:
-                out.append("W" if self.kings & bit else "w")
-            else:
-                out.append(".")
-        return "".join(out)
+        return squares.pieces_from_bits(self.black, self.white, self.kings)
 
     @classmethod
     def from_pieces(cls, pieces: str, black_to_move: bool = True) -> Position:
@@ -240,3 +236,102 @@ def _parse_squares(text: str) -> tuple[int, ...]:
     if len(squares) < 2 or any(not 1 <= s <= 32 for s in squares):
         raise NotationError(f"cannot read move {text!r}: need two or more squares in 1..32")
     return squares
+
+
+# --------------------------------------------------------------------------- FEN
+
+START_FEN = "B:W21,22,23,24,25,26,27,28,29,30,31,32:B1,2,3,4,5,6,7,8,9,10,11,12"
+
+
+def _parse_field(field: str, fen: str) -> tuple[int, int]:
+    """Pieces of one colour field (without its colour letter): (all bits, king bits)."""
+    pieces = kings = 0
+    if not field:
+        return 0, 0
+    for item in field.split(","):
+        token = item.strip().upper()
+        if not token:
+            continue
+        king = token.startswith("K")
+        if king:
+            token = token[1:]
+        try:
+            if "-" in token:
+                lo_s, hi_s = token.split("-", 1)
+                lo, hi = int(lo_s), int(hi_s)
+                squares = range(lo, hi + 1)
+                if lo > hi:
+                    raise ValueError
+            else:
+                squares = range(int(token), int(token) + 1)
+        except ValueError:
+            raise NotationError(f"FEN {fen!r}: cannot read square {item.strip()!r}") from None
+        for s in squares:
+            if not 1 <= s <= 32:
+                raise NotationError(f"FEN {fen!r}: square {s} is outside 1..32")
+            bit = 1 << (s - 1)
+            if pieces & bit:
+                raise NotationError(f"FEN {fen!r}: square {s} is listed twice")
+            pieces |= bit
+            if king:
+                kings |= bit
+    return pieces, kings
+
+
+def read_fen(fen: str) -> tuple[int, int, int, bool]:
+    """The bitboards of a FEN as written — ``(black, white, kings, black_to_move)`` — without
+    the rules' checks of :func:`parse_fen` (a layout photo may hold 13 pieces or a man on its
+    crown row).
+
+    Raises:
+        NotationError: malformed text, or a square outside 1..32 or listed twice.
+    """
+    text = fen.strip().rstrip(".").strip()
+    if text.startswith('"') and text.endswith('"'):
+        text = text[1:-1]
+    parts = [p.strip() for p in text.split(":")]
+    if len(parts) != 3 or parts[0].upper() not in ("B", "W"):
+        raise NotationError(
+            f"FEN {fen!r}: expected '<B|W>:W<squares>:B<squares>', e.g. 'B:W21,22:BK1,5'"
+        )
+    fields: dict[str, tuple[int, int]] = {}
+    for part in parts[1:]:
+        if not part or part[0].upper() not in ("B", "W"):
+            raise NotationError(f"FEN {fen!r}: field {part!r} must start with W or B")
+        color = part[0].upper()
+        if color in fields:
+            raise NotationError(f"FEN {fen!r}: colour {color} appears twice")
+        fields[color] = _parse_field(part[1:], fen)
+    black, bk = fields["B"]
+    white, wk = fields["W"]
+    return black, white, bk | wk, parts[0].upper() == "B"
+
+
+def parse_fen(fen: str) -> Position:
+    """The position a FEN describes.
+
+    Raises:
+        NotationError: malformed text, a square outside 1..32 or listed twice, a square held by
+            both colours, more than 12 pieces of a colour, or an uncrowned man on its crown row.
+    """
+    black, white, kings, black_to_move = read_fen(fen)
+    bk, wk = black & kings, white & kings
+    both = black & white
+    if both:
+        raise NotationError(
+            f"FEN {fen!r}: square(s) {bb.squares(both)} hold both a black and a white piece"
+        )
+    for name, own in (("black", black), ("white", white)):
+        if own.bit_count() > 12:
+            raise NotationError(f"FEN {fen!r}: {name} has {own.bit_count()} pieces (max 12)")
+    bad = (black & ~bk & bb.BLACK_CROWN_ROW) | (white & ~wk & bb.WHITE_CROWN_ROW)
+    if bad:
+        raise NotationError(
+            f"FEN {fen!r}: uncrowned man on its crown row at square(s) {bb.squares(bad)}"
+        )
+    return Position(black, white, kings, black_to_move)
+
+
+def to_fen(position: Position) -> str:
+    """FEN of ``position``: side, White's field, Black's field (squares ascending)."""
+    return position.fen()

@@ -34,16 +34,20 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from emobot.checkers.position import read_fen
+from emobot.checkers.squares import PIECE_CHARS as PIECE_CHARS
+from emobot.checkers.squares import SQUARE_CELLS as _SQUARE_CELLS
+from emobot.checkers.squares import START_PIECES as START_PIECES
+from emobot.checkers.squares import cell_square as cell_square
+from emobot.checkers.squares import pieces_from_bits, pieces_to_fen, validate_pieces
+from emobot.checkers.squares import square_cell as square_cell
 from emobot.errors import UserInputError
-
-if TYPE_CHECKING:
-    from emobot.perception.yolo import YoloDetector
 
 BGR = tuple[float, float, float]
 Method = Literal["aruco", "chessboard", "yolo"]
@@ -52,8 +56,8 @@ Edge = Literal["top", "bottom", "left", "right"]
 #: numbers in a learned piece look (mean BGR ratios of the centre, the emblem ring and the
 #: whole square)
 LOOK_SIZE = 9
-#: characters of ``BoardObserved.pieces``: empty, black man/king, white man/king
-PIECE_CHARS = ".bBwW"
+# Square geometry, the pieces string (``BoardObserved.pieces``: PIECE_CHARS) and FEN writing
+# are emobot.checkers.squares's, re-exported here for the reader's users.
 #: top-view resolution in pixels per square
 TOP_PX = 40
 
@@ -96,6 +100,20 @@ _LOOK_MIN_SEP = 6.0
 _LUMA = np.array([0.114, 0.587, 0.299], dtype=np.float32)
 
 
+class PieceDetector(Protocol):
+    """A detector of pieces in camera images that :class:`BoardReader` can use instead of its
+    colour classifier (``method = "yolo"``): :class:`emobot.perception.yolo.YoloDetector`
+    implements it, a lab may bring its own."""
+
+    def read_squares(self, bgr: np.ndarray, homography: np.ndarray, *,
+                     classes: tuple[str, ...], score_threshold: float,
+                     ) -> tuple[str, np.ndarray]:
+        """The 32-character pieces string and per-square confidence seen in ``bgr``, mapped
+        to squares through ``homography`` (board -> image); ``classes`` maps class ids to
+        piece characters; detections scoring under ``score_threshold`` only add doubt."""
+        ...
+
+
 class BoardImageError(UserInputError):
     """The image handed to the reader is not one it can read (empty, wrong dtype or shape)."""
 
@@ -107,72 +125,26 @@ class CalibrationError(UserInputError):
 # --------------------------------------------------------------------------- squares and FEN
 
 
-def square_cell(square: int) -> tuple[int, int]:
-    """(row, col) of ``square`` (1..32) in the board frame: row 0 is Black's home row."""
-    if not 1 <= square <= 32:
-        raise ValueError(f"square must be 1..32, got {square}")
-    row, k = divmod(square - 1, 4)
-    return row, 2 * k + (1 if row % 2 == 0 else 0)
-
-
 #: (row, col) of squares 1..32, index square-1
-SQUARE_CELLS = np.array([square_cell(s) for s in range(1, 33)], dtype=np.int64)
+SQUARE_CELLS = np.array(_SQUARE_CELLS, dtype=np.int64)
 #: (row, col) of the 32 light cells
 LIGHT_CELLS = np.array([(r, c) for r in range(8) for c in range(8) if (r + c) % 2 == 0])
 
 
-def cell_square(row: int, col: int) -> int | None:
-    """The square number (1..32) of a board cell, or None for a light (unplayable) cell."""
-    if not (0 <= row < 8 and 0 <= col < 8) or (row + col) % 2 == 0:
-        return None
-    return row * 4 + col // 2 + 1
-
-
-def validate_pieces(pieces: str) -> str:
-    """``pieces`` if it is a 32-character ``.bBwW`` string, else ``ValueError``."""
-    if len(pieces) != 32 or any(ch not in PIECE_CHARS for ch in pieces):
-        raise ValueError(f"pieces must be 32 characters of {PIECE_CHARS!r}, got {pieces!r}")
-    return pieces
-
-
-def pieces_to_fen(pieces: str, turn: Literal["B", "W"] = "B") -> str:
-    """PDN-style FEN of a position, e.g. ``B:W21,22,K30:B1,2,3``.
-
-    The side to move cannot be seen on a board, hence ``turn``.
-    """
-    validate_pieces(pieces)
-    white = [("K" if ch == "W" else "") + str(i + 1) for i, ch in enumerate(pieces) if ch in "wW"]
-    black = [("K" if ch == "B" else "") + str(i + 1) for i, ch in enumerate(pieces) if ch in "bB"]
-    return f"{turn}:W{','.join(white)}:B{','.join(black)}"
-
-
 def fen_to_pieces(fen: str) -> str:
     """The ``.bBwW`` pieces string of a PDN-style FEN (``W:W21,K30:BK1,2``; the side to move is
-    ignored), the inverse of :func:`pieces_to_fen`.
+    ignored), the inverse of :func:`pieces_to_fen`. Read by the checkers FEN reader without
+    the rules' checks (a layout photo need not be a reachable position).
 
     Raises:
         ValueError: not a FEN of this form, a square outside 1..32, or a square given twice.
     """
-    parts = [p.strip() for p in fen.strip().rstrip(".").split(":")]
-    if len(parts) != 3 or parts[0] not in ("B", "W"):
-        raise ValueError(f"expected a FEN like 'W:W21,K30:BK1,2', got {fen!r}")
-    cells = ["."] * 32
-    for part in parts[1:]:
-        if not part or part[0] not in "BW":
-            raise ValueError(f"each side of a FEN starts with B or W, got {part!r} in {fen!r}")
-        colour = "b" if part[0] == "B" else "w"
-        for item in filter(None, (x.strip() for x in part[1:].split(","))):
-            king = item.startswith("K")
-            num = item[1:] if king else item
-            if not num.isdigit() or not 1 <= int(num) <= 32:
-                raise ValueError(f"{item!r} in {fen!r} is not a square 1..32")
-            if cells[int(num) - 1] != ".":
-                raise ValueError(f"square {num} is given twice in {fen!r}")
-            cells[int(num) - 1] = colour.upper() if king else colour
-    return "".join(cells)
+    black, white, kings, _ = read_fen(fen)  # NotationError is a ValueError
+    if both := black & white:
+        raise ValueError(f"square {(both & -both).bit_length()} is given twice in {fen!r}")
+    return pieces_from_bits(black, white, kings)
 
 
-START_PIECES = "b" * 12 + "." * 8 + "w" * 12
 #: the default layout of the kings photo (``board calibrate --kings``): black kings on 1, 12,
 #: 14, 23 and white kings on 10, 19, 21, 32 (spread over the board; 4 stacked kings a side use
 #: 8 of a set's 12 men), every other square empty
@@ -847,7 +819,7 @@ class BoardReader:
     """
 
     def __init__(self, config: BoardReaderConfig | None = None, *,
-                 detector: YoloDetector | None = None) -> None:
+                 detector: PieceDetector | None = None) -> None:
         self.config = config or BoardReaderConfig()
         dictionary = cv2.aruco.getPredefinedDictionary(
             getattr(cv2.aruco, self.config.marker_dictionary))
@@ -872,7 +844,7 @@ class BoardReader:
         self._refs = {m: _Refs.from_calibration(self.config.calibration, mono=m)
                       for m in (False, True)}
         self._fallback_channel = _contrast_channel(self.config.calibration)
-        self._detector = detector
+        self._detector: PieceDetector | None = detector
         if self.config.method == "yolo" and detector is None:
             from emobot.perception.yolo import YoloDetector
 
@@ -1068,13 +1040,9 @@ class BoardReader:
     def _read_yolo(self, bgr: np.ndarray, homography: np.ndarray,
                    conf_bg: np.ndarray) -> tuple[list[str], np.ndarray]:
         assert self._detector is not None
-        from emobot.perception.yolo import detections_to_squares
-
-        # Weak candidates down to 0.05 are kept as doubt about "empty" (see the mapping).
-        thr = self.config.yolo_score_threshold
-        dets = self._detector.detect(bgr, score_threshold=min(0.05, thr))
-        pieces, conf = detections_to_squares(dets, homography, self.config.yolo_classes,
-                                             score_threshold=thr)
+        pieces, conf = self._detector.read_squares(
+            bgr, homography, classes=self.config.yolo_classes,
+            score_threshold=self.config.yolo_score_threshold)
         # The detector cannot tell a hand from an empty square; the bare-board check can.
         return list(pieces), np.minimum(conf, conf_bg)
 

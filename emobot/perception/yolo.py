@@ -22,8 +22,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from emobot.checkers.squares import cell_square
 from emobot.errors import UserInputError
-from emobot.perception.board import cell_square
 
 PAD_VALUE = 114
 #: class offset for class-aware NMS (ultralytics' max_wh): boxes of different classes never overlap
@@ -185,6 +185,17 @@ class YoloDetector:
         thr = self.score_threshold if score_threshold is None else score_threshold
         return decode(np.asarray(output), box, bgr.shape, score_threshold=thr,
                       iou_threshold=self.iou_threshold)
+
+    def read_squares(self, bgr: np.ndarray, homography: np.ndarray, *,
+                     classes: tuple[str, ...], score_threshold: float,
+                     ) -> tuple[str, np.ndarray]:
+        """:class:`emobot.perception.board.PieceDetector`: detect, then map to squares.
+
+        Weak candidates down to 0.05 are kept as doubt about "empty" (see
+        :func:`detections_to_squares`).
+        """
+        dets = self.detect(bgr, score_threshold=min(0.05, score_threshold))
+        return detections_to_squares(dets, homography, classes, score_threshold=score_threshold)
 
 
 def detections_to_squares(detections: list[Detection], homography: np.ndarray,

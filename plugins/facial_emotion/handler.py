@@ -51,7 +51,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from emobot import paths
-from emobot.doctor import Check, DoctorContext, Outcome, check_onnx_model, skip
+from emobot.checks import Check, DoctorContext, check_onnx_model
 from emobot.errors import EmobotError
 from emobot.events import Event, FaceEmotion, Fault, Frame
 from emobot.perception.face import (
@@ -122,8 +122,7 @@ class FacialEmotion(Component):
         if not isinstance(cfg, FacialEmotionConfig):
             return [doctor.invalid("face model")]
         if cfg.mode != "model":
-            probe = functools.partial(_skip, f"mode = {cfg.mode!r}: no model needed")
-            return [doctor.check("face model", "", probe, device=False)]
+            return [doctor.skipped("face model", f"mode = {cfg.mode!r}: no model needed")]
         if cfg.model_path is not None:
             path = cfg.model_path.expanduser()
             fix = "fix interpreters.facial_emotion.model_path"
@@ -225,7 +224,3 @@ class FacialEmotion(Component):
         if message not in self._warned:
             self._warned.add(message)
             self.ctx.log.warning(event, error=message, **fields)
-
-
-async def _skip(why: str) -> Outcome:
-    return skip(why)

@@ -32,7 +32,7 @@ from typing import Any, ClassVar
 from pydantic import Field, model_validator
 
 from emobot import spaces
-from emobot.doctor import Check, DoctorContext, check_file, check_onnx_model
+from emobot.checks import Check, DoctorContext, check_file, check_onnx_model
 from emobot.errors import PluginError
 from emobot.events import (
     ActionProposed,

@@ -6,7 +6,16 @@ import random
 
 import pytest
 
-from emobot.checkers import START_FEN, Game, NotationError, Position, parse_fen, to_fen
+from emobot.checkers import (
+    START_FEN,
+    Game,
+    NotationError,
+    Position,
+    parse_fen,
+    parse_pdn,
+    to_fen,
+    to_pdn,
+)
 from emobot.cli import main as cli_main
 from emobot.errors import UserInputError
 
@@ -125,8 +134,8 @@ def test_pdn_round_trip_keeps_moves_tags_and_result() -> None:
     for seed in range(20, 26):
         game = _random_game(seed, plies=400)
         game.tags["Black"] = "robot"
-        text = game.to_pdn()
-        back = Game.from_pdn(text)
+        text = to_pdn(game)
+        back = parse_pdn(text)
         assert back.moves == game.moves
         assert back.position == game.position
         assert back.result == game.result
@@ -138,9 +147,9 @@ def test_pdn_round_trip_from_a_fen_with_white_to_move() -> None:
     game = Game.from_fen("W:WK32,21:BK1,12")
     for move in ["21-17", "1-5", "17-13"]:
         game.play(move)
-    text = game.to_pdn()
+    text = to_pdn(game)
     assert '[FEN "W:W21,K32:BK1,12"]' in text and "1... 21-17 2. 1-5 17-13 *" in text
-    assert Game.from_pdn(text).moves == game.moves
+    assert parse_pdn(text).moves == game.moves
 
 
 def test_pdn_reader_skips_comments_variations_and_marks() -> None:
@@ -149,7 +158,7 @@ def test_pdn_reader_skips_comments_variations_and_marks() -> None:
 [Result "2-0"]
 1. 11-15 {the Old Faithful} 23-19 (22-18 15x22) 2. 8-11! $1 22-17?! 2-0
 """
-    game = Game.from_pdn(text)
+    game = parse_pdn(text)
     assert [str(m) for m in game.moves] == ["11-15", "23-19", "8-11", "22-17"]
     assert game.result == "black" and game.reason == "declared"
     assert game.tags["Event"] == "club"
@@ -158,6 +167,6 @@ def test_pdn_reader_skips_comments_variations_and_marks() -> None:
 def test_pdn_illegal_move_names_the_ply() -> None:
     """An illegal move in PDN raises a NotationError naming its ply."""
     with pytest.raises(NotationError, match="ply 2"):
-        Game.from_pdn("1. 11-15 11-15 *")
+        parse_pdn("1. 11-15 11-15 *")
     with pytest.raises(NotationError, match="no game"):
-        Game.from_pdn("")
+        parse_pdn("")

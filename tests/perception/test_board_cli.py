@@ -182,4 +182,4 @@ def test_calibrate_kings_option_errors_exit_2(photos, capsys):
     assert "--kings-at describes the --kings photo" in capsys.readouterr().err
     assert main(["board", "calibrate", str(photos["start"]), "--kings", str(photos["pos"]),
                  "--kings-at", "W:WK33:BK1"]) == 2
-    assert "not a square 1..32" in capsys.readouterr().err
+    assert "square 33 is outside 1..32" in capsys.readouterr().err

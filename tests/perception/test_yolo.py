@@ -161,3 +161,31 @@ def test_reader_with_the_yolo_method_end_to_end(tmp_path):
     covered = render_board_scene(pieces, rng=np.random.default_rng(31), perspective=0.6,
                                  occluder="hand")
     assert not reader.read(covered.image).confident
+
+
+def test_the_reader_takes_any_piece_detector(tmp_path):
+    """BoardReader depends on the PieceDetector protocol, not on YOLO: a detector of a lab's
+    own (here one that knows the answer) is asked with the marker homography and the config's
+    classes, and its reading comes back as the board's."""
+    rng = np.random.default_rng(5)
+    pieces = random_position(rng)
+    scene = render_board_scene(pieces, rng=rng, perspective=0.4)
+    calls = []
+
+    class Oracle:
+        def read_squares(self, bgr, homography, *, classes, score_threshold):
+            calls.append((bgr.shape, homography.shape, classes, score_threshold))
+            return pieces, np.full(32, 0.97)
+
+    cfg = BoardReaderConfig(method="yolo", yolo_model=tmp_path / "never-loaded.onnx")
+    reading = BoardReader(cfg, detector=Oracle()).read(scene.image)
+    assert (reading.method, reading.pieces, reading.confident) == ("yolo", pieces, True)
+    assert calls == [(scene.image.shape, (3, 3), CLASSES, cfg.yolo_score_threshold)]
+
+
+def test_yolo_does_not_import_the_board_reader():
+    """The detector maps to squares with the checkers geometry: no board <-> yolo cycle."""
+    import grimp
+
+    graph = grimp.build_graph("emobot")
+    assert not graph.chain_exists("emobot.perception.yolo", "emobot.perception.board")
