@@ -56,6 +56,7 @@ from drivers.e4.config import E4LinkConfig
 from drivers.e4.doctor import check_ble
 from drivers.e4.driver import E4Driver, Packet, PacketSink
 from drivers.e4.guard import implausible
+from drivers.e4.offline import decode_ble_capture
 from drivers.e4.protocol import RATE_HZ, ProtocolError
 from drivers.e4.timing import PacketCounter, StreamClock
 from emobot.checks import Check, DoctorContext
@@ -444,6 +445,4 @@ class E4BleDriver(E4Driver):
     @classmethod
     def decode(cls, capture: Capture, cfg: Any) -> dict[str, Any]:
         """Re-decode a BLE capture's notifications with ``cfg``'s layouts."""
-        from drivers.e4.offline import decode_ble_capture
-
         return decode_ble_capture(capture, cfg, BleDecoder)

@@ -156,13 +156,13 @@ def decode_ble_capture(capture: Capture, cfg: Any, decoder_cls: Any) -> dict[str
     return out
 
 
-def decode_tcp_capture(capture: Capture, cfg: Any) -> dict[str, Any]:
-    """Re-parse every streaming-server line, grouped and guarded as live; summarise."""
-    from drivers.e4.tcp import LineDecoder
-
+def decode_tcp_capture(capture: Capture, cfg: Any, decoder_cls: Any) -> dict[str, Any]:
+    """Re-parse every streaming-server line with ``decoder_cls`` (the live link's
+    ``LineDecoder``, passed in so that this module never imports the link), grouped and guarded
+    as live; summarise."""
     collector = Collector(cfg.plausible)
     now = [0]
-    lines = LineDecoder(cfg, collector, lambda: now[0])
+    lines = decoder_cls(cfg, collector, lambda: now[0])
     for _, record in capture.records:
         if isinstance(record.get("line"), str):
             now[0] = record["t_ns"]

@@ -49,6 +49,7 @@ from drivers.e4.config import E4LinkConfig
 from drivers.e4.doctor import check_e4_server
 from drivers.e4.driver import E4Driver, Packet, PacketSink
 from drivers.e4.guard import implausible
+from drivers.e4.offline import decode_tcp_capture
 from emobot.checks import Check, DoctorContext
 from emobot.errors import DeviceUnavailable
 from emobot.plugin import PluginConfig
@@ -493,6 +494,4 @@ class E4TcpDriver(E4Driver):
     @classmethod
     def decode(cls, capture: Capture, cfg: Any) -> dict[str, Any]:
         """Re-parse a streaming-server capture line by line, as the live link would."""
-        from drivers.e4.offline import decode_tcp_capture
-
-        return decode_tcp_capture(capture, cfg)
+        return decode_tcp_capture(capture, cfg, LineDecoder)
