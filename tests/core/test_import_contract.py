@@ -107,5 +107,6 @@ def test_ci_runs_the_contracts_and_stops_on_a_broken_one() -> None:
     """.ci/run calls the script under ``set -e`` before the tests, so a broken contract fails CI."""
     text = (REPO / ".ci" / "run").read_text()
     assert "set -euo pipefail" in text
-    run = next(line for line in text.splitlines() if "import_contracts.py" in line)
+    run = next(line for line in text.splitlines()
+               if "import_contracts.py" in line and not line.startswith("#"))
     assert run.index("import_contracts.py") < run.index("pytest") and "&&" in run
