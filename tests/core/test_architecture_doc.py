@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 
@@ -20,6 +21,6 @@ def test_the_drawn_layers_are_the_checked_ones() -> None:
     """The layer rows of the drawing are pyproject's core_layers, in order."""
     layers = tomllib.loads((REPO / "pyproject.toml").read_text())["tool"]["emobot"]["imports"][
         "core_layers"]
-    rows = [line.strip("│ ").split("  ")[0].strip() for line in DOC.splitlines()
+    rows = [re.split(r"\s{3,}", line.strip("│ "))[0] for line in DOC.splitlines()
             if line.strip().startswith("│") and line.strip().endswith("│")]
     assert [r for r in rows if r] == layers
