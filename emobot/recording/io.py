@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import os
 import time
-from collections import deque
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
@@ -120,50 +119,77 @@ def open_write(path: str | os.PathLike[str]) -> IO[str] | GzipLineWriter:
 
 
 class GzipLineReader:
-    """Lines of a gzip stream, also one cut short by a crash (no trailer, torn last block)."""
+    """Lines of a gzip stream, also one cut short by a crash (no trailer, torn last block).
+
+    Memory stays bounded whatever the stream holds (a gzip bomb, one multi-GB line): the
+    deflate stream is inflated at most ``chunk`` output bytes at a time
+    (``decompressobj.decompress(data, max_length)``), and ``readline(limit)`` returns at most
+    ``limit`` bytes, as :meth:`io.BufferedReader.readline` does, the rest of that line coming
+    with the next calls; only the current line's unread part is held.
+    """
 
     def __init__(self, path: Path, chunk: int = 256 * 1024) -> None:
         self._f = path.open("rb")
         self._chunk = chunk
         self._z = zlib.decompressobj(31)
-        self._lines: deque[bytes] = deque()
-        self._tail = b""
+        self._in = b""  # compressed input not yet inflated
+        self._buf = bytearray()  # inflated, from ``_pos`` on not yet returned
+        self._pos = 0
+        self._scan = 0  # no newline in ``_buf[_pos:_scan]``
         self._eof = False
         self.truncated = False  # the stream ended without its gzip trailer
         self.error: str | None = None  # corrupt compressed data, if any
 
-    def _fill(self) -> bool:
-        """Decode the next piece into complete lines; False at the end of the data."""
+    def _more(self) -> bool:
+        """Inflate up to ``chunk`` more bytes into the buffer; False at the end of the data."""
         while not self._eof:
             if self._z.eof:  # one member done; a second (concatenated) member may follow
-                rest = self._z.unused_data
+                rest = self._z.unused_data or self._f.read(self._chunk)
+                if not rest:
+                    self._eof = True
+                    break
                 self._z = zlib.decompressobj(31)
-                data = rest or self._f.read(self._chunk)
-            else:
-                data = self._f.read(self._chunk)
-            if not data:
-                self._eof = True
-                self.truncated = not self._z.eof
-                break
+                self._in = rest
+            if not self._in:
+                self._in = self._f.read(self._chunk)
+                if not self._in:
+                    self._eof = True
+                    self.truncated = True
+                    break
             try:
-                out = self._z.decompress(data)
+                out = self._z.decompress(self._in, self._chunk)
             except zlib.error as err:
                 self.error = str(err)
                 self._eof = True
                 break
+            self._in = self._z.unconsumed_tail
             if out:
-                parts = (self._tail + out).split(b"\n")
-                self._tail = parts.pop()
-                if parts:
-                    self._lines.extend(p + b"\n" for p in parts)
-                    return True
+                self._buf += out
+                return True
         return False
 
-    def readline(self) -> bytes:
-        if not self._lines and not self._fill():
-            tail, self._tail = self._tail, b""
-            return tail  # a torn last line (no newline), or b"" at the end
-        return self._lines.popleft()
+    def readline(self, limit: int = -1) -> bytes:
+        """The next line with its ``\\n`` (or a torn last one without), at most ``limit`` bytes
+        when ``limit >= 0``; ``b""`` at the end."""
+        start = self._pos
+        while True:
+            nl = self._buf.find(b"\n", self._scan)
+            if nl >= 0:
+                end = nl + 1
+                break
+            self._scan = len(self._buf)
+            if 0 <= limit <= len(self._buf) - start or not self._more():
+                end = len(self._buf)
+                break
+        if limit >= 0:
+            end = min(end, start + limit)
+        with memoryview(self._buf) as view:  # one copy (slicing the bytearray would make two)
+            line = bytes(view[start:end])
+        self._pos = self._scan = end
+        if self._pos >= self._chunk:  # drop what was returned (keeps the buffer one line long)
+            del self._buf[: self._pos]
+            self._pos = self._scan = 0
+        return line
 
     def __iter__(self) -> Iterator[bytes]:
         while line := self.readline():

@@ -71,10 +71,7 @@ def _read_line(f: IO[bytes], limit: int, *, skip: bool = True) -> tuple[bytes, b
     """One line of at most ``limit`` bytes; (data, too_long). A longer line is skipped whole
     when ``skip`` (an endless stream without newlines is only ever read ``limit`` bytes into
     when not)."""
-    try:
-        raw = f.readline(limit + 1)
-    except TypeError:  # the gzip line reader takes no limit (its lines are whole already)
-        raw = f.readline()
+    raw = f.readline(limit + 1)  # plain files and the gzip reader alike: bounded
     if len(raw) <= limit or raw.endswith(b"\n") and len(raw) == limit + 1:
         return raw, False
     if raw.endswith(b"\n"):

@@ -124,3 +124,88 @@ def test_recording_reader_reports_torn_gzip_tail(tmp_path: Path) -> None:
     rec = read_recording(path)
     assert len(rec.events()) == 10
     assert len(rec.problems) == 1 and "torn" in rec.problems[0].message
+
+
+def _gzip_members(path: Path, pieces: list[tuple[bytes, int]]) -> None:
+    """Write ``piece × count`` for each pair as concatenated gzip members (a valid gzip file,
+    RFC 1952 §2.2), so that a huge decompressed text costs a small file and little time."""
+    with path.open("wb") as f:
+        for piece, count in pieces:
+            member = gzip.compress(piece, compresslevel=9)
+            for _ in range(count):
+                f.write(member)
+
+
+def _eda_line(i: int) -> bytes:
+    from emobot.events import EdaSamples, to_json
+
+    ev = EdaSamples(event_id=f"e#{i}", t_ns=i, source="e4", t0_ns=i, rate_hz=4.0, values_us=(0.5,))
+    return to_json(ev).encode() + b"\n"
+
+
+def test_gzip_lines_are_bounded_like_plain_ones(tmp_path: Path, monkeypatch) -> None:
+    """A 64 MB line (a gzip bomb: ~70 KB on disk) and a huge torn tail in a .jsonl.gz are each
+    one 'line longer than' problem at their line; the lines around them read; memory stays flat."""
+    import tracemalloc
+
+    from emobot.recording import reader as reader_mod
+
+    monkeypatch.setattr(reader_mod, "MAX_LINE_BYTES", 1 << 20)
+    header = tmp_path / "h.jsonl"
+    with RecordingWriter(header, {"subject": "S01", "mono_anchor_ns": 0}):
+        pass
+    mib = b"x" * (1 << 20)
+    path = tmp_path / "S01.jsonl.gz"
+    _gzip_members(path, [(header.read_bytes(), 1), (_eda_line(0), 1), (mib, 64), (b"\n", 1),
+                         (_eda_line(1), 1), (mib, 16)])
+    assert path.stat().st_size < 200_000
+    tracemalloc.start()
+    try:
+        rec = read_recording(path)
+        events = rec.events()
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert [e.event_id for e in events] == ["e#0", "e#1"]
+    assert [(p.line, "longer than 1048576" in p.message) for p in rec.problems] == [(3, True), (5, True)]
+    assert peak < 8 << 20, f"peak {peak / 2**20:.1f} MiB while reading a 64 MiB line"
+
+
+def test_gzip_line_reader_limit_follows_readline() -> None:
+    """``readline(limit)`` returns at most ``limit`` bytes and continues the same line after."""
+    import io
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "r.gz"
+        path.write_bytes(gzip.compress(b"abcdef\nxy\n" + b"z" * 10))
+        with GzipLineReader(path, chunk=3) as r:
+            got = [r.readline(4), r.readline(4), r.readline(), r.readline(-1), r.readline(), r.readline()]
+    plain = io.BytesIO(b"abcdef\nxy\n" + b"z" * 10)
+    want = [plain.readline(4), plain.readline(4), plain.readline(), plain.readline(-1),
+            plain.readline(), plain.readline()]
+    assert got == want == [b"abcd", b"ef\n", b"xy\n", b"z" * 10, b"", b""]
+
+
+def test_gzip_bomb_of_the_default_limit_is_refused_with_flat_memory(tmp_path: Path) -> None:
+    """With the real limit (32 MiB): a 256 MiB line without a newline (a ~256 KB file)."""
+    import tracemalloc
+
+    from emobot.recording.reader import MAX_LINE_BYTES
+
+    header = tmp_path / "h.jsonl"
+    with RecordingWriter(header, {"subject": "S01", "mono_anchor_ns": 0}):
+        pass
+    path = tmp_path / "bomb.jsonl.gz"
+    _gzip_members(path, [(header.read_bytes(), 1), (b"\0" * (1 << 20), 256)])
+    tracemalloc.start()
+    try:
+        rec = read_recording(path)
+        assert rec.events() == []
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert [p.line for p in rec.problems] == [2]
+    assert f"longer than {MAX_LINE_BYTES}" in rec.problems[0].message
+    # the buffer up to the limit plus the returned copy of it: bounded by the limit, not the line
+    assert peak < 2 * MAX_LINE_BYTES + (8 << 20), f"peak {peak / 2**20:.1f} MiB"
