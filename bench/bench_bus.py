@@ -3,7 +3,8 @@
 * ``throughput_1_sub`` / ``throughput_4_subs``: events/s published and consumed (one core, one
   loop), each subscriber an ``async for`` consumer.
 * ``latency_realistic``: publish→receive latency p50/p99 (µs) under the lab's mix on a real
-  clock — EDA 4 Hz, BVP 64 Hz, ACC 32 Hz, TEMP 4 Hz, two 30 fps frame streams — plus bursts of
+  clock — EDA 4 Hz, BVP 64 Hz, ACC 32 Hz, TEMP 4 Hz (one sample per packet event: the bus's
+  worst case; the E4 really sends 6-11 a packet), two 30 fps frame streams — plus bursts of
   200 events every second, for ``--seconds`` of wall time, with 4 subscribers (recorder-like
   catch-all, EDA interpreter, two frame interpreters).
 
@@ -21,16 +22,17 @@ import time
 import numpy as np
 
 from emobot.bus import Bus
-from emobot.events import AccSample, BvpSample, EdaSample, Event, Frame, TempSample
+from emobot.events import AccSamples, BvpSamples, EdaSamples, Event, Frame, TempSamples
 
 
-def _eda(i: int, t_ns: int = 0) -> EdaSample:
-    return EdaSample(t_ns=t_ns, source="bench", event_id=f"bench#{i}", value_us=1.0)
+def _eda(i: int, t_ns: int = 0) -> EdaSamples:
+    return EdaSamples(t_ns=t_ns, t0_ns=t_ns, rate_hz=4.0, source="bench", event_id=f"bench#{i}",
+                      values_us=(1.0,))
 
 
 async def throughput(n_subs: int, n_events: int) -> float:
     bus = Bus()
-    subs = [bus.subscribe(EdaSample, maxsize=4096, overflow="drop_oldest") for _ in range(n_subs)]
+    subs = [bus.subscribe(EdaSamples, maxsize=4096, overflow="drop_oldest") for _ in range(n_subs)]
     events = [_eda(i) for i in range(n_events)]
     received = [0] * n_subs
 
@@ -59,7 +61,7 @@ async def realistic(seconds: float) -> dict[str, float]:
     # publish time per event id, stamped right before publish(): the bus, not event building
     sent_ns: dict[str, int] = {}
     catch_all = bus.subscribe(Event, maxsize=100_000, overflow="never")
-    eda_sub = bus.subscribe(EdaSample, maxsize=1024)
+    eda_sub = bus.subscribe(EdaSamples, maxsize=1024)
     head = bus.subscribe(Frame, maxsize=4)
     arm = bus.subscribe(Frame, maxsize=4)
 
@@ -79,13 +81,14 @@ async def realistic(seconds: float) -> dict[str, float]:
         t = time.perf_counter_ns()
         eid = f"bench#{seq[0]}"
         if kind == "eda":
-            return EdaSample(t_ns=t, source="e4", event_id=eid, value_us=1.0)
+            return EdaSamples(t_ns=t, t0_ns=t, rate_hz=4.0, source="e4", event_id=eid, values_us=(1.0,))
         if kind == "bvp":
-            return BvpSample(t_ns=t, source="e4", event_id=eid, value=0.1)
+            return BvpSamples(t_ns=t, t0_ns=t, rate_hz=64.0, source="e4", event_id=eid, values=(0.1,))
         if kind == "acc":
-            return AccSample(t_ns=t, source="e4", event_id=eid, x_g=0, y_g=0, z_g=1)
+            return AccSamples(t_ns=t, t0_ns=t, rate_hz=32.0, source="e4", event_id=eid, x_g=(0.0,),
+                              y_g=(0.0,), z_g=(1.0,))
         if kind == "temp":
-            return TempSample(t_ns=t, source="e4", event_id=eid, value_c=33)
+            return TempSamples(t_ns=t, t0_ns=t, rate_hz=4.0, source="e4", event_id=eid, values_c=(33.0,))
         return Frame(t_ns=t, source=kind, event_id=eid, camera=kind, seq=seq[0], width=640,
                      height=480, image=img)
 

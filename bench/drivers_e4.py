@@ -7,7 +7,7 @@
 * ``events_per_sample``: packet events per sample on each link (the per-sample build was 1.0);
 * ``build_s_packets`` / ``build_s_per_sample`` / ``speedup``: building the events of one
   simulated minute of all four streams as packet events vs one event per sample (the reference,
-  measured in the same run).
+  one-sample packet events, measured in the same run).
 
 Pure CPU, no sockets; the machine is shared, so figures are noisy.
 """
@@ -24,7 +24,6 @@ from drivers.e4.driver import PACKET_EVENTS
 from drivers.e4.guard import Plausible
 from drivers.e4.offline import Collector
 from drivers.e4.tcp import E4TcpConfig, LineDecoder
-from emobot.events import AccSample, BvpSample, EdaSample, TempSample
 from emobot.testing import make_context
 from emobot.testing.fake_e4_ble import acc_packet, eda_packet, pack_7bit, temp_packet
 
@@ -98,18 +97,15 @@ def run(seconds: float = 600.0) -> dict[str, Any]:
         ctx.make(cls, t0_ns=p.t0_ns, rate_hz=p.rate_hz, seq=p.seq,
                  **dict(zip(names, p.channels, strict=True)))  # fmt: skip
     packets_s = time.perf_counter() - t
-    one = {
-        "gsr": (EdaSample, "value_us"), "bvp": (BvpSample, "value"), "tmp": (TempSample, "value_c"),
-    }  # fmt: skip
+    # the reference: one event per sample (what the retired EdaSample & co. were), built as a
+    # one-sample packet event of the same stream
     t = time.perf_counter()
     for p in minute:
+        cls, names = PACKET_EVENTS[p.stream]
+        step = 1e9 / p.rate_hz
         for i in range(len(p.channels[0])):
-            if p.stream == "acc":
-                x, y, z = (axis[i] for axis in p.channels)
-                ctx.make(AccSample, x_g=x, y_g=y, z_g=z)
-            else:
-                cls1, field = one[p.stream]
-                ctx.make(cls1, **{field: p.channels[0][i]})
+            ctx.make(cls, t0_ns=p.t0_ns + round(i * step), rate_hz=p.rate_hz,
+                     **{name: (col[i],) for name, col in zip(names, p.channels, strict=True)})
     per_sample_s = time.perf_counter() - t
     return {
         "ble_packets_per_s": round(len(ble) / ble_s),

@@ -36,7 +36,7 @@ from drivers.mqtt.bridge import MqttBridge, MqttConfig, make_client
 from emobot import log
 from emobot.bus import Bus
 from emobot.clock import RealClock
-from emobot.events import EdaSample, Transition
+from emobot.events import EdaSamples, Transition
 from emobot.plugin import Context
 from emobot.testing.mosquitto import Mosquitto, MqttUser
 
@@ -45,6 +45,10 @@ USERS = (
     MqttUser("bridge", "pw", ("readwrite emobot/#",)),
     MqttUser("viewer", "pw", ("read emobot/#",)),
 )
+
+
+def _eda(i: int, event_id: str) -> EdaSamples:
+    return EdaSamples(t_ns=i, t0_ns=i, rate_hz=4.0, source="bench", event_id=event_id, values_us=(1.0,))
 
 
 def _pct(values: list[float]) -> dict[str, float]:
@@ -82,7 +86,7 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
         username="bridge",
         password="pw",
         tcp_nodelay=nodelay,
-        kinds=("eda_sample", "transition"),
+        kinds=("eda_samples", "transition"),
         max_inflight=32,
         outbox_size=max(n_tp, 10),
         sensor_outbox_size=max(n_tp, 10),
@@ -126,7 +130,7 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
                             time.perf_counter()
                         )
                         arrived.set()
-                    elif topic.endswith("/eda_sample"):
+                    elif topic.endswith("/eda_samples"):
                         counts["eda"] += 1
 
             collector = asyncio.create_task(collect())
@@ -150,7 +154,7 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
                 arrived.clear()
                 t0 = time.perf_counter()
                 await bridge.handle(
-                    EdaSample(t_ns=i, source="bench", event_id=f"pre#{i}", value_us=1.0)
+                    _eda(i, f"pre#{i}")
                 )
                 await bridge.handle(ev)
                 await asyncio.wait_for(arrived.wait(), 5)
@@ -161,7 +165,7 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
             for kind, make, key in (
                 (
                     "qos0",
-                    lambda i: EdaSample(t_ns=i, source="bench", event_id=f"eda#{i}", value_us=1.0),
+                    lambda i: _eda(i, f"eda#{i}"),
                     "eda",
                 ),
                 ("qos1", lambda i: _transition(10_000_000 + i), "tr"),

@@ -1,6 +1,6 @@
 """Every event and command that travels on the bus.
 
-Facts (nouns: ``EdaSample``, ``BoardObserved``) and commands (imperatives: ``ShowFace``,
+Facts (nouns: ``EdaSamples``, ``BoardObserved``) and commands (imperatives: ``ShowFace``,
 ``ArmMove``) are distinct frozen pydantic models. Each has a ``kind`` literal that
 discriminates the :data:`AnyEvent` union used to (de)serialise recordings, ``t_ns`` from the
 injected clock, the ``source`` that emitted it, an ``event_id`` unique within a run and an
@@ -59,40 +59,6 @@ class Command(Event):
 
 
 # --------------------------------------------------------------------------- sensors
-
-
-class EdaSample(Event):
-    """Skin conductance (electrodermal activity), 4 Hz on the E4."""
-
-    kind: Literal["eda_sample"] = "eda_sample"
-    value_us: float = Field(description="skin conductance in microsiemens; NaN when invalid")
-    device_t_s: float | None = None
-
-
-class BvpSample(Event):
-    """Blood volume pulse (photoplethysmograph), 64 Hz on the E4."""
-
-    kind: Literal["bvp_sample"] = "bvp_sample"
-    value: float
-    device_t_s: float | None = None
-
-
-class AccSample(Event):
-    """Three-axis acceleration in g, 32 Hz on the E4 (raw unit 1/64 g)."""
-
-    kind: Literal["acc_sample"] = "acc_sample"
-    x_g: float
-    y_g: float
-    z_g: float
-    device_t_s: float | None = None
-
-
-class TempSample(Event):
-    """Skin temperature in degrees Celsius, 4 Hz on the E4."""
-
-    kind: Literal["temp_sample"] = "temp_sample"
-    value_c: float
-    device_t_s: float | None = None
 
 
 class SamplePacket(Event):
@@ -609,11 +575,7 @@ class ConsoleAction(Event):
 
 
 AnyEvent = Annotated[
-    EdaSample
-    | BvpSample
-    | AccSample
-    | TempSample
-    | EdaSamples
+    EdaSamples
     | BvpSamples
     | AccSamples
     | TempSamples
@@ -654,14 +616,20 @@ EVENT_ADAPTER: TypeAdapter[Any] = TypeAdapter(AnyEvent)
 EVENT_TYPES: dict[str, type[Event]] = {
     cls.model_fields["kind"].default: cls
     for cls in (
-        EdaSample, BvpSample, AccSample, TempSample, EdaSamples, BvpSamples, AccSamples,
-        TempSamples, Frame, ScrPeak, ArousalState,
+        EdaSamples, BvpSamples, AccSamples, TempSamples, Frame, ScrPeak, ArousalState,
         FaceEmotion, BoardObserved, UserMoved, GameStatus, SessionStarted, SessionEnded,
         GameStarted, StepStarted, RobotAction, ActionProposed, Transition, DriverStatus, Fault,
         BusStats, ArmStatus, ShownFace, ExternalMarker, ShowFace, SetDifficulty, ArmMove, Abort,
         SessionControl, OperatorDecision, SetWizardMode, ConsoleAction,
     )
 }  # fmt: skip
+
+
+#: kinds of older emobot versions that this one no longer reads, and what replaced them
+RETIRED_KINDS: dict[str, str] = {
+    "eda_sample": "eda_samples", "bvp_sample": "bvp_samples", "acc_sample": "acc_samples",
+    "temp_sample": "temp_samples",
+}
 
 
 def to_json(event: Event, *, raw_frames: bool = False) -> str:

@@ -6,7 +6,8 @@ What a line must be to count as an event (anything else is a :class:`LineProblem
 * at most :data:`MAX_LINE_BYTES` long (a file without newlines, e.g. ``/dev/zero``, costs at most
   that much memory, never all of it);
 * one JSON event of a known kind with valid fields (``emobot.events.from_json``; pydantic's JSON
-  parser has its own nesting limit, so no line can make it recurse);
+  parser has its own nesting limit, so no line can make it recurse); a kind of an older emobot
+  (the one-sample ``eda_sample`` & co.) is reported as such, naming the packet event after it;
 * a timestamp within the session: not negative (no clock of ours starts below 0; events queued
   before the file was opened, or stamped by a device, may precede the header's anchor), not
   later than ``max_span_s`` after the header's ``mono_anchor_ns``;
@@ -28,7 +29,7 @@ from pydantic import ValidationError
 
 from emobot import wirejson
 from emobot.errors import RecordingError
-from emobot.events import Event, from_json
+from emobot.events import RETIRED_KINDS, Event, from_json
 from emobot.recording.io import open_read
 from emobot.recording.writer import SCHEMA, SCHEMA_VERSION
 
@@ -128,7 +129,11 @@ class Recording:
                     event = from_json(raw)
                 except ValidationError as err:
                     first = err.errors()[0]
-                    if first["type"].startswith("json_") or first["type"] == "recursion_loop":
+                    tag = (first.get("ctx") or {}).get("tag")
+                    if first["type"] == "union_tag_invalid" and tag in RETIRED_KINDS:
+                        what = (f"{tag} is a one-sample event of an older emobot; this version "
+                                f"reads {RETIRED_KINDS[tag]} packets (re-record the session)")
+                    elif first["type"].startswith("json_") or first["type"] == "recursion_loop":
                         what = "torn last line (incomplete write)" if torn else f"not JSON: {first['msg']}"
                     else:
                         loc = ".".join(str(p) for p in first["loc"])

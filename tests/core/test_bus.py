@@ -8,11 +8,12 @@ import structlog
 
 from emobot.bus import Bus, dispatch
 from emobot.errors import QueueFull
-from emobot.events import EdaSample, Event, Fault, ShowFace, TempSample
+from emobot.events import EdaSamples, Event, Fault, ShowFace, TempSamples
 
 
-def eda(i: int, source: str = "drivers.e4") -> EdaSample:
-    return EdaSample(t_ns=i, source=source, event_id=f"{source}#{i}", value_us=float(i))
+def eda(i: int, source: str = "drivers.e4") -> EdaSamples:
+    return EdaSamples(t_ns=i, t0_ns=i, rate_hz=4.0, source=source, event_id=f"{source}#{i}",
+                      values_us=(float(i),))
 
 
 def face(i: int) -> ShowFace:
@@ -21,21 +22,21 @@ def face(i: int) -> ShowFace:
 
 async def test_typed_subscription_gets_only_its_types_and_subclasses():
     bus = Bus()
-    only_eda = bus.subscribe(EdaSample)
-    several = bus.subscribe((EdaSample, ShowFace))
+    only_eda = bus.subscribe(EdaSamples)
+    several = bus.subscribe((EdaSamples, ShowFace))
     everything = bus.subscribe(Event)
     bus.publish(eda(1))
     bus.publish(face(2))
-    bus.publish(TempSample(t_ns=3, source="x", event_id="x#3", value_c=33.0))
-    assert [e.kind for e in [only_eda.get_nowait()]] == ["eda_sample"]
+    bus.publish(TempSamples(t_ns=3, t0_ns=3, rate_hz=4.0, source="x", event_id="x#3", values_c=(33.0,)))
+    assert [e.kind for e in [only_eda.get_nowait()]] == ["eda_samples"]
     assert only_eda.get_nowait() is None
-    assert [several.get_nowait().kind, several.get_nowait().kind] == ["eda_sample", "show_face"]
+    assert [several.get_nowait().kind, several.get_nowait().kind] == ["eda_samples", "show_face"]
     assert len(everything) == 3
 
 
 async def test_drop_oldest_counts_drops_and_keeps_newest():
     bus = Bus()
-    sub = bus.subscribe(EdaSample, maxsize=3, overflow="drop_oldest")
+    sub = bus.subscribe(EdaSamples, maxsize=3, overflow="drop_oldest")
     for i in range(10):
         bus.publish(eda(i))
     assert sub.drops == 7
@@ -62,7 +63,7 @@ async def test_never_queue_overflow_raises_and_publishes_a_fault():
 
 async def test_order_is_preserved_per_publisher_across_subscribers():
     bus = Bus()
-    subs = [bus.subscribe(EdaSample, maxsize=10_000) for _ in range(4)]
+    subs = [bus.subscribe(EdaSamples, maxsize=10_000) for _ in range(4)]
     for i in range(1000):
         bus.publish(eda(i, "a"))
         bus.publish(eda(i, "b"))
@@ -75,7 +76,7 @@ async def test_order_is_preserved_per_publisher_across_subscribers():
 
 async def test_async_iteration_wakes_on_publish_and_ends_on_close():
     bus = Bus()
-    sub = bus.subscribe(EdaSample)
+    sub = bus.subscribe(EdaSamples)
     got = []
 
     async def consume():
@@ -95,7 +96,7 @@ async def test_async_iteration_wakes_on_publish_and_ends_on_close():
 async def test_publish_threadsafe_from_other_threads():
     bus = Bus()
     bus.bind_loop()
-    sub = bus.subscribe(EdaSample, maxsize=10_000)
+    sub = bus.subscribe(EdaSamples, maxsize=10_000)
 
     def worker(name):
         for i in range(500):
@@ -117,7 +118,7 @@ async def test_publish_threadsafe_from_other_threads():
 
 async def test_handler_exceptions_are_contained_and_logged_with_event_id():
     bus = Bus()
-    sub = bus.subscribe(EdaSample)
+    sub = bus.subscribe(EdaSamples)
     seen = []
 
     async def handler(e):
@@ -138,14 +139,14 @@ async def test_handler_exceptions_are_contained_and_logged_with_event_id():
 def test_subscribe_validates_arguments():
     bus = Bus()
     with pytest.raises(ValueError):
-        bus.subscribe(EdaSample, maxsize=0)
+        bus.subscribe(EdaSamples, maxsize=0)
     with pytest.raises(ValueError):
         bus.subscribe(())
 
 
 def test_tap_sees_every_event_in_publish_order_and_contains_errors():
     from emobot.bus import Bus
-    from emobot.events import EdaSample, Fault
+    from emobot.events import Fault
 
     bus = Bus()
     seen, faults = [], []
@@ -157,11 +158,11 @@ def test_tap_sees_every_event_in_publish_order_and_contains_errors():
 
     bus.tap(boom, name="boom")
     for i in range(3):
-        bus.publish(EdaSample(t_ns=i, source="s", event_id=f"s#{i}", value_us=1.0))
+        bus.publish(eda(i, source="s"))
     bus.publish(Fault(t_ns=9, source="s", event_id="s#9", code="x", message="m"))
     assert [e.event_id for e in seen] == ["s#0", "s#1", "s#2", "s#9"]
     assert [e.event_id for e in faults] == ["s#9"]
     t.close()
-    bus.publish(EdaSample(t_ns=10, source="s", event_id="s#10", value_us=1.0))
+    bus.publish(eda(10, source="s"))
     assert len(seen) == 4
     assert "publish" not in vars(bus)  # nothing patched

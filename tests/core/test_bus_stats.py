@@ -11,12 +11,13 @@ import structlog
 from emobot.bus import Bus, report_stats
 from emobot.clock import Clock
 from emobot.errors import QueueFull
-from emobot.events import BusStats, EdaSample, Fault, ShowFace, from_json, to_json
+from emobot.events import BusStats, EdaSamples, Fault, ShowFace, from_json, to_json
 from emobot.testing import run_virtual
 
 
-def eda(i: int) -> EdaSample:
-    return EdaSample(t_ns=i, source="drivers.e4", event_id=f"drivers.e4#{i}", value_us=1.0)
+def eda(i: int) -> EdaSamples:
+    return EdaSamples(t_ns=i, t0_ns=i, rate_hz=4.0, source="drivers.e4", event_id=f"drivers.e4#{i}",
+                      values_us=(1.0,))
 
 
 def face(i: int) -> ShowFace:
@@ -25,7 +26,7 @@ def face(i: int) -> ShowFace:
 
 def test_the_first_drop_warns_once_naming_the_subscriber() -> None:
     bus = Bus()
-    bus.subscribe(EdaSample, maxsize=2, overflow="drop_oldest", name="handler:eda_arousal")
+    bus.subscribe(EdaSamples, maxsize=2, overflow="drop_oldest", name="handler:eda_arousal")
     with structlog.testing.capture_logs() as logs:
         for i in range(50):
             bus.publish(eda(i))
@@ -71,7 +72,7 @@ def test_bus_stats_are_published_periodically_with_new_drops() -> None:
     async def main(clock: Clock) -> list[BusStats]:
         bus = Bus()
         stats = bus.subscribe(BusStats, maxsize=100, name="observer")
-        bus.subscribe(EdaSample, maxsize=3, overflow="drop_oldest", name="slow")
+        bus.subscribe(EdaSamples, maxsize=3, overflow="drop_oldest", name="slow")
         task = asyncio.create_task(report_stats(bus, clock, 10.0))
         for i in range(10):
             bus.publish(eda(i))

@@ -57,10 +57,10 @@ def test_replay_of_a_sample_from_the_far_future_does_not_hang(tmp_path):
     import json
 
     lines = _sample_lines()
-    bad = {"kind": "eda_sample", "t_ns": 10**18, "source": "drivers.sim", "event_id": "x#1",
-           "cause_id": None, "value_us": 1.0}
+    bad = {"kind": "eda_samples", "t_ns": 10**18, "source": "drivers.sim", "event_id": "x#1",
+           "cause_id": None, "t0_ns": 10**18, "rate_hz": 4.0, "values_us": [1.0]}
     f = tmp_path / "future.jsonl"
     f.write_text("\n".join([*lines[:10], json.dumps(bad), *lines[10:]]) + "\n")
     proc = emobot("--log-level", "error", "replay", str(f), "--check")
     assert proc.returncode == 1, proc.stderr
-    assert f"{f}:11: eda_sample t_ns=1000000000000000000 is outside the session" in proc.stderr
+    assert f"{f}:11: eda_samples t_ns=1000000000000000000 is outside the session" in proc.stderr

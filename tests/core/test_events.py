@@ -22,7 +22,7 @@ def test_every_kind_is_in_the_union_exactly_once():
 
 def test_commands_and_facts_are_distinct():
     assert ev.ShowFace.is_command and ev.ArmMove.is_command and ev.SetDifficulty.is_command
-    assert not ev.EdaSample.is_command and not ev.Transition.is_command
+    assert not ev.EdaSamples.is_command and not ev.Transition.is_command
 
 
 def test_round_trip_keeps_type_and_fields():
@@ -34,11 +34,11 @@ def test_round_trip_keeps_type_and_fields():
 
 
 def test_frozen_and_extra_forbidden():
-    e = ev.EdaSample(**_base(), value_us=1.0)
+    e = ev.EdaSamples(**_base(), t0_ns=1, rate_hz=4.0, values_us=(1.0,))
     with pytest.raises(ValidationError):
-        e.value_us = 2.0  # type: ignore[misc]
+        e.values_us = (2.0,)  # type: ignore[misc]
     with pytest.raises(ValidationError):
-        ev.EdaSample(**_base(), value_us=1.0, unexpected=1)
+        ev.EdaSamples(**_base(), t0_ns=1, rate_hz=4.0, values_us=(1.0,), unexpected=1)
     with pytest.raises(ValidationError):
         ev.from_json('{"kind": "no_such_kind", "t_ns": 1, "source": "x", "event_id": "x"}')
 

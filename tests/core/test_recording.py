@@ -6,13 +6,13 @@ import stat
 import pytest
 
 from emobot.errors import RecordingError
-from emobot.events import EdaSample, SessionStarted, to_json
+from emobot.events import EdaSamples, SessionStarted, to_json
 from emobot.recording import RecordingWriter, read_recording
 
 
 def eda(i):
-    return EdaSample(t_ns=i * 250_000_000, source="drivers.e4", event_id=f"drivers.e4#{i}",
-                     value_us=1.0 + i / 100)
+    return EdaSamples(t_ns=i * 250_000_000, t0_ns=i * 250_000_000, rate_hz=4.0,
+                      source="drivers.e4", event_id=f"drivers.e4#{i}", values_us=(1.0 + i / 100,))
 
 
 def write(path, n=10, **header):
@@ -62,7 +62,7 @@ def test_torn_last_line_is_reported_with_its_number_and_skipped(tmp_path):
 def test_corrupt_line_in_the_middle_is_reported_and_the_rest_read(tmp_path):
     p = write(tmp_path / "c.jsonl", 4)
     lines = p.read_text().splitlines(keepends=True)
-    lines[2] = '{"kind": "eda_sample", "t_ns": "soon"}\n'
+    lines[2] = '{"kind": "eda_samples", "t_ns": "soon"}\n'
     lines.insert(3, "not json at all\n")
     p.write_text("".join(lines))
     rec = read_recording(p)

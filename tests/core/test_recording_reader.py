@@ -9,14 +9,15 @@ from pathlib import Path
 import pytest
 
 from emobot.errors import RecordingError
-from emobot.events import EdaSample, Frame, to_json
+from emobot.events import EdaSamples, Frame, to_json
 from emobot.recording import RecordingWriter, read_recording
 from emobot.recording import reader as reader_mod
 
 
-def eda(i: int, t_ns: int | None = None, source: str = "drivers.e4") -> EdaSample:
-    return EdaSample(t_ns=i * 250_000_000 if t_ns is None else t_ns, source=source,
-                     event_id=f"e#{i}", value_us=1.0 + i / 100)
+def eda(i: int, t_ns: int | None = None, source: str = "drivers.e4") -> EdaSamples:
+    t = i * 250_000_000 if t_ns is None else t_ns
+    return EdaSamples(t_ns=t, t0_ns=t, rate_hz=4.0, source=source, event_id=f"e#{i}",
+                      values_us=(1.0 + i / 100,))
 
 
 def write(path: Path, events: list, **header) -> Path:
@@ -44,7 +45,7 @@ def test_timestamps_outside_the_session_and_backwards_are_bad_lines(tmp_path: Pa
     rec = read_recording(p)
     assert [e.event_id for e in rec] == ["e#0", "e#1", "e#5", "e#6"]
     assert [(q.line, q.message.split(" ")[0]) for q in rec.problems] == [
-        (4, "eda_sample"), (5, "eda_sample"), (6, "eda_sample")]
+        (4, "eda_samples"), (5, "eda_samples"), (6, "eda_samples")]
     assert "outside the session" in rec.problems[0].message
     assert "goes back in time" in rec.problems[2].message
     # a longer span may be allowed explicitly
@@ -94,6 +95,21 @@ def test_overlong_line_is_skipped_without_reading_it_whole(tmp_path: Path, monke
     assert [(q.line, "longer than 1000" in q.message) for q in rec.problems] == [(3, True), (5, True)]
 
 
+@pytest.mark.parametrize(("old", "new"), [("eda_sample", "eda_samples"), ("bvp_sample", "bvp_samples"),
+                                          ("acc_sample", "acc_samples"), ("temp_sample", "temp_samples")])
+def test_a_one_sample_line_of_an_older_version_is_named(tmp_path: Path, old: str, new: str) -> None:
+    """Recordings made before the packet events: each old line is one clear problem."""
+    p = write(tmp_path / "r.jsonl", [eda(0)])
+    old_line = {"kind": old, "t_ns": 1, "source": "drivers.e4", "event_id": "o#1", "value_us": 1.0}
+    append(p, json.dumps(old_line).encode() + b"\n", to_json(eda(1)).encode() + b"\n")
+    rec = read_recording(p)
+    assert [e.event_id for e in rec] == ["e#0", "e#1"]
+    [problem] = rec.problems
+    assert problem.line == 3
+    assert f"{old} is a one-sample event of an older emobot" in problem.message
+    assert new in problem.message
+
+
 def test_dev_zero_and_directories_are_clear_errors(tmp_path: Path) -> None:
     with pytest.raises(RecordingError, match="not an emobot recording"):
         read_recording("/dev/zero")
@@ -119,6 +135,6 @@ def test_header_fields_of_the_wrong_type(tmp_path: Path, field: str, value, need
 
 def test_deep_nesting_in_a_line_is_a_bad_line(tmp_path: Path) -> None:
     p = write(tmp_path / "r.jsonl", [eda(0)])
-    append(p, b"[" * 100_000 + b"\n", b'{"kind": "eda_sample", "x": ' + b"{" * 5000 + b"\n")
+    append(p, b"[" * 100_000 + b"\n", b'{"kind": "eda_samples", "x": ' + b"{" * 5000 + b"\n")
     rec = read_recording(p)
     assert len(rec.events()) == 1 and [q.line for q in rec.problems] == [3, 4]

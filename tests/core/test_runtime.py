@@ -14,7 +14,7 @@ import pytest
 
 from emobot.clock import run
 from emobot.config import parse
-from emobot.events import DriverStatus, EdaSample, Event, ScrPeak, SessionEnded, SessionStarted
+from emobot.events import DriverStatus, EdaSamples, Event, ScrPeak, SessionEnded, SessionStarted
 from emobot.plugin import Component, PluginConfig, register, unregister
 from emobot.recording import RecordingWriter, read_recording
 from emobot.runtime import App, sd_notify
@@ -30,7 +30,7 @@ class Ticker(Component):
     """A fake sensor: a session of n EDA samples whose values come from a seeded RNG."""
 
     Config = TickerConfig
-    emits: ClassVar = (EdaSample, SessionStarted, SessionEnded)
+    emits: ClassVar = (EdaSamples, SessionStarted, SessionEnded)
     role = "sensor"
     failures: ClassVar[int] = 0
 
@@ -45,22 +45,23 @@ class Ticker(Component):
         self.ctx.emit(SessionStarted, subject="S01", session_id="s1")
         for _ in range(cfg.n):
             await self.ctx.clock.sleep(cfg.period_s)
-            self.ctx.emit(EdaSample, value_us=round(rng.uniform(1, 2), 6))
+            self.ctx.emit(EdaSamples, t0_ns=self.ctx.clock.now_ns(), rate_hz=1 / cfg.period_s,
+                          values_us=(round(rng.uniform(1, 2), 6),))
         self.ctx.emit(SessionEnded, subject="S01", session_id="s1")
 
 
 class Peaker(Component):
     """A fake interpreter: one ScrPeak per sample above 1.5; raises on exactly 1.9-ish values."""
 
-    consumes: ClassVar = (EdaSample,)
+    consumes: ClassVar = (EdaSamples,)
     emits: ClassVar = (ScrPeak,)
 
     async def handle(self, event: Event):
-        if event.value_us > 1.9:
+        if event.values_us[0] > 1.9:
             raise ValueError("bad sample")
-        if event.value_us > 1.5:
+        if event.values_us[0] > 1.5:
             self.ctx.emit(ScrPeak, peak_t_ns=event.t_ns, onset_t_ns=event.t_ns,
-                          amplitude_us=event.value_us - 1.5, cause_id=event.event_id)
+                          amplitude_us=event.values_us[0] - 1.5, cause_id=event.event_id)
 
 
 @pytest.fixture(autouse=True)
@@ -104,7 +105,7 @@ def test_runs_to_completion_records_and_stops_cleanly(tmp_path):
     events = read_recording(files[0]).events()
     kinds = [e.kind for e in events]
     assert kinds[0] == "session_started" and kinds[-1] == "session_ended"
-    assert kinds.count("eda_sample") == 40
+    assert kinds.count("eda_samples") == 40
     peaks = [e for e in events if e.kind == "scr_peak"]
     assert peaks and all(p.cause_id.startswith("drivers.ticker#") for p in peaks)
 
@@ -136,7 +137,7 @@ def test_handler_exception_does_not_stop_the_run(tmp_path):
     # seed 3's stream contains values > 1.9 (the handler raises on those) and still completes
     code, app = run_app(config(tmp_path, seed=3))
     events = read_recording(next(tmp_path.glob("S01-*.jsonl"))).events()
-    assert code == 0 and any(e.kind == "eda_sample" and e.value_us > 1.9 for e in events)
+    assert code == 0 and any(e.kind == "eda_samples" and e.values_us[0] > 1.9 for e in events)
     assert events[-1].kind == "session_ended"
 
 
@@ -162,7 +163,8 @@ def _long_recording(path, seconds=600):
     with RecordingWriter(path, {"subject": "S09"}) as w:
         w.write(SessionStarted(t_ns=0, source="drivers.e4", event_id="e#0", subject="S09", session_id="long"))
         for i in range(1, seconds * 4):
-            w.write(EdaSample(t_ns=i * 250_000_000, source="drivers.e4", event_id=f"e#{i}", value_us=1.0))
+            w.write(EdaSamples(t_ns=i * 250_000_000, t0_ns=i * 250_000_000, rate_hz=4.0,
+                                 source="drivers.e4", event_id=f"e#{i}", values_us=(1.0,)))
 
 
 def test_sigterm_during_recording_leaves_a_complete_readable_file(tmp_path):
@@ -273,7 +275,7 @@ class SlowHandler(Component):
     """Each event costs an hour of clock time (or never finishes)."""
 
     Config = SlowConfig
-    consumes: ClassVar = (EdaSample,)
+    consumes: ClassVar = (EdaSamples,)
     handled: ClassVar[list[int]] = []
 
     async def handle(self, event):
@@ -424,4 +426,4 @@ n = 100000
     assert run(main, "virtual") == 0
     events = read_recording(next(tmp_path.glob("S01-*.jsonl"))).events()
     assert events[-1].kind == "session_ended" and events[-1].reason == "signal"
-    assert sum(e.kind == "eda_sample" for e in events) < 100000
+    assert sum(e.kind == "eda_samples" for e in events) < 100000

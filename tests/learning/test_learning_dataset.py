@@ -11,7 +11,7 @@ import pytest
 from emobot import spaces
 from emobot.cli import main
 from emobot.errors import UserInputError
-from emobot.events import EdaSample, Transition
+from emobot.events import EdaSamples, Transition
 from emobot.learning import dataset
 from emobot.learning.synthetic import synthetic_dataset
 from emobot.recording.transitions import COLUMNS
@@ -83,10 +83,12 @@ def test_build_from_recordings_reads_transitions_and_duration(tmp_path: Path) ->
     """`dataset build` collects the Transition events of recordings; stats show the session length."""
     rec = tmp_path / "s1.jsonl"
     with RecordingWriter(rec, {"subject": "S1"}) as w:
-        w.write(EdaSample(t_ns=0, source="e4", event_id="e#0", value_us=0.3))
+        w.write(EdaSamples(t_ns=0, t0_ns=0, rate_hz=4.0, source="e4", event_id="e#0",
+                           values_us=(0.3,)))
         w.write(_t("S1", 0, 0, 0, 4, 0.5, 3, False, t_ns=10**9))
         w.write(_t("S1", 0, 1, 3, 2, -1 / 3, 7, True, t_ns=2 * 10**9))
-        w.write(EdaSample(t_ns=120 * 10**9, source="e4", event_id="e#1", value_us=0.3))
+        w.write(EdaSamples(t_ns=120 * 10**9, t0_ns=120 * 10**9, rate_hz=4.0, source="e4",
+                           event_id="e#1", values_us=(0.3,)))
     with rec.open("a") as f:
         f.write('{"kind": "transition", "t_ns"')  # torn last line: skipped, not fatal
     out = tmp_path / "ds.csv"
