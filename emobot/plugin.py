@@ -31,6 +31,7 @@ fakes with :func:`register` (no installation needed).
 from __future__ import annotations
 
 import asyncio
+import functools
 import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -187,9 +188,20 @@ def unregister(group: Group, name: str) -> None:
     _REGISTRY.pop((group, name), None)
 
 
+@functools.cache
+def _installed(group: str) -> tuple[Any, ...]:
+    """The installed entry points of ``group``, scanned once per process.
+
+    ``importlib.metadata.entry_points`` reads every installed distribution's metadata on each call
+    (~60 ms here); what is installed does not change while the process runs, and configuration
+    validation looks plugins up per section (the policy model once per validation).
+    """
+    return tuple(entry_points(group=group))
+
+
 def available(group: Group) -> list[str]:
     """Names loadable in ``group`` (installed entry points and registered fakes)."""
-    names = {ep.name for ep in entry_points(group=group)}
+    names = {ep.name for ep in _installed(group)}
     names |= {n for g, n in _REGISTRY if g == group}
     return sorted(names)
 
@@ -202,7 +214,7 @@ def load(group: Group, name: str) -> type[Any]:
     """
     if (group, name) in _REGISTRY:
         return _REGISTRY[(group, name)]
-    matches = [ep for ep in entry_points(group=group) if ep.name == name]
+    matches = [ep for ep in _installed(group) if ep.name == name]
     if not matches:
         known = ", ".join(available(group)) or "none"
         raise PluginError(f"no plugin named {name!r} in {group} (available: {known})")

@@ -25,6 +25,8 @@ from hypothesis import HealthCheck, settings
 from emobot.lsl import loopback_config
 from emobot.testing import fuzz
 
+pytest_plugins = ("emobot.testing.fuzzcount",)
+
 settings.register_profile(
     "ci", deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True)
 settings.register_profile(

@@ -7,6 +7,11 @@ live here so that tests, ``bench/bench_faults.py`` and the nightly run agree:
   profile);
 * :data:`NIGHTLY_CASES` per test under the ``fuzz`` profile (``pytest --fuzz``, marker ``fuzz``).
 
+Each fuzz test is marked ``@fuzz.target(NAME)`` (one of :data:`TARGETS`) and feeds its inputs
+through ``for case in fuzz.each(cases)``; the pytest plugin :mod:`emobot.testing.fuzzcount` counts
+the inputs that really ran per target, prints them at the end of the run, and fails the run when a
+target whose tests all ran got fewer than :data:`CI_CASES`.
+
 A *fuzz entry point* is a plain function ``fuzz_<target>(data: bytes) -> None`` that feeds the bytes
 to one parser and returns normally when the parser either accepted them or refused them with its own
 protocol error; anything else escaping is a crash. The bench drives those functions with random
@@ -15,8 +20,12 @@ inputs, so an area exposes one to have its counts in the bench's JSON line.
 
 from __future__ import annotations
 
+import math
+from collections import Counter
+from collections.abc import Iterable, Iterator
 from typing import Any, TypeVar
 
+import pytest
 from hypothesis import settings
 from hypothesis import strategies as st
 
@@ -32,14 +41,53 @@ NIGHTLY_CASES = 200_000
 BATCH = 10
 
 
+#: every fuzz target of the ordinary suite (issue 12); each must be fed :data:`CI_CASES` inputs.
+#: Replay reads its lines with the recording reader (``recording_reader`` covers them) and plans
+#: from the header's configuration (``replay_header_config``).
+TARGETS = (
+    "recording_reader", "replay_header_config", "config_loader", "cli_args",
+    "mqtt_commands", "fen", "pdn", "e4_tcp", "e4_ble", "rosbridge_frames",
+    "fragment_reassembly", "baxter_messages",
+)
+#: inputs that finished (accepted or refused with the target's own error) per target, this process
+COUNTS: Counter[str] = Counter()
+#: the target of the test running now (set by :mod:`emobot.testing.fuzzcount` from its marker)
+current: str | None = None
+
+
+def target(name: str) -> pytest.MarkDecorator:
+    """Mark a test as feeding fuzz target ``name``; inside it, iterate inputs with :func:`each`."""
+    if name not in TARGETS:
+        raise ValueError(f"unknown fuzz target {name!r} (known: {', '.join(TARGETS)})")
+    return pytest.mark.fuzz_target(name)
+
+
+def each(cases: Iterable[T]) -> Iterator[T]:
+    """Yield ``cases`` and count each one that finished toward the running test's target.
+
+    A case counts only once the loop body returned for it (accepted, or refused with the
+    target's own error), so the counts are cases really run, not cases asked for.
+    """
+    name = current
+    if name is None:
+        raise RuntimeError("fuzz.each() outside a test marked with fuzz.target(...)")
+    for case in cases:
+        yield case
+        COUNTS[name] += 1
+
+
 def batch(strategy: st.SearchStrategy[T]) -> st.SearchStrategy[list[T]]:
     """:data:`BATCH` inputs from ``strategy`` per example (iterate over them in the test)."""
     return st.lists(strategy, min_size=BATCH, max_size=BATCH)
 
 
 def ci_settings(share: float = 1.0, **kwargs: Any) -> settings:
-    """Settings for one batched test that feeds ``share`` of a target's :data:`CI_CASES`."""
-    examples = max(1, round(CI_CASES * share / BATCH))
+    """Settings for one batched test that feeds ``share`` of a target's :data:`CI_CASES`.
+
+    Rounded up, and 2 % over: hypothesis may stop an example early when a draw is rejected,
+    and the counter (:mod:`emobot.testing.fuzzcount`) checks the cases really run.
+    """
+    examples = max(1, math.ceil(CI_CASES * share * 1.02 / BATCH))
     return settings(max_examples=examples, deadline=None, database=None, **kwargs)
 
 

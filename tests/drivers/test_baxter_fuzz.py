@@ -91,18 +91,30 @@ _CLIENT._log = _Quiet()  # type: ignore[assignment]
 _CLIENT._subs["s"] = _Subscription("s", "/t", P.IMAGE, P.image_from_msg, 0, 0)
 
 
-@given(st.binary(max_size=120))
-@fuzz.ci_settings(0.5)
-def test_fuzz_rosbridge_frames_raw_bytes(data: bytes) -> None:
-    P.fuzz_rosbridge_frame(data)
-    before = _CLIENT.bad_frames
-    _CLIENT._on_frame(data)
-    assert _CLIENT.bad_frames >= before
+# Batched (``fuzz.batch``: ten inputs per hypothesis example) and counted per target
+# (``fuzz.target`` / ``fuzz.each``): each target gets its 10,000 cases over these tests.
 
 
-@given(st.binary(max_size=80))
+@fuzz.target("rosbridge_frames")
+@given(fuzz.batch(st.binary(max_size=120)))
 @fuzz.ci_settings(0.5)
-def test_fuzz_rosbridge_frames_structured(data: bytes) -> None:
+def test_fuzz_rosbridge_frames_raw_bytes(cases: list[bytes]) -> None:
+    for data in fuzz.each(cases):
+        P.fuzz_rosbridge_frame(data)
+        before = _CLIENT.bad_frames
+        _CLIENT._on_frame(data)
+        assert _CLIENT.bad_frames >= before
+
+
+@fuzz.target("rosbridge_frames")
+@given(fuzz.batch(st.binary(max_size=80)))
+@fuzz.ci_settings(0.5)
+def test_fuzz_rosbridge_frames_structured(cases: list[bytes]) -> None:
+    for data in fuzz.each(cases):
+        _structured(data)
+
+
+def _structured(data: bytes) -> None:
     value = value_from(data)
     frame = value if isinstance(value, dict) else {"op": "publish", "msg": value}
     frame.setdefault("op", WORDS[len(data) % len(WORDS)])
@@ -140,9 +152,15 @@ def fragments_from(data: bytes) -> list[dict[str, Any]]:
     return out
 
 
-@given(st.binary(max_size=100))
+@fuzz.target("fragment_reassembly")
+@given(fuzz.batch(st.binary(max_size=100)))
 @fuzz.ci_settings(1.0)
-def test_fuzz_fragment_reassembly(data: bytes) -> None:
+def test_fuzz_fragment_reassembly(cases: list[bytes]) -> None:
+    for data in fuzz.each(cases):
+        _reassemble(data)
+
+
+def _reassemble(data: bytes) -> None:
     buf = P.FragmentBuffer(max_message_bytes=2000, max_pending=3, max_pending_bytes=3000)
     for frame in fragments_from(data):
         try:
@@ -154,9 +172,15 @@ def test_fuzz_fragment_reassembly(data: bytes) -> None:
         assert len(buf) <= 3 and buf.pending_bytes <= 3000 + 2000
 
 
-@given(st.binary(max_size=100))
+@fuzz.target("baxter_messages")
+@given(fuzz.batch(st.binary(max_size=100)))
 @fuzz.ci_settings(1.0)
-def test_fuzz_baxter_message_parsers(data: bytes) -> None:
+def test_fuzz_baxter_message_parsers(cases: list[bytes]) -> None:
+    for data in fuzz.each(cases):
+        _baxter_message(data)
+
+
+def _baxter_message(data: bytes) -> None:
     msg = value_from(data)
     B.fuzz_baxter_messages(dumps(msg).encode())
     try:

@@ -30,16 +30,19 @@ _TOKENS = st.sampled_from(
 _LINE = st.lists(st.one_of(_TOKENS, _NUMBERS, st.text(max_size=8)), max_size=7).map(" ".join)
 
 
-@given(st.binary(max_size=600))
+# Batched (``fuzz.batch``: ten inputs per hypothesis example) and counted per target
+# (``fuzz.target`` / ``fuzz.each``): each target gets its 10,000 cases over these tests.
+
+
+@fuzz.target("e4_tcp")
+@given(fuzz.batch(st.binary(max_size=600)))
 @fuzz.ci_settings(0.4)
-def test_tcp_bytes(data: bytes) -> None:
-    fuzz_e4_tcp(data)
+def test_tcp_bytes(cases: list[bytes]) -> None:
+    for data in fuzz.each(cases):
+        fuzz_e4_tcp(data)
 
 
-@given(st.lists(_LINE, max_size=12))
-@fuzz.ci_settings(0.6)
-def test_tcp_near_valid_lines(lines: list[str]) -> None:
-    """Lines from real tokens and hostile numbers: each parses or raises ProtocolError only."""
+def _near_valid(lines: list[str]) -> None:
     for line in lines:
         try:
             message = p.parse_line(line)
@@ -50,23 +53,38 @@ def test_tcp_near_valid_lines(lines: list[str]) -> None:
     fuzz_e4_tcp("\n".join(lines).encode("utf-8", "surrogatepass"))
 
 
-@given(st.binary(max_size=30))
+@fuzz.target("e4_tcp")
+@given(fuzz.batch(st.lists(_LINE, max_size=12)))
+@fuzz.ci_settings(0.6)
+def test_tcp_near_valid_lines(cases: list[list[str]]) -> None:
+    """Lines from real tokens and hostile numbers: each parses or raises ProtocolError only."""
+    for lines in fuzz.each(cases):
+        _near_valid(lines)
+
+
+@fuzz.target("e4_ble")
+@given(fuzz.batch(st.binary(max_size=30)))
 @fuzz.ci_settings(0.4)
-def test_ble_bytes(data: bytes) -> None:
-    fuzz_e4_ble(data)
+def test_ble_bytes(cases: list[bytes]) -> None:
+    for data in fuzz.each(cases):
+        fuzz_e4_ble(data)
 
 
-@given(st.integers(0, 255), st.binary(min_size=20, max_size=20))
+@fuzz.target("e4_ble")
+@given(fuzz.batch(st.tuples(st.integers(0, 255), st.binary(min_size=20, max_size=20))))
 @fuzz.ci_settings(0.5)
-def test_ble_full_size_packets(selector: int, payload: bytes) -> None:
+def test_ble_full_size_packets(cases: list[tuple[int, bytes]]) -> None:
     """20-byte packets (the real size) on every stream and layout reach the guard and counters."""
-    fuzz_e4_ble(bytes([selector]) + payload)
+    for selector, payload in fuzz.each(cases):
+        fuzz_e4_ble(bytes([selector]) + payload)
 
 
-@given(st.integers(0, 255), st.binary(min_size=12, max_size=12))
+@fuzz.target("e4_ble")
+@given(fuzz.batch(st.tuples(st.integers(0, 255), st.binary(min_size=12, max_size=12))))
 @fuzz.ci_settings(0.1)
-def test_ble_twelve_byte_temperature_packets(selector: int, payload: bytes) -> None:
-    fuzz_e4_ble(bytes([selector]) + payload)
+def test_ble_twelve_byte_temperature_packets(cases: list[tuple[int, bytes]]) -> None:
+    for selector, payload in fuzz.each(cases):
+        fuzz_e4_ble(bytes([selector]) + payload)
 
 
 @pytest.mark.fuzz

@@ -39,8 +39,21 @@ _keys = st.sampled_from(["enabled", "subjects", "skill_levels", "bvp_hz", "think
                          "mode", "seed", "plugin", "dir", "shutdown_timeout_s", "x"])
 
 
-def _mutated_config(line: int, key: str, value: str, how: int) -> str:
-    lines = list(CONFIG_LINES)
+def _sections(lines: list[str]) -> list[list[str]]:
+    """config.toml cut at its table headers: the preamble, then one chunk per table."""
+    chunks: list[list[str]] = [[]]
+    for line in lines:
+        if line.startswith("["):
+            chunks.append([])
+        chunks[-1].append(line)
+    return [c for c in chunks if c]
+
+
+SECTIONS = _sections(CONFIG_LINES)
+
+
+def _mutate(lines: list[str], line: int, key: str, value: str, how: int) -> str:
+    lines = list(lines)
     i = line % len(lines)
     if how == 0:
         lines[i] = f"{key} = {value}"
@@ -53,11 +66,29 @@ def _mutated_config(line: int, key: str, value: str, how: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _mutated_config(line: int, key: str, value: str, how: int) -> str:
+    return _mutate(CONFIG_LINES, line, key, value, how)
+
+
+def _mutated_section(section: int, line: int, key: str, value: str, how: int) -> str:
+    """One table of config.toml, mutated: the loader and that table's plugin model see the
+    same hostile values as in a whole file, at a fraction of the parse (issue 12's budget)."""
+    return _mutate(SECTIONS[section % len(SECTIONS)], line, key, value, how)
+
+
+_hows = st.integers(0, 3)
 _texts = st.one_of(
-    st.builds(_mutated_config, st.integers(0, 10**4), _keys, _toml_values, st.integers(0, 3)),
-    st.builds(_mutated_config, st.integers(0, 10**4), _keys,
+    st.builds(_mutated_section, st.integers(0, 99), st.integers(0, 99), _keys, _toml_values, _hows),
+    st.builds(_mutated_section, st.integers(0, 99), st.integers(0, 99), _keys,
               st.integers(1, 3000).map(lambda n: "[" * n), st.just(0)),
     st.text(max_size=80),
+)
+#: whole files: every table at once, cross-references between tables (a camera named by an
+#: interpreter) and the full plugin set (~9 ms a case here, hence the smaller share)
+_whole_texts = st.one_of(
+    st.builds(_mutated_config, st.integers(0, 10**4), _keys, _toml_values, _hows),
+    st.builds(_mutated_config, st.integers(0, 10**4), _keys,
+              st.integers(1, 3000).map(lambda n: "[" * n), st.just(0)),
 )
 _envs = st.dictionaries(
     st.sampled_from(["EMOBOT__DRIVERS__SIM__SUBJECTS", "EMOBOT__SESSION__START_LEVEL",
@@ -85,13 +116,22 @@ def _config(text: str, env: dict[str, str]) -> None:
         assert str(err)
 
 
-#: each case parses a whole config and validates every plugin section (~15-30 ms on the shared CI
-#: machine), so the ordinary suite feeds it 4,000 cases (10,000 took over pytest's 300 s timeout
-#: under load); the nightly run feeds it the full nightly budget.
-@fuzz.ci_settings(0.4, suppress_health_check=[HealthCheck.too_slow])
+#: one table per case (~0.5 ms): 95 % of the loader's 10,000 cases; whole files the other 5 %.
+#: (Each case used to parse the whole file and scan the installed entry points for the policy
+#: plugin: ~40 ms; ``emobot.plugin`` now scans them once per process.)
+@fuzz.target("config_loader")
+@fuzz.ci_settings(0.95, suppress_health_check=[HealthCheck.too_slow])
 @given(fuzz.batch(st.tuples(_texts, _envs)))
 def test_fuzz_config_loader(cases: list[tuple[str, dict[str, str]]]) -> None:
-    for text, env in cases:
+    for text, env in fuzz.each(cases):
+        _config(text, env)
+
+
+@fuzz.target("config_loader")
+@fuzz.ci_settings(0.05, suppress_health_check=[HealthCheck.too_slow])
+@given(fuzz.batch(st.tuples(_whole_texts, _envs)))
+def test_fuzz_config_loader_whole_files(cases: list[tuple[str, dict[str, str]]]) -> None:
+    for text, env in fuzz.each(cases):
         _config(text, env)
 
 
@@ -123,10 +163,11 @@ def _parse(argv: list[str]) -> None:
     assert "Traceback" not in err.getvalue()
 
 
-@fuzz.ci_settings()
+@fuzz.target("cli_args")
+@fuzz.ci_settings(0.97)
 @given(fuzz.batch(_argvs))
 def test_fuzz_cli_arguments(cases: list[list[str]]) -> None:
-    for argv in cases:
+    for argv in fuzz.each(cases):
         _parse(argv)
 
 
@@ -159,11 +200,12 @@ def _main(argv: list[str]) -> None:
     assert "Traceback" not in err.getvalue()
 
 
-#: a full main() costs ~80 ms here (parser build + the command), so 300 cases in CI
+#: a full main() costs ~80 ms here (parser build + the command): 3 % of the CLI target's cases
+@fuzz.target("cli_args")
 @fuzz.ci_settings(0.03, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(fuzz.batch(_full_argvs))
 def test_fuzz_cli_main(no_real_work: None, cases: list[list[str]]) -> None:
-    for argv in cases:
+    for argv in fuzz.each(cases):
         if argv[2:4] == ["checkers", "perft"] and "--depth" in argv:
             i = argv.index("--depth")
             if i + 1 < len(argv) and argv[i + 1].isdigit() and int(argv[i + 1]) > 3:
@@ -173,7 +215,7 @@ def test_fuzz_cli_main(no_real_work: None, cases: list[list[str]]) -> None:
 
 @pytest.mark.fuzz
 @fuzz.nightly_settings()
-@given(fuzz.batch(st.tuples(_texts, _envs)))
+@given(fuzz.batch(st.tuples(_texts | _whole_texts, _envs)))
 def test_fuzz_config_loader_nightly(cases: list[tuple[str, dict[str, str]]]) -> None:
     for text, env in cases:
         _config(text, env)

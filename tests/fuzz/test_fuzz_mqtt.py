@@ -40,10 +40,11 @@ def _one(kind: str, payload: bytes) -> None:
 _cases = fuzz.batch(st.tuples(KINDS, _payloads))
 
 
+@fuzz.target("mqtt_commands")
 @fuzz.ci_settings()
 @given(_cases)
 def test_fuzz_mqtt_commands(cases: list[tuple[str, bytes]]) -> None:
-    for kind, payload in cases:
+    for kind, payload in fuzz.each(cases):
         _one(kind, payload)
 
 

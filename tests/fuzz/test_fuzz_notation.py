@@ -46,17 +46,19 @@ def _pdn(text: str) -> None:
         assert str(err)
 
 
-@fuzz.ci_settings(0.5)
+@fuzz.target("fen")
+@fuzz.ci_settings()
 @given(fuzz.batch(_fens))
 def test_fuzz_fen(cases: list[str]) -> None:
-    for text in cases:
+    for text in fuzz.each(cases):
         _fen(text)
 
 
-@fuzz.ci_settings(0.5)
+@fuzz.target("pdn")
+@fuzz.ci_settings()
 @given(fuzz.batch(_pdns))
 def test_fuzz_pdn(cases: list[str]) -> None:
-    for text in cases:
+    for text in fuzz.each(cases):
         _pdn(text)
 
 

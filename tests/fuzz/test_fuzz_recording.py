@@ -87,10 +87,11 @@ def _read(header: bytes, lines: list[bytes]) -> None:
         assert p.line >= 2 and p.message
 
 
+@fuzz.target("recording_reader")
 @fuzz.ci_settings()
 @given(fuzz.batch(_files))
 def test_fuzz_recording_reader(cases: list[tuple[bytes, list[bytes]]]) -> None:
-    for header, lines in cases:
+    for header, lines in fuzz.each(cases):
         _read(header, lines)
 
 
@@ -134,13 +135,13 @@ _configs = st.dictionaries(_sections, _config_values, max_size=4).map(
     lambda d: {**json.loads(HEADER)["config"], **d})
 
 
-#: plan() validates every plugin of the recorded configuration (~30 ms a case on the shared CI
-#: machine), so the ordinary suite feeds it 1,000 cases, below the 10,000 of the other targets;
-#: the nightly run feeds it the full nightly budget.
-@fuzz.ci_settings(0.1)
+#: plan() validates every plugin of the recorded configuration; with the installed entry points
+#: scanned once per process (``emobot.plugin``) that is ~2 ms a case here (it was ~30 ms).
+@fuzz.target("replay_header_config")
+@fuzz.ci_settings()
 @given(fuzz.batch(_configs))
 def test_fuzz_replay_header_config(fast_plugin_load, cases: list[dict]) -> None:
-    for config in cases:
+    for config in fuzz.each(cases):
         _plan(config)
 
 
