@@ -173,3 +173,17 @@ def observation(gs: int, belief: Sequence[float]) -> np.ndarray:
     out[3:6] = e
     out[6:8] = a
     return out
+
+
+def observations(states: np.ndarray, beliefs: np.ndarray) -> np.ndarray:
+    """:func:`observation` for many rows: ``states`` (n,) state indices (their GS is used),
+    ``beliefs`` (n, 6); returns float32 (n, 8)."""
+    st = np.asarray(states, dtype=np.int64)
+    b = np.asarray(beliefs, dtype=np.float64).reshape(-1, 3, 2)
+    if b.shape[0] != st.shape[0]:
+        raise ValueError(f"{st.shape[0]} states but {b.shape[0]} beliefs")
+    out = np.zeros((st.shape[0], 8), dtype=np.float32)
+    out[np.arange(st.shape[0]), st // (len(spaces.FE) * len(spaces.PA))] = 1.0
+    out[:, 3:6] = b.sum(axis=2)
+    out[:, 6:8] = b.sum(axis=1)
+    return out

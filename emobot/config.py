@@ -115,6 +115,13 @@ class RuntimeConfig(TomlModel):
     exit_when_drivers_done: bool = True
 
 
+class StateConfig(TomlModel):
+    #: what the policy observes at a decision point: ``onehot`` (the paper's 8-slot one-hot of
+    #: the state) or ``belief`` (the affect filter's belief, emobot.belief.observation); a
+    #: learned policy must have been trained on the same encoding (its sidecar says which)
+    encoding: Literal["onehot", "belief"] = "onehot"
+
+
 class Settings(TomlModel):
     """The whole configuration file. Plugin sections stay raw until their plugin validates them."""
 
@@ -122,6 +129,7 @@ class Settings(TomlModel):
     clock: ClockConfig = ClockConfig()
     recording: RecordingConfig = RecordingConfig()
     runtime: RuntimeConfig = RuntimeConfig()
+    state: StateConfig = StateConfig()
     drivers: dict[str, dict[str, Any]] = Field(default_factory=dict)
     interpreters: dict[str, dict[str, Any]] = Field(default_factory=dict)
     session: dict[str, Any] | None = None

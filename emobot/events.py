@@ -520,6 +520,28 @@ class ExternalMarker(Event):
     device_t_s: float | None = Field(default=None, description="the marker's LSL time stamp")
 
 
+class SimLatentAffect(Event):
+    """**Simulator ground truth**, never produced by a real driver: the simulated user's latent
+    affect at a decision point (``drivers.sim``'s user model), so that on simulated data the
+    belief filter (:mod:`emobot.belief`) can be scored against the state it estimates.
+
+    ``p_emotion`` is the distribution the simulator draws the user's expressions from at that
+    instant (angry, happy, neutral); ``emotion`` its most probable label; ``arousal`` the
+    latent arousal a ∈ [0, 1] (the SCR rate interpolates calm → aroused by a) and ``aroused``
+    ``a >= 0.5``.
+    """
+
+    kind: Literal["sim_latent_affect"] = "sim_latent_affect"
+    subject: str
+    game_id: int = Field(ge=0)
+    step: int = Field(ge=0)
+    valence: float = Field(ge=-1, le=1)
+    arousal: float = Field(ge=0, le=1)
+    p_emotion: tuple[float, float, float]
+    emotion: FaceLabel
+    aroused: bool
+
+
 # --------------------------------------------------------------------------- commands
 
 
@@ -637,6 +659,7 @@ AnyEvent = Annotated[
     | ArmStatus
     | ShownFace
     | ExternalMarker
+    | SimLatentAffect
     | ShowFace
     | SetDifficulty
     | ArmMove
@@ -658,7 +681,8 @@ EVENT_TYPES: dict[str, type[Event]] = {
         TempSamples, Frame, ScrPeak, ArousalState,
         FaceEmotion, BoardObserved, UserMoved, GameStatus, SessionStarted, SessionEnded,
         GameStarted, StepStarted, RobotAction, ActionProposed, Transition, DriverStatus, Fault,
-        BusStats, ArmStatus, ShownFace, ExternalMarker, ShowFace, SetDifficulty, ArmMove, Abort,
+        BusStats, ArmStatus, ShownFace, ExternalMarker, SimLatentAffect, ShowFace, SetDifficulty,
+        ArmMove, Abort,
         SessionControl, OperatorDecision, SetWizardMode, ConsoleAction,
     )
 }  # fmt: skip

@@ -248,7 +248,8 @@ class App:
         return Context(bus=self.bus, clock=self.clock, name=name, source=source, seed=self._seed(name),
                        run_info={"recording_dir": str(self.settings.recording.dir),
                                  "raw_frames": self.settings.recording.raw_frames,
-                                 "master_seed": self.settings.seed, **self.run_info})
+                                 "master_seed": self.settings.seed,
+                                 "state_encoding": self.settings.state.encoding, **self.run_info})
 
     def _build(self) -> None:
         for p in self.prepared:

@@ -58,13 +58,15 @@ from emobot.events import (
     SessionEnded,
     ShowFace,
     ShownFace,
+    SimLatentAffect,
+    StepStarted,
     TempSamples,
 )
 from emobot.perception.board_render import BoardLook, render_board
 from emobot.perception.eda_synth import EdaStream
 from emobot.plugin import Component, Context, PluginConfig
 
-from drivers.sim.user import SubjectParams, UserModel, jitter
+from drivers.sim.user import FACES, SubjectParams, UserModel, jitter
 
 START_PIECES = "b" * 12 + "." * 8 + "w" * 12
 #: rendered scenes kept per subject (a static scene's frames come one after another)
@@ -135,11 +137,11 @@ class SimWorld(Component):
 
     Config: ClassVar[type[PluginConfig]] = SimConfig
     consumes: ClassVar[tuple[type[Event], ...]] = (
-        ShowFace, ArmMove, Abort, GameStarted, GameStatus, SessionEnded,
+        ShowFace, ArmMove, Abort, GameStarted, GameStatus, SessionEnded, StepStarted,
     )
     emits: ClassVar[tuple[type[Event], ...]] = (
         SessionControl, EdaSamples, BvpSamples, AccSamples, TempSamples, Frame, ArmStatus, ShownFace,
-        DriverStatus, Fault, Abort,
+        DriverStatus, Fault, Abort, SimLatentAffect,
     )
     role = "sensor"
     #: the cameras whose frames it emits (checked against the interpreters' ``camera``)
@@ -238,9 +240,21 @@ class SimWorld(Component):
                 self._session_over.set()
             case _ if self.subject is None:
                 return
+            case StepStarted() if self.user is not None and event.subject == self.subject:
+                self._latent_affect(event)
             case _:
                 # Everything that takes time runs in the world's worker, in arrival order.
                 self._work.put_nowait(("event", event))
+
+    def _latent_affect(self, step: StepStarted) -> None:
+        """Simulator ground truth at a decision point (``SimLatentAffect``), at once: the
+        state at the very instant the session observed the evidence."""
+        assert self.user is not None
+        v, a, probs = self.user.latent_at(self.ctx.clock.now_s())
+        p = tuple(float(x) for x in probs)
+        self.ctx.emit(SimLatentAffect, subject=step.subject, game_id=step.game_id, step=step.step,
+                      valence=float(np.clip(v, -1.0, 1.0)), arousal=float(np.clip(a, 0.0, 1.0)),
+                      p_emotion=p, emotion=FACES[int(np.argmax(probs))], aroused=a >= 0.5)
 
     async def _worker(self) -> None:
         while True:

@@ -153,15 +153,28 @@ class UserModel:
 
     # -- outputs
 
+    def _expression_probs(self, v: float, a: float) -> np.ndarray:
+        k = 3.0 * self.p.expressiveness
+        logits = np.array([-k * v - 0.5 + (a if v < 0 else 0.0), k * v - 0.3, 0.0])
+        probs = np.exp(logits - logits.max())
+        probs /= probs.sum()
+        return probs
+
+    def latent_at(self, t_s: float) -> tuple[float, float, np.ndarray]:
+        """Valence, arousal and the expression distribution at ``t_s``, without changing the
+        state (simulator ground truth for the belief filter; see ``SimLatentAffect``)."""
+        dt = max(0.0, t_s - self.t_s)
+        target_v = self.p.baseline_valence + self.p.game_weight * math.tanh(self.score / 2)
+        v = target_v + (self.valence - target_v) * math.exp(-dt / self.p.valence_tau_s)
+        a = self.p.baseline_arousal + (self.arousal - self.p.baseline_arousal) * math.exp(
+            -dt / self.p.arousal_tau_s)
+        return v, a, self._expression_probs(v, a)
+
     def expression_at(self, t_s: float) -> FaceLabel:
         """The expression shown now (held for a while, then re-drawn from the state)."""
         self.advance(t_s)
         if t_s >= self._next_expression_s:
-            k = 3.0 * self.p.expressiveness
-            v, a = self.valence, self.arousal
-            logits = np.array([-k * v - 0.5 + (a if v < 0 else 0.0), k * v - 0.3, 0.0])
-            probs = np.exp(logits - logits.max())
-            probs /= probs.sum()
+            probs = self._expression_probs(self.valence, self.arousal)
             self.expression = FACES[int(self.rng.choice(3, p=probs))]
             self._next_expression_s = t_s + float(self.rng.exponential(self.p.expression_hold_s))
         return self.expression

@@ -30,6 +30,14 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
         "--sim-config", metavar="FILE", help="simulator config of the ground truth (default: config.toml)"
     )
     p.add_argument("--algos", help="with --ope: comma-separated algorithms (default all)")
+    p.add_argument(
+        "--compare",
+        metavar="DIR2",
+        help="with --ope --truth-subjects N: a second study of the other state encoding (one "
+        "one-hot, one belief, same dataset): writes encodings.md, whether the belief encoding "
+        "helps each algorithm's chosen policy (true values with CIs) and how well the affect "
+        "filter tracks the simulator's latent affect",
+    )
     p.set_defaults(func=_run)
 
 
@@ -50,6 +58,10 @@ def _run(args: argparse.Namespace) -> int:
     print(report.to_markdown(summary["table3"], report._T3))
     if summary["diverged_runs"]:
         print(f"{len(summary['diverged_runs'])} runs never had a finite V̂ and were left out")
+    if args.compare and not args.truth_subjects:
+        from emobot.errors import UserInputError
+
+        raise UserInputError("--compare needs --ope --truth-subjects N (the true values)")
     if args.ope or args.truth_subjects:
         _ope(args)
     return 0
@@ -76,3 +88,13 @@ def _ope(args: argparse.Namespace) -> None:
     evaluation.write_table4(summary, out)
     print()
     print((out / "table4.md").read_text())
+    if args.compare:
+        study_dir(args.compare)
+        other = evaluation.evaluate_study(
+            args.compare, truth_subjects=args.truth_subjects, truth_seed=args.truth_seed,
+            sim_config=sim_config, algos=algos, workdir=out / "compare-policies",
+        )
+        evaluation.write_table4(other, out / "compare")
+        cmp = evaluation.compare_encodings(summary, other, seed=args.truth_seed)
+        evaluation.write_encoding_comparison(cmp, out)
+        print((out / "encodings.md").read_text())

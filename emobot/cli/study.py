@@ -18,9 +18,18 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("inputs", nargs="+", metavar="DATASET", help="dataset CSV(s) or recordings")
     p.add_argument("-o", "--output", required=True, metavar="DIR", help="results store")
-    p.add_argument("--engine", default="batched",
+    p.add_argument("--engine", default=None,
                    help="training engine: batched (default; all members of an algorithm at once, "
-                   "equal to d3rlpy run for run) or d3rlpy (the reference, one run at a time)")
+                   "equal to d3rlpy run for run) or d3rlpy (the reference, one run at a time; "
+                   "the default with --encoding belief)")
+    p.add_argument(
+        "--encoding",
+        choices=("onehot", "belief"),
+        default="onehot",
+        help="the observation (state.encoding): onehot, the paper's 8-slot one-hot of the state "
+        "(default), or belief, [GS one-hot, P(emotion), P(arousal)] from the affect filter "
+        "(the dataset's belief columns)",
+    )
     p.add_argument(
         "--algos",
         default="all",
@@ -83,6 +92,8 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
 
 def _engine(args: argparse.Namespace) -> Any:
     """The engine name, or the configured batched engine (``--match-d3rlpy``, ``--device``)."""
+    if args.engine is None:
+        args.engine = "d3rlpy" if args.encoding == "belief" else "batched"
     if not args.match_d3rlpy and args.device == "cpu":
         return args.engine
     if args.engine != "batched":
@@ -110,7 +121,7 @@ def _run(args: argparse.Namespace) -> int:
     )
     grid = study.load_grid(args.grid) if args.grid else study.paper_grid()
     schedule = Schedule(n_steps=args.steps, eval_every=args.eval_every, gamma=args.gamma)
-    data = dataset.load(input_files(args.inputs))
+    data = dataset.load(input_files(args.inputs)).with_encoding(args.encoding)
     plan = study.run_study(
         data,
         args.output,

@@ -24,7 +24,7 @@ import hashlib
 import json
 from collections import Counter
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +34,7 @@ import structlog
 from emobot import spaces
 from emobot.errors import RecordingError, UserInputError
 from emobot.events import Transition
-from emobot.recording.transitions import COLUMNS, row
+from emobot.recording.transitions import COLUMNS, LEGACY_COLUMNS, row
 
 _LOGGER = structlog.get_logger("emobot.learning.dataset")
 
@@ -85,10 +85,17 @@ class TransitionsDataset:
     game_score: np.ndarray
     fe_score: np.ndarray
     n_scr: np.ndarray
+    #: (n, 6) float64 affect beliefs at ``state`` / ``next_state`` (emobot.belief); NaN rows
+    #: where the source has none (recorded before the belief filter existed)
+    belief: np.ndarray
+    next_belief: np.ndarray
     flags: tuple[tuple[str, ...], ...]
     #: Session duration in seconds per subject, when the source says (recordings do, CSV does not).
     durations_s: dict[str, float] = field(default_factory=dict)
     sources: tuple[str, ...] = ()
+    #: the observation the learners see (``state.encoding``): ``onehot`` (the paper's 8-slot
+    #: one-hot of the state) or ``belief`` (:func:`emobot.belief.observation`)
+    encoding: str = "onehot"
 
     def __len__(self) -> int:
         return int(self.state.shape[0])
@@ -127,6 +134,47 @@ class TransitionsDataset:
                 s: d for s, d in self.durations_s.items() if s in set(arrays["subject"].tolist())
             },
             sources=self.sources,
+            encoding=self.encoding,
+        )
+
+    def with_encoding(self, encoding: str) -> TransitionsDataset:
+        """The same rows, observed with ``encoding`` (``onehot`` or ``belief``).
+
+        Raises:
+            UserInputError: an unknown encoding, or ``belief`` on rows without beliefs.
+        """
+        if encoding not in ENCODINGS:
+            raise UserInputError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
+        if encoding == "belief" and not self.has_belief:
+            missing = int((~np.isfinite(self.belief).all(axis=1)).sum()) if len(self) else 0
+            raise UserInputError(
+                f"encoding belief: {missing or 'some'} of {len(self)} transitions carry no belief "
+                "(recorded before the belief filter existed?); use encoding onehot"
+            )
+        return replace(self, encoding=encoding)
+
+    def observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(obs, next_obs)``, float32 (n, 8), in this dataset's encoding."""
+        if self.encoding == "belief":
+            from emobot import belief
+
+            return (
+                belief.observations(self.state, self.belief),
+                belief.observations(self.next_state, self.next_belief),
+            )
+        table = spaces.all_observations().astype(np.float32)
+        return table[self.state], table[self.next_state]
+
+    def initial_observations(self) -> np.ndarray:
+        """The first observation of every game (float32 (games, 8))."""
+        obs, _ = self.observations()
+        return obs[[e.rows[0] for e in self.episodes()]]
+
+    @property
+    def has_belief(self) -> bool:
+        """Every row carries both beliefs (the ``belief`` encoding can be used)."""
+        return bool(len(self)) and bool(
+            np.isfinite(self.belief).all() and np.isfinite(self.next_belief).all()
         )
 
     def transitions(self) -> list[Transition]:
@@ -150,6 +198,8 @@ class TransitionsDataset:
                 fe_score=int(self.fe_score[i]),
                 n_scr=int(self.n_scr[i]),
                 flags=self.flags[i],
+                belief=_vec(self.belief[i]),
+                next_belief=_vec(self.next_belief[i]),
             )
             for i in range(len(self))
         ]
@@ -162,6 +212,21 @@ class TransitionsDataset:
             h.update((",".join(row(t)) + "\n").encode())
         return h.hexdigest()
 
+
+def _vec(v: np.ndarray) -> tuple[float, ...] | None:
+    return None if not np.isfinite(v).all() else tuple(float(x) for x in v)
+
+
+def _beliefs(vs: Sequence[tuple[float, ...] | None]) -> np.ndarray:
+    out = np.full((len(vs), 6), np.nan, dtype=np.float64)
+    for i, v in enumerate(vs):
+        if v is not None:
+            out[i] = v
+    return out
+
+
+#: ``state.encoding`` values
+ENCODINGS = ("onehot", "belief")
 
 _ARRAY_FIELDS = (
     "subject",
@@ -177,6 +242,8 @@ _ARRAY_FIELDS = (
     "game_score",
     "fe_score",
     "n_scr",
+    "belief",
+    "next_belief",
 )
 
 
@@ -212,6 +279,8 @@ def from_transitions(
         game_score=np.array([t.game_score for t in ts], dtype=np.int64),
         fe_score=np.array([t.fe_score for t in ts], dtype=np.int64),
         n_scr=np.array([t.n_scr for t in ts], dtype=np.int64),
+        belief=_beliefs([t.belief for t in ts]),
+        next_belief=_beliefs([t.next_belief for t in ts]),
         flags=tuple(tuple(t.flags) for t in ts),
         durations_s=dict(durations_s or {}),
         sources=tuple(sources),
@@ -252,6 +321,14 @@ def check_chained(ds: TransitionsDataset) -> None:
                 f"subject {ep.subject!r} game {ep.episode} step {int(ds.step[i])}: next_state "
                 f"{int(ds.next_state[i])} but the next step starts in state {int(ds.state[i + 1])}"
             )
+        if ds.encoding == "belief":
+            off = ~np.isclose(ds.next_belief[r[:-1]], ds.belief[r[1:]], rtol=0, atol=1e-9).all(axis=1)
+            if off.any():
+                i = r[np.flatnonzero(off)[0]]
+                raise UserInputError(
+                    f"subject {ep.subject!r} game {ep.episode} step {int(ds.step[i])}: next_belief "
+                    "differs from the belief the next step starts with"
+                )
 
 
 def load(paths: str | Path | Sequence[str | Path]) -> TransitionsDataset:
@@ -291,18 +368,20 @@ def _read_csv(path: Path) -> list[Transition]:
     with path.open(newline="", encoding="utf-8") as f:
         reader = csv.reader(f)
         header = next(reader, None)
-        if header is None or tuple(header) != COLUMNS:
+        if header is None or tuple(header) not in (COLUMNS, LEGACY_COLUMNS):
             raise UserInputError(
                 f"{path}:1: not a transitions CSV: the header must be exactly {','.join(COLUMNS)}"
+                f" (or, without the beliefs, {','.join(LEGACY_COLUMNS)})"
             )
+        cols = tuple(header)
         for lineno, cells in enumerate(reader, start=2):
             if not cells:
                 continue
-            if len(cells) != len(COLUMNS):
+            if len(cells) != len(cols):
                 raise UserInputError(
-                    f"{path}:{lineno}: {len(cells)} columns, expected {len(COLUMNS)}"
+                    f"{path}:{lineno}: {len(cells)} columns, expected {len(cols)}"
                 )
-            rec: dict[str, Any] = dict(zip(COLUMNS, cells, strict=True))
+            rec: dict[str, Any] = dict(zip(cols, cells, strict=True))
             try:
                 for c in _INT_COLUMNS:
                     rec[c] = int(rec[c])
@@ -315,6 +394,8 @@ def _read_csv(path: Path) -> list[Transition]:
                     f"{path}:{lineno}: terminal must be 0 or 1, got {rec['terminal']}"
                 )
             flags = tuple(x for x in rec.pop("flags").split("|") if x)
+            for c in ("belief", "next_belief"):
+                rec[c] = _parse_belief(rec.get(c, ""), f"{path}:{lineno}: {c}")
             try:
                 out.append(
                     Transition(
@@ -330,6 +411,19 @@ def _read_csv(path: Path) -> list[Transition]:
             except Exception as err:  # pydantic.ValidationError: ranges (state < 18, ...)
                 raise UserInputError(f"{path}:{lineno}: {_first_error(err)}") from None
     return out
+
+
+def _parse_belief(cell: str, where: str) -> tuple[float, ...] | None:
+    """A belief cell: empty, or 6 ``|``-separated probabilities summing to 1."""
+    if not cell:
+        return None
+    try:
+        v = tuple(float(x) for x in cell.split("|"))
+    except ValueError:
+        raise UserInputError(f"{where}: not numbers: {cell[:60]!r}") from None
+    if len(v) != 6 or not all(np.isfinite(v)) or min(v) < 0 or abs(sum(v) - 1.0) > 1e-4:
+        raise UserInputError(f"{where}: must be 6 probabilities summing to 1, got {cell[:80]!r}")
+    return v
 
 
 def _first_error(err: Exception) -> str:
@@ -416,6 +510,7 @@ def drop_flagged(ds: TransitionsDataset, flags: Sequence[str] = OPERATOR_FLAGS) 
     return TransitionsDataset(
         **{name: getattr(out, name) for name in _ARRAY_FIELDS if name != "episode"},
         episode=episode[idx], flags=out.flags, durations_s=out.durations_s, sources=out.sources,
+        encoding=out.encoding,
     )
 
 
@@ -607,21 +702,21 @@ def d3rlpy_episodes(ds: TransitionsDataset) -> list[Any]:
 
     d3rlpy = import_d3rlpy()
     check_chained(ds)
-    obs_table = spaces.all_observations()
+    obs_all, next_all = ds.observations()
     episodes = []
     for ep in ds.episodes():
         r = ep.rows
         terminated = bool(ds.terminal[r[-1]])
-        states = ds.state[r]
+        obs = obs_all[r]
         actions = ds.action[r]
         rewards = ds.reward[r]
         if not terminated:
-            states = np.append(states, ds.next_state[r[-1]])
+            obs = np.concatenate([obs, next_all[r[-1:]]])
             actions = np.append(actions, 0)
             rewards = np.append(rewards, 0.0)
         episodes.append(
             d3rlpy.dataset.Episode(
-                observations=obs_table[states].astype(np.float32),
+                observations=obs.astype(np.float32),
                 actions=actions.astype(np.int32).reshape(-1, 1),
                 rewards=rewards.astype(np.float32).reshape(-1, 1),
                 terminated=terminated,

@@ -48,10 +48,14 @@ class TruthEstimate:
     ci_low: float
     ci_high: float
     n_games: int
+    #: the discounted return of every simulated game (for comparisons between policies)
+    returns: tuple[float, ...] = ()
+    #: the simulated run's directory (recordings with the simulator's ground truth)
+    out_dir: Path | None = None
 
-    def to_json(self) -> dict[str, float | int]:
+    def to_json(self) -> dict[str, Any]:
         return {"value": self.value, "ci_low": self.ci_low, "ci_high": self.ci_high,
-                "n_games": self.n_games}
+                "n_games": self.n_games, "returns": list(self.returns)}
 
 
 def bootstrap_mean(x: np.ndarray, *, n_boot: int = 1000, level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
@@ -63,15 +67,22 @@ def bootstrap_mean(x: np.ndarray, *, n_boot: int = 1000, level: float = 0.95, se
 
 def simulate_policy(
     model: Path, *, subjects: int, seed: int, gamma: float, config: Path | None = None,
-    workdir: Path,
+    workdir: Path, encoding: str = "onehot",
 ) -> TruthEstimate:
-    """The true value of an exported policy: a seeded simulated study run with it."""
+    """The true value of an exported policy: a seeded simulated study run with it.
+
+    ``encoding`` is the run's ``state.encoding`` (the policy's observation), passed as
+    ``EMOBOT__STATE__ENCODING``: a belief-trained policy acts on the session's belief.
+    """
+    import os
+
     out = workdir / f"truth-{model.stem}-seed{seed}"
     cmd = [sys.executable, "-m", "emobot.cli", "--log-level", "warning", "run", "--policy", "onnx", "--policy-model", str(model),
            "--subjects", str(subjects), "--seed", str(seed), "--out", str(out), "--overwrite", "-q"]
     if config is not None:
         cmd[6:6] = ["--config", str(config)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    env = {**os.environ, "EMOBOT__STATE__ENCODING": encoding}
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
     if proc.returncode != 0:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["(no output)"]
         raise UserInputError(f"the ground-truth simulation of {model.name} failed: {tail[0]}")
@@ -80,7 +91,7 @@ def simulate_policy(
     if len(returns) == 0:
         raise UserInputError(f"the ground-truth simulation of {model.name} played no game")
     v, lo, hi = bootstrap_mean(returns, seed=seed)
-    return TruthEstimate(v, lo, hi, len(returns))
+    return TruthEstimate(v, lo, hi, len(returns), tuple(float(x) for x in returns), out)
 
 
 def spearman(x: list[float], y: list[float]) -> float | None:
@@ -131,15 +142,26 @@ def evaluate_study(
     tmp.mkdir(parents=True, exist_ok=True)
     rows: list[dict[str, Any]] = []
     obs = spaces.all_observations()
+    excluded = ("operator_override", "operator_accept")
+    tracking_paths: list[Path] = []
     for algo in chosen:
         model_path = tmp / f"{algo}.onnx"
         _path, sidecar, model = export_policy(study_dir, algo, model_path)
-        greedy = [int(a) for a in model.qnet.action(obs)]
         gamma = float(sidecar["gamma"])
         fold = folds[int(sidecar["fold"])]
         test = data.subset(fold.test_subjects)
-        episodes = ope.episodes_from_dataset(test, exclude_flags=("operator_override", "operator_accept"))
-        res = ope.evaluate(episodes, ope.greedy_matrix(greedy), gamma, n_boot=n_boot, seed=truth_seed)
+        episodes = ope.episodes_from_dataset(test, exclude_flags=excluded)
+        if data.encoding == "belief":
+            # the policy acts on each step's belief observation: per-step targets (ope docstring)
+            acts = model.qnet.action(test.observations()[0])
+            episodes = episodes.with_target(
+                ope.step_targets(test, ope.episode_rows(test, exclude_flags=excluded), acts))
+            pi = episodes.state_average()
+            greedy = [int(a) for a in pi.argmax(axis=1)]  # the modal action per state
+        else:
+            greedy = [int(a) for a in model.qnet.action(obs)]
+            pi = ope.greedy_matrix(greedy)
+        res = ope.evaluate(episodes, pi, gamma, n_boot=n_boot, seed=truth_seed)
         row: dict[str, Any] = {
             "algorithm": sidecar["algorithm_short"],
             "config": sidecar["config_id"],
@@ -156,16 +178,23 @@ def evaluate_study(
         if truth_subjects > 0:
             truth = simulate_policy(
                 model_path, subjects=truth_subjects, seed=truth_seed, gamma=gamma,
-                config=sim_config, workdir=tmp,
+                config=sim_config, workdir=tmp, encoding=data.encoding,
             )
             row["true_value"] = truth.to_json()
+            if truth.out_dir is not None:
+                tracking_paths += recordings_in(truth.out_dir)
         rows.append(row)
         _LOGGER.info("ope.evaluated", algo=algo, fqe=res.fqe.value, wdr=res.wdr.value, ess=res.ess)
     summary: dict[str, Any] = {
         "rows": rows,
         "dataset_sha256": manifest["protocol"]["dataset_sha256"],
         "truth_subjects": truth_subjects,
+        "encoding": data.encoding,
     }
+    if tracking_paths:
+        tracking = belief_tracking(tracking_paths, seed=truth_seed)
+        if tracking is not None:
+            summary["belief_tracking"] = tracking
     if truth_subjects > 0 and rows:
         summary["criteria"] = compare_criteria(rows)
     return summary
@@ -236,6 +265,8 @@ def write_table4(summary: dict[str, Any], out_dir: str | Path) -> list[Path]:
     )
     md = [caption, "", "| " + " | ".join(cols) + " |", "|" + "|".join(":---" for _ in cols) + "|"]
     md += ["| " + " | ".join(r[c] for c in cols) + " |" for r in rows]
+    if summary.get("belief_tracking"):
+        md += ["", *tracking_markdown(summary["belief_tracking"])]
     if summary.get("criteria"):
         md += ["", "Selection criteria against the true value:", "",
                "| Criterion | Spearman | Selects | Regret |", "|:---|---:|:---|---:|"]
@@ -302,4 +333,156 @@ def _figure(summary: dict[str, Any], out: Path) -> list[Path]:
         fig.savefig(p, dpi=150)
         paths.append(p)
     plt.close(fig)
+    return paths
+
+
+# --------------------------------------------------------------------------- the belief filter
+
+
+def recordings_in(out_dir: Path) -> list[Path]:
+    """The session recordings of an ``emobot run`` output directory."""
+    return sorted(p for p in Path(out_dir).iterdir() if p.name.endswith((".jsonl", ".jsonl.gz")))
+
+
+#: probability the one-hot label gives to the labels it does not name, for its log-loss (a
+#: one-hot distribution that is wrong has infinite log-loss; this floor keeps it finite)
+ONEHOT_EPS = 0.01
+
+
+def belief_tracking(paths: list[Path], *, n_boot: int = 500, seed: int = 0) -> dict[str, Any] | None:
+    """How well the affect filter tracks the simulator's latent affect, against the one-hot label.
+
+    At every decision point of the recordings (``StepStarted`` joined with the simulator's
+    ``SimLatentAffect`` by subject, game and step): the accuracy of the belief's most probable
+    emotion and of the FE label against the latent emotion, and their log-loss of the latent
+    label (the FE label as a distribution puts ``1 − ε`` on itself and ``ε/2`` on each other
+    label, ε = :data:`ONEHOT_EPS`); likewise P(aroused) against PA for the latent arousal
+    (aroused = a ≥ 0.5). 95% bootstrap CIs over decision points. None without ground truth
+    (recordings of real sessions never have it).
+    """
+    from emobot.events import SimLatentAffect, StepStarted, from_json
+    from emobot.recording.io import open_read
+
+    steps: dict[tuple[str, int, int], StepStarted] = {}
+    truth: dict[tuple[str, int, int], SimLatentAffect] = {}
+    for p in paths:
+        with open_read(p) as f:
+            for line in f:  # bytes; only the two kinds are parsed (recordings are mostly sensors)
+                if b'"kind":"step_started"' in line or b'"kind":"sim_latent_affect"' in line:
+                    ev = from_json(line)
+                    key = (ev.subject, ev.game_id, ev.step)  # type: ignore[attr-defined]
+                    if isinstance(ev, StepStarted) and ev.belief is not None:
+                        steps[key] = ev
+                    elif isinstance(ev, SimLatentAffect):
+                        truth[key] = ev
+    keys = sorted(steps.keys() & truth.keys())
+    if not keys:
+        return None
+    from emobot import belief
+
+    emo = {e: i for i, e in enumerate(belief.EMOTIONS)}
+    cols: dict[str, list[float]] = {k: [] for k in (
+        "belief_emotion_acc", "label_emotion_acc", "belief_emotion_logloss", "label_emotion_logloss",
+        "belief_arousal_acc", "label_arousal_acc", "belief_arousal_logloss", "label_arousal_logloss")}
+    for k in keys:
+        st, gt = steps[k], truth[k]
+        pe, pa = belief.marginals(st.belief)  # type: ignore[arg-type]
+        e_true = emo[gt.emotion]
+        cols["belief_emotion_acc"].append(float(int(np.argmax(pe)) == e_true))
+        cols["label_emotion_acc"].append(float(emo[st.fe] == e_true))
+        cols["belief_emotion_logloss"].append(-float(np.log(max(pe[e_true], 1e-12))))
+        p_label = 1 - ONEHOT_EPS if emo[st.fe] == e_true else ONEHOT_EPS / 2
+        cols["label_emotion_logloss"].append(-float(np.log(p_label)))
+        aroused = bool(gt.aroused)
+        cols["belief_arousal_acc"].append(float((pa[1] >= 0.5) == aroused))
+        cols["label_arousal_acc"].append(float((st.pa == "present") == aroused))
+        cols["belief_arousal_logloss"].append(-float(np.log(max(pa[int(aroused)], 1e-12))))
+        hit = (st.pa == "present") == aroused
+        cols["label_arousal_logloss"].append(-float(np.log(1 - ONEHOT_EPS if hit else ONEHOT_EPS)))
+    out: dict[str, Any] = {"n_decisions": len(keys), "onehot_eps": ONEHOT_EPS}
+    for name, xs in cols.items():
+        v, lo, hi = bootstrap_mean(np.asarray(xs), n_boot=n_boot, seed=seed)
+        out[name] = {"value": v, "ci_low": lo, "ci_high": hi}
+    return out
+
+
+def tracking_markdown(t: dict[str, Any]) -> list[str]:
+    """The belief-tracking table (see :func:`belief_tracking`)."""
+    def c(e: dict[str, float]) -> str:
+        return _ci(e)
+
+    return [
+        f"How well the affect belief tracks the simulator's latent affect ({t['n_decisions']} "
+        "decision points of the ground-truth runs; 95% bootstrap CIs; the one-hot label's "
+        f"log-loss with ε = {t['onehot_eps']}):",
+        "",
+        "| Latent | Belief accuracy | One-hot label accuracy | Belief log-loss | One-hot label log-loss |",
+        "|:---|---:|---:|---:|---:|",
+        f"| emotion (angry/happy/neutral) | {c(t['belief_emotion_acc'])} | {c(t['label_emotion_acc'])} "
+        f"| {c(t['belief_emotion_logloss'])} | {c(t['label_emotion_logloss'])} |",
+        f"| arousal (a ≥ 0.5) | {c(t['belief_arousal_acc'])} | {c(t['label_arousal_acc'])} "
+        f"| {c(t['belief_arousal_logloss'])} | {c(t['label_arousal_logloss'])} |",
+    ]
+
+
+def bootstrap_diff(a: np.ndarray, b: np.ndarray, *, n_boot: int = 1000, seed: int = 0) -> tuple[float, float, float]:
+    """``mean(b) − mean(a)`` with a 95% percentile CI, the two samples resampled independently."""
+    rng = np.random.default_rng(seed)
+    d = np.array([
+        b[rng.integers(0, len(b), len(b))].mean() - a[rng.integers(0, len(a), len(a))].mean()
+        for _ in range(n_boot)
+    ])
+    return float(b.mean() - a.mean()), float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))
+
+
+def compare_encodings(onehot: dict[str, Any], belief_: dict[str, Any], *, seed: int = 0) -> dict[str, Any]:
+    """Does the belief encoding help? Per algorithm: the true values of the one-hot and the belief
+    study's chosen policy and their difference (belief − one-hot) with a bootstrap CI over games.
+
+    Both summaries come from :func:`evaluate_study` with ground truth (``truth_subjects > 0``).
+
+    Raises:
+        UserInputError: a summary without true values, or the same encoding twice.
+    """
+    if onehot.get("encoding", "onehot") == belief_.get("encoding", "onehot"):
+        raise UserInputError("--compare needs one one-hot and one belief study")
+    if onehot.get("encoding") == "belief":
+        onehot, belief_ = belief_, onehot
+    rows = []
+    by_algo = {r["algorithm"]: r for r in belief_["rows"]}
+    for r in onehot["rows"]:
+        other = by_algo.get(r["algorithm"])
+        if other is None:
+            continue
+        if "true_value" not in r or "true_value" not in other:
+            raise UserInputError("comparing encodings needs the true values (--truth-subjects N)")
+        a = np.asarray(r["true_value"]["returns"])
+        b = np.asarray(other["true_value"]["returns"])
+        d, lo, hi = bootstrap_diff(a, b, seed=seed)
+        verdict = ("belief better" if lo > 0 else "one-hot better" if hi < 0
+                   else "no significant difference")
+        rows.append({"algorithm": r["algorithm"], "onehot": r["true_value"],
+                     "belief": other["true_value"], "diff": {"value": d, "ci_low": lo, "ci_high": hi},
+                     "verdict": verdict})
+    out: dict[str, Any] = {"rows": rows}
+    if "belief_tracking" in belief_:
+        out["belief_tracking"] = belief_["belief_tracking"]
+    return out
+
+
+def write_encoding_comparison(cmp: dict[str, Any], out_dir: str | Path) -> list[Path]:
+    """``encodings.md`` and ``encodings.json``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    md = ["Belief encoding against the one-hot encoding — the true value in the simulator of each "
+          "algorithm's chosen policy (discounted return; 95% bootstrap CIs over games):", "",
+          "| Algorithm | One-hot | Belief | Belief − one-hot | Verdict |", "|:---|---:|---:|---:|:---|"]
+    for r in cmp["rows"]:
+        md.append(f"| {r['algorithm']} | {_ci(r['onehot'])} | {_ci(r['belief'])} | {_ci(r['diff'])} "
+                  f"| {r['verdict']} |")
+    if cmp.get("belief_tracking"):
+        md += ["", *tracking_markdown(cmp["belief_tracking"])]
+    paths = [out / "encodings.md", out / "encodings.json"]
+    paths[0].write_text("\n".join(md) + "\n")
+    paths[1].write_text(json.dumps(cmp, indent=2) + "\n")
     return paths

@@ -13,7 +13,9 @@ algorithm), ``--fold`` (default: the fold of that configuration whose run has th
 absolute error).
 
 The ONNX model (:mod:`emobot.learning.qnet`): input ``obs`` float32 [N, 8] (the one-hot
-observation of :func:`emobot.spaces.observation`), outputs ``q`` float32 [N, 9] (action order of
+observation of :func:`emobot.spaces.observation`, or with a study of ``encoding = "belief"``
+the belief observation of :func:`emobot.belief.observation`; the sidecar's ``encoding`` says
+which, and ``emobot run`` refuses a model whose encoding differs from ``state.encoding``), outputs ``q`` float32 [N, 9] (action order of
 :mod:`emobot.spaces`) and ``action`` int64 [N], the algorithm's greedy action. For NFQ, DQN,
 DoubleDQN and CQL ``action == argmax(q)``; BCQ masks actions its imitator finds unlikely and SAC
 acts by its actor, so a consumer should use ``action`` (the sidecar's ``greedy`` says which).
@@ -33,12 +35,19 @@ from emobot import __version__, spaces
 from emobot.errors import UserInputError
 from emobot.learning.engines import SHORT_NAMES, HyperParams, Member, TrainedModel, get_engine
 from emobot.learning.report import best_config, config_scores
-from emobot.learning.study import ResultsStore, initial_states, resolve_algo
+from emobot.learning.study import ResultsStore, resolve_algo
 
 _LOGGER = structlog.get_logger("emobot.learning.export")
 
 SIDECAR_SCHEMA = "emobot.policy"
 SIDECAR_VERSION = 1
+
+
+_INPUTS = {
+    "onehot": "float32 [N, 8] one-hot [GS(3), FE(3), PA(2)] (emobot.spaces.observation)",
+    "belief": "float32 [N, 8] belief [GS one-hot(3), P(angry, happy, neutral), P(calm), "
+    "P(aroused)] (emobot.belief.observation)",
+}
 
 
 def choose_run(
@@ -114,7 +123,7 @@ def export_policy(
 
     check: dict[str, Any] = {"recorded_v_hat": rec["best"]["v_hat"], "ground_truth": f.ground_truth}
     if not full_data:
-        s0 = spaces.all_observations()[initial_states(data.subset(f.test_subjects))]
+        s0 = data.subset(f.test_subjects).initial_observations()
         v = float(np.mean(model.qnet.q(s0)[np.arange(len(s0)), model.qnet.action(s0)]))
         check["reproduced_v_hat"] = v
         scale = max(1.0, abs(rec["best"]["v_hat"]))
@@ -146,9 +155,8 @@ def export_policy(
         "run_id": rec["run_id"],
         "check": check,
         "greedy": model.qnet.greedy,
-        "inputs": {
-            "obs": "float32 [N, 8] one-hot [GS(3), FE(3), PA(2)] (emobot.spaces.observation)"
-        },
+        "encoding": data.encoding,
+        "inputs": {"obs": _INPUTS[data.encoding]},
         "outputs": {
             "q": "float32 [N, 9] Q(s, a), a = FD*3 + DA",
             "action": "int64 [N] the greedy action",

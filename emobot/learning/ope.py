@@ -22,6 +22,15 @@ at a Wizard-of-Oz step) and a target policy π given as an 18×9 matrix of actio
   as the control variate: ``Σ_t γ^t Σ_i [ŵ_{i,t} (r_{i,t} − Q̂(s_t, a_t)) + ŵ_{i,t−1} V̂(s_t)]`` where
   ``ŵ`` are the per-step normalised weights (``ŵ_{i,−1} = 1/n``) and ``V̂(s) = Σ_a π(a|s) Q̂(s, a)``.
 
+**A policy over belief observations** (``state.encoding = "belief"``) acts on each step's own
+observation, not on the 18 states. The importance weights then take the target's probability
+per logged step (``LoggedEpisodes.target``, [n, T, 9]): PDWIS stays exact, since importance
+sampling needs only π(a_t | what the policy saw at t). FQE stays tabular over the 18 states
+with the target averaged per state (``π̄(a|s)``, the fraction of the state's logged steps at
+which π picks a): an approximation — it treats the belief-driven policy as a stochastic policy
+of the state — which WDR then corrects with the exact per-step weights and
+``V̂_t = Σ_a π(a|o_t) Q̂(s_t, a)``.
+
 Confidence intervals: percentile bootstrap over episodes (``n_boot`` resamples, seeded), the
 FQE model refitted on each resample. The effective sample size of the full-trajectory weights,
 ``(Σ w)² / Σ w²``, says how many logged episodes the importance weights really use: with
@@ -55,13 +64,37 @@ class LoggedEpisodes:
     terminals: np.ndarray
     behaviour: np.ndarray
     mask: np.ndarray
+    #: per-step target probabilities [n, T, 9] of a policy over observations (the belief
+    #: encoding); None: the target is a function of the state (the 18×9 matrix)
+    target: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         return int(self.states.shape[0])
 
     def take(self, idx: np.ndarray) -> LoggedEpisodes:
-        return LoggedEpisodes(*(getattr(self, f)[idx] for f in _FIELDS))
+        return LoggedEpisodes(
+            *(getattr(self, f)[idx] for f in _FIELDS),
+            target=None if self.target is None else self.target[idx],
+        )
+
+    def with_target(self, target: np.ndarray) -> LoggedEpisodes:
+        """These episodes with per-step target probabilities ([n, T, 9], rows sum to 1)."""
+        t = np.asarray(target, dtype=np.float64)
+        if t.shape != (*self.states.shape, N_ACTIONS):
+            raise ValueError(f"target must have shape {(*self.states.shape, N_ACTIONS)}, got {t.shape}")
+        return LoggedEpisodes(*(getattr(self, f) for f in _FIELDS), target=t)
+
+    def state_average(self) -> np.ndarray:
+        """``π̄(a|s)``: the per-step target averaged over each state's logged steps (18×9;
+        uniform for a state never logged)."""
+        if self.target is None:
+            raise ValueError("no per-step target")
+        m = self.mask > 0
+        pi = np.zeros((N_STATES, N_ACTIONS))
+        np.add.at(pi, self.states[m], self.target[m])
+        n = pi.sum(axis=1, keepdims=True)
+        return np.divide(pi, n, out=np.full_like(pi, 1.0 / N_ACTIONS), where=n > 0)
 
     @classmethod
     def from_lists(cls, episodes: Sequence[Sequence[tuple[int, int, float, int, bool, float]]]) -> LoggedEpisodes:
@@ -96,7 +129,12 @@ def greedy_matrix(actions: Sequence[int]) -> np.ndarray:
 
 def importance_weights(ep: LoggedEpisodes, pi: np.ndarray) -> np.ndarray:
     """Cumulative per-decision weights ``w_{i,t}`` [n, T] (carried past an episode's end)."""
-    ratio = pi[ep.states, ep.actions] / np.where(ep.mask > 0, ep.behaviour, 1.0)
+    p_target = (
+        pi[ep.states, ep.actions]
+        if ep.target is None
+        else np.take_along_axis(ep.target, ep.actions[..., None], axis=2)[..., 0]
+    )
+    ratio = p_target / np.where(ep.mask > 0, ep.behaviour, 1.0)
     ratio = np.where(ep.mask > 0, ratio, 1.0)
     return np.cumprod(ratio, axis=1)
 
@@ -121,10 +159,16 @@ def fqe(ep: LoggedEpisodes, pi: np.ndarray, gamma: float, *, iters: int = 1000, 
     return q.reshape(N_STATES, N_ACTIONS)
 
 
+def _v_steps(ep: LoggedEpisodes, pi: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``V̂_t = Σ_a π(a | step t) Q̂(s_t, a)`` [n, T]."""
+    if ep.target is None:
+        return (pi * q).sum(axis=1)[ep.states]
+    return (ep.target * q[ep.states]).sum(axis=2)
+
+
 def fqe_value(ep: LoggedEpisodes, pi: np.ndarray, gamma: float) -> float:
     q = fqe(ep, pi, gamma)
-    s0 = ep.states[:, 0]
-    return float(((pi * q).sum(axis=1))[s0].mean())
+    return float(_v_steps(ep, pi, q)[:, 0].mean())
 
 
 def pdwis(ep: LoggedEpisodes, pi: np.ndarray, gamma: float) -> float:
@@ -139,14 +183,13 @@ def pdwis(ep: LoggedEpisodes, pi: np.ndarray, gamma: float) -> float:
 def wdr(ep: LoggedEpisodes, pi: np.ndarray, gamma: float, q: np.ndarray | None = None) -> float:
     if q is None:
         q = fqe(ep, pi, gamma)
-    v = (pi * q).sum(axis=1)
     w = importance_weights(ep, pi)
     norm = w.sum(axis=0)
     wn = np.divide(w, norm, out=np.zeros_like(w), where=norm > 0)
     wn_prev = np.concatenate([np.full((ep.n, 1), 1.0 / ep.n), wn[:, :-1]], axis=1)
     disc = gamma ** np.arange(ep.states.shape[1])
     q_sa = q[ep.states, ep.actions]
-    v_s = v[ep.states]
+    v_s = _v_steps(ep, pi, q)
     terms = (wn * (ep.rewards - q_sa) + wn_prev * v_s) * ep.mask
     return float((disc * terms.sum(axis=0)).sum())
 
@@ -187,12 +230,16 @@ def evaluate(
     ep: LoggedEpisodes, pi: np.ndarray, gamma: float = 0.99, *, n_boot: int = 200,
     level: float = 0.95, seed: int = 0,
 ) -> OpeResult:
-    """All three estimates with percentile-bootstrap CIs over episodes."""
+    """All three estimates with percentile-bootstrap CIs over episodes.
+
+    With per-step targets (``ep.target``) ``pi`` is ignored: FQE uses each sample's
+    :meth:`LoggedEpisodes.state_average` (see the module docstring).
+    """
     def point(sample: LoggedEpisodes) -> tuple[float, float, float]:
-        q = fqe(sample, pi, gamma)
-        s0 = sample.states[:, 0]
-        v_fqe = float(((pi * q).sum(axis=1))[s0].mean())
-        return v_fqe, pdwis(sample, pi, gamma), wdr(sample, pi, gamma, q)
+        p = pi if sample.target is None else sample.state_average()
+        q = fqe(sample, p, gamma)
+        v_fqe = float(_v_steps(sample, p, q)[:, 0].mean())
+        return v_fqe, pdwis(sample, p, gamma), wdr(sample, p, gamma, q)
 
     values = point(ep)
     rng = np.random.default_rng(seed)
@@ -205,23 +252,48 @@ def evaluate(
     return OpeResult(est[0], est[1], est[2], ess(ep, pi), ep.n)
 
 
+def step_targets(ds: TransitionsDataset, ep_rows: Sequence[Sequence[int]], actions: np.ndarray) -> np.ndarray:
+    """Per-step one-hot targets [n, T, 9] of a deterministic policy that chose ``actions[i]``
+    at dataset row i, for the episodes' rows ``ep_rows`` (as :func:`episode_rows` gives)."""
+    n, t = len(ep_rows), max(len(r) for r in ep_rows)
+    out = np.zeros((n, t, N_ACTIONS))
+    out[:, :, :] = 1.0 / N_ACTIONS  # padding: never weighted (mask 0)
+    for i, rows in enumerate(ep_rows):
+        for k, row_i in enumerate(rows):
+            out[i, k] = 0.0
+            out[i, k, int(actions[row_i])] = 1.0
+    return out
+
+
 def episodes_from_dataset(ds: TransitionsDataset, *, exclude_flags: Sequence[str] = ()) -> LoggedEpisodes:
     """:class:`LoggedEpisodes` of a transitions dataset, one per game.
 
     A step flagged with any of ``exclude_flags`` (e.g. ``operator_override``) ends its episode
     there: the weights after it would rest on a behaviour probability nobody logged.
     """
+    episodes = [
+        [
+            (
+                int(ds.state[i]), int(ds.action[i]), float(ds.reward[i]), int(ds.next_state[i]),
+                bool(ds.terminal[i]), float(ds.behaviour_prob[i]),
+            )
+            for i in rows
+        ]
+        for rows in episode_rows(ds, exclude_flags=exclude_flags)
+    ]
+    return LoggedEpisodes.from_lists(episodes)
+
+
+def episode_rows(ds: TransitionsDataset, *, exclude_flags: Sequence[str] = ()) -> list[list[int]]:
+    """The dataset rows of each OPE episode (a game, cut before its first excluded step)."""
     banned = set(exclude_flags)
-    episodes = []
+    out = []
     for e in ds.episodes():
-        steps = []
+        rows = []
         for i in e.rows.tolist():
             if banned & set(ds.flags[i]):
                 break
-            steps.append((
-                int(ds.state[i]), int(ds.action[i]), float(ds.reward[i]), int(ds.next_state[i]),
-                bool(ds.terminal[i]), float(ds.behaviour_prob[i]),
-            ))
-        if steps:
-            episodes.append(steps)
-    return LoggedEpisodes.from_lists(episodes)
+            rows.append(i)
+        if rows:
+            out.append(rows)
+    return out

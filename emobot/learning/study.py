@@ -225,10 +225,11 @@ def primary_loss(losses: Mapping[str, Sequence[float]]) -> str | None:
 
 
 def fold_data(ds: TransitionsDataset, fold: Fold) -> FoldData:
+    """The fold's training rows and test starts: state indices with the one-hot encoding, the
+    (games, 8) belief observations with ``encoding = "belief"``."""
     test = ds.subset(fold.test_subjects)
-    return FoldData(
-        fold.index, ds.subset(fold.train_subjects), initial_states(test), fold.ground_truth
-    )
+    starts = test.initial_observations() if ds.encoding == "belief" else initial_states(test)
+    return FoldData(fold.index, ds.subset(fold.train_subjects), starts, fold.ground_truth)
 
 
 # --------------------------------------------------------------------------- results store
@@ -343,7 +344,9 @@ class ResultsStore:
         return [Fold(**f) for f in self.manifest()["folds"]]
 
     def dataset(self) -> TransitionsDataset:
-        return dsmod.load(self.dataset_path)
+        """The study's dataset, in the study's encoding (``protocol.encoding``, default one-hot)."""
+        encoding = self.manifest()["protocol"].get("encoding", "onehot")
+        return dsmod.load(self.dataset_path).with_encoding(encoding)
 
 
 # --------------------------------------------------------------------------- runner
@@ -549,6 +552,12 @@ def run_study(
         raise UserInputError("--address needs --executor ray")
     # fail fast on an unknown engine
     eng = get_engine(engine) if isinstance(engine, str) else engine
+    if data.encoding != "onehot" and eng.name != "d3rlpy":
+        # the batched engine evaluates its networks on the 19 one-hot observations only
+        raise UserInputError(
+            f"--encoding {data.encoding} needs --engine d3rlpy (the {eng.name} engine trains on "
+            "the 18 one-hot states only)"
+        )
     store = ResultsStore(out_dir)
     dsmod.check_chained(data)
     if n_folds < 2 or len(data.subjects) < n_folds:
@@ -560,6 +569,8 @@ def run_study(
         "seed": seed,
         "dataset_sha256": sha,
     }
+    if data.encoding != "onehot":  # absent for one-hot: studies made before it stay resumable
+        protocol["encoding"] = data.encoding
     members = plan_members(algos, grid, n_folds, seed, seeds)
     old = store.manifest() if store.exists() else None
     if old is not None and old["protocol"] != protocol:

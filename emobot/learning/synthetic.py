@@ -20,6 +20,7 @@ def synthetic_dataset(
     games_per_subject: int = 4,
     steps_per_game: tuple[int, int] = (8, 14),
     seed: int = 0,
+    with_belief: bool = False,
 ) -> TransitionsDataset:
     """Subjects ``S01..``, each with ``games_per_subject`` terminated games.
 
@@ -28,7 +29,12 @@ def synthetic_dataset(
         games_per_subject: games (episodes) each.
         steps_per_game: inclusive range of the number of decisions per game.
         seed: numpy seed; the same arguments give the same dataset.
+        with_belief: also fill ``belief``/``next_belief`` by running the affect filter
+            (:class:`emobot.belief.BeliefFilter`) on each step's face label and SCR count, one
+            decision per 30 s (the random draws, and so the rows, stay the same).
     """
+    from emobot.belief import BeliefFilter
+
     rng = np.random.default_rng(seed)
     out: list[Transition] = []
     for si in range(n_subjects):
@@ -42,6 +48,8 @@ def synthetic_dataset(
             score = 0
             state = spaces.state_index("drawing", "neutral", "absent")
             level = 3
+            filt = BeliefFilter()
+            b = tuple(float(x) for x in filt.belief) if with_belief else None
             for step in range(n_steps):
                 action = int(rng.integers(spaces.N_ACTIONS))
                 da = spaces.action_components(action).da
@@ -57,6 +65,7 @@ def synthetic_dataset(
                 )
                 n_scr = int(rng.poisson(scr_rate))
                 next_state = spaces.state_index(gs, fe, n_scr >= 1)
+                nb = tuple(float(x) for x in filt.step({fe: 1}, n_scr, 30.0)) if with_belief else None
                 out.append(
                     Transition(
                         t_ns=0,
@@ -75,7 +84,9 @@ def synthetic_dataset(
                         game_score=spaces.game_score(gs),
                         fe_score=spaces.fe_score(fe),
                         n_scr=n_scr,
+                        belief=b,
+                        next_belief=nb,
                     )
                 )
-                state = next_state
+                state, b = next_state, nb
     return from_transitions(out, sources=[f"synthetic(seed={seed})"])

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from emobot.errors import UserInputError
-from emobot.recording.transitions import COLUMNS
+from emobot.recording.transitions import COLUMNS, LEGACY_COLUMNS
 from emobot.spaces import N_ACTIONS, N_STATES
 
 
@@ -37,14 +37,15 @@ def read_transitions_csv(path: str | Path) -> list[Row]:
     with f:
         reader = csv.reader(f)
         header = next(reader, None)
-        if header is None or tuple(header[: len(COLUMNS)]) != COLUMNS:
+        if header is None or tuple(header) not in (COLUMNS, LEGACY_COLUMNS):
             raise UserInputError(f"{p}:1: not a transitions file (expected columns {','.join(COLUMNS)})")
+        cols = tuple(header)
         for lineno, rec in enumerate(reader, start=2):
             if not rec:
                 continue
-            if len(rec) != len(COLUMNS):
-                raise UserInputError(f"{p}:{lineno}: expected {len(COLUMNS)} columns, got {len(rec)}")
-            d = dict(zip(COLUMNS, rec, strict=True))
+            if len(rec) != len(cols):
+                raise UserInputError(f"{p}:{lineno}: expected {len(cols)} columns, got {len(rec)}")
+            d = dict(zip(cols, rec, strict=True))
             try:
                 rows.append(Row(d["subject"], int(d["episode"]), int(d["step"]), int(d["state"]),
                                 int(d["action"]), float(d["reward"]), int(d["next_state"]),

@@ -9,10 +9,20 @@ from pathlib import Path
 
 from emobot.events import Transition
 
-COLUMNS = (
+#: The columns before the belief filter existed (files with exactly these still load).
+LEGACY_COLUMNS = (
     "subject", "episode", "step", "state", "action", "reward", "next_state", "terminal",
     "behaviour_prob", "level", "game_score", "fe_score", "n_scr", "flags",
 )  # fmt: skip
+#: ``belief`` / ``next_belief``: the affect beliefs of ``Transition`` (emobot.belief: 6
+#: probabilities, emotion × arousal, ``|``-separated); empty where none was computed. With
+#: them one dataset serves both ``state.encoding`` values (one-hot state or belief observation).
+COLUMNS = (*LEGACY_COLUMNS, "belief", "next_belief")
+
+
+def vector_cell(v: tuple[float, ...] | None) -> str:
+    """A belief as one CSV cell (``repr`` floats: exact round trip), ``""`` for none."""
+    return "" if v is None else "|".join(repr(float(x)) for x in v)
 
 
 def row(t: Transition) -> list[str]:
@@ -20,6 +30,7 @@ def row(t: Transition) -> list[str]:
         t.subject, str(t.game_id), str(t.step), str(t.state), str(t.action), repr(float(t.reward)),
         str(t.next_state), "1" if t.terminal else "0", repr(float(t.behaviour_prob)), str(t.level),
         str(t.game_score), str(t.fe_score), str(t.n_scr), "|".join(t.flags),
+        vector_cell(t.belief), vector_cell(t.next_belief),
     ]
 
 

@@ -28,7 +28,7 @@ from typing import Any, ClassVar
 
 from pydantic import Field, model_validator
 
-from emobot import spaces
+from emobot import belief, spaces
 from emobot.events import (
     ActionProposed,
     Event,
@@ -39,7 +39,7 @@ from emobot.events import (
     ShowFace,
     StepStarted,
 )
-from emobot.errors import PluginError
+from emobot.errors import PluginError, UserInputError
 from emobot.plugin import Component, Context, PluginConfig, load
 
 DEFAULT_MESSAGES = {
@@ -95,6 +95,17 @@ class PolicyHandler(Component):
         self.cfg = cfg
         cls = load("emobot.policies", cfg.policy)
         self.policy = cls(cls.Config.model_validate(cfg.policy_options(cls)), seed=ctx.seed)
+        #: ``state.encoding``: what a learned policy observes (see emobot.belief)
+        self.encoding: str = ctx.run_info.get("state_encoding", "onehot")
+        trained = getattr(self.policy, "encoding", None)
+        if trained is not None and trained != self.encoding:
+            raise UserInputError(
+                f"policy {cfg.policy} ({cfg.model}) was trained on the {trained} encoding but "
+                f"state.encoding is {self.encoding}: set [state] encoding = \"{trained}\""
+            )
+        self._act_obs = (
+            getattr(self.policy, "act_observation", None) if self.encoding == "belief" else None
+        )
         self.messages = {**DEFAULT_MESSAGES, **cfg.messages}
         self.wizard = cfg.wizard
         self._waiting: dict[tuple[str, int, int], asyncio.Future[OperatorDecision | None]] = {}
@@ -139,10 +150,19 @@ class PolicyHandler(Component):
                 timer.cancel()
                 self._waiting.pop(key, None)
 
+    def _act(self, step: StepStarted) -> tuple[int, float]:
+        """The policy's action on the configured observation (one-hot state or belief)."""
+        if self._act_obs is None:
+            return self.policy.act(step.state)
+        b = step.belief
+        if b is None:  # a replayed recording from before the filter: nothing is known
+            b = (1.0 / belief.N_LATENT,) * belief.N_LATENT
+        return self._act_obs(belief.observation(spaces.GS.index(step.gs), b))
+
     async def handle(self, event: Event) -> None:
         if not isinstance(event, StepStarted) or event.terminal:
             return
-        action, prob = self.policy.act(event.state)
+        action, prob = self._act(event)
         chooser = "policy"
         if self.wizard:
             decision = await self._ask_operator(event, action, prob)

@@ -7,6 +7,13 @@
   ``action`` output (``emobot policy export`` writes one) that is the greedy action — BCQ and
   DiscreteSAC do not act by argmax Q. Runs on onnxruntime, no torch.
 
+With ``state.encoding = "belief"`` the handler gives ``onnx`` the belief observation
+(:func:`emobot.belief.observation`) through :meth:`OnnxPolicy.act_observation` and runs the
+network at every decision; the model's sidecar (``MODEL.onnx.json``, written by ``emobot policy
+export``) names the encoding it was trained on, and a mismatch with the config is refused.
+The other policies act on the state index whatever the encoding (``random`` ignores it,
+``table`` is defined over the 18 states).
+
 Greedy policies may explore with ``epsilon`` (uniform with that probability); the logged
 behaviour probability is then the true probability of the chosen action. Ties go to the
 lowest action index.
@@ -72,7 +79,9 @@ class _Greedy:
         return int(np.argmax(self.q[state]))
 
     def act(self, state: int) -> tuple[int, float]:
-        best = self.greedy(state)
+        return self._explore(self.greedy(state))
+
+    def _explore(self, best: int) -> tuple[int, float]:
         eps = self.cfg.epsilon
         if eps > 0 and self.rng.random() < eps:
             a = int(self.rng.integers(spaces.N_ACTIONS))
@@ -119,6 +128,8 @@ class OnnxPolicy(_Greedy):
         if inp.shape[-1] not in (spaces.OBS_SIZE, "8"):
             raise UserInputError(f"{path}: input must have {spaces.OBS_SIZE} features, got {inp.shape}")
         names = [o.name for o in sess.get_outputs()]
+        self._sess, self._input, self._names = sess, inp.name, names
+        self.encoding = _sidecar_encoding(path)
         # The network is a pure function of 18 possible inputs: evaluate it once.
         outputs = dict(zip(names, sess.run(None, {inp.name: spaces.all_observations()}), strict=True))
         q = outputs.get("q", outputs[names[0]])
@@ -128,3 +139,31 @@ class OnnxPolicy(_Greedy):
                 raise UserInputError(f"{path}: output 'action' must hold one action 0..8 per state")
             self.actions = actions
         return np.asarray(q, dtype=np.float64).reshape(spaces.N_STATES, -1)
+
+    #: the encoding the model was trained on (its sidecar's ``encoding``; None: no sidecar)
+    encoding: str | None = None
+
+    def act_observation(self, obs: np.ndarray) -> tuple[int, float]:
+        """Act on one 8-float observation (the belief encoding): the network at this input."""
+        x = np.asarray(obs, dtype=np.float32).reshape(1, spaces.OBS_SIZE)
+        out = dict(zip(self._names, self._sess.run(None, {self._input: x}), strict=True))
+        if "action" in out:
+            best = int(np.asarray(out["action"]).reshape(-1)[0])
+        else:
+            best = int(np.argmax(np.asarray(out.get("q", out[self._names[0]])).reshape(-1)))
+        return self._explore(best)
+
+
+def _sidecar_encoding(path: Path) -> str | None:
+    """The ``encoding`` of ``MODEL.onnx.json`` (``onehot`` for sidecars older than it)."""
+    side = path.with_name(path.name + ".json")
+    if not side.is_file():
+        return None
+    try:
+        data = json.loads(side.read_text())
+    except ValueError as err:
+        raise UserInputError(f"{side}: not JSON: {err}") from None
+    enc = data.get("encoding", "onehot") if isinstance(data, dict) else "onehot"
+    if enc not in ("onehot", "belief"):
+        raise UserInputError(f"{side}: unknown encoding {enc!r}")
+    return str(enc)

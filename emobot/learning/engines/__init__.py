@@ -131,7 +131,8 @@ class FoldData:
 
     fold: int
     train: TransitionsDataset
-    test_initial_states: np.ndarray  # int64, one per test episode
+    #: int64 state per test episode; (episodes, 8) float observations with the belief encoding
+    test_initial_states: np.ndarray
     ground_truth: float
 
 

@@ -78,7 +78,13 @@ class InitialValueEvaluator:
     """V̂(s0) on fixed initial states (d3rlpy ``EvaluatorProtocol``)."""
 
     def __init__(self, initial_states: np.ndarray) -> None:
-        self._obs = spaces.all_observations()[np.asarray(initial_states, dtype=np.int64)]
+        starts = np.asarray(initial_states)
+        # (games, 8) observations (the belief encoding) or state indices (one-hot)
+        self._obs = (
+            starts.astype(np.float32)
+            if starts.ndim == 2
+            else spaces.all_observations()[starts.astype(np.int64)]
+        )
 
     def __call__(self, algo: Any, dataset: Any) -> float:
         actions = algo.predict(self._obs)
