@@ -87,6 +87,9 @@ class SimConfig(PluginConfig):
     between_subjects_s: float = Field(default=300.0, ge=0, le=86400)
     max_session_s: float = Field(default=3 * 3600.0, gt=0, le=86400)
     # E4
+    #: false: no fake E4 at all — the EDA comes from another driver (e.g. ``lsl_inlet``
+    #: reading a lab's LSL stream); the simulated user's SCRs then go nowhere
+    e4: bool = True
     eda_hz: float = Field(default=4.0, gt=0, le=1000)
     bvp_hz: float = Field(default=64.0, ge=0, le=1000, description="0 disables the stream")
     acc_hz: float = Field(default=32.0, ge=0, le=1000)
@@ -211,7 +214,7 @@ class SimWorld(Component):
         self.status = None
         async with asyncio.TaskGroup() as tg:
             tasks = [
-                tg.create_task(self._e4(), name="sim:e4"),
+                *([tg.create_task(self._e4(), name="sim:e4")] if c.e4 else []),
                 tg.create_task(self._arm_camera(), name="sim:arm_camera"),
                 tg.create_task(self._head_camera(), name="sim:head_camera"),
                 tg.create_task(self._worker(), name="sim:world"),
