@@ -31,6 +31,12 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("--algos", help="with --ope: comma-separated algorithms (default all)")
     p.add_argument(
+        "--conclusions",
+        action="store_true",
+        help="also write conclusions.md: in how many seed repetitions (--seeds K) the paper's "
+        "conclusions hold (across datasets: emobot conclusions)",
+    )
+    p.add_argument(
         "--compare",
         metavar="DIR2",
         help="with --ope --truth-subjects N: a second study of the other state encoding (one "
@@ -62,6 +68,14 @@ def _run(args: argparse.Namespace) -> int:
         from emobot.errors import UserInputError
 
         raise UserInputError("--compare needs --ope --truth-subjects N (the true values)")
+    if args.conclusions:
+        from pathlib import Path
+
+        from emobot.learning import conclusions
+
+        out = Path(args.output or f"{args.study}/report")
+        conclusions.write_conclusions(conclusions.conclusions([args.study]), out)
+        print((out / "conclusions.md").read_text())
     if args.ope or args.truth_subjects:
         _ope(args)
     return 0

@@ -62,6 +62,8 @@ def cases(j: dict[str, str]) -> list[tuple[str, list[str]]]:
         ("replay", ["replay", str(ROOT / "nope.jsonl")]),
         ("report", ["report", SAMPLE]),
         ("report", ["report", str(ROOT / "no-study")]),
+        ("conclusions", ["conclusions", "-o", j["root"] + "/c"]),
+        ("conclusions", ["conclusions", "-o", j["root"] + "/c", "--studies", j["dir"]]),
         ("dataset build", ["dataset", "build", j["dir"], "-o", j["root"] + "/o.csv"]),
         ("dataset build", ["dataset", "build", SAMPLE, "-o", "/nonexistent/o.csv"]),
         ("dataset stats", ["dataset", "stats", j["dir"]]),
