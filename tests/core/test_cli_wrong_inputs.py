@@ -116,7 +116,7 @@ def test_the_table_covers_every_subcommand(junk: dict[str, str]) -> None:
     assert not missing, f"subcommands without a wrong-input case: {sorted(missing)}"
 
 
-N_CASES = 58
+N_CASES = 60
 
 
 @pytest.mark.parametrize("index", range(N_CASES))
