@@ -203,3 +203,122 @@ def test_ray_executor_starts_and_stops_its_own_loopback_instance(
     assert sorted(runs) == sorted(_by_run(one_seed))
     for rid, r in _by_run(one_seed).items():
         assert runs[rid]["v_hat"] == pytest.approx(r["v_hat"], rel=1e-5, abs=1e-6)
+
+
+def _free_ports(n: int) -> list[int]:
+    import socket
+
+    socks = [socket.socket() for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+def _tree(pid: int) -> set[int]:
+    """``pid`` and its descendants (from /proc)."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        out.add(p)
+        todo += children.get(p, [])
+    return out
+
+
+def _listening(pids: set[int]) -> list[str]:
+    """Local addresses of the TCP/UDP sockets those processes listen on (``ss -lntup``)."""
+    import re
+    import subprocess
+
+    text = subprocess.run(["ss", "-H", "-lntup"], capture_output=True, text=True, check=True).stdout
+    out = []
+    for line in text.splitlines():
+        found = {int(p) for p in re.findall(r"pid=(\d+)", line)}
+        if found & pids:
+            # an IPv4-mapped dual-stack socket ([::ffff:127.0.0.1]:P) is still IPv4 loopback
+            out.append(line.split()[4].replace("[::ffff:", "").replace("]", ""))
+    return out
+
+
+def test_ray_address_joins_a_running_loopback_head(
+    one_seed: Path, synthetic_csv: Path, grid_file: Path, tmp_path: Path
+) -> None:
+    """``--executor ray --address 127.0.0.1:PORT`` against a head started with ``ray start`` on
+    loopback: the pool's records exactly; every socket of the cluster listens on 127.0.0.1.
+
+    The head runs under ``ray start --block`` as this test's child and is stopped by its pid
+    (``ray stop`` would stop every Ray instance of the machine, other users' included).
+    """
+    import os
+    import shutil
+    import signal
+    import subprocess
+    import sys
+    import tempfile
+    import time
+
+    ray_bin = Path(sys.executable).with_name("ray")
+    port, agent, agent_grpc, metrics, env_agent = _free_ports(5)
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    temp = tempfile.mkdtemp(prefix="rayg-", dir="/tmp")  # short: Ray's unix sockets live there
+    head = subprocess.Popen(
+        [str(ray_bin), "start", "--head", "--block", "--node-ip-address", "127.0.0.1",
+         "--port", str(port), "--num-cpus", "1", "--include-dashboard=false",
+         "--disable-usage-stats", "--temp-dir", temp, "--dashboard-agent-listen-port", str(agent), "--dashboard-agent-grpc-port",
+         str(agent_grpc), "--metrics-export-port", str(metrics), "--runtime-env-agent-port",
+         str(env_agent)],
+        env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True,
+    )
+    out = tmp_path / "joined"
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            assert head.poll() is None, head.stdout.read() if head.stdout else ""
+            if f"127.0.0.1:{port}" in " ".join(_listening(_tree(head.pid))):
+                break
+            time.sleep(1.0)
+        else:
+            raise AssertionError("the Ray head did not come up")
+        proc = subprocess.run(
+            [sys.executable, "-m", "emobot.cli", "--log-level", "warning", "study",
+             str(synthetic_csv), "-o", str(out), "--grid", str(grid_file), "--algos", ALGOS,
+             "--steps", "200", "--eval-every", "100", "--no-progress", "--executor", "ray",
+             "--address", f"127.0.0.1:{port}"],
+            env=env, capture_output=True, text=True, timeout=600, check=False,
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        addresses = _listening(_tree(head.pid))
+        assert addresses and all(a.startswith("127.0.0.1:") for a in addresses), addresses
+    finally:
+        pids = _tree(head.pid)
+        if head.poll() is None:
+            os.killpg(head.pid, signal.SIGTERM)  # the head's own session: only what it started
+            try:
+                head.wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                os.killpg(head.pid, signal.SIGKILL)
+                head.wait(timeout=30)
+        if head.stdout is not None:
+            head.stdout.close()
+        for p in pids - {head.pid}:
+            try:
+                os.kill(p, signal.SIGKILL)  # stragglers of the tree, by pid
+            except ProcessLookupError:
+                pass
+        shutil.rmtree(temp, ignore_errors=True)
+    joined, pool = _by_run(out), _by_run(one_seed)
+    assert sorted(joined) == sorted(pool) and len(joined) == 6
+    keys = ("seed", "seed_index", "steps", "v_hat", "losses", "best", "ground_truth", "engine")
+    for rid, r in pool.items():
+        assert {k: joined[rid][k] for k in keys} == {k: r[k] for k in keys}, rid
