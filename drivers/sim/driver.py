@@ -39,7 +39,7 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import Field
 
-from drivers.sim.user import SubjectParams, UserModel, jitter
+from drivers.sim.user import FACES, SubjectParams, UserModel, jitter
 from emobot.checkers import Position, squares
 from emobot.checkers.levels import choose_move
 from emobot.events import (
@@ -66,8 +66,6 @@ from emobot.events import (
 from emobot.perception.board_render import BoardLook, render_board
 from emobot.perception.eda_synth import EdaStream
 from emobot.plugin import Component, Context, PluginConfig
-
-from drivers.sim.user import FACES, SubjectParams, UserModel, jitter
 
 START_PIECES = squares.START_PIECES
 #: rendered scenes kept per subject (a static scene's frames come one after another)
