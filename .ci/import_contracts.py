@@ -37,6 +37,7 @@ import sys
 import tempfile
 import tomllib
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = ("emobot", "drivers", "plugins")
@@ -65,7 +66,7 @@ def children(root: Path, package: str) -> list[str]:
     return sorted(names)
 
 
-def entry_point_packages(pyproject: dict, group: str, package: str) -> set[str]:
+def entry_point_packages(pyproject: dict[str, Any], group: str, package: str) -> set[str]:
     """The subpackages of ``package`` that host an entry point of ``group``."""
     eps = pyproject.get("project", {}).get("entry-points", {}).get(group, {})
     out = set()
@@ -77,7 +78,7 @@ def entry_point_packages(pyproject: dict, group: str, package: str) -> set[str]:
     return out
 
 
-def core_layers(pyproject: dict, root: Path) -> list[str]:
+def core_layers(pyproject: dict[str, Any], root: Path) -> list[str]:
     """The configured layers, each name checked against the tree (placed once, all placed)."""
     layers = pyproject.get("tool", {}).get("emobot", {}).get("imports", {}).get("core_layers")
     if not isinstance(layers, list) or not all(isinstance(x, str) for x in layers):

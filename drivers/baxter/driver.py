@@ -57,7 +57,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
@@ -79,7 +78,7 @@ from drivers.ros.client import (
     ServiceFailed,
     ServiceTimeout,
 )
-from drivers.ros.doctor import check_rosbridge
+from drivers.ros.doctor import rosbridge_checks
 from emobot.checks import Check, DoctorContext
 from emobot.display import render_face
 from emobot.events import (
@@ -162,11 +161,7 @@ class BaxterDriver(Component):
     @classmethod
     def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
         """``rosbridge <where>``: rosbridge answers and publishes ``/robot/state``."""
-        cfg = doctor.config
-        if not isinstance(cfg, BaxterConfig):
-            return [doctor.invalid("rosbridge")]
-        probe = functools.partial(check_rosbridge, cfg.url, doctor.timeout_s)
-        return [doctor.check("rosbridge", cfg.url, probe, device=True)]
+        return rosbridge_checks(doctor, BaxterConfig)
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)

@@ -21,7 +21,6 @@ handled by the rosbridge client (reconnect, re-subscribe) and reported the same 
 from __future__ import annotations
 
 import asyncio
-import functools
 from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
@@ -31,7 +30,7 @@ from pydantic import Field
 
 from drivers.ros import protocol
 from drivers.ros.client import RosbridgeClient
-from drivers.ros.doctor import check_rosbridge
+from drivers.ros.doctor import rosbridge_checks
 from emobot.checks import Check, DoctorContext
 from emobot.events import DriverStatus, Frame
 from emobot.plugin import Component, Context, PluginConfig
@@ -81,11 +80,7 @@ class RosImageCamera(Component):
     @classmethod
     def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
         """``rosbridge <where>``: rosbridge answers and publishes ``/robot/state``."""
-        cfg = doctor.config
-        if not isinstance(cfg, RosCameraConfig):
-            return [doctor.invalid("rosbridge")]
-        probe = functools.partial(check_rosbridge, cfg.url, doctor.timeout_s)
-        return [doctor.check("rosbridge", cfg.url, probe, device=True)]
+        return rosbridge_checks(doctor, RosCameraConfig)
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
+from collections.abc import Sequence
+from typing import Protocol
 
-from emobot.checks import Outcome, describe_error, fail, ok
+from emobot.checks import Check, DoctorContext, Outcome, describe_error, fail, ok
 from emobot.errors import EmobotError
 
 _ESTOP = {0: "released", 1: "PRESSED", 2: "unknown", 3: "released"}
@@ -74,3 +77,17 @@ async def check_rosbridge(url: str, timeout_s: float) -> Outcome:
             detail, "clear the robot error (`rosrun baxter_tools enable_robot.py -r`), then retry"
         )
     return ok(detail)
+
+
+class _HasUrl(Protocol):
+    url: str
+
+
+def rosbridge_checks(doctor: DoctorContext, config_type: type[_HasUrl]) -> Sequence[Check]:
+    """The ``doctor_checks`` of a driver that talks to rosbridge (its config has ``url``)."""
+    cfg = doctor.config
+    if not isinstance(cfg, config_type):
+        return [doctor.invalid("rosbridge")]
+    url = cfg.url
+    probe = functools.partial(check_rosbridge, url, doctor.timeout_s)
+    return [doctor.check("rosbridge", url, probe, device=True)]
