@@ -162,12 +162,28 @@ class WindowResult:
 
 @lru_cache(maxsize=32)
 def lowpass_taps(params: ScrParams) -> tuple[float, ...]:
-    """The FIR coefficients of the low-pass (unit DC gain, symmetric)."""
+    """The FIR coefficients of the low-pass (unit DC gain, symmetric).
+
+    The window method of ``scipy.signal.firwin(numtaps, cutoff, fs=fs, window="hamming")``
+    (an ideal low-pass's sinc, times a symmetric Hamming window, scaled to unit DC gain), then
+    normalised once more. Written out in numpy with the same operations in the same order, so
+    the coefficients are bit for bit scipy's (tests/perception compares them over a grid of
+    lengths, rates and cutoffs): importing ``scipy.signal`` for nine numbers costs about a
+    second of CPU at every start.
+    """
     if params.filter_taps == 1:
         return (1.0,)
-    from scipy.signal import firwin  # imported lazily: only needed once per parameter set
-
-    taps = firwin(params.filter_taps, params.lowpass_hz, fs=params.sampling_rate_hz, window="hamming")
+    n = params.filter_taps
+    cutoff = params.lowpass_hz / (0.5 * params.sampling_rate_hz)  # of the Nyquist frequency
+    m = np.arange(0, n, dtype=np.float64) - 0.5 * (n - 1)
+    taps = cutoff * np.sinc(cutoff * m)
+    # the symmetric Hamming window as a two-term cosine sum: 0.54 + (1 - 0.54) cos(x)
+    x = np.linspace(-np.pi, np.pi, n)
+    window = np.zeros(n)
+    window += 0.54 * np.cos(0 * x)
+    window += (1.0 - 0.54) * np.cos(1 * x)
+    taps *= window
+    taps /= taps.sum()
     taps = taps / taps.sum()
     return tuple(float(c) for c in taps)
 

@@ -348,3 +348,19 @@ def test_every_response_is_counted_exactly_once_whatever_the_windows(
     assert counted == [p for p in streamed if p.peak_t_ns < last_end]
     for w in windows:
         assert all(w.start_ns <= p.peak_t_ns < w.end_ns for p in w.peaks) or w.signal == "no_signal"
+
+
+@pytest.mark.parametrize("taps", [3, 5, 9, 15, 31, 101, 255])
+def test_lowpass_taps_are_scipy_firwin_bit_for_bit(taps):
+    """The numpy window-method low-pass equals scipy.signal.firwin (Hamming), normalised,
+    exactly: same filter, same SCRs, without importing scipy.signal at start."""
+    from scipy.signal import firwin
+
+    from emobot.perception.scr import ScrParams, lowpass_taps
+
+    for fs in (4.0, 8.0, 32.0, 64.0, 100.0):
+        for cutoff in np.linspace(0.05, 0.49, 9) * fs:
+            params = ScrParams(sampling_rate_hz=fs, lowpass_hz=float(cutoff), filter_taps=taps)
+            ref = firwin(taps, float(cutoff), fs=fs, window="hamming")
+            ref = ref / ref.sum()
+            assert lowpass_taps(params) == tuple(float(c) for c in ref), (taps, fs, cutoff)
