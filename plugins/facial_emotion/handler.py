@@ -121,6 +121,10 @@ class FacialEmotion(Component):
         # start) nor on when, so a replay reads every frame exactly as the live run did.
         self._sim_seed = [int(ctx.run_info.get("master_seed", ctx.seed)), 0xFACE]
         self._confusion = np.asarray(config.confusion, dtype=np.float64)
+        # Generator.choice(3, p=row) draws one uniform and looks it up in the row's normalised
+        # cumulative sums; done here with the sums computed once: the same draws, bit for bit
+        # (tests/plugins/test_facial_emotion.py), without choice's per-call checks of p.
+        self._confusion_cdf = [_cdf(row) for row in self._confusion]
         self._pipeline: FacePipeline | None = None
         self._load_error: str | None = None
         self._lock = asyncio.Lock()
@@ -185,7 +189,7 @@ class FacialEmotion(Component):
             self._emit(frame, None)
             return
         true = LABELS.index(frame.sim_expression)
-        reported = int(rng.choice(3, p=self._confusion[true]))
+        reported = int(self._confusion_cdf[true].searchsorted(rng.random(), side="right"))
         alpha = np.ones(3)
         alpha[reported] = self.cfg.sim_concentration
         probs = rng.dirichlet(alpha)
@@ -201,3 +205,10 @@ class FacialEmotion(Component):
         if message not in self._warned:
             self._warned.add(message)
             self.ctx.log.warning(event, error=message, **fields)
+
+
+def _cdf(p: np.ndarray) -> np.ndarray:
+    """The normalised cumulative sums ``Generator.choice`` looks a uniform draw up in."""
+    cdf = p.cumsum()
+    cdf /= cdf[-1]
+    return cdf

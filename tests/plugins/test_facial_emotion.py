@@ -181,3 +181,17 @@ def test_frames_are_a_drop_oldest_sensor_stream():
         bus.publish(_frame(ctx, i, None))
     assert FacialEmotion.queue_size <= 8
     assert sub.drops == 10 - FacialEmotion.queue_size
+
+
+def test_sim_label_lookup_draws_what_generator_choice_draws():
+    """The precomputed lookup of a uniform in a confusion row is Generator.choice(3, p=row)."""
+    from plugins.facial_emotion.handler import _cdf
+
+    rows = np.asarray(FacialEmotionConfig().confusion, dtype=np.float64)
+    rows = np.vstack([rows, [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.2, 0.3, 0.5]]])
+    for row in rows:
+        cdf = _cdf(row)
+        for seed in range(500):
+            want = int(np.random.default_rng(seed).choice(3, p=row))
+            got = int(cdf.searchsorted(np.random.default_rng(seed).random(), side="right"))
+            assert got == want, (row, seed)
