@@ -60,18 +60,26 @@ class GzipLineWriter:
         self._pending = 0
         self._last_flush = time.monotonic()
         self._out: list[bytes] = []
+        self._lines: list[str] = []
 
     def write(self, text: str) -> int:
-        data = text.encode("utf-8")
-        out = self._z.compress(data)
-        if out:
-            self._out.append(out)
-        self._pending += len(data)
+        # Lines are kept as text and compressed together at the next sync: one compress call
+        # per batch instead of one per line (the same stream once decompressed).
+        self._lines.append(text)
+        self._pending += len(text)
         if self._pending >= self.flush_bytes or time.monotonic() - self._last_flush >= self.flush_s:
             self._sync()
         return len(text)
 
+    def _compress_lines(self) -> None:
+        if self._lines:
+            out = self._z.compress("".join(self._lines).encode("utf-8"))
+            self._lines.clear()
+            if out:
+                self._out.append(out)
+
     def _sync(self) -> None:
+        self._compress_lines()
         self._out.append(self._z.flush(zlib.Z_SYNC_FLUSH))
         self._raw.write(b"".join(self._out))
         self._out.clear()
@@ -99,6 +107,7 @@ class GzipLineWriter:
     def close(self) -> None:
         if self._raw.closed:
             return
+        self._compress_lines()
         self._out.append(self._z.flush(zlib.Z_FINISH))
         self._raw.write(b"".join(self._out))
         self._out.clear()
