@@ -244,7 +244,7 @@ class Frame(Event):
     ) -> dict[str, Any]:
         image = self.image
         # The array itself must never reach pydantic's JSON encoder.
-        data = handler(self.model_copy(update={"image": None}))
+        data = handler(self if image is None else self.model_copy(update={"image": None}))
         raw = bool(info.context and info.context.get("raw_frames"))
         if raw and image is not None:
             import cv2
