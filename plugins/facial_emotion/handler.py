@@ -125,6 +125,10 @@ class FacialEmotion(Component):
         # cumulative sums; done here with the sums computed once: the same draws, bit for bit
         # (tests/plugins/test_facial_emotion.py), without choice's per-call checks of p.
         self._confusion_cdf = [_cdf(row) for row in self._confusion]
+        # the Dirichlet's concentrations around each reported label (read-only, shared)
+        self._alphas = [np.where(np.arange(3) == k, config.sim_concentration, 1.0) for k in range(3)]
+        for alpha in self._alphas:
+            alpha.setflags(write=False)
         self._pipeline: FacePipeline | None = None
         self._load_error: str | None = None
         self._lock = asyncio.Lock()
@@ -184,19 +188,18 @@ class FacialEmotion(Component):
 
     def _emit_sim(self, frame: Frame) -> None:
         assert frame.sim_expression is not None
-        rng = np.random.default_rng([*self._sim_seed, zlib.crc32(frame.camera.encode()), frame.seq])
+        rng = np.random.default_rng(_entropy([*self._sim_seed, zlib.crc32(frame.camera.encode()),
+                                              frame.seq]))
         if rng.random() < self.cfg.no_face_rate:
             self._emit(frame, None)
             return
         true = LABELS.index(frame.sim_expression)
         reported = int(self._confusion_cdf[true].searchsorted(rng.random(), side="right"))
-        alpha = np.ones(3)
-        alpha[reported] = self.cfg.sim_concentration
-        probs = rng.dirichlet(alpha)
+        probs = rng.dirichlet(self._alphas[reported])
         top = int(np.argmax(probs))
         if top != reported:  # the label must be the most probable class, as with the model
             probs[[top, reported]] = probs[[reported, top]]
-        p: Any = tuple(float(v) for v in probs)
+        p: Any = tuple(probs.tolist())
         self.ctx.emit(FaceEmotion, camera=frame.camera, frame_seq=frame.seq,
                       label=LABELS[reported], probs=p, cause_id=frame.event_id)
 
@@ -212,3 +215,15 @@ def _cdf(p: np.ndarray) -> np.ndarray:
     cdf = p.cumsum()
     cdf /= cdf[-1]
     return cdf
+
+
+def _entropy(words: list[int]) -> list[int] | np.ndarray:
+    """Seed entropy for ``default_rng``: as a uint32 array when every value is one 32-bit word.
+
+    ``SeedSequence`` turns a list of ints into such words one by one in Python; the array gives
+    the same words (and so the same generator) in one step. A value of 2**32 or more spans
+    several words: the list is kept then.
+    """
+    if all(0 <= w < 2**32 for w in words):
+        return np.array(words, dtype=np.uint32)
+    return words

@@ -195,3 +195,17 @@ def test_sim_label_lookup_draws_what_generator_choice_draws():
             want = int(np.random.default_rng(seed).choice(3, p=row))
             got = int(cdf.searchsorted(np.random.default_rng(seed).random(), side="right"))
             assert got == want, (row, seed)
+
+
+def test_sim_seed_words_as_an_array_give_the_lists_generator():
+    """The per-frame seed passed as uint32 words is the same generator as the list of ints
+    (and a seed of 2**32 or more stays a list, which SeedSequence splits into words)."""
+    from plugins.facial_emotion.handler import _entropy
+
+    for words in ([7, 0xFACE, 123456789, 0], [0, 0xFACE, 2**32 - 1, 99999], [2**40 + 3, 0xFACE, 5, 6]):
+        ent = _entropy(words)
+        assert isinstance(ent, list) == (max(words) >= 2**32)
+        want = np.random.default_rng(words)
+        got = np.random.default_rng(ent)
+        assert np.array_equal(want.random(8), got.random(8))
+        assert np.array_equal(want.dirichlet(np.ones(3)), got.dirichlet(np.ones(3)))
