@@ -19,7 +19,9 @@ JSONL. Printed, per build and as ratios (reference / this build):
   world's own work: ``sim_world``; ``build``: constructing the components (imports); everything
   else — session, policy, game bookkeeping, the loop — ``other``), and ``split_groups_cpu_s``
   the issue's four parts (sensors, perception incl. rendering, engine, recording) and the rest;
-* ``arm_frames`` / ``arm_renders``: arm-camera frames sent and actually rendered;
+* ``arm_frames`` / ``arm_renders`` / ``board_reads``: arm-camera frames sent, actually
+  rendered, and actually read by the board reader (a still scene's repeated frame is neither
+  rendered nor read again);
 * ``events``: published on the bus; ``recording_mb_per_sim_hour``: size of the JSONL
   recordings per simulated hour (``recording_mb_per_sim_hour_compressed`` is left for
   compressed recordings: null until they exist);
@@ -81,6 +83,7 @@ class _Split:
         self.stack: list[str] = []
         self.t = time.process_time()
         self.renders = 0
+        self.reads = 0
 
     def enter(self, cat: str) -> None:
         now = time.process_time()
@@ -133,6 +136,15 @@ class _Split:
             return render(*args, **kwargs)
 
         sim.render_board = counted  # type: ignore[attr-defined]
+        import emobot.perception.board as board
+
+        read = board.BoardReader.read
+
+        def counted_read(reader: Any, image: Any) -> Any:
+            self.reads += 1
+            return read(reader, image)
+
+        board.BoardReader.read = counted_read  # type: ignore[method-assign]
         sim.choose_move = self.wrap(sim.choose_move, "engine")  # type: ignore[attr-defined]
         game.think = self.wrap(game.think, "engine")  # type: ignore[attr-defined]
 
@@ -205,6 +217,7 @@ def child(args: argparse.Namespace) -> None:
         "events": buses[0].published if buses else None,
         "arm_frames": counts["arm_frames"],
         "arm_renders": split.renders,
+        "board_reads": split.reads,
         "recording_mb": round(size / 1e6, 2),
         "recording_compress": compress,
         "recording_mb_per_sim_hour": round(size / 1e6 / sim_h, 2) if sim_h else None,
