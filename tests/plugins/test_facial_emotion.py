@@ -181,3 +181,31 @@ def test_frames_are_a_drop_oldest_sensor_stream():
         bus.publish(_frame(ctx, i, None))
     assert FacialEmotion.queue_size <= 8
     assert sub.drops == 10 - FacialEmotion.queue_size
+
+
+def test_sim_label_lookup_draws_what_generator_choice_draws():
+    """The precomputed lookup of a uniform in a confusion row is Generator.choice(3, p=row)."""
+    from plugins.facial_emotion.handler import _cdf
+
+    rows = np.asarray(FacialEmotionConfig().confusion, dtype=np.float64)
+    rows = np.vstack([rows, [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.2, 0.3, 0.5]]])
+    for row in rows:
+        cdf = _cdf(row)
+        for seed in range(500):
+            want = int(np.random.default_rng(seed).choice(3, p=row))
+            got = int(cdf.searchsorted(np.random.default_rng(seed).random(), side="right"))
+            assert got == want, (row, seed)
+
+
+def test_sim_seed_words_as_an_array_give_the_lists_generator():
+    """The per-frame seed passed as uint32 words is the same generator as the list of ints
+    (and a seed of 2**32 or more stays a list, which SeedSequence splits into words)."""
+    from plugins.facial_emotion.handler import _entropy
+
+    for words in ([7, 0xFACE, 123456789, 0], [0, 0xFACE, 2**32 - 1, 99999], [2**40 + 3, 0xFACE, 5, 6]):
+        ent = _entropy(words)
+        assert isinstance(ent, list) == (max(words) >= 2**32)
+        want = np.random.default_rng(words)
+        got = np.random.default_rng(ent)
+        assert np.array_equal(want.random(8), got.random(8))
+        assert np.array_equal(want.dirichlet(np.ones(3)), got.dirichlet(np.ones(3)))
