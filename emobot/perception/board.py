@@ -49,9 +49,14 @@ BGR = tuple[float, float, float]
 Method = Literal["aruco", "chessboard", "yolo"]
 Edge = Literal["top", "bottom", "left", "right"]
 
-#: numbers in a learned piece look (mean BGR ratios of the centre, the emblem ring and the
-#: whole square)
-LOOK_SIZE = 9
+#: numbers in a learned piece look (BGR ratios): the means of the centre, the emblem ring and
+#: the whole square; the mean absolute deviations within the centre and the emblem ring (an
+#: emblem's outline, at any turn of the piece); the means of four strips along the square's
+#: top, bottom, left and right edges, beyond a man's rim (a stacked king's upper man, seen
+#: from a camera off vertical, reaches over its base on the side away from the camera), and
+#: of the two opposite pairs together (a man placed off centre covers more of one strip and
+#: less of the other: the pair's mean hardly moves, and the king's reach shows against it)
+LOOK_SIZE = 33
 #: characters of ``BoardObserved.pieces``: empty, black man/king, white man/king
 PIECE_CHARS = ".bBwW"
 #: top-view resolution in pixels per square
@@ -82,15 +87,24 @@ _LIGHT_HALF = 0.30
 # the ring an emblem covers, and the whole square.
 _EMBLEM_R = (0.10, 0.24)
 _SQUARE_HALF = 0.47
+#: the edge strips: from the rim of a centred man (0.40) plus placement play to the square's
+#: edge less the homography's error, and this wide across
+_STRIP = (0.43, 0.48)
+_STRIP_HALF = 0.2
 
 #: smallest spread of each learned-look number (ratio units) — about what camera noise,
 #: blur and placement alone move it: the centre and emblem ring (a few hundred pixels) more
 #: than the whole square's mean (some 1,500)
-_LOOK_SPREAD_MIN = np.array([0.03] * 6 + [0.015] * 3, dtype=np.float32)
+_LOOK_SPREAD_MIN = np.array([0.03] * 6 + [0.015] * 3 + [0.015] * 6 + [0.03] * 12
+                            + [0.015] * 6,
+                            dtype=np.float32)
 #: a look further than this (in spreads) from both man and king is nobody's look
 _LOOK_FAR = 20.0
 #: kings and men closer than this (in spreads) cannot be told apart honestly
 _LOOK_MIN_SEP = 6.0
+#: a kings photo must show them at least this far apart (a margin over the reading's limit:
+#: the photo's few kings measure the king's look less well than a dozen men measure a man's)
+_LOOK_CAL_SEP = 8.0
 
 # Luminance weights (BGR order) used when the image is grey.
 _LUMA = np.array([0.114, 0.587, 0.299], dtype=np.float32)
@@ -204,16 +218,18 @@ class Calibration(BaseModel):
     #: was not seen (the marker sheet's nominal geometry is used for it). Empty: all nominal.
     marker_corners: tuple[tuple[float, ...], ...] = ()
     #: how kings look, learned from a photo of kings (``board calibrate --kings``): per side
-    #: a king's and a man's look, 9 numbers each: the mean colours (BGR as ratios to the
-    #: light squares) of the piece's centre, of the ring where an emblem sits, and of the
-    #: whole square (a stacked king's second man and larger shadow cover more of it); means,
-    #: not medians, because a blur moves colour around but keeps its mean. Empty: kings are
-    #: men with a ``king_mark`` centre.
+    #: a king's and a man's look, :data:`LOOK_SIZE` numbers each (BGR as ratios to the
+    #: light squares): the mean colours of the piece's centre, of the ring where an emblem
+    #: sits and of the whole square (a stacked king's larger shadow), the texture of the centre
+    #: and the ring (an emblem's outline), and the mean colours of four strips along the
+    #: square's edges (a stacked king's upper man reaches past its base); means, not
+    #: medians, because a blur moves colour around but keeps its mean. Empty: kings are men
+    #: with a ``king_mark`` centre.
     black_king_look: tuple[float, ...] = ()
     white_king_look: tuple[float, ...] = ()
     black_man_look: tuple[float, ...] = ()
     white_man_look: tuple[float, ...] = ()
-    #: spread of those looks (9 numbers, same units); the man/king distance scale
+    #: spread of those looks (same size and units); the man/king distance scale
     look_spread: tuple[float, ...] = ()
 
     @field_validator("light_square", "dark_square", "black_piece", "white_piece", "king_mark")
@@ -241,8 +257,8 @@ class Calibration(BaseModel):
     @classmethod
     def _look(cls, value: tuple[float, ...]) -> tuple[float, ...]:
         if len(value) not in (0, LOOK_SIZE):
-            raise ValueError(f"a piece look is [] or {LOOK_SIZE} numbers (3 regions x BGR "
-                             f"ratios), got {len(value)}")
+            raise ValueError(f"a piece look is [] or {LOOK_SIZE} numbers (9 statistics x BGR "
+                             f"ratios), got {len(value)}; run board calibrate --kings again")
         if any(not math.isfinite(v) or not 0.0 <= v <= 10.0 for v in value):
             raise ValueError(f"piece look values must be within 0..10, got {list(value)}")
         return value
@@ -474,6 +490,11 @@ def _region_offsets(kind: str) -> np.ndarray:
         mask = (r > _EMBLEM_R[0]) & (r < _EMBLEM_R[1])
     elif kind == "square":
         mask = (np.abs(dx) < _SQUARE_HALF) & (np.abs(dy) < _SQUARE_HALF)
+    elif kind.startswith("strip_"):
+        along, across = (dy, dx) if kind in ("strip_top", "strip_bottom") else (dx, dy)
+        sign = -1.0 if kind in ("strip_top", "strip_left") else 1.0
+        mask = ((sign * along > _STRIP[0]) & (sign * along < _STRIP[1])
+                & (np.abs(across) < _STRIP_HALF))
     else:  # pragma: no cover - internal
         raise ValueError(kind)
     ys, xs = np.nonzero(mask)
@@ -492,6 +513,8 @@ _IDX_LIGHT = _cell_index(LIGHT_CELLS, _region_offsets("light"))
 _IDX_LIGHT_CORNER = _cell_index(LIGHT_CELLS, _region_offsets("corner"))
 _IDX_EMBLEM = _cell_index(SQUARE_CELLS, _region_offsets("emblem"))
 _IDX_SQUARE = _cell_index(SQUARE_CELLS, _region_offsets("square"))
+_IDX_STRIPS = tuple(_cell_index(SQUARE_CELLS, _region_offsets(f"strip_{side}"))
+                    for side in ("top", "bottom", "left", "right"))
 _TOP_SCALE = np.diag([float(TOP_PX), float(TOP_PX), 1.0])
 
 # Grid refinement (see refine_grid): the 7x7 inner corners of the squares in the board frame,
@@ -681,30 +704,83 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
     return np.maximum(field, 1.0), int((~keep).sum())
 
 
+def _cell_pixels(kind: str) -> np.ndarray:
+    """Flat pixel indices of a sampling region within one TOP_PX x TOP_PX cell."""
+    offsets = _region_offsets(kind)
+    return (offsets // (8 * TOP_PX)) * TOP_PX + offsets % (8 * TOP_PX)
+
+
+_DARK_CELL = SQUARE_CELLS[:, 0] * 8 + SQUARE_CELLS[:, 1]
+_LIGHT_CELL = LIGHT_CELLS[:, 0] * 8 + LIGHT_CELLS[:, 1]
+_PIX = {kind: _cell_pixels(kind) for kind in (
+    "inner", "body", "corner", "light", "emblem", "square",
+    "strip_top", "strip_bottom", "strip_left", "strip_right")}
+#: regions whose mean is wanted: one matrix product gives them all for every square
+_MEAN_KINDS = ("inner", "emblem", "square", "strip_top", "strip_bottom", "strip_left",
+               "strip_right")
+
+
+def _mean_weights(kinds: tuple[str, ...]) -> np.ndarray:
+    w = np.zeros((TOP_PX * TOP_PX, len(kinds)), np.float32)
+    for j, kind in enumerate(kinds):
+        w[_PIX[kind], j] = 1.0 / len(_PIX[kind])
+    return w
+
+
+_W_DARK = _mean_weights(_MEAN_KINDS)
+_W_LIGHT = _mean_weights(("light",))
+
+
+def _median_last(x: np.ndarray) -> np.ndarray:
+    """``np.median(x, axis=-1)``, by a full sort: numpy's vectorised sort of short rows is
+    about ten times faster here than the partition ``np.median`` uses."""
+    n = x.shape[-1]
+    srt = np.sort(x, axis=-1)
+    if n % 2:
+        return srt[..., n // 2]
+    return 0.5 * (srt[..., n // 2 - 1] + srt[..., n // 2])
+
+
+def _cells(top: np.ndarray) -> np.ndarray:
+    """The top view as (64 cells, channels, TOP_PX * TOP_PX pixels) float32, row-major cells."""
+    ch = top.shape[2]
+    return (top.reshape(8, TOP_PX, 8, TOP_PX, ch).transpose(0, 2, 4, 1, 3)
+            .reshape(64, ch, TOP_PX * TOP_PX).astype(np.float32))
+
+
 def _features(top: np.ndarray, *, look: bool = False) -> _Features:
     """Colours of the 32 dark squares; ``look`` also asks for the learned-look features
-    (:data:`LOOK_SIZE` per square)."""
-    flat = top.reshape(-1, top.shape[2])
-    light = flat[_IDX_LIGHT].mean(axis=1, dtype=np.float32)
+    (:data:`LOOK_SIZE` per square).
+
+    The region means come from one matrix product per cell set (the regions as weight
+    columns), not from gathering each region's pixels: the per-frame cost is a few
+    milliseconds less. Medians and deviations are taken on the few pixels they need.
+    """
+    cells = _cells(top)
+    light = (cells[_LIGHT_CELL] @ _W_LIGHT)[:, :, 0]
     fld, outliers = _fit_light(light)
     fld = fld.astype(np.float32)
+    dark = cells[_DARK_CELL]
+    means = dark @ _W_DARK  # (32, channels, len(_MEAN_KINDS))
+    inner_mean = means[:, :, 0]
     # Statistics first, then the division: the light field is constant within one square.
     # Medians for the ring and the corners: a king's mark, a piece's rim or the frame's wood
     # blurred into the edge of a region must not pull its colour.
-    body_px = flat[_IDX_BODY]
-    body_med = np.median(body_px, axis=1).astype(np.float32)
+    body_px = dark[:, :, _PIX["body"]]
+    body_med = _median_last(body_px)
     # Spread as the mean absolute deviation from the median (cheap, robust enough).
-    body_dev = np.abs(body_px.astype(np.float32) - body_med[:, None, :]).mean(axis=1)
+    body_dev = np.abs(body_px - body_med[:, :, None]).mean(axis=2)
+    corner = _median_last(dark[:, :, _PIX["corner"]]) / fld
+    inner_dev = np.abs(dark[:, :, _PIX["inner"]] - inner_mean[:, :, None]).mean(axis=2)
     looks = None
-    corner = np.median(flat[_IDX_CORNER], axis=1).astype(np.float32) / fld
     if look:
-        looks = np.concatenate([
-            flat[_IDX_INNER].mean(axis=1, dtype=np.float32) / fld,
-            flat[_IDX_EMBLEM].mean(axis=1, dtype=np.float32) / fld,
-            flat[_IDX_SQUARE].mean(axis=1, dtype=np.float32) / fld], axis=1)
-    inner_px = flat[_IDX_INNER].astype(np.float32)
-    inner_mean = inner_px.mean(axis=1)
-    inner_dev = np.abs(inner_px - inner_mean[:, None, :]).mean(axis=1)
+        emblem_dev = np.abs(dark[:, :, _PIX["emblem"]] - means[:, :, 1:2]).mean(axis=2)
+        looks = np.concatenate(
+            [means[:, :, 0], means[:, :, 1], means[:, :, 2], inner_dev, emblem_dev]
+            + [means[:, :, k] for k in range(3, 7)]
+            + [0.5 * (means[:, :, 3] + means[:, :, 4]), 0.5 * (means[:, :, 5] + means[:, :, 6])],
+            axis=1)
+        looks /= np.tile(fld, (1, LOOK_SIZE // 3))
     return _Features(
         inner=inner_mean / fld,
         inner_spread=(inner_dev / fld).mean(axis=1),
@@ -755,7 +831,7 @@ class _Refs:
             def look_ratio(v: tuple[float, ...]) -> np.ndarray:
                 arr = np.array(v, dtype=np.float32)
                 if mono:  # a grey camera: each region's luminance ratio in all three channels
-                    rings = arr.reshape(3, 3) * light
+                    rings = arr.reshape(-1, 3) * light
                     lum = (rings @ _LUMA) / max(float(light @ _LUMA), 1.0)
                     return np.repeat(lum, 3).astype(np.float32)
                 return arr
@@ -790,50 +866,49 @@ def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndar
     # A ring that is not uniform is a partly covered square or a piece badly off-centre.
     conf_spread = np.clip(1 - (f.body_spread / s - 0.5 * refs.tau_cls) / refs.tau_cls, 0, 1)
 
-    pieces: list[str] = []
     conf = np.minimum(np.minimum(conf_bg, conf_cls), conf_spread)
+    is_black = best == 1
+    side = np.where(is_black, "b", "w")
     looks = None if refs.looks is None or f.look is None else f.look / s[:, None]
-    for i in range(32):
-        if best[i] == 0:
-            pieces.append(".")
-            continue
-        if looks is not None and refs.looks is not None and refs.look_spread is not None:
-            # Learned looks, in units of their spread: the position along the man->king axis
-            # decides (1 at either reference, 0 half-way), and a look far off that axis is
-            # neither a man nor a king of this set (0: a hand, a stray object).
-            ch = "b" if best[i] == 1 else "w"
-            man, king = refs.looks[ch], refs.looks[ch.upper()]
-            axis = (king - man) / refs.look_spread
-            sep = float(np.linalg.norm(axis))
-            v = (looks[i] - man) / refs.look_spread
-            t = float(v @ axis) / max(sep, 1e-6)
-            off_axis = float(np.linalg.norm(v - axis * (t / max(sep, 1e-6))))
-            # Beyond either reference is no clearer than at it: a man that looks "more king
-            # than the kings" is something the calibration did not see (a blur, a shadow).
-            near = min(abs(t), abs(t - sep))
-            conf_k = max(0.0, 1 - near / max(sep / 2, 1e-3))
-            if off_axis > _LOOK_FAR or sep < _LOOK_MIN_SEP:
-                conf_k = 0.0
-            conf[i] = min(conf[i], conf_k)
-            pieces.append(ch.upper() if t > sep / 2 else ch)
-            continue
-        body_ref, tau_k = ((refs.black, refs.tau_king_black) if best[i] == 1
-                           else (refs.white, refs.tau_king_white))
-        d_man = float(np.linalg.norm(inner[i] - body_ref))
-        d_king = float(np.linalg.norm(inner[i] - refs.king))
-        is_king = d_king < d_man
+    if looks is not None and refs.looks is not None and refs.look_spread is not None:
+        # Learned looks, in units of their spread: the position along the man->king axis
+        # decides (1 at either reference, 0 half-way), and a look far off that axis is
+        # neither a man nor a king of this set (0: a hand, a stray object). All squares at
+        # once, each against its side's man and king.
+        man = np.where(is_black[:, None], refs.looks["b"], refs.looks["w"])
+        king = np.where(is_black[:, None], refs.looks["B"], refs.looks["W"])
+        axis = (king - man) / refs.look_spread
+        sep = np.linalg.norm(axis, axis=1)
+        v = (looks - man) / refs.look_spread
+        t = (v * axis).sum(axis=1) / np.maximum(sep, 1e-6)
+        off_axis = np.linalg.norm(v - axis * (t / np.maximum(sep, 1e-6))[:, None], axis=1)
+        # Beyond either reference is no clearer than at it: a man that looks "more king
+        # than the kings" is something the calibration did not see (a blur, a shadow).
+        near = np.minimum(np.abs(t), np.abs(t - sep))
+        conf_k = np.maximum(0.0, 1 - near / np.maximum(sep / 2, 1e-3))
+        conf_k[(off_axis > _LOOK_FAR) | (sep < _LOOK_MIN_SEP)] = 0.0
+        kingly = t > sep / 2
+    else:
+        body_ref = np.where(is_black[:, None], refs.black, refs.white)
+        tau_k = np.where(is_black, refs.tau_king_black, refs.tau_king_white)
+        d_man = np.linalg.norm(inner - body_ref, axis=1)
+        d_king = np.linalg.norm(inner - refs.king, axis=1)
+        kingly = d_king < d_man
         # The scale is the nearer of half the man/king-mark distance and the scale of the
         # classes themselves: a centre far from both a man's top and the king mark (a crown
         # in a colour never calibrated) is nobody's look, even if it is nearer the man.
-        conf_k = max(0.0, 1 - min(d_man, d_king) / min(tau_k, 2.0 * refs.tau_cls))
+        conf_k = np.maximum(0.0, 1 - np.minimum(d_man, d_king)
+                            / np.minimum(tau_k, 2.0 * refs.tau_cls))
         if f.inner_spread is not None:
             # A patterned centre (an emblem this calibration never saw) is neither a man's
             # plain top nor the plain king mark: not confident, whatever its mean colour.
-            pattern = float(f.inner_spread[i]) / float(s[i])
-            conf_k = min(conf_k, max(0.0, 1 - (pattern - 0.5 * refs.tau_cls) / refs.tau_cls))
-        conf[i] = min(conf[i], conf_k)
-        ch = "b" if best[i] == 1 else "w"
-        pieces.append(ch.upper() if is_king else ch)
+            pattern = f.inner_spread / s
+            conf_k = np.minimum(conf_k, np.maximum(
+                0.0, 1 - (pattern - 0.5 * refs.tau_cls) / refs.tau_cls))
+    occupied = best != 0
+    conf = np.where(occupied, np.minimum(conf, conf_k), conf)
+    chars = np.where(kingly, np.char.upper(side), side)
+    pieces = [str(c) if o else "." for c, o in zip(chars, occupied, strict=True)]
     return pieces, conf, conf_bg
 
 
@@ -864,11 +939,14 @@ class BoardReader:
                               cv2.aruco.ArucoDetector(dictionary, full))
         self._marker_corners = marker_board_corners(self.config)
         self._last_quads: dict[int, np.ndarray] = {}
+        #: the markers of the last full-frame search (see :meth:`_markers_near_last`)
+        self._full_quads: dict[int, np.ndarray] = {}
+        self._since_full = 0
         self._last_refined = False
         self._needs_confirmation = False
-        #: (marker homography, refined homography) of the last frame: a fixed camera sees the
-        #: markers in the same place frame after frame, and the refinement need not be redone
-        self._refine_cache: tuple[np.ndarray, np.ndarray] | None = None
+        #: (marker quads, refined homography) of the last refined frame: a fixed camera sees
+        #: the markers in the same place frame after frame, and the refinement need not be redone
+        self._refine_cache: tuple[dict[int, np.ndarray], np.ndarray] | None = None
         self._refs = {m: _Refs.from_calibration(self.config.calibration, mono=m)
                       for m in (False, True)}
         self._fallback_channel = _contrast_channel(self.config.calibration)
@@ -886,19 +964,23 @@ class BoardReader:
 
     def locate_markers(self, grey: np.ndarray) -> tuple[np.ndarray | None, tuple[int, ...], str]:
         """Board->image homography from the ArUco markers (None when too few are seen)."""
-        usable: dict[int, np.ndarray] = {}
-        for detector in self._aruco_passes:
-            corners, ids, _ = detector.detectMarkers(grey)
-            if ids is None:
-                continue
-            seen: dict[int, list[np.ndarray]] = {}
-            for marker_id, quad in zip(ids.ravel().tolist(), corners, strict=True):
-                if marker_id in self._marker_corners:
-                    seen.setdefault(marker_id, []).append(quad.reshape(4, 2))
-            # An id seen twice is ambiguous (a stray printed sheet in view): use neither copy.
-            usable = {k: v[0] for k, v in seen.items() if len(v) == 1}
-            if len(usable) >= self.config.min_markers:
-                break
+        usable = self._markers_near_last(grey)
+        if usable is None:
+            usable = {}
+            for detector in self._aruco_passes:
+                corners, ids, _ = detector.detectMarkers(grey)
+                if ids is None:
+                    continue
+                seen: dict[int, list[np.ndarray]] = {}
+                for marker_id, quad in zip(ids.ravel().tolist(), corners, strict=True):
+                    if marker_id in self._marker_corners:
+                        seen.setdefault(marker_id, []).append(quad.reshape(4, 2))
+                # An id seen twice is ambiguous (a stray printed sheet in view): use neither.
+                usable = {k: v[0] for k, v in seen.items() if len(v) == 1}
+                if len(usable) >= self.config.min_markers:
+                    break
+            self._since_full = 0
+            self._full_quads = dict(usable) if len(usable) >= self.config.min_markers else {}
         found = tuple(sorted(usable))
         self._last_quads = usable
         self._needs_confirmation = False
@@ -929,21 +1011,69 @@ class BoardReader:
             return None, found, f"markers do not fit the board layout (error {err:.1f} px)"
         return homography, found, ""
 
-    _CACHE_PX = 0.3  # marker homographies this close (board corners, pixels) are the same view
+    #: a full-frame marker search at least this often (frames) while one is missing: it may
+    #: come back (a hand moved away), and the search near the last markers cannot see it
+    _FULL_EVERY = 15
+
+    def _markers_near_last(self, grey: np.ndarray) -> dict[int, np.ndarray] | None:
+        """The markers of the last full search, searched for again only around where they were.
+
+        A fixed camera sees its markers where it saw them last; the ArUco search's cost grows
+        with the image area, and a window of twice a marker's size around each costs a small
+        fraction of the frame's. None (search the whole frame) when there is no last search,
+        when any of its markers is not found again, or every :attr:`_FULL_EVERY` frames while
+        a marker is missing.
+        """
+        last = self._full_quads
+        if len(last) < self.config.min_markers:
+            return None
+        self._since_full += 1
+        if len(last) < len(self._marker_corners) and self._since_full >= self._FULL_EVERY:
+            return None
+        h, w = grey.shape[:2]
+        found: dict[int, np.ndarray] = {}
+        for marker_id, quad in last.items():
+            lo, hi = quad.min(axis=0), quad.max(axis=0)
+            pad = 0.6 * float((hi - lo).max()) + 4
+            x0, y0 = (max(0, int(v - pad)) for v in lo)
+            x1, y1 = min(w, int(hi[0] + pad) + 1), min(h, int(hi[1] + pad) + 1)
+            corners, ids, _ = self._aruco_passes[0].detectMarkers(grey[y0:y1, x0:x1])
+            if ids is None:
+                return None
+            hits = [c.reshape(4, 2) for i, c in zip(ids.ravel().tolist(), corners, strict=True)
+                    if i == marker_id]
+            if len(hits) != 1:
+                return None
+            found[marker_id] = hits[0] + np.array([x0, y0], np.float32)
+        return found
+
+    #: markers this close to where they were (image pixels, each marker's centre) are the same
+    #: view: marker centres move by a few tenths of a pixel with camera noise alone, and a
+    #: pixel is about 0.03 square on a board some 300 px wide, within what the refinement
+    #: achieves
+    _CACHE_PX = 1.0
 
     def _refined(self, homography: np.ndarray, channel: np.ndarray,
                  ) -> tuple[np.ndarray | None, str]:
-        """:func:`refine_grid` of ``homography``, reused while the markers stay where they were
-        (within :attr:`_CACHE_PX` at the board's corners: the same camera pose)."""
-        box = np.array([[[0.0, 0.0], [8.0, 0.0], [8.0, 8.0], [0.0, 8.0]]])
+        """:func:`refine_grid` of ``homography``, reused while the camera has not moved.
+
+        The camera has not moved when at least two markers seen now were seen in the frame
+        the refinement came from, each within :attr:`_CACHE_PX` of where it was. The markers
+        themselves, not the homography fitted to them, are compared: a marker that comes and
+        goes (a hand, a glare) changes the fit by the markers' own placement error, not the view.
+        """
+        quads = self._last_quads
         if self._refine_cache is not None:
             prev, refined = self._refine_cache
-            moved = np.linalg.norm(cv2.perspectiveTransform(box, homography)[0]
-                                   - cv2.perspectiveTransform(box, prev)[0], axis=1).max()
-            if moved < self._CACHE_PX:
+            common = [k for k in quads if k in prev]
+            # Each marker's centre: its corners' sub-pixel noise (up to a pixel or so) averages out.
+            if len(common) >= 2 and max(
+                    float(np.linalg.norm((quads[k] - prev[k]).mean(axis=0))) for k in common
+            ) < self._CACHE_PX:
                 return refined, ""
         refined_new, _, why = refine_grid(channel, homography)
-        self._refine_cache = None if refined_new is None else (homography, refined_new)
+        self._refine_cache = (None if refined_new is None or len(quads) < 2
+                              else ({k: v.copy() for k, v in quads.items()}, refined_new))
         return refined_new, why
 
     def chessboard_image(self, bgr: np.ndarray, mono: bool) -> np.ndarray:
@@ -1097,6 +1227,7 @@ class BoardReader:
         bgr, grey, mono = as_bgr8(image)
         self._last_refined = False
         self._last_quads = {}
+        self._full_quads = {}
         self._refine_cache = None
         homography, how, _, detail = self.locate(grey, self.chessboard_image(bgr, mono))
         if homography is None:
@@ -1157,13 +1288,15 @@ class BoardReader:
                      for k, v in men.items()}
         spread = np.sqrt((np.concatenate([v - v.mean(axis=0) for v in men.values()]) ** 2)
                          .mean(axis=0))
-        kept: dict[str, Any] = {}
+        # The men's spread is kept even before kings are learned: a dozen men per side measure
+        # it better than the kings photo's few kings can.
+        kept: dict[str, Any] = {"look_spread": tuple(float(np.clip(x, 0, 10)) for x in spread)}
         if old.kings_learned:
             # Looks are ratios to the light squares: they carry over to the new light as they are.
             for key in ("black_king_look", "white_king_look"):
                 kept[key] = getattr(old, key)
-            kept["look_spread"] = tuple(float(x) for x in np.maximum(
-                spread, np.array(old.look_spread)))
+            kept["look_spread"] = tuple(float(x) for x in np.clip(np.maximum(
+                spread, np.array(old.look_spread)), 0, 10))
         marker_corners = old.marker_corners
         if how == "aruco" and self._last_refined and self._last_quads:
             marker_corners = self.measure_markers(homography, self._last_quads)
@@ -1250,10 +1383,10 @@ class BoardReader:
                                         ("white", "white_man_look", "white_king_look")):
             sep = float(np.linalg.norm((np.array(update[king_key]) - np.array(
                 getattr(cal, man_key))) / spread))
-            if sep < 2 * _LOOK_MIN_SEP:
+            if sep < _LOOK_CAL_SEP:
                 raise CalibrationError(
                     f"{side} kings look too much like {side} men in this photo (separation "
-                    f"{sep:.1f} spreads, need {2 * _LOOK_MIN_SEP:.0f}): use kings with a mark or "
+                    f"{sep:.1f} spreads, need {_LOOK_CAL_SEP:.0f}): use kings with a mark or "
                     "a crown in a contrasting colour, or a sharper, better lit photo")
         # Every man and king of the photo must now read back right and confidently, or the
         # looks do not separate (a king style the rings cannot tell from a man).
