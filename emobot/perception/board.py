@@ -843,32 +843,9 @@ class _Refs:
                    max(float(np.linalg.norm(king - white)) / 2, 1e-3), looks, spread)
 
 
-def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """(pieces, confidence, background confidence) for the 32 dark squares."""
-    # Local brightness of the bare board at this square (shadows, a lamp's hot spot) from its
-    # corners; the body and centre are compared after dividing it out, so only a level far
-    # off the light field (a third, or three times) costs confidence: a spot shadow's edge
-    # halves the light within a square or two.
-    s = _local_brightness(f.corner, refs.dark)
-    bg_err = np.linalg.norm(f.corner / s[:, None] - refs.dark, axis=1) / float(
-        np.linalg.norm(refs.dark))
-    conf_bg = (np.clip(1 - bg_err / 0.35, 0, 1)
-               * np.clip(1 - np.abs(np.log(s)) / math.log(3.0), 0, 1))
-
-    body = f.body / s[:, None]
-    inner = f.inner / s[:, None]
-    classes = np.stack([refs.dark, refs.black, refs.white])  # empty, black, white
-    d = np.linalg.norm(body[:, None, :] - classes[None, :, :], axis=2)  # (32, 3)
-    best = d.argmin(axis=1)
-    # Inside half the distance to the nearest other class the answer is unambiguous; the
-    # confidence is 1 at the reference colour and 0 at that boundary.
-    conf_cls = np.clip(1 - d[np.arange(32), best] / refs.tau[best], 0, 1)
-    # A ring that is not uniform is a partly covered square or a piece badly off-centre.
-    conf_spread = np.clip(1 - (f.body_spread / s - 0.5 * refs.tau_cls) / refs.tau_cls, 0, 1)
-
-    conf = np.minimum(np.minimum(conf_bg, conf_cls), conf_spread)
-    is_black = best == 1
-    side = np.where(is_black, "b", "w")
+def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(king?, confidence of that) per square, its colours divided by the light level ``s``."""
     looks = None if refs.looks is None or f.look is None else f.look / s[:, None]
     if looks is not None and refs.looks is not None and refs.look_spread is not None:
         # Learned looks, in units of their spread: the position along the man->king axis
@@ -887,24 +864,69 @@ def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndar
         near = np.minimum(np.abs(t), np.abs(t - sep))
         conf_k = np.maximum(0.0, 1 - near / np.maximum(sep / 2, 1e-3))
         conf_k[(off_axis > _LOOK_FAR) | (sep < _LOOK_MIN_SEP)] = 0.0
-        kingly = t > sep / 2
-    else:
-        body_ref = np.where(is_black[:, None], refs.black, refs.white)
-        tau_k = np.where(is_black, refs.tau_king_black, refs.tau_king_white)
-        d_man = np.linalg.norm(inner - body_ref, axis=1)
-        d_king = np.linalg.norm(inner - refs.king, axis=1)
-        kingly = d_king < d_man
-        # The scale is the nearer of half the man/king-mark distance and the scale of the
-        # classes themselves: a centre far from both a man's top and the king mark (a crown
-        # in a colour never calibrated) is nobody's look, even if it is nearer the man.
-        conf_k = np.maximum(0.0, 1 - np.minimum(d_man, d_king)
-                            / np.minimum(tau_k, 2.0 * refs.tau_cls))
-        if f.inner_spread is not None:
-            # A patterned centre (an emblem this calibration never saw) is neither a man's
-            # plain top nor the plain king mark: not confident, whatever its mean colour.
-            pattern = f.inner_spread / s
-            conf_k = np.minimum(conf_k, np.maximum(
-                0.0, 1 - (pattern - 0.5 * refs.tau_cls) / refs.tau_cls))
+        return t > sep / 2, conf_k
+    inner = f.inner / s[:, None]
+    body_ref = np.where(is_black[:, None], refs.black, refs.white)
+    tau_k = np.where(is_black, refs.tau_king_black, refs.tau_king_white)
+    d_man = np.linalg.norm(inner - body_ref, axis=1)
+    d_king = np.linalg.norm(inner - refs.king, axis=1)
+    # The scale is the nearer of half the man/king-mark distance and the scale of the
+    # classes themselves: a centre far from both a man's top and the king mark (a crown
+    # in a colour never calibrated) is nobody's look, even if it is nearer the man.
+    conf_k = np.maximum(0.0, 1 - np.minimum(d_man, d_king)
+                        / np.minimum(tau_k, 2.0 * refs.tau_cls))
+    if f.inner_spread is not None:
+        # A patterned centre (an emblem this calibration never saw) is neither a man's
+        # plain top nor the plain king mark: not confident, whatever its mean colour.
+        pattern = f.inner_spread / s
+        conf_k = np.minimum(conf_k, np.maximum(
+            0.0, 1 - (pattern - 0.5 * refs.tau_cls) / refs.tau_cls))
+    return d_king < d_man, conf_k
+
+
+def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(pieces, confidence, background confidence) for the 32 dark squares."""
+    # Local brightness of the bare board at this square (shadows, a lamp's hot spot) from its
+    # corners; the body and centre are compared after dividing it out, so only a level far
+    # off the light field (a third, or three times) costs confidence: a spot shadow's edge
+    # halves the light within a square or two.
+    s = _local_brightness(f.corner, refs.dark)
+    bg_err = np.linalg.norm(f.corner / s[:, None] - refs.dark, axis=1) / float(
+        np.linalg.norm(refs.dark))
+    conf_bg = (np.clip(1 - bg_err / 0.35, 0, 1)
+               * np.clip(1 - np.abs(np.log(s)) / math.log(3.0), 0, 1))
+
+    body = f.body / s[:, None]
+    classes = np.stack([refs.dark, refs.black, refs.white])  # empty, black, white
+    d = np.linalg.norm(body[:, None, :] - classes[None, :, :], axis=2)  # (32, 3)
+    best = d.argmin(axis=1)
+    # Inside half the distance to the nearest other class the answer is unambiguous; the
+    # confidence is 1 at the reference colour and 0 at that boundary.
+    conf_cls = np.clip(1 - d[np.arange(32), best] / refs.tau[best], 0, 1)
+    # The same against the light field alone (see the man-or-king check below for why): where
+    # it names the same class, the surer of the two counts; where it names another, the
+    # local brightness decides as before (a dark square in a shadow is no black piece).
+    d1 = np.linalg.norm(f.body[:, None, :] - classes[None, :, :], axis=2)
+    best1 = d1.argmin(axis=1)
+    conf_cls1 = np.clip(1 - d1[np.arange(32), best1] / refs.tau[best1], 0, 1)
+    conf_cls = np.where(best1 == best, np.maximum(conf_cls, conf_cls1), conf_cls)
+    # A ring that is not uniform is a partly covered square or a piece badly off-centre.
+    conf_spread = np.clip(1 - (f.body_spread / s - 0.5 * refs.tau_cls) / refs.tau_cls, 0, 1)
+
+    conf = np.minimum(np.minimum(conf_bg, conf_cls), conf_spread)
+    is_black = best == 1
+    side = np.where(is_black, "b", "w")
+    # Man or king, with the centre (and the learned look) taken both against the square's
+    # local brightness and against the light field alone, each square keeping the reading it
+    # is surer of. The local brightness comes from the square's corners, and a blur spreads
+    # a bright piece (or the light squares) into them: a white man under a blur looks a
+    # tenth too bright there, and divided by that, nothing like a white man. Either scale is
+    # a plausible light; neither makes one piece look like another (a man and a king differ
+    # by far more than a tenth of the light).
+    kingly, conf_k = _king_check(f, refs, s, is_black)
+    kingly1, conf_k1 = _king_check(f, refs, np.ones_like(s), is_black)
+    other = conf_k1 > conf_k
+    kingly, conf_k = np.where(other, kingly1, kingly), np.where(other, conf_k1, conf_k)
     occupied = best != 0
     conf = np.where(occupied, np.minimum(conf, conf_k), conf)
     chars = np.where(kingly, np.char.upper(side), side)
