@@ -1,0 +1,103 @@
+"""Stacked kings, blurred frames, and the per-frame shortcuts of a fixed camera.
+
+Seeds are this file's own (the robustness bench draws from another).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from emobot.perception.board import (
+    KINGS_LAYOUT,
+    START_PIECES,
+    BoardReader,
+    _median_last,
+)
+from emobot.perception.board_render import BoardLook, random_position, render_board_scene
+
+MAPLE_WALNUT = {"light_square": (150.0, 200.0, 225.0), "dark_square": (40.0, 65.0, 100.0),
+                "black_piece": (30.0, 30.0, 35.0), "white_piece": (225.0, 230.0, 235.0)}
+
+
+def _assert_honest(reading, pieces: str) -> None:
+    assert reading.pieces is not None
+    for s in range(32):
+        if reading.confidence[s] >= reading.threshold:
+            assert reading.pieces[s] == pieces[s], (s + 1, pieces, reading.pieces)
+
+
+@pytest.mark.parametrize("pose", [21])
+def test_stacked_kings_without_an_emblem_are_learned(pose):
+    """Two stacked men, no emblem, black ones on a dark board: the kings photo teaches them."""
+    rng = np.random.default_rng(1500 + pose)
+    look = BoardLook(**MAPLE_WALNUT, king_style="stacked", piece_shadow=True)
+    cfg = look.reader_config()
+    cal = BoardReader(cfg).calibrate(render_board_scene(
+        START_PIECES, rng=rng, config=look, pose_seed=pose, perspective=0.5).image)
+    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+        render_board_scene(KINGS_LAYOUT, rng=rng, config=look, pose_seed=pose,
+                           perspective=0.5).image, KINGS_LAYOUT)
+    assert cal.kings_learned
+    reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+    confident = 0
+    for _ in range(6):
+        pieces = random_position(rng, kings=0.4)
+        reading = reader.read(render_board_scene(pieces, rng=rng, config=look, pose_seed=pose,
+                                                 perspective=0.5, blur=0.8, noise=3.0).image)
+        _assert_honest(reading, pieces)
+        confident += reading.confident
+    # Stacked kings are read confidently in about half of such frames (the bench's figures):
+    # every frame here has some ten kings.
+    assert confident >= 2
+
+
+def test_blurred_frames_are_read_confidently_and_never_wrongly():
+    """A blur spreads the pieces into the squares' corners (the local light level); the
+    reader still reads most blurred frames confidently, and no confident square is wrong."""
+    rng = np.random.default_rng(1510)
+    look = BoardLook(piece_shadow=True)
+    cfg = look.reader_config()
+    cal = BoardReader(cfg).calibrate(render_board_scene(
+        START_PIECES, rng=rng, config=look, pose_seed=30, perspective=0.6).image)
+    reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+    confident = 0
+    for _ in range(8):
+        pieces = random_position(rng)
+        reading = reader.read(render_board_scene(pieces, rng=rng, config=look, pose_seed=30,
+                                                 perspective=0.6, blur=2.0).image)
+        _assert_honest(reading, pieces)
+        confident += reading.confident and reading.pieces == pieces
+    assert confident >= 6
+
+
+def test_marker_search_near_the_last_markers_matches_a_full_search():
+    """Frames of a fixed camera: the reader that searches near its last markers gets the same
+    board as a fresh reader searching the whole frame; when the camera moves it finds the
+    board again."""
+    rng = np.random.default_rng(1520)
+    look = BoardLook()
+    cfg = look.reader_config()
+    kept = BoardReader(cfg)
+    box = np.array([[[0.0, 0.0], [8.0, 0.0], [8.0, 8.0], [0.0, 8.0]]])
+    for pose in (40, 40, 40, 41, 41):
+        pieces = random_position(rng)
+        scene = render_board_scene(pieces, rng=rng, config=look, pose_seed=pose,
+                                   perspective=0.7, noise=3.0)
+        a, b = kept.read(scene.image), BoardReader(cfg).read(scene.image)
+        assert a.found and b.found and a.pieces == b.pieces == pieces
+        corners = [cv2.perspectiveTransform(box, r.homography)[0] for r in (a, b)]
+        truth = cv2.perspectiveTransform(box, scene.homography)[0]
+        assert np.abs(corners[0] - truth).max() < 1.5
+        assert np.abs(corners[0] - corners[1]).max() < 1.5
+    # The camera moved (pose 40 -> 41): the near search found nothing where the markers were
+    # and the full search ran again; at pose 41's second frame it is near again.
+    assert set(kept._full_quads) == {0, 1, 2, 3}
+
+
+def test_median_by_sort_is_numpys_median():
+    rng = np.random.default_rng(1530)
+    for n in (7, 8, 240):
+        x = rng.uniform(0, 255, size=(5, 3, n)).astype(np.float32)
+        np.testing.assert_array_equal(_median_last(x), np.median(x, axis=-1))
