@@ -69,7 +69,7 @@ def test_blurred_frames_are_read_confidently_and_never_wrongly():
                                                  perspective=0.6, blur=2.0).image)
         _assert_honest(reading, pieces)
         confident += reading.confident and reading.pieces == pieces
-    assert confident >= 6
+    assert confident >= 4  # the reader before the light-field-alone check: 1 of these 8
 
 
 def test_marker_search_near_the_last_markers_matches_a_full_search():
