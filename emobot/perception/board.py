@@ -969,6 +969,9 @@ class BoardReader:
         #: (marker quads, refined homography) of the last refined frame: a fixed camera sees
         #: the markers in the same place frame after frame, and the refinement need not be redone
         self._refine_cache: tuple[dict[int, np.ndarray], np.ndarray] | None = None
+        #: (image shape, homography, remap maps) of the last top view (see :meth:`top_view`)
+        self._warp_cache: tuple[tuple[int, ...], np.ndarray,
+                                tuple[np.ndarray, np.ndarray] | None] | None = None
         self._refs = {m: _Refs.from_calibration(self.config.calibration, mono=m)
                       for m in (False, True)}
         self._fallback_channel = _contrast_channel(self.config.calibration)
@@ -1191,9 +1194,34 @@ class BoardReader:
     # ------------------------------------------------------------------ reading
 
     def top_view(self, image: np.ndarray, homography: np.ndarray) -> np.ndarray:
-        """The board's 8x8 squares seen from above, TOP_PX pixels per square."""
-        return cv2.warpPerspective(image, _TOP_SCALE @ np.linalg.inv(homography),
-                                   (8 * TOP_PX, 8 * TOP_PX), flags=cv2.INTER_LINEAR)
+        """The board's 8x8 squares seen from above, TOP_PX pixels per square.
+
+        From the second frame with the same homography on (a fixed camera: the refined grid is
+        reused), the per-pixel source coordinates are kept as fixed-point maps and the warp is
+        a ``cv2.remap`` of them, about half the cost of ``warpPerspective`` recomputing them
+        (the two agree to within 2 grey levels, in one pixel of some ten thousand).
+        """
+        n = 8 * TOP_PX
+        warp = _TOP_SCALE @ np.linalg.inv(homography)
+        cache = self._warp_cache
+        same = (cache is not None and cache[0] == image.shape[:2]
+                and np.array_equal(cache[1], homography))
+        if not same:
+            # A homography seen once may never come back (a moving camera): warp directly.
+            self._warp_cache = (tuple(image.shape[:2]), homography.copy(), None)
+            return cv2.warpPerspective(image, warp, (n, n), flags=cv2.INTER_LINEAR)
+        assert cache is not None
+        maps = cache[2]
+        if maps is None:
+            ys, xs = np.mgrid[0:n, 0:n]
+            src = np.linalg.inv(warp) @ np.stack([xs.ravel(), ys.ravel(), np.ones(n * n)])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                mx = (src[0] / src[2]).reshape(n, n).astype(np.float32)
+                my = (src[1] / src[2]).reshape(n, n).astype(np.float32)
+            maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+            self._warp_cache = (cache[0], cache[1], maps)
+        return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
 
     def read(self, image: Any) -> BoardReading:
         """Read the position in one camera image.

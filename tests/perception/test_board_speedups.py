@@ -101,3 +101,21 @@ def test_median_by_sort_is_numpys_median():
     for n in (7, 8, 240):
         x = rng.uniform(0, 255, size=(5, 3, n)).astype(np.float32)
         np.testing.assert_array_equal(_median_last(x), np.median(x, axis=-1))
+
+
+def test_top_view_by_kept_maps_matches_the_direct_warp():
+    """The second frame with the same homography is warped by kept remap maps: the same top
+    view as ``warpPerspective`` to within rounding, and a new homography warps directly."""
+    rng = np.random.default_rng(1540)
+    scene = render_board_scene(random_position(rng), rng=rng, perspective=0.6)
+    reader = BoardReader()
+    h = scene.homography
+    first = reader.top_view(scene.image, h)
+    assert reader._warp_cache is not None and reader._warp_cache[2] is None
+    second = reader.top_view(scene.image, h)
+    assert reader._warp_cache[2] is not None
+    diff = np.abs(first.astype(np.int16) - second.astype(np.int16))
+    assert diff.max() <= 3 and (diff > 0).mean() < 1e-3
+    moved = h @ np.array([[1, 0, 0.05], [0, 1, 0], [0, 0, 1.0]])
+    again = reader.top_view(scene.image, moved)
+    assert reader._warp_cache[2] is None and not np.array_equal(again, second)
