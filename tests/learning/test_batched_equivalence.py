@@ -15,7 +15,7 @@ from emobot import spaces
 from emobot.events import Transition
 from emobot.learning import study
 from emobot.learning.batched.engine import BatchedEngine, to_qnet
-from emobot.learning.batched.trainer import LOSS_NAMES, MemberData, run_group
+from emobot.learning.batched.trainer import FUSED, LOSS_NAMES, MemberData, run_group
 from emobot.learning.dataset import TransitionsDataset, from_transitions
 from emobot.learning.engines import ALGOS, HyperParams, Member, member_seed
 
@@ -81,13 +81,14 @@ def _members(algo: str) -> list[Member]:
     ]
 
 
-@pytest.mark.timeout(120)
-@pytest.mark.parametrize("algo", ALGOS)
-def test_seed_for_seed_equals_d3rlpy(algo: str, folds: dict[int, study.FoldData]) -> None:
+def _compare_with_d3rlpy(members: list[Member], folds: dict[int, study.FoldData]) -> str:
+    """Train ``members`` as one stack (seed for seed) and each with d3rlpy; assert they agree.
+
+    Returns the stack's ``algo``.
+    """
     from emobot.learning.engines.d3rlpy_engine import D3rlpyEngine, InitialValueEvaluator
     from emobot.learning.engines.d3rlpy_engine import to_qnet as d3rlpy_qnet
 
-    members = _members(algo)
     eng = BatchedEngine(match_d3rlpy=True)
     data = [MemberData(folds[m.fold].train, folds[m.fold].test_initial_states) for m in members]
     (group,) = eng.groups(members, data, 0.99)
@@ -95,6 +96,7 @@ def test_seed_for_seed_equals_d3rlpy(algo: str, folds: dict[int, study.FoldData]
     reference = D3rlpyEngine()
     compared, diverged = [], []
     for i, m in enumerate(group.members):
+        algo = m.algo
         fold = folds[m.fold]
         ev = {"v_hat": InitialValueEvaluator(fold.test_initial_states)}
         d_algo, history = reference._fit(m, fold.train, STEPS, EVAL_EVERY, 0.99, ev)
@@ -104,25 +106,59 @@ def test_seed_for_seed_equals_d3rlpy(algo: str, folds: dict[int, study.FoldData]
         v_ref = np.array([h[1]["v_hat"] for h in history])
         if scale > DIVERGED:
             # chaotic: rounding differences grow without bound; the curves still start together
-            diverged.append((m.config.id, scale))
+            diverged.append((m.run_id, scale))
             assert abs(res.v_hat[i][0] - v_ref[0]) <= REL_TOL * max(1.0, abs(v_ref[0])), m.run_id
             continue
         rel = float(np.abs(q_ref - q_ours).max()) / scale
         assert rel <= REL_TOL, f"{m.run_id}: max|dQ|/|Q| = {rel:.2e}"
         np.testing.assert_allclose(res.v_hat[i], v_ref, rtol=0, atol=REL_TOL * scale)
         ref_losses = {k for k in history[0][1] if k != "v_hat" and not k.startswith("time_")}
-        assert ref_losses == set(LOSS_NAMES[algo])
+        assert ref_losses == set(LOSS_NAMES[algo]) == set(res.losses[i])
         for k in ref_losses:
             np.testing.assert_allclose(
                 res.losses[i][k], [h[1][k] for h in history], rtol=REL_TOL, atol=1e-6
             )
-        compared.append(rel)
+        compared.append(m)
     # only NFQ diverges in this set-up (its lr=1e-2 member); the others are all compared
-    assert algo == "NFQ" or not diverged, diverged
-    assert len(compared) >= (len(members) - 1 if algo == "NFQ" else len(members)), (
-        compared,
-        diverged,
-    )
+    assert all(r.startswith("NFQ/") for r, _ in diverged), diverged
+    assert len(diverged) <= sum(m.algo == "NFQ" for m in members) // 3, diverged
+    return group.algo
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("algo", ALGOS)
+def test_seed_for_seed_equals_d3rlpy(algo: str, folds: dict[int, study.FoldData]) -> None:
+    assert _compare_with_d3rlpy(_members(algo), folds) == algo
+
+
+@pytest.mark.timeout(240)
+def test_fused_q_family_stack_equals_d3rlpy(folds: dict[int, study.FoldData]) -> None:
+    """NFQ, DQN, DoubleDQN and DiscreteCQL members in one stack: each still equals its d3rlpy run."""
+    members = [m for algo in ("NFQ", "DQN", "DoubleDQN", "DiscreteCQL") for m in _members(algo)]
+    assert _compare_with_d3rlpy(members, folds) == FUSED
+
+
+def test_fused_stack_equals_one_stack_per_algorithm(folds: dict[int, study.FoldData]) -> None:
+    """Fusing the Q-family stacks changes no member's numbers (own streams, fused Adam)."""
+    members = [
+        Member(algo, hp, k % 3, member_seed(3, algo, hp.id, k % 3))
+        for algo in ("NFQ", "DQN", "DoubleDQN", "DiscreteCQL")
+        for k, hp in enumerate(study.paper_grid()[1::7])
+    ]
+    data = [MemberData(folds[m.fold].train, folds[m.fold].test_initial_states) for m in members]
+    (fused,) = BatchedEngine(fuse=True).groups(members, data, 0.99)
+    apart = BatchedEngine(fuse=False).groups(members, data, 0.99)
+    assert fused.algo == FUSED and len(apart) == 4
+    got = run_group(fused, 300, 100)
+    by_run = {m.run_id: (got.v_hat[i], got.losses[i]) for i, m in enumerate(fused.members)}
+    for g in apart:
+        ref = run_group(g, 300, 100)
+        for i, m in enumerate(g.members):
+            v, losses = by_run[m.run_id]
+            np.testing.assert_allclose(v, ref.v_hat[i], rtol=1e-5, atol=1e-6)
+            assert set(losses) == set(LOSS_NAMES[m.algo])
+            for k in losses:
+                np.testing.assert_allclose(losses[k], ref.losses[i][k], rtol=1e-5, atol=1e-6)
 
 
 @pytest.mark.parametrize("algo", ["DQN", "DiscreteBCQ", "DiscreteSAC"])

@@ -46,6 +46,10 @@ _COST = {
     "DQN": 1.0,
     "NFQ": 1.05,
 }
+#: Algorithms sharing one stack in a unit, and that stack's name (see ``trainer.FUSABLE``;
+#: repeated here so that planning does not import torch).
+_FUSABLE = frozenset({"NFQ", "DQN", "DoubleDQN", "DiscreteCQL"})
+_FUSED = "QFamily"
 #: Largest number of assignments of stacks to workers searched exhaustively (else greedy LPT).
 _EXACT_LIMIT = 50_000
 
@@ -130,12 +134,19 @@ class BatchedEngine:
         device: torch device of the stacks (``cpu``, ``cuda``, ``cuda:1``): the same stacks
             and the same operations; initial weights and minibatch indices are still drawn on
             the CPU, so a member's streams do not depend on the device.
+        fuse: members of NFQ, DQN, DoubleDQN and DiscreteCQL in one work unit share one stack
+            (fewer, larger ops per step; the same numbers row by row). False: one stack per
+            algorithm.
     """
 
     name = NAME
 
     def __init__(
-        self, match_d3rlpy: bool = False, grouping: Grouping = "all", device: str = "cpu"
+        self,
+        match_d3rlpy: bool = False,
+        grouping: Grouping = "all",
+        device: str = "cpu",
+        fuse: bool = True,
     ) -> None:
         if grouping not in ("all", "shape", "units"):
             raise UserInputError(
@@ -144,6 +155,7 @@ class BatchedEngine:
         self.match_d3rlpy = match_d3rlpy
         self.grouping: Grouping = grouping
         self.device = check_device(device)
+        self.fuse = fuse
 
     def plan(self, members: Sequence[Member], workers: int = 1) -> list[list[Member]]:
         """Work units of whole stacks.
@@ -179,7 +191,8 @@ class BatchedEngine:
         for i, m in enumerate(members):
             if m.algo not in ALGOS:
                 raise UserInputError(f"unknown algorithm {m.algo!r} (one of {', '.join(ALGOS)})")
-            keyed.setdefault((m.algo, *_group_key(m, self.grouping)), []).append(i)
+            kind = _FUSED if self.fuse and m.algo in _FUSABLE else m.algo
+            keyed.setdefault((kind, *_group_key(m, self.grouping)), []).append(i)
         self._require_device()
         return [
             Group(

@@ -62,6 +62,14 @@ LOSS_NAMES: dict[str, tuple[str, ...]] = {
     "DiscreteSAC": ("critic_loss", "actor_loss"),
 }
 
+#: Algorithms whose Q networks can share one stack (same shapes, one Adam, the same TD loss):
+#: their targets differ only in which table the greedy action and its value are read from,
+#: and CQL adds a term, so one stack of all their members runs one set of ops for all
+#: (:class:`_QFamily`, rows told apart by masks). BCQ (a second head) and SAC do not fuse.
+FUSABLE = frozenset({"NFQ", "DQN", "DoubleDQN", "DiscreteCQL"})
+#: ``Group.algo`` of a stack holding members of several :data:`FUSABLE` algorithms.
+FUSED = "QFamily"
+
 
 @dataclass
 class MemberData:
@@ -109,11 +117,17 @@ def _sort_key(m: Member) -> tuple[Any, ...]:
     hp = m.config
     # 1-layer rows first (the stack's layout), then runs of equal activation
     # and runs of equal learning rate (one fused-Adam call per learning rate)
-    return (hp.layers, hp.activation != "relu", hp.lr, hp.units, hp.batch_size, m.fold, m.seed)
+    return (
+        hp.layers, hp.activation != "relu", hp.lr, hp.units, hp.batch_size, m.algo, m.fold, m.seed
+    )  # fmt: skip
 
 
 class Group:
-    """Members of one algorithm trained in lock step as one stack (ordered by :func:`_sort_key`)."""
+    """Members trained in lock step as one stack (ordered by :func:`_sort_key`).
+
+    The members are of one algorithm, or of several :data:`FUSABLE` ones (``algo`` is then
+    :data:`FUSED`; ``algos`` always says each member's).
+    """
 
     def __init__(
         self,
@@ -128,9 +142,15 @@ class Group:
         members = [members[i] for i in order]
         data = [data[i] for i in order]
         self.members = members
-        self.algo = members[0].algo
-        if any(m.algo != self.algo for m in members):
-            raise ValueError("a group holds members of one algorithm")
+        self.algos = [m.algo for m in members]
+        kinds = set(self.algos)
+        if len(kinds) > 1 and not kinds <= FUSABLE:
+            raise ValueError(
+                f"a group holds members of one algorithm or of {sorted(FUSABLE)}, got {sorted(kinds)}"
+            )
+        self.algo = self.algos[0] if len(kinds) == 1 else FUSED
+        #: loss names reported for each member (its algorithm's)
+        self.loss_names = [LOSS_NAMES[a] for a in self.algos]
         self.m = len(members)
         self._gamma = gamma
         hps = [m.config for m in members]
@@ -187,7 +207,7 @@ class Group:
             self.mask = torch.as_tensor((ar[None, :] < self.bsz[:, None]).astype(np.float32))
             self.inv_b = torch.as_tensor((1.0 / self.bsz).astype(np.float32))
             self.w = self.mask * self.inv_b[:, None]
-            self.impl = _IMPLS[self.algo](
+            self.impl = _IMPLS[self.algo if self.algo != FUSED else "DQN"](
                 self, [i[0] for i in inits], np.array([i[1] for i in inits])
             )
         self.step_count = 0
@@ -244,6 +264,18 @@ class _QFamily:
             self.theta, g.lr, self.net.segments(), self.net.real_mask(), g.fused_adam
         )
         self.targ = self.theta.clone()
+        if self.algo == FUSED:
+            algos = np.array(g.algos)
+
+            def rows(*names: str) -> torch.Tensor:
+                return torch.as_tensor(np.isin(algos, names).reshape(-1, 1, 1))
+
+            # greedy action read from the target table (DQN) or the online one (the others);
+            # its value from the online table (NFQ: target = current network) or the target
+            self.argmax_from_target = rows("DQN")
+            self.value_from_online = rows("NFQ")
+            self.cql_rows = rows("DiscreteCQL")
+            self.cql_f = self.cql_rows.to(torch.float32)
         self._refresh_target()
 
     def _refresh_target(self) -> None:
@@ -260,7 +292,38 @@ class _QFamily:
         norm = q - q.amin(1, keepdim=True) + 1e-5
         return _argmax_a(norm * allowed)
 
+    def _step_fused(self, b: Batch, k: int) -> dict[str, torch.Tensor]:
+        """NFQ, DQN, DoubleDQN and CQL rows in one stack: the same values, row by row.
+
+        max_a T(s', a) is taken as T(s', argmax_a T) (the same number), so every row's target
+        is ``T.gather(argmax A)`` with (A, T) = (online, online) for NFQ, (target, target) for
+        DQN, (online, target) for DoubleDQN and CQL; CQL's term is added where its mask is 1
+        (x - w·0 and x + 0 leave the other rows' numbers unchanged).
+        """
+        g, m = self.g, self.g.m
+        c = self.net.forward(self.theta)
+        q_tab = c.out
+        a_star = _argmax_a(torch.where(self.argmax_from_target, self.t_table, q_tab))
+        tv_s = torch.where(self.value_from_online, q_tab, self.t_table).gather(1, a_star)
+        y = b.r + g.gamma32 * tv_s.squeeze(1).gather(1, b.sn) * b.nt
+        q = q_tab.reshape(m, -1).gather(1, b.i_sa)
+        td, gq = _huber(y, q, g.mask, g.inv_b, g.w)
+        lse = torch.logsumexp(q_tab, 1, keepdim=True)
+        cons = (b.cnt * lse).sum((1, 2)) - (q * g.w).sum(1)
+        cnt_cql = b.cnt * self.cql_f
+        d_q = _scatter(m, b.i_sa, gq - g.w * self.cql_f[:, 0]).add_(
+            cnt_cql * torch.exp(q_tab - lse)
+        )
+        self.opt.step(self.net.backward(self.theta, c, d_q, self.grad))
+        if k % TARGET_UPDATE_INTERVAL == 0:
+            self.targ.copy_(self.theta)
+            self._refresh_target()
+        loss = torch.where(self.cql_rows[:, 0, 0], td + CQL_ALPHA * cons, td)
+        return {"loss": loss, "td_loss": td, "conservative_loss": cons}
+
     def step(self, b: Batch, k: int) -> dict[str, torch.Tensor]:
+        if self.algo == FUSED:
+            return self._step_fused(b, k)
         g, m = self.g, self.g.m
         c = self.net.forward(self.theta)
         q_tab = c.out  # (M, 9, 19)
@@ -468,10 +531,10 @@ def run_group(
     ``progress`` (if given) is called with member-steps (``g.m`` per step) as training goes.
     """
     t0 = time.perf_counter()
-    names = LOSS_NAMES[g.algo]
+    names = sorted({k for ns in g.loss_names for k in ns})
     steps: list[int] = []
     v_hat: list[list[float]] = [[] for _ in g.members]
-    losses: list[dict[str, list[float]]] = [{k: [] for k in names} for _ in g.members]
+    losses: list[dict[str, list[float]]] = [{k: [] for k in ns} for ns in g.loss_names]
     # the device as torch's default only off the CPU: torch.device(...) as a context is a
     # TorchFunctionMode, which puts Python into every op's dispatch
     on_device = contextlib.nullcontext() if g.device.type == "cpu" else torch.device(g.device)
@@ -494,7 +557,7 @@ def run_group(
             means = {k: torch.stack(v).to(torch.float64).mean(0).tolist() for k, v in logs.items()}
             for i, v in enumerate(g.v_hat()):
                 v_hat[i].append(v)
-                for k in names:
+                for k in g.loss_names[i]:
                     losses[i][k].append(means[k][i])
     return GroupResult(steps, v_hat, losses, time.perf_counter() - t0)
 
