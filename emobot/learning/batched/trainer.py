@@ -379,7 +379,14 @@ class _QFamily:
 
 
 class _DiscreteSAC:
-    """Two critics (one stack of 2M rows), a categorical actor and a temperature per member."""
+    """Two critics (one stack of 2M rows), a categorical actor and a temperature per member.
+
+    Restructured for fewer ops per step, with d3rlpy's arithmetic: the critics' forward pass
+    after their update (which the actor's loss needs) is kept and serves the next step's critic
+    update (the same parameters), so each step runs one critic forward instead of two; and
+    the temperatures sit at the end of the critics' parameter buffer, so one Adam call updates
+    both (each element has its own learning rate; the step counts are equal).
+    """
 
     def __init__(
         self, g: Group, nets: Sequence[dict[str, dict[str, np.ndarray]]], log_temp: np.ndarray
@@ -400,27 +407,37 @@ class _DiscreteSAC:
         self.row_member = torch.as_tensor(rm)
         self.critic = MlpStack(g.units[rm], g.layers[rm], g.relu[rm])
         self.policy = MlpStack(g.units, g.layers, g.relu)
-        self.theta_c = self.critic.pack(
-            [nets[i][f"critic{k}"] for i, k in zip(rm, which, strict=True)]
+        size = self.critic.size
+        packed = self.critic.pack([nets[i][f"critic{k}"] for i, k in zip(rm, which, strict=True)])
+        # [critic parameters | log temperature per member]: one buffer, one Adam
+        self._buf_c = torch.cat(
+            [packed, torch.as_tensor(np.asarray(log_temp, dtype=np.float32).reshape(m))]
         )
+        self.theta_c = self._buf_c[:size]
+        self.log_temp = self._buf_c[size:].view(m, 1)
+        self._gbuf_c = torch.zeros_like(self._buf_c)
+        self.grad_c = self._gbuf_c[:size]
+        self.grad_t = self._gbuf_c[size:].view(m, 1)
         self.theta_p = self.policy.pack([n["policy"] for n in nets])
-        self.grad_c = torch.zeros_like(self.theta_c)
         self.grad_p = torch.zeros_like(self.theta_p)
+        rows = self.critic.rows
         self.opt_c = StackedAdam(
-            self.theta_c, g.lr[rm], self.critic.segments(), self.critic.real_mask(), g.fused_adam
+            self._buf_c,
+            np.concatenate([g.lr[rm], np.full(m, SAC_TEMP_LR)]),
+            [*self.critic.segments(), (size, size + m, rows, rows + m)],
+            torch.cat([self.critic.real_mask(), torch.ones(m, dtype=torch.bool)]),
+            g.fused_adam,
         )
         self.opt_p = StackedAdam(
             self.theta_p, g.lr, self.policy.segments(), self.policy.real_mask(), g.fused_adam
         )
-        self.log_temp = torch.as_tensor(
-            np.asarray(log_temp, dtype=np.float32).reshape(m, 1).copy()
-        )
-        self.opt_t = StackedAdam(self.log_temp, np.full(m, SAC_TEMP_LR), fused=g.fused_adam)
         self.targ_c = self.theta_c.clone()
         self.mask_r = g.mask[self.row_member]
         self.inv_b_r = g.inv_b[self.row_member]
         self.w_r = g.w[self.row_member]
         self._refresh_target()
+        #: the critics' forward pass at their current parameters (kept for the backward pass)
+        self._cc = self.critic.forward(self.theta_c)
 
     def _pair(self, table: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return table.index_select(0, self.row_of[0]), table.index_select(0, self.row_of[1])
@@ -435,27 +452,28 @@ class _DiscreteSAC:
         logits = cp.out
         lp = logits - torch.logsumexp(logits, 1, keepdim=True)  # Categorical's normalised logits
         p = torch.exp(lp)
-        temp0 = self.log_temp.exp().unsqueeze(2)
-        tv_s = (p * (self.t_min - temp0 * lp)).sum(1)
+        temp0 = self.log_temp.exp()
+        tv_s = (p * (self.t_min - temp0.unsqueeze(2) * lp)).sum(1)
         y = b.r + g.gamma32 * tv_s.gather(1, b.sn) * b.nt
-        # critics
-        cc = self.critic.forward(self.theta_c)
+        # critics (their forward pass: the one kept from the previous step's actor update)
+        cc = self._cc
         i_sa = b.i_sa.index_select(0, self.row_member)
         rows = self.critic.rows
         q = cc.out.reshape(rows, -1).gather(1, i_sa)
         td, gq = _huber(y.index_select(0, self.row_member), q, self.mask_r, self.inv_b_r, self.w_r)
         critic_loss = td.index_select(0, self.row_of[0]) + td.index_select(0, self.row_of[1])
-        self.opt_c.step(
-            self.critic.backward(self.theta_c, cc, _scatter(rows, i_sa, gq), self.grad_c)
-        )
-        # temperature, with the actor's distribution before its update
+        self.critic.backward(self.theta_c, cc, _scatter(rows, i_sa, gq), self.grad_c)
+        # temperature, with the actor's distribution before its update; d/dx of -exp(x)*c is
+        # itself. Critics and temperature are independent: one Adam step updates both.
         targ_temp = (b.cnt * (p * lp).sum(1, keepdim=True)).sum((1, 2)).unsqueeze(
             1
         ) + SAC_TARGET_ENTROPY
-        self.opt_t.step(-(self.log_temp.exp() * targ_temp))  # d/dx of -exp(x)*c is itself
+        torch.mul(temp0, targ_temp, out=self.grad_t).neg_()
+        self.opt_c.step(self._gbuf_c)
         temp1 = self.log_temp.exp().unsqueeze(2)
         # actor, against the updated critics and temperature
-        q0, q1 = self._pair(self.critic.forward(self.theta_c, keep=False).out)
+        self._cc = cc = self.critic.forward(self.theta_c)
+        q0, q1 = self._pair(cc.out)
         f = temp1 * lp - torch.minimum(q0, q1)
         per_state = (p * f).sum(1, keepdim=True)
         actor_loss = (b.cnt * per_state).sum((1, 2))
@@ -467,7 +485,7 @@ class _DiscreteSAC:
         return {"critic_loss": critic_loss, "actor_loss": actor_loss}
 
     def values(self) -> torch.Tensor:
-        q0, q1 = self._pair(self.critic.forward(self.theta_c, keep=False).out)
+        q0, q1 = self._pair(self._cc.out)
         q_mean = (q0 + q1) / 2
         probs = torch.softmax(self.policy.forward(self.theta_p, keep=False).out, 1)
         return q_mean.gather(1, _argmax_a(probs)).squeeze(1)
