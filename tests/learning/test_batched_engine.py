@@ -79,10 +79,22 @@ def test_report_renders_a_batched_study(batched_study: Path, tmp_path: Path) -> 
 
 def test_plan_hands_out_one_stack_per_algorithm_heaviest_first() -> None:
     members = study.plan_members(list(ALGOS), study.paper_grid()[:2], 3, 0)
-    units = get_engine("batched").plan(members)
+    units = BatchedEngine(fuse=False).plan(members)
     assert units[0][0].algo == "DiscreteSAC"
     assert sorted(len(u) for u in units) == [6] * len(ALGOS)
     assert all(len({m.algo for m in u}) == 1 for u in units)
+
+
+def test_plan_puts_the_q_family_in_one_unit() -> None:
+    """With fusion (the default) NFQ, DQN, DoubleDQN and CQL form one unit, trained as one stack."""
+    members = study.plan_members(list(ALGOS), study.paper_grid()[:2], 3, 0)
+    units = get_engine("batched").plan(members)
+    kinds = sorted(tuple(sorted({m.algo for m in u})) for u in units)
+    assert kinds == [
+        ("DQN", "DiscreteCQL", "DoubleDQN", "NFQ"),
+        ("DiscreteBCQ",),
+        ("DiscreteSAC",),
+    ]
 
 
 def test_member_streams_are_its_own(synthetic_csv: Path) -> None:
@@ -175,7 +187,7 @@ def test_plan_for_a_pool_gives_each_worker_a_balanced_set_of_stacks() -> None:
     from emobot.learning.batched.engine import _cost
 
     members = study.plan_members(list(ALGOS), study.paper_grid()[:2], 3, 0)
-    units = get_engine("batched").plan(members, workers=2)
+    units = BatchedEngine(fuse=False).plan(members, workers=2)
     assert len(units) == 2
     assert sorted(m.run_id for u in units for m in u) == sorted(m.run_id for m in members)
     loads = []
@@ -185,10 +197,25 @@ def test_plan_for_a_pool_gives_each_worker_a_balanced_set_of_stacks() -> None:
             by_algo.setdefault(m.algo, []).append(m)
         assert all(len(st) == 6 for st in by_algo.values())  # whole stacks, never split
         loads.append(sum(_cost(st) for st in by_algo.values()))
-    # the best split of the six stacks: SAC + CQL against the other four
-    pair = {"DiscreteSAC", "DiscreteCQL"}
-    assert {m.algo for m in units[0]} in (pair, set(ALGOS) - pair)
     assert max(loads) / min(loads) < 1.1
+
+
+def test_plan_for_the_paper_study_on_two_workers() -> None:
+    """Fused: SAC and BCQ on one worker, the Q family's 576 members as one stack on the other."""
+    from emobot.learning.batched.engine import _cost
+
+    members = study.plan_members(list(ALGOS), study.paper_grid(), 3, 0)
+    units = get_engine("batched").plan(members, workers=2)
+    assert sorted(m.run_id for u in units for m in u) == sorted(m.run_id for m in members)
+    kinds = [{m.algo for m in u} for u in units]
+    assert {"DiscreteSAC", "DiscreteBCQ"} in kinds
+    assert {"NFQ", "DQN", "DoubleDQN", "DiscreteCQL"} in kinds
+    sac_bcq = next(u for u in units if units and "DiscreteSAC" in {m.algo for m in u})
+    family = next(u for u in units if "DQN" in {m.algo for m in u})
+    load_a = _cost([m for m in sac_bcq if m.algo == "DiscreteSAC"]) + _cost(
+        [m for m in sac_bcq if m.algo == "DiscreteBCQ"]
+    )
+    assert 0.7 < load_a / _cost(family) < 1.4
 
 
 def test_plan_halves_a_lone_stack_so_that_no_worker_idles() -> None:

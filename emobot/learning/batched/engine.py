@@ -36,16 +36,20 @@ if TYPE_CHECKING:
 NAME = "batched"
 Grouping = Literal["all", "shape", "units"]
 
-#: Relative cost of a member-step per algorithm (measured: ms per step of 144-member stacks,
-#: docs/batched_engine.md), used to balance the work units of the workers.
+#: Relative cost of a member-step per algorithm in a stack of its own (DQN = 1; CPU time per
+#: step of 144-member stacks, measured on the shared 2-core machine with SAC after its
+#: restructure, docs/batched_engine.md), used to balance the work units of the workers.
 _COST = {
-    "DiscreteSAC": 3.5,
-    "DiscreteBCQ": 1.85,
-    "DiscreteCQL": 1.4,
-    "DoubleDQN": 1.1,
+    "DiscreteSAC": 2.6,
+    "DiscreteBCQ": 1.6,
+    "DiscreteCQL": 1.3,
+    "DoubleDQN": 0.85,
     "DQN": 1.0,
-    "NFQ": 1.05,
+    "NFQ": 0.9,
 }
+#: A fused Q-family stack (several of NFQ/DQN/DoubleDQN/CQL): a fixed cost per step (in
+#: member-steps of DQN) plus a cost per member (measured: 288 and 576-member stacks).
+_FUSED_FIXED, _FUSED_PER_MEMBER = 95.0, 0.67
 #: Algorithms sharing one stack in a unit, and that stack's name (see ``trainer.FUSABLE``;
 #: repeated here so that planning does not import torch).
 _FUSABLE = frozenset({"NFQ", "DQN", "DoubleDQN", "DiscreteCQL"})
@@ -55,6 +59,9 @@ _EXACT_LIMIT = 50_000
 
 
 def _cost(stack: Sequence[Member]) -> float:
+    algos = {m.algo for m in stack}
+    if len(algos) > 1 and algos <= _FUSABLE:
+        return _FUSED_FIXED + _FUSED_PER_MEMBER * len(stack)
     return _COST.get(stack[0].algo, 1.0) * len(stack)
 
 
@@ -160,14 +167,16 @@ class BatchedEngine:
     def plan(self, members: Sequence[Member], workers: int = 1) -> list[list[Member]]:
         """Work units of whole stacks.
 
-        One process (``workers=1``): one unit per algorithm, the most expensive first. A pool:
-        one unit per worker, each holding several algorithms' stacks, balanced by cost
-        (:func:`balance`); when there are fewer algorithms than workers, the largest stacks
-        are halved so that no worker idles.
+        One process (``workers=1``): one unit per stack, the most expensive first. A pool:
+        one unit per worker, each holding several stacks, balanced by cost (:func:`balance`);
+        when there are fewer stacks than workers, the largest are halved so that no worker
+        idles. A stack is one algorithm's members, or with ``fuse`` all members of the
+        fusable Q family (NFQ, DQN, DoubleDQN, DiscreteCQL) together.
         """
         by_algo: dict[str, list[Member]] = {}
         for m in members:
-            by_algo.setdefault(m.algo, []).append(m)
+            key = _FUSED if self.fuse and m.algo in _FUSABLE else m.algo
+            by_algo.setdefault(key, []).append(m)
         stacks = sorted(by_algo.values(), key=_cost, reverse=True)
         if workers <= 1:
             return stacks
@@ -235,7 +244,7 @@ class BatchedEngine:
         data = data_by_fold(folds)
         results: dict[str, MemberResult] = {}
         groups = self.groups(members, data, schedule.gamma)
-        groups.sort(key=lambda g: -_COST.get(g.algo, 1.0) * g.m)
+        groups.sort(key=lambda g: -_cost(g.members))
         for g in groups:
             t0 = time.perf_counter()
             res = run_group(g, schedule.n_steps, schedule.eval_every, progress)
