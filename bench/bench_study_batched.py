@@ -158,7 +158,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=PAPER_STEPS,
                     help="steps per run of the timed study (< 10000: extrapolated)")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--d3rlpy-configs", type=int, default=1, help="grid points of the d3rlpy slice")
+    ap.add_argument("--d3rlpy-configs", type=int, default=1,
+                    help="grid points of the d3rlpy slice (0: no d3rlpy slice, no ratios)")
     ap.add_argument("--d3rlpy-steps", type=int, default=400, help="steps per d3rlpy slice run")
     ap.add_argument("--stacks", type=int, default=0, help="also time each stack over N steps")
     ap.add_argument("--seed", type=int, default=0)
@@ -203,7 +204,11 @@ def main() -> None:
             }
         batched["workers"] = args.workers
         stacks = _stacks(data, fdata, grid, args.seed, args.stacks) if args.stacks else None
-        d3 = _d3rlpy(fdata, grid, args.seed, args.d3rlpy_configs, args.d3rlpy_steps, args.workers)
+        d3 = (
+            _d3rlpy(fdata, grid, args.seed, args.d3rlpy_configs, args.d3rlpy_steps, args.workers)
+            if args.d3rlpy_configs > 0
+            else None
+        )
 
     import torch
 
@@ -211,10 +216,12 @@ def main() -> None:
         "bench": "study_batched",
         "study_batched": batched,
         "d3rlpy": d3,
-        "ratio_wall_d3rlpy_to_batched": round(d3["projected_full_study_s"] / batched["wall_s"], 1),
-        "ratio_cpu_d3rlpy_to_batched": round(
-            d3["projected_full_study_cpu_s"] / batched["cpu_s"], 1
-        ),
+        "ratio_wall_d3rlpy_to_batched": None
+        if d3 is None
+        else round(d3["projected_full_study_s"] / batched["wall_s"], 1),
+        "ratio_cpu_d3rlpy_to_batched": None
+        if d3 is None
+        else round(d3["projected_full_study_cpu_s"] / batched["cpu_s"], 1),
         "target_wall_s": 60,
         "machine": {
             "cpus": os.cpu_count(),

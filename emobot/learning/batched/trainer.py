@@ -565,7 +565,8 @@ def run_group(
                 for k in names:
                     logs[k].append(out[k])
                 pending += 1
-                if progress is not None and pending == PROGRESS_EVERY:
+                # the first step is reported at once: the bar moves as soon as training does
+                if progress is not None and (pending == PROGRESS_EVERY or g.step_count == 1):
                     progress(pending * g.m)
                     pending = 0
             if progress is not None and pending:
