@@ -189,8 +189,8 @@ def test_fen_to_pieces_inverts_pieces_to_fen():
         pieces = random_position(rng)
         assert fen_to_pieces(pieces_to_fen(pieces)) == pieces
     assert fen_to_pieces("W:WK10,K19,K21,K32:BK1,K12,K14,K23") == KINGS_LAYOUT
-    for bad, match in [("W:W33:B1", "not a square"), ("X:W1:B2", "expected a FEN"),
-                       ("W:W1:B1", "given twice"), ("W:Q1:B2", "starts with B or W")]:
+    for bad, match in [("W:W33:B1", "outside 1..32"), ("X:W1:B2", "expected '<B|W>"),
+                       ("W:W1:B1", "given twice"), ("W:Q1:B2", "must start with W or B")]:
         with pytest.raises(ValueError, match=match):
             fen_to_pieces(bad)
 
