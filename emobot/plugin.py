@@ -31,12 +31,12 @@ fakes with :func:`register` (no installation needed).
 from __future__ import annotations
 
 import asyncio
+import functools
 import itertools
-from collections.abc import Mapping
+from collections.abc import Coroutine, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from collections.abc import Coroutine
-from typing import Any, ClassVar, Literal, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol, TypeVar
 
 import structlog
 from pydantic import BaseModel, ConfigDict, ValidationError
@@ -47,6 +47,9 @@ from emobot.config import TomlModel
 from emobot.errors import PluginError
 from emobot.events import Event
 from emobot.retry import Backoff, derive_rng
+
+if TYPE_CHECKING:
+    from emobot.checks import Check, DoctorContext
 
 Group = Literal["emobot.drivers", "emobot.handlers", "emobot.policies"]
 GROUPS: tuple[Group, ...] = ("emobot.drivers", "emobot.handlers", "emobot.policies")
@@ -148,6 +151,19 @@ class Component:
     role: ClassVar[Literal["sensor", "handler", "actuator"]] = "handler"
     #: handlers only: rebuilt (fresh state, per-session seed) at every ``SessionStarted``
     session_scoped: ClassVar[bool] = True
+    #: drivers only: talks to real devices, so ``emobot doctor`` wants the real clock when it is
+    #: enabled (the simulator and replay set False)
+    hardware: ClassVar[bool] = True
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """The checks ``emobot doctor`` runs for this component, built without starting it.
+
+        ``doctor.config`` is the validated ``Config`` (``None`` when the section is invalid:
+        return ``doctor.invalid(kind)`` rows so the table shows what was not checked); build each
+        check with ``doctor.check(kind, target, probe, device=...)``. Default: none.
+        """
+        return ()
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         self.config = config
@@ -187,9 +203,20 @@ def unregister(group: Group, name: str) -> None:
     _REGISTRY.pop((group, name), None)
 
 
+@functools.cache
+def _installed(group: str) -> tuple[Any, ...]:
+    """The installed entry points of ``group``, scanned once per process.
+
+    ``importlib.metadata.entry_points`` reads every installed distribution's metadata on each call
+    (~60 ms here); what is installed does not change while the process runs, and configuration
+    validation looks plugins up per section (the policy model once per validation).
+    """
+    return tuple(entry_points(group=group))
+
+
 def available(group: Group) -> list[str]:
     """Names loadable in ``group`` (installed entry points and registered fakes)."""
-    names = {ep.name for ep in entry_points(group=group)}
+    names = {ep.name for ep in _installed(group)}
     names |= {n for g, n in _REGISTRY if g == group}
     return sorted(names)
 
@@ -202,7 +229,7 @@ def load(group: Group, name: str) -> type[Any]:
     """
     if (group, name) in _REGISTRY:
         return _REGISTRY[(group, name)]
-    matches = [ep for ep in entry_points(group=group) if ep.name == name]
+    matches = [ep for ep in _installed(group) if ep.name == name]
     if not matches:
         known = ", ".join(available(group)) or "none"
         raise PluginError(f"no plugin named {name!r} in {group} (available: {known})")

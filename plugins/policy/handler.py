@@ -23,12 +23,17 @@ and ``emobot dataset build --exclude-operator`` drops them.
 from __future__ import annotations
 
 import asyncio
+import functools
 import threading
+from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, ClassVar
 
 from pydantic import Field, model_validator
 
-from emobot import spaces
+from emobot import belief, spaces
+from emobot.checks import Check, DoctorContext, check_file, check_onnx_model
+from emobot.errors import PluginError, UserInputError
 from emobot.events import (
     ActionProposed,
     Event,
@@ -39,7 +44,6 @@ from emobot.events import (
     ShowFace,
     StepStarted,
 )
-from emobot.errors import PluginError
 from emobot.plugin import Component, Context, PluginConfig, load
 
 DEFAULT_MESSAGES = {
@@ -89,12 +93,35 @@ class PolicyHandler(Component):
     consumes: ClassVar[tuple[type[Event], ...]] = (StepStarted,)
     emits: ClassVar[tuple[type[Event], ...]] = (RobotAction, ActionProposed, ShowFace, SetDifficulty)
 
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``policy model <where>``: the configured model file is there (and loads, if ONNX)."""
+        cfg = doctor.config
+        if not isinstance(cfg, PolicyHandlerConfig) or not cfg.model:
+            return []
+        path = Path(cfg.model).expanduser()
+        fix = "export a policy (`emobot policy export ...`) or fix [policy] model"
+        check = check_onnx_model if path.suffix == ".onnx" else check_file
+        probe = functools.partial(check, path, fix)
+        return [doctor.check("policy model", str(path), probe, device=False)]
+
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         cfg: PolicyHandlerConfig = config  # type: ignore[assignment]
         self.cfg = cfg
         cls = load("emobot.policies", cfg.policy)
         self.policy = cls(cls.Config.model_validate(cfg.policy_options(cls)), seed=ctx.seed)
+        #: ``state.encoding``: what a learned policy observes (see emobot.belief)
+        self.encoding: str = ctx.run_info.get("state_encoding", "onehot")
+        trained = getattr(self.policy, "encoding", None)
+        if trained is not None and trained != self.encoding:
+            raise UserInputError(
+                f"policy {cfg.policy} ({cfg.model}) was trained on the {trained} encoding but "
+                f"state.encoding is {self.encoding}: set [state] encoding = \"{trained}\""
+            )
+        self._act_obs = (
+            getattr(self.policy, "act_observation", None) if self.encoding == "belief" else None
+        )
         self.messages = {**DEFAULT_MESSAGES, **cfg.messages}
         self.wizard = cfg.wizard
         self._waiting: dict[tuple[str, int, int], asyncio.Future[OperatorDecision | None]] = {}
@@ -139,10 +166,19 @@ class PolicyHandler(Component):
                 timer.cancel()
                 self._waiting.pop(key, None)
 
+    def _act(self, step: StepStarted) -> tuple[int, float]:
+        """The policy's action on the configured observation (one-hot state or belief)."""
+        if self._act_obs is None:
+            return self.policy.act(step.state)
+        b = step.belief
+        if b is None:  # a replayed recording from before the filter: nothing is known
+            b = (1.0 / belief.N_LATENT,) * belief.N_LATENT
+        return self._act_obs(belief.observation(spaces.GS.index(step.gs), b))
+
     async def handle(self, event: Event) -> None:
         if not isinstance(event, StepStarted) or event.terminal:
             return
-        action, prob = self.policy.act(event.state)
+        action, prob = self._act(event)
         chooser = "policy"
         if self.wizard:
             decision = await self._ask_operator(event, action, prob)
