@@ -43,6 +43,8 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import aiomqtt
+from paho.mqtt.packettypes import PacketTypes
+from paho.mqtt.properties import Properties
 from pydantic import Field, field_validator, model_validator
 
 from drivers.mqtt.outbox import Outbox, OutMessage
@@ -128,6 +130,15 @@ class MqttConfig(PluginConfig):
     accept_commands: bool = False
     command_kinds: tuple[CommandKind, ...] = ("session_control", "abort")
     max_command_bytes: int = Field(default=4096, ge=64, le=1 << 20)
+    #: MQTT protocol version. 5 lets the bridge declare ``max_packet_bytes`` to the broker;
+    #: 3.1.1 has no such property (any packet up to 256 MB is read whole by paho)
+    protocol: Literal["3.1.1", "5"] = "5"
+    #: largest MQTT packet the broker may send the bridge (MQTT 5 CONNECT property Maximum
+    #: Packet Size, §3.1.2.11.4): the broker drops a larger message for this client rather
+    #: than send it (mosquitto does, tests/drivers/test_mqtt_bridge.py), so no inbound message
+    #: can make the bridge read more than this. Must leave room for a command of
+    #: ``max_command_bytes`` plus its topic and header.
+    max_packet_bytes: int = Field(default=64 * 1024, ge=1024, le=268_435_455)
     #: inbound messages waiting to be handled; beyond this aiomqtt discards them
     max_queued_commands: int = Field(default=256, ge=1, le=65_536)
 
@@ -152,6 +163,8 @@ class MqttConfig(PluginConfig):
             raise ValueError("cert_file and key_file go together (client certificate and its key)")
         if self.reconnect_max_s < self.reconnect_initial_s:
             raise ValueError("reconnect_max_s must be >= reconnect_initial_s")
+        if self.max_packet_bytes < self.max_command_bytes + 512:
+            raise ValueError("max_packet_bytes must exceed max_command_bytes by 512 (topic, header)")
         return self
 
     @property
@@ -193,15 +206,23 @@ def make_client(cfg: MqttConfig, *, will: aiomqtt.Will | None = None) -> aiomqtt
         OSError: a TLS file or the password file cannot be read.
     """
     nodelay = 1 if cfg.tcp_nodelay else 0
+    # Clean session (MQTT 5: clean start, and the session ends with the connection): the outbox
+    # is the source of truth for what still has to go out, and commands queued by the broker
+    # while the robot was away must not run late.
+    if cfg.protocol == "5":
+        connect = Properties(PacketTypes.CONNECT)
+        connect.MaximumPacketSize = cfg.max_packet_bytes
+        session: dict[str, Any] = {"protocol": aiomqtt.ProtocolVersion.V5, "clean_start": True,
+                                   "properties": connect}
+    else:
+        session = {"protocol": aiomqtt.ProtocolVersion.V311, "clean_session": True}
     client = aiomqtt.Client(
         cfg.host,
         cfg.port,
         username=cfg.username,
         password=read_password(cfg),
         identifier=cfg.client_id or f"emobot-{cfg.station}",
-        # Clean session: the outbox is the source of truth for what still has to go out, and
-        # commands queued by the broker while the robot was away must not run late.
-        clean_session=True,
+        **session,
         will=will,
         timeout=cfg.connect_timeout_s,
         keepalive=cfg.keepalive_s,
@@ -597,6 +618,12 @@ class MqttBridge(Component):
         if not raw:
             return  # deletes a retained message (see drivers.mqtt.protocol); not a command
         try:
+            if len(raw) > self.cfg.max_command_bytes:  # before any copy or parse
+                raise CommandRejected(
+                    "mqtt_bad_command",
+                    f"payload of {len(raw)} bytes, over max_command_bytes "
+                    f"({self.cfg.max_command_bytes})",
+                )
             if retained:
                 raise CommandRejected(
                     "mqtt_command_refused",

@@ -415,6 +415,40 @@ async def test_hostile_command_payloads_cost_nothing(broker: Mosquitto) -> None:
         assert bridge.connected and bridge.connections == connections
 
 
+@pytest.mark.parametrize("protocol", ["5", "3.1.1"])
+async def test_an_oversized_packet_never_reaches_the_bridge(broker: Mosquitto, protocol: str) -> None:
+    """MQTT 5: the bridge declares Maximum Packet Size (8 KiB here) and mosquitto drops a 4 MiB
+    command for it instead of sending it. A 5 KB command (under the packet size, over
+    ``max_command_bytes``) is one Fault; the next valid command still arrives. Under 3.1.1
+    (no such property) the 4 MiB message does arrive and is refused by the bridge's own bound."""
+    cfg = bridge_config(broker, accept_commands=True, command_kinds=["session_control"],
+                        protocol=protocol, max_packet_bytes=8192)
+    async with running_bridge(cfg) as (bridge, probe, _):
+        await until(lambda: bridge.connected)
+        async with aiomqtt.Client(
+            "127.0.0.1", broker.port, username="operator", password="operator-pw"
+        ) as op:
+            topic = f"{BASE}/cmd/session_control"
+            await op.publish(topic, b'{"action": "pause", "x": "' + b"a" * (4 << 20) + b'"}', qos=1)
+            await op.publish(topic, b'{"action": "pause", "x": "' + b"a" * 5000 + b'"}', qos=1)
+            await op.publish(topic, b'{"action": "resume"}', qos=1)
+        await until(lambda: bridge.commands_accepted >= 1)
+        await asyncio.sleep(0.1)
+        assert [c.action for c in probe.of(SessionControl)] == ["resume"]
+        faults = [f for f in probe.of(Fault) if f.component == "mqtt"]
+        assert all("over max_command_bytes (4096)" in f.message for f in faults)
+        big = [f for f in faults if "payload of 41943" in f.message]  # 4 MiB + 28
+        assert len(faults) == bridge.commands_rejected == (1 if protocol == "5" else 2)
+        assert len(big) == (0 if protocol == "5" else 1)
+        assert bridge.connected and bridge.connections == 1
+
+
+def test_the_packet_size_leaves_room_for_a_command() -> None:
+    with pytest.raises(ValueError, match="max_packet_bytes must exceed max_command_bytes"):
+        MqttConfig.model_validate({"host": "127.0.0.1", "station": "x", "max_command_bytes": 4096,
+                                   "max_packet_bytes": 4096})
+
+
 async def test_conformance(broker: Mosquitto) -> None:
     """The bridge passes the shared component conformance suite against a live broker."""
     probe = await check_component(
