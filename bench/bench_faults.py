@@ -8,19 +8,25 @@
 * ``mqtt_restarts``: QoS 1 transitions published through the bridge while a real mosquitto is
   restarted ``--restarts`` times: sent, lost, duplicated, and the bridge's reconnect times.
 
-Run: ``.venv/bin/python bench/bench_faults.py [--cases N] [--restarts N]``. On the shared
-2-core machine the timings are noisy.
+* ``suite_cases`` (with ``--suite-counts FILE``): the hypothesis cases per target that the test
+  suite ran, as counted by ``emobot.testing.fuzzcount`` (run the fuzz tests with
+  ``EMOBOT_FUZZ_COUNTS=FILE``).
+
+Run: ``.venv/bin/python bench/bench_faults.py [--cases N] [--restarts N] [--suite-counts F]``.
+On the shared 2-core machine the timings are noisy.
 """
 
 from __future__ import annotations
 
 import argparse
+import atexit
 import asyncio
 import contextlib
 import importlib
 import io
 import json
 import random
+import shutil
 import signal
 import statistics
 import tempfile
@@ -60,7 +66,10 @@ def fuzz_pdn(data: bytes) -> None:
         parse_pdn(data.decode("utf-8", "replace"))
 
 
-_TMP = Path(tempfile.mkdtemp(prefix="bench-faults-"))
+# a memory file system where there is one (creating a file on /tmp here costs ~2.5 ms)
+_SHM = Path("/dev/shm")
+_TMP = Path(tempfile.mkdtemp(prefix="bench-faults-", dir=_SHM if _SHM.is_dir() else None))
+atexit.register(shutil.rmtree, _TMP, True)
 
 
 def fuzz_recording(data: bytes) -> None:
@@ -74,13 +83,16 @@ def fuzz_recording(data: bytes) -> None:
 
 
 def fuzz_config(data: bytes) -> None:
-    from emobot.config import load
+    """The loader's whole path in memory: bytes -> text (BOM, encoding) -> TOML -> models."""
+    from emobot.config import parse
     from emobot.errors import UserInputError
 
-    path = _TMP / "c.toml"
-    path.write_bytes(data)
     with contextlib.suppress(UserInputError):
-        load(path, environ={}).components()
+        try:
+            text = data.decode("utf-8-sig")
+        except UnicodeDecodeError:
+            return  # the file loader reports it as an encoding error (tests/core/test_config.py)
+        parse(text, file="c.toml", environ={}).components()
 
 
 _PARSER: Any = None
@@ -277,7 +289,10 @@ async def _mqtt_restarts(restarts: int, per_round: int) -> dict[str, Any]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=2000, help="cases per target (default 2000)")
+    ap.add_argument("--cases", type=int, default=10_000, help="cases per target (default 10000)")
+    ap.add_argument("--suite-counts", type=Path, default=None,
+                    help="JSON written by the test suite with EMOBOT_FUZZ_COUNTS=FILE: its "
+                         "hypothesis cases per target are added to the line as suite_cases")
     ap.add_argument("--hang-s", type=float, default=5.0, help="a case over this is a hang")
     ap.add_argument("--restarts", type=int, default=5, help="mosquitto restarts (0: skip)")
     ap.add_argument("--per-round", type=int, default=100, help="QoS 1 messages between restarts")
@@ -292,9 +307,16 @@ def main() -> None:
         fn = get()
         targets[name] = (fuzz_target(name, fn, args.cases, args.hang_s, rng) if fn is not None
                          else {"cases": None, "crashes": None, "hangs": None, "missing": True})
+    counted = [t["cases"] for t in targets.values() if t["cases"] is not None]
     out: dict[str, Any] = {"bench": "faults", "targets": targets,
+                           "cases_per_target_min": min(counted) if counted else None,
                            "total_crashes": sum(t["crashes"] or 0 for t in targets.values()),
                            "total_hangs": sum(t["hangs"] or 0 for t in targets.values())}
+    if args.suite_counts is not None:
+        suite = json.loads(args.suite_counts.read_text())
+        out["suite_cases"] = suite["cases"]
+        out["suite_cases_min"] = min(suite["cases"].values()) if suite["cases"] else None
+        out["suite_targets_complete"] = suite["complete"]
     if args.restarts > 0:
         try:
             out["mqtt_restarts"] = asyncio.run(_mqtt_restarts(args.restarts, args.per_round))

@@ -20,10 +20,23 @@ refused and reported; ``device_t0_s`` is the start command's Unix time plus the 
 offset. A packet the decoders cannot explain is counted and logged with its hex; a decoded
 packet outside physical limits is refused with a ``Fault`` (:mod:`drivers.e4.guard`).
 
-MTU: bleak 3.x has no public call to ask for an MTU; CoreBluetooth, WinRT and BlueZ negotiate
-one themselves. A backend that offers ``request_mtu(n)`` is asked for 247 (the fake does, so the
-request is tested); otherwise the negotiated ``mtu_size`` is logged. A 20-byte notification fits
-the minimum MTU of 23, so nothing depends on it.
+MTU (:func:`mtu_plan`, read from bleak 3.1's backends): bleak has no public call to ask for an
+MTU, so the driver cannot ask the E4 for 247 on any real backend; what happens per backend is:
+
+* **BlueZ** (Linux): BlueZ itself sends the ATT Exchange MTU request at connect (its default
+  offer is 517), so the link gets the largest MTU both sides allow. bleak learns the value only
+  through its private ``_acquire_mtu()`` (D-Bus ``AcquireWrite``, or ``AcquireNotify`` when no
+  characteristic is write-without-response, which would take a notify characteristic away from
+  ``start_notify``); the driver does not call it and logs the MTU as unknown (``mtu = None``)
+  instead of bleak's placeholder 23.
+* **Android** (python-for-android): bleak's backend calls ``requestMtu(517)`` at connect;
+  ``mtu_size`` is the negotiated value, logged.
+* **CoreBluetooth** (macOS) and **WinRT** (Windows): the OS negotiates; ``mtu_size`` reports it
+  (``maximumWriteValueLength`` + 3, ``GattSession.MaxPduSize``), logged.
+* A backend that offers ``request_mtu(n)`` (the fake peripheral of the tests does) is asked for
+  ``mtu`` (247).
+
+A 20-byte notification fits the minimum MTU of 23, so nothing depends on the MTU.
 
 The E4 is one-central-at-a-time: while the E4 streaming server, E4 realtime app or a phone
 holds it, it neither advertises nor accepts this driver.
@@ -40,6 +53,7 @@ import contextlib
 import functools
 import itertools
 import threading
+from dataclasses import dataclass
 from typing import Any, ClassVar, Final
 
 from bleak import BleakClient, BleakScanner
@@ -61,6 +75,37 @@ from emobot.plugin import PluginConfig
 from emobot.retry import Backoff
 
 _LINK_LOST: Final = object()
+
+
+@dataclass(frozen=True)
+class MtuPlan:
+    """What the link does about the ATT MTU on one bleak backend (module docstring)."""
+
+    #: call the backend's ``request_mtu(n)``
+    request: bool
+    #: read ``mtu_size`` afterwards (False where it would only be a placeholder)
+    read: bool
+    #: who negotiates the MTU on this backend, for the log
+    how: str
+
+
+def mtu_plan(backend: object) -> MtuPlan:
+    """The MTU handling for a bleak client backend, decided by what the backend offers."""
+    if callable(getattr(backend, "request_mtu", None)):
+        return MtuPlan(True, True, "backend request_mtu(n)")
+    name = type(backend).__name__
+    if "BlueZ" in name:
+        # ``_mtu_size`` is set only by the private ``_acquire_mtu()``; without it ``mtu_size``
+        # warns and returns 23 whatever BlueZ negotiated.
+        known = getattr(backend, "_mtu_size", None) is not None
+        return MtuPlan(False, known, "BlueZ exchanges the MTU at connect (offers 517)")
+    if "Android" in name:
+        return MtuPlan(False, True, "bleak's Android backend requests 517 at connect")
+    if "CoreBluetooth" in name:
+        return MtuPlan(False, True, "CoreBluetooth negotiates it")
+    if "WinRT" in name:
+        return MtuPlan(False, True, "Windows negotiates it (GattSession.MaxPduSize)")
+    return MtuPlan(False, False, f"left to the Bluetooth stack ({name})")
 
 
 class E4BleConfig(E4LinkConfig):
@@ -356,15 +401,18 @@ class BleLink:
                 await asyncio.wait_for(client.disconnect(), 5.0)
 
     async def _request_mtu(self, client: BleakClient) -> None:
-        """Ask for ``cfg.mtu`` where the backend offers ``request_mtu``; log what was negotiated."""
-        # BleakClient keeps its backend in ``_backend``; ``request_mtu`` is an optional extension
-        # (no bleak 3.x backend has it), so this asks only where a backend offers it.
-        request = getattr(getattr(client, "_backend", None), "request_mtu", None)
-        if callable(request):
+        """Ask for ``cfg.mtu`` where the backend can; note what was negotiated (:func:`mtu_plan`)."""
+        # BleakClient keeps its backend in ``_backend``.
+        backend = getattr(client, "_backend", None)
+        plan = mtu_plan(backend)
+        if plan.request:
             with contextlib.suppress(BleakError, OSError, TimeoutError, NotImplementedError):
-                await asyncio.wait_for(request(self.cfg.mtu), 5.0)
-        with contextlib.suppress(Exception):
-            self.mtu = int(client.mtu_size)
+                await asyncio.wait_for(backend.request_mtu(self.cfg.mtu), 5.0)  # type: ignore[union-attr]
+        self.mtu = None
+        if plan.read:
+            with contextlib.suppress(Exception):
+                self.mtu = int(client.mtu_size)
+        self.log.info("driver.e4.ble.mtu", mtu=self.mtu, how=plan.how)
 
     async def _consume(self, address: str) -> None:
         while True:

@@ -433,3 +433,42 @@ def test_decode_reports_bad_capture_lines_with_file_and_line(
     summary = json.loads(captured.out.strip().splitlines()[-1])
     gsr = summary["streams"]["gsr"]
     assert gsr["packets"] == 1 and gsr["undecodable"] == 1
+
+
+def test_mtu_plan_per_bleak_backend() -> None:
+    """The MTU decision for each of bleak 3.1's backends (drivers/e4/ble.py's docstring): ask
+    only where a backend can be asked; never report BlueZ's placeholder 23 as the MTU."""
+    from drivers.e4.ble import mtu_plan
+
+    class Asks:
+        async def request_mtu(self, n: int) -> None: ...
+
+    class BleakClientBlueZDBus:
+        _mtu_size = None
+
+    class AcquiredBlueZDBus:  # after bleak's private _acquire_mtu()
+        _mtu_size = 517
+
+    names = {n: type(n, (), {})() for n in
+             ("BleakClientCoreBluetooth", "BleakClientWinRT", "BleakClientP4Android",
+              "BleakClientAndroid", "SomethingElse")}
+    assert mtu_plan(Asks()).request and mtu_plan(Asks()).read
+    bluez = mtu_plan(BleakClientBlueZDBus())
+    assert (bluez.request, bluez.read) == (False, False) and "BlueZ" in bluez.how
+    assert mtu_plan(AcquiredBlueZDBus()).read
+    for name in ("BleakClientCoreBluetooth", "BleakClientWinRT", "BleakClientP4Android",
+                 "BleakClientAndroid"):
+        plan = mtu_plan(names[name])
+        assert (plan.request, plan.read) == (False, True), name
+    other = mtu_plan(names["SomethingElse"])
+    assert (other.request, other.read) == (False, False)
+    assert mtu_plan(None).request is False
+
+
+def test_bleak_backends_still_offer_no_public_mtu_request() -> None:
+    """If a bleak release adds one, mtu_plan should use it: this test says so."""
+    import bleak
+    from bleak.backends.client import BaseBleakClient
+
+    assert not hasattr(BaseBleakClient, "request_mtu")
+    assert not hasattr(bleak.BleakClient, "request_mtu")
