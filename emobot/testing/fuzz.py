@@ -81,16 +81,82 @@ def batch(strategy: st.SearchStrategy[T]) -> st.SearchStrategy[list[T]]:
     return st.lists(strategy, min_size=BATCH, max_size=BATCH)
 
 
-def ci_settings(share: float = 1.0, **kwargs: Any) -> settings:
+def ci_settings(share: float = 1.0, *, per_example: int = BATCH, **kwargs: Any) -> settings:
     """Settings for one batched test that feeds ``share`` of a target's :data:`CI_CASES`.
 
     Rounded up, and 2 % over: hypothesis may stop an example early when a draw is rejected,
     and the counter (:mod:`emobot.testing.fuzzcount`) checks the cases really run.
     """
-    examples = max(1, math.ceil(CI_CASES * share * 1.02 / BATCH))
+    examples = max(1, math.ceil(CI_CASES * share * 1.02 / per_example))
     return settings(max_examples=examples, deadline=None, database=None, **kwargs)
 
 
-def nightly_settings(**kwargs: Any) -> settings:
+def nightly_settings(*, per_example: int = BATCH, **kwargs: Any) -> settings:
     """Settings for a batched ``@pytest.mark.fuzz`` test: :data:`NIGHTLY_CASES` inputs."""
-    return settings(max_examples=NIGHTLY_CASES // BATCH, deadline=None, **kwargs)
+    return settings(max_examples=NIGHTLY_CASES // per_example, deadline=None, **kwargs)
+
+
+#: byte-string inputs per hypothesis example (:func:`inputs`; pass it to ``ci_settings`` as
+#: ``per_example``): a byte string is cheap to draw, so the per-example bookkeeping dominates
+INPUTS = 40
+
+
+def inputs(max_size: int = 200) -> st.SearchStrategy[list[bytes]]:
+    """:data:`INPUTS` byte strings per example, each decoded into one structured input with
+    :class:`Decoder`; use with ``ci_settings(share, per_example=fuzz.INPUTS)``.
+
+    Why bytes and not nested strategies: on the shared CI machine hypothesis spends ~5-15 ms
+    drawing one structured case (lists of ``one_of`` of texts...), and the targets themselves
+    take well under a millisecond; one ``binary()`` draw per case costs a few microseconds, and
+    hypothesis still shrinks the byte string (so the decoded input) on a failure.
+    """
+    return st.lists(st.binary(max_size=max_size), min_size=INPUTS, max_size=INPUTS)
+
+
+class Decoder:
+    """Structured values read deterministically from a byte string (past its end: zeros)."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+        self.i = 0
+
+    def byte(self) -> int:
+        b = self.data[self.i] if self.i < len(self.data) else 0
+        self.i += 1
+        return b
+
+    def int(self, lo: int, hi: int) -> int:
+        """An integer in ``[lo, hi]`` (from as many bytes as the range needs)."""
+        span = hi - lo + 1
+        value, n = 0, 0
+        while (1 << (8 * n)) < span:
+            value = value << 8 | self.byte()
+            n += 1
+        return lo + value % span if span > 1 else lo
+
+    def pick(self, seq: Any) -> Any:
+        return seq[self.byte() % len(seq)]
+
+    def raw(self, max_size: int) -> bytes:
+        n = self.int(0, max_size)
+        out = self.data[self.i : self.i + n]
+        self.i += n
+        return out
+
+    def text(self, max_size: int) -> str:
+        """Text of up to ``max_size`` bytes, undecodable bytes as U+FFFD (any code point can occur)."""
+        return self.raw(max_size).decode("utf-8", "replace")
+
+    def float(self) -> float:
+        import struct
+
+        tag = self.byte() % 4
+        if tag == 0:
+            return self.pick([math.inf, -math.inf, math.nan, 1e308, -0.0, 5e-324, 1e-320, 2.0**63])
+        if tag == 1:
+            return float(self.int(-(2**31), 2**31))
+        raw = bytes(self.byte() for _ in range(8))
+        return struct.unpack("<d", raw)[0]  # type: ignore[no-any-return]
+
+    def list(self, max_size: int, item: Any) -> list[Any]:
+        return [item(self) for _ in range(self.int(0, max_size))]

@@ -91,13 +91,13 @@ _CLIENT._log = _Quiet()  # type: ignore[assignment]
 _CLIENT._subs["s"] = _Subscription("s", "/t", P.IMAGE, P.image_from_msg, 0, 0)
 
 
-# Batched (``fuzz.batch``: ten inputs per hypothesis example) and counted per target
+# Batched (``fuzz.inputs``: forty byte strings per hypothesis example; ``fuzz.batch``: ten) and counted per target
 # (``fuzz.target`` / ``fuzz.each``): each target gets its 10,000 cases over these tests.
 
 
 @fuzz.target("rosbridge_frames")
-@given(fuzz.batch(st.binary(max_size=120)))
-@fuzz.ci_settings(0.5)
+@given(fuzz.inputs(120))
+@fuzz.ci_settings(0.5, per_example=fuzz.INPUTS)
 def test_fuzz_rosbridge_frames_raw_bytes(cases: list[bytes]) -> None:
     for data in fuzz.each(cases):
         P.fuzz_rosbridge_frame(data)
@@ -107,8 +107,8 @@ def test_fuzz_rosbridge_frames_raw_bytes(cases: list[bytes]) -> None:
 
 
 @fuzz.target("rosbridge_frames")
-@given(fuzz.batch(st.binary(max_size=80)))
-@fuzz.ci_settings(0.5)
+@given(fuzz.inputs(80))
+@fuzz.ci_settings(0.5, per_example=fuzz.INPUTS)
 def test_fuzz_rosbridge_frames_structured(cases: list[bytes]) -> None:
     for data in fuzz.each(cases):
         _structured(data)
@@ -153,8 +153,8 @@ def fragments_from(data: bytes) -> list[dict[str, Any]]:
 
 
 @fuzz.target("fragment_reassembly")
-@given(fuzz.batch(st.binary(max_size=100)))
-@fuzz.ci_settings(1.0)
+@given(fuzz.inputs(100))
+@fuzz.ci_settings(1.0, per_example=fuzz.INPUTS)
 def test_fuzz_fragment_reassembly(cases: list[bytes]) -> None:
     for data in fuzz.each(cases):
         _reassemble(data)
@@ -173,8 +173,8 @@ def _reassemble(data: bytes) -> None:
 
 
 @fuzz.target("baxter_messages")
-@given(fuzz.batch(st.binary(max_size=100)))
-@fuzz.ci_settings(1.0)
+@given(fuzz.inputs(100))
+@fuzz.ci_settings(1.0, per_example=fuzz.INPUTS)
 def test_fuzz_baxter_message_parsers(cases: list[bytes]) -> None:
     for data in fuzz.each(cases):
         _baxter_message(data)

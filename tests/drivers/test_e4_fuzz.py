@@ -17,26 +17,40 @@ from drivers.e4 import protocol as p
 from drivers.e4.fuzz import fuzz_e4_ble, fuzz_e4_tcp
 from emobot.testing import fuzz
 
-_NUMBERS = st.one_of(
-    st.floats(allow_nan=True, allow_infinity=True).map(repr),
-    st.integers(-(10**30), 10**30).map(str),
-    st.sampled_from(["nan", "inf", "-inf", "1e308", "1e-320", "3,25", "", "-0", "0x10", "1_0"]),
-)
-_TOKENS = st.sampled_from(
-    ["E4_Gsr", "E4_Bvp", "E4_Acc", "E4_Temperature", "E4_Temp", "E4_Ibi", "E4_Hr", "E4_Battery",
-     "E4_Tag", "E4_", "R", "R device_list", "R device_subscribe gsr", "R connection lost to device",
-     "R device", "|", "OK", "ERR"]
-)  # fmt: skip
-_LINE = st.lists(st.one_of(_TOKENS, _NUMBERS, st.text(max_size=8)), max_size=7).map(" ".join)
+_SPECIAL_NUMBERS = ["nan", "inf", "-inf", "1e308", "1e-320", "3,25", "", "-0", "0x10", "1_0"]
+_TOKENS = [
+    "E4_Gsr", "E4_Bvp", "E4_Acc", "E4_Temperature", "E4_Temp", "E4_Ibi", "E4_Hr", "E4_Battery",
+    "E4_Tag", "E4_", "R", "R device_list", "R device_subscribe gsr", "R connection lost to device",
+    "R device", "|", "OK", "ERR",
+]  # fmt: skip
 
 
-# Batched (``fuzz.batch``: ten inputs per hypothesis example) and counted per target
+def _word(d: fuzz.Decoder) -> str:
+    tag = d.byte() % 5
+    if tag == 0:
+        return str(d.pick(_TOKENS))
+    if tag == 1:
+        return repr(d.float())
+    if tag == 2:
+        return str(d.int(-(10**30), 10**30))
+    if tag == 3:
+        return str(d.pick(_SPECIAL_NUMBERS))
+    return d.text(8)
+
+
+def lines_from(data: bytes) -> list[str]:
+    """Up to 12 lines of real tokens and hostile numbers, decoded from ``data``."""
+    d = fuzz.Decoder(data)
+    return [" ".join(d.list(7, _word)) for _ in range(d.int(0, 12))]
+
+
+# Batched (``fuzz.inputs``: forty byte strings per hypothesis example; ``fuzz.batch``: ten) and counted per target
 # (``fuzz.target`` / ``fuzz.each``): each target gets its 10,000 cases over these tests.
 
 
 @fuzz.target("e4_tcp")
-@given(fuzz.batch(st.binary(max_size=600)))
-@fuzz.ci_settings(0.4)
+@given(fuzz.inputs(600))
+@fuzz.ci_settings(0.4, per_example=fuzz.INPUTS)
 def test_tcp_bytes(cases: list[bytes]) -> None:
     for data in fuzz.each(cases):
         fuzz_e4_tcp(data)
@@ -54,17 +68,22 @@ def _near_valid(lines: list[str]) -> None:
 
 
 @fuzz.target("e4_tcp")
-@given(fuzz.batch(st.lists(_LINE, max_size=12)))
-@fuzz.ci_settings(0.6)
-def test_tcp_near_valid_lines(cases: list[list[str]]) -> None:
+@given(fuzz.inputs(400))
+@fuzz.ci_settings(0.6, per_example=fuzz.INPUTS)
+def test_tcp_near_valid_lines(cases: list[bytes]) -> None:
     """Lines from real tokens and hostile numbers: each parses or raises ProtocolError only."""
-    for lines in fuzz.each(cases):
-        _near_valid(lines)
+    for data in fuzz.each(cases):
+        _near_valid(lines_from(data))
+
+
+def test_the_line_decoder_builds_real_lines() -> None:
+    lines = lines_from(bytes([1, 2, 0, 0, 3, 0]))
+    assert lines[0].startswith("E4_Gsr nan")
 
 
 @fuzz.target("e4_ble")
-@given(fuzz.batch(st.binary(max_size=30)))
-@fuzz.ci_settings(0.4)
+@given(fuzz.inputs(30))
+@fuzz.ci_settings(0.4, per_example=fuzz.INPUTS)
 def test_ble_bytes(cases: list[bytes]) -> None:
     for data in fuzz.each(cases):
         fuzz_e4_ble(data)

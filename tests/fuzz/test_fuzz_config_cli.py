@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
+import math
 from pathlib import Path
 
 import pytest
@@ -90,11 +91,46 @@ _whole_texts = st.one_of(
     st.builds(_mutated_config, st.integers(0, 10**4), _keys,
               st.integers(1, 3000).map(lambda n: "[" * n), st.just(0)),
 )
-_envs = st.dictionaries(
-    st.sampled_from(["EMOBOT__DRIVERS__SIM__SUBJECTS", "EMOBOT__SESSION__START_LEVEL",
-                     "EMOBOT__SESSION__ENABLED", "EMOBOT__SEED", "EMOBOT__CLOCK", "EMOBOT__",
-                     "EMOBOT__DRIVERS__SIM__DEFAULTS__THINK_MEDIAN_S", "EMOBOT__X__Y__Z"]),
-    _toml_values | st.text(max_size=6), max_size=2)
+ENV_NAMES = ["EMOBOT__DRIVERS__SIM__SUBJECTS", "EMOBOT__SESSION__START_LEVEL",
+             "EMOBOT__SESSION__ENABLED", "EMOBOT__SEED", "EMOBOT__CLOCK", "EMOBOT__",
+             "EMOBOT__DRIVERS__SIM__DEFAULTS__THINK_MEDIAN_S", "EMOBOT__X__Y__Z"]
+_envs = st.dictionaries(st.sampled_from(ENV_NAMES), _toml_values | st.text(max_size=6), max_size=2)
+
+# The same shapes decoded from one byte string per case (``fuzz.Decoder``): hypothesis draws
+# nested strategies at ~10 ms a case here, a byte string at a few microseconds.
+VALUES = ["true", "false", '"no"', "1", "0", "-1", "inf", "nan", "-inf", "1e9", "1e308",
+          "99999999999999999999", "[]", "[99, -1]", "[1, 2]", '"nope"', '""', "{}", '"arm"', "2.5",
+          "[[1]]", "{a = 1}"]
+KEYS = ["enabled", "subjects", "skill_levels", "bvp_hz", "think_median_s", "arm_fps_active",
+        "start_level", "games_per_session", "session_budget_s", "camera", "policy", "model",
+        "window_s", "king_weight", "max_plies", "mode", "seed", "plugin", "dir",
+        "shutdown_timeout_s", "x"]
+
+
+def _toml_value(d: fuzz.Decoder) -> str:
+    tag = d.byte() % 4
+    if tag == 0:
+        return str(d.int(-(2**70), 2**70))
+    if tag == 1:
+        x = d.float()
+        return repr(x) if math.isfinite(x) else "1.5"
+    return str(d.pick(VALUES))
+
+
+def config_case_from(data: bytes) -> tuple[str, dict[str, str]]:
+    """(TOML text, environment): a table of config.toml mutated, deep nesting, or any text."""
+    d = fuzz.Decoder(data)
+    tag = d.byte() % 5
+    section, line, key = d.int(0, 99), d.int(0, 99), d.pick(KEYS)
+    if tag <= 2:
+        text = _mutated_section(section, line, key, _toml_value(d), d.int(0, 3))
+    elif tag == 3:
+        text = _mutated_section(section, line, key, "[" * d.int(1, 3000), 0)
+    else:
+        text = d.text(80)
+    env = {d.pick(ENV_NAMES): (_toml_value(d) if d.byte() % 2 else d.text(6))
+           for _ in range(d.int(0, 2))}
+    return text, env
 
 
 @functools.cache
@@ -120,11 +156,18 @@ def _config(text: str, env: dict[str, str]) -> None:
 #: (Each case used to parse the whole file and scan the installed entry points for the policy
 #: plugin: ~40 ms; ``emobot.plugin`` now scans them once per process.)
 @fuzz.target("config_loader")
-@fuzz.ci_settings(0.95, suppress_health_check=[HealthCheck.too_slow])
-@given(fuzz.batch(st.tuples(_texts, _envs)))
-def test_fuzz_config_loader(cases: list[tuple[str, dict[str, str]]]) -> None:
-    for text, env in fuzz.each(cases):
-        _config(text, env)
+@fuzz.ci_settings(0.95, per_example=fuzz.INPUTS, suppress_health_check=[HealthCheck.too_slow])
+@given(fuzz.inputs(160))
+def test_fuzz_config_loader(cases: list[bytes]) -> None:
+    for data in fuzz.each(cases):
+        _config(*config_case_from(data))
+
+
+def test_the_config_decoder_reaches_the_models() -> None:
+    """Decoded cases are real tables with real keys, so the plugin models see them."""
+    text, env = config_case_from(bytes([0, 9, 1, KEYS.index("x"), 2, 3, 0, 0]))
+    assert text.startswith("[session]\nx = 1\n") and env == {}
+    assert cfgmod.parse(text, file="c.toml", environ=env).components()[0].plugin == "session"
 
 
 @fuzz.target("config_loader")
@@ -148,6 +191,12 @@ _WORDS = ["run", "doctor", "replay", "report", "dataset", "build", "stats", "exp
 _argvs = st.lists(st.sampled_from(_WORDS) | st.text(max_size=6), max_size=6)
 
 
+def argv_from(data: bytes) -> list[str]:
+    """Up to six words of the CLI's vocabulary or any short text."""
+    d = fuzz.Decoder(data)
+    return [d.pick(_WORDS) if d.byte() % 3 else d.text(6) for _ in range(d.int(0, 6))]
+
+
 @functools.cache
 def _parser():  # noqa: ANN202
     return build_parser()
@@ -164,11 +213,11 @@ def _parse(argv: list[str]) -> None:
 
 
 @fuzz.target("cli_args")
-@fuzz.ci_settings(0.97)
-@given(fuzz.batch(_argvs))
-def test_fuzz_cli_arguments(cases: list[list[str]]) -> None:
-    for argv in fuzz.each(cases):
-        _parse(argv)
+@fuzz.ci_settings(0.97, per_example=fuzz.INPUTS)
+@given(fuzz.inputs(60))
+def test_fuzz_cli_arguments(cases: list[bytes]) -> None:
+    for data in fuzz.each(cases):
+        _parse(argv_from(data))
 
 
 @pytest.fixture
