@@ -1,10 +1,16 @@
-"""Driver figures in one JSON object: rosbridge face publish and IK round trip, MQTT, E4.
+"""Driver figures in one JSON object: Baxter joint-command gaps under faces, MQTT, E4.
 
-Runs ``bench/drivers_baxter.py`` (against the fake rosbridge server on loopback) and
-``bench/drivers_mqtt.py`` (through a local mosquitto, TCP_NODELAY on and off). Baseline
-measured here without TCP_NODELAY: ~90 ms per QoS 1 round trip; with it on both ends:
-~0.4 ms p50 (issue 6). ``bench/drivers_e4.py``: E4 decode throughput and packet events vs
-one event per sample (issue 15).
+Runs, each printing its own JSON line that this script combines:
+
+* ``bench/drivers_baxter.py``: a game through the real step machine and the Baxter driver
+  against the stalling fake rosbridge server on loopback — the longest gap between joint
+  commands reaching the robot and whether each decision's face was shown before its move
+  (issue 13), plus scripted face-mid-move cases and the unsequenced baseline;
+* ``bench/drivers_mqtt.py``: QoS 0/1 latency through a local mosquitto, TCP_NODELAY on and off
+  (baseline measured here without it: ~90 ms per QoS 1 round trip; with it on both ends
+  ~0.4 ms p50, issue 6);
+* ``bench/drivers_e4.py``: E4 decode throughput and packet events per sample against one
+  event per sample (issue 15).
 """
 
 from __future__ import annotations
