@@ -57,6 +57,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
 from pydantic import Field
@@ -77,6 +78,8 @@ from drivers.ros.client import (
     ServiceFailed,
     ServiceTimeout,
 )
+from drivers.ros.doctor import rosbridge_checks
+from emobot.checks import Check, DoctorContext
 from emobot.display import render_face
 from emobot.events import (
     Abort,
@@ -155,6 +158,11 @@ class BaxterDriver(Component):
     overflow = "never"
     role = "actuator"
 
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``rosbridge <where>``: rosbridge answers and publishes ``/robot/state``."""
+        return rosbridge_checks(doctor, BaxterConfig)
+
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, BaxterConfig)
@@ -169,9 +177,7 @@ class BaxterDriver(Component):
             config.url,
             clock=ctx.clock,
             name=ctx.name,
-            backoff_initial_s=config.backoff_initial_s,
-            backoff_max_s=config.backoff_max_s,
-            seed=ctx.seed,
+            backoff=ctx.backoff(config.backoff_initial_s, config.backoff_max_s),
             on_link=self._on_link,
         )
         self.state: protocol.AssemblyState | None = None
