@@ -916,17 +916,21 @@ def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndar
     conf = np.minimum(np.minimum(conf_bg, conf_cls), conf_spread)
     is_black = best == 1
     side = np.where(is_black, "b", "w")
-    # Man or king, with the centre (and the learned look) taken both against the square's
-    # local brightness and against the light field alone, each square keeping the reading it
-    # is surer of. The local brightness comes from the square's corners, and a blur spreads
+    # Man or king, with the centre taken both against the square's local brightness and
+    # against the light field alone, each square keeping the reading it is surer of. The local brightness comes from the square's corners, and a blur spreads
     # a bright piece (or the light squares) into them: a white man under a blur looks a
     # tenth too bright there, and divided by that, nothing like a white man. Either scale is
     # a plausible light; neither makes one piece look like another (a man and a king differ
     # by far more than a tenth of the light).
+    # Only for kings told by a mark's colour: learned looks (a stacked king's strips, a crown's
+    # texture) differ from a man's by less than a wrong light scale can move them, and under a
+    # spot shadow's edge the light field alone once read such a king as a confident man (the
+    # robustness bench); they keep the local brightness only.
     kingly, conf_k = _king_check(f, refs, s, is_black)
-    kingly1, conf_k1 = _king_check(f, refs, np.ones_like(s), is_black)
-    other = conf_k1 > conf_k
-    kingly, conf_k = np.where(other, kingly1, kingly), np.where(other, conf_k1, conf_k)
+    if refs.looks is None or f.look is None:
+        kingly1, conf_k1 = _king_check(f, refs, np.ones_like(s), is_black)
+        other = conf_k1 > conf_k
+        kingly, conf_k = np.where(other, kingly1, kingly), np.where(other, conf_k1, conf_k)
     occupied = best != 0
     conf = np.where(occupied, np.minimum(conf, conf_k), conf)
     chars = np.where(kingly, np.char.upper(side), side)
