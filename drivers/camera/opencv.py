@@ -30,16 +30,19 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import functools
 import os
-import random
 import threading
 import time
+from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import cv2
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
+from drivers.camera.doctor import check_camera
+from emobot.checks import Check, DoctorContext
 from emobot.errors import DeviceUnavailable, QueueFull
 from emobot.events import DriverStatus, Event, Frame
 from emobot.plugin import Component, Context, PluginConfig
@@ -116,6 +119,15 @@ class CameraDriver(Component):
     emits: ClassVar[tuple[type[Event], ...]] = (Frame, DriverStatus)
     role = "sensor"
 
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``camera <where>``: the source opens and gives a frame."""
+        cfg = doctor.config
+        if not isinstance(cfg, CameraConfig):
+            return [doctor.invalid("camera")]
+        probe = functools.partial(check_camera, cfg.source, cfg.api)
+        return [doctor.check("camera", repr(cfg.source), probe, device=True)]
+
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, CameraConfig)
@@ -134,7 +146,9 @@ class CameraDriver(Component):
         self._wake: asyncio.Event | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._outcome: BaseException | str | None = None
-        self._rng = random.Random(ctx.seed)
+        #: the reopen schedule (emobot.retry, jitter from the run's seed); the worker thread
+        #: counts its own attempts and waits on its stop event, not on the loop's clock
+        self.backoff = ctx.backoff(config.backoff_initial_s, config.backoff_max_s)
 
     # ------------------------------------------------------------------ loop side
 
@@ -256,8 +270,7 @@ class CameraDriver(Component):
         return image
 
     def _backoff(self, attempt: int) -> float:
-        cap = min(self.cfg.backoff_max_s, self.cfg.backoff_initial_s * 2 ** min(attempt - 1, 30))
-        return self._rng.uniform(cap / 2, cap)
+        return self.backoff.delay_for(attempt)
 
     def _worker(self) -> None:
         try:
