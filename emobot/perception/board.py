@@ -1172,9 +1172,9 @@ class BoardReader:
     def top_view(self, image: np.ndarray, homography: np.ndarray) -> np.ndarray:
         """The board's 8x8 squares seen from above, TOP_PX pixels per square.
 
-        From the second frame with the same homography on (a fixed camera: the refined grid is
-        reused), the per-pixel source coordinates are kept as fixed-point maps and the warp is
-        a ``cv2.remap`` of them, about half the cost of ``warpPerspective`` recomputing them
+        The per-pixel source coordinates are kept as fixed-point maps and the warp is a
+        ``cv2.remap`` of them: while the homography stays the same (a fixed camera: the refined
+        grid is reused) that is about half the cost of ``warpPerspective`` recomputing them
         (the two agree to within 2 grey levels, in one pixel of some ten thousand).
         """
         n = 8 * TOP_PX
@@ -1182,12 +1182,9 @@ class BoardReader:
         cache = self._warp_cache
         same = (cache is not None and cache[0] == image.shape[:2]
                 and np.array_equal(cache[1], homography))
-        if not same:
-            # A homography seen once may never come back (a moving camera): warp directly.
-            self._warp_cache = (tuple(image.shape[:2]), homography.copy(), None)
-            return cv2.warpPerspective(image, warp, (n, n), flags=cv2.INTER_LINEAR)
-        assert cache is not None
-        maps = cache[2]
+        # Always through the maps, also for a homography seen once: the same frame must give
+        # the same top view however often it is read (warpPerspective rounds differently).
+        maps = cache[2] if same and cache is not None else None
         if maps is None:
             ys, xs = np.mgrid[0:n, 0:n]
             src = np.linalg.inv(warp) @ np.stack([xs.ravel(), ys.ravel(), np.ones(n * n)])
@@ -1195,7 +1192,7 @@ class BoardReader:
                 mx = (src[0] / src[2]).reshape(n, n).astype(np.float32)
                 my = (src[1] / src[2]).reshape(n, n).astype(np.float32)
             maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
-            self._warp_cache = (cache[0], cache[1], maps)
+            self._warp_cache = (tuple(image.shape[:2]), homography.copy(), maps)
         return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR,
                          borderMode=cv2.BORDER_CONSTANT)
 

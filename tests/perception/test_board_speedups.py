@@ -104,18 +104,24 @@ def test_median_by_sort_is_numpys_median():
 
 
 def test_top_view_by_kept_maps_matches_the_direct_warp():
-    """The second frame with the same homography is warped by kept remap maps: the same top
-    view as ``warpPerspective`` to within rounding, and a new homography warps directly."""
+    """The top view is a remap of kept maps: the same as ``warpPerspective`` to within
+    rounding, the same bits every time one frame is read, new maps for a new homography."""
+    import cv2 as _cv2
+
+    from emobot.perception.board import _TOP_SCALE, TOP_PX
+
     rng = np.random.default_rng(1540)
     scene = render_board_scene(random_position(rng), rng=rng, perspective=0.6)
     reader = BoardReader()
     h = scene.homography
     first = reader.top_view(scene.image, h)
-    assert reader._warp_cache is not None and reader._warp_cache[2] is None
-    second = reader.top_view(scene.image, h)
-    assert reader._warp_cache[2] is not None
-    diff = np.abs(first.astype(np.int16) - second.astype(np.int16))
+    maps = reader._warp_cache[2]
+    direct = _cv2.warpPerspective(scene.image, _TOP_SCALE @ np.linalg.inv(h),
+                                  (8 * TOP_PX, 8 * TOP_PX), flags=_cv2.INTER_LINEAR)
+    diff = np.abs(first.astype(np.int16) - direct.astype(np.int16))
     assert diff.max() <= 3 and (diff > 0).mean() < 1e-3
+    second = reader.top_view(scene.image, h.copy())
+    assert reader._warp_cache[2] is maps and np.array_equal(first, second)
     moved = h @ np.array([[1, 0, 0.05], [0, 1, 0], [0, 0, 1.0]])
     again = reader.top_view(scene.image, moved)
-    assert reader._warp_cache[2] is None and not np.array_equal(again, second)
+    assert reader._warp_cache[2] is not maps and not np.array_equal(again, second)
