@@ -35,16 +35,18 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import random
+import functools
 import socket
 import ssl
 import traceback
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import aiomqtt
 from pydantic import Field, field_validator, model_validator
 
+from drivers.mqtt.doctor import check_broker
 from drivers.mqtt.outbox import Outbox, OutMessage
 from drivers.mqtt.protocol import (
     COMMANDS,
@@ -58,6 +60,7 @@ from drivers.mqtt.protocol import (
     parse_command,
     status_topic,
 )
+from emobot.checks import Check, DoctorContext
 from emobot.errors import QueueFull
 from emobot.events import EVENT_TYPES, Abort, DriverStatus, Event, Fault, SessionControl, to_json
 from emobot.plugin import Component, Context, PluginConfig
@@ -227,6 +230,16 @@ class MqttBridge(Component):
     # queue is large and never drops; the bounded outbox applies the QoS-specific policy.
     queue_size: ClassVar[int] = 65_536
     overflow: ClassVar[Literal["drop_oldest", "never"]] = "never"
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``broker mqtt``: the broker accepts the configured credentials (and TLS)."""
+        cfg = doctor.config
+        if not isinstance(cfg, MqttConfig):
+            return [doctor.invalid("broker")]
+        section = cfg.model_dump()
+        probe = functools.partial(check_broker, section, doctor.timeout_s)
+        return [doctor.check("broker", f"{cfg.host}:{cfg.port}", probe, device=True)]
     # Stops after the bus has drained, so the last transitions and faults still go out.
     role: ClassVar[Literal["sensor", "handler", "actuator"]] = "handler"
 
@@ -243,7 +256,8 @@ class MqttBridge(Component):
         self._inflight: dict[int, OutMessage] = {}
         self._idle = asyncio.Event()
         self._idle.set()
-        self._rng = random.Random(f"{ctx.seed}:{ctx.source}:mqtt")
+        #: the reconnect schedule (emobot.retry: full jitter from the run's seed, clock's sleep)
+        self.backoff = ctx.backoff(self.cfg.reconnect_initial_s, self.cfg.reconnect_max_s)
         self._log = ctx.log.bind(driver="mqtt", broker=f"{config.host}:{config.port}")
         self.connected = False
         self.connections = 0
@@ -370,7 +384,7 @@ class MqttBridge(Component):
             self._kinds = frozenset()  # stop buffering what can never be sent
             return
         self._status("starting", self._detail())
-        attempt = 0
+        backoff = self.backoff
         try:
             while True:
                 try:
@@ -384,15 +398,12 @@ class MqttBridge(Component):
                         _close_orphan_sockets(leaf)
                     reason = self._on_connection_error(leaf)
                 if self._had_session:
-                    attempt = 0  # the last connection worked: start the backoff over
-                attempt += 1
-                delay = min(
-                    self.cfg.reconnect_max_s, self.cfg.reconnect_initial_s * 2 ** (attempt - 1)
-                )
-                delay = self._rng.uniform(delay / 2, delay)
+                    backoff.reset()  # the last connection worked: start the backoff over
+                delay = backoff.next_delay()
                 self._status(
-                    "restarting", f"{reason}; retry in {delay:.2f}s; {self._detail()}", attempt
-                )
+                    "restarting", f"{reason}; retry in {delay:.2f}s; {self._detail()}",
+                    backoff.attempt,
+                )  # fmt: skip
                 await self.ctx.clock.sleep(delay)
         finally:
             self._report_drops(force=True)

@@ -40,15 +40,18 @@ deliberately imperfect stand-in that a lab should replace with its own measured 
 
 from __future__ import annotations
 
-import zlib
-
 import asyncio
+import functools
+import zlib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
 
+from emobot import paths
+from emobot.checks import Check, DoctorContext, check_onnx_model
 from emobot.errors import EmobotError
 from emobot.events import Event, FaceEmotion, Fault, Frame
 from emobot.perception.face import (
@@ -111,6 +114,26 @@ class FacialEmotion(Component):
     # A short queue: under load we skip to the newest frames instead of lagging behind.
     queue_size: ClassVar[int] = 4
     overflow: ClassVar[Literal["drop_oldest", "never"]] = "drop_oldest"
+
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``face model <where>``: the configured (or fetched) model loads; SKIP in sim mode."""
+        cfg = doctor.config
+        if not isinstance(cfg, FacialEmotionConfig):
+            return [doctor.invalid("face model")]
+        if cfg.mode != "model":
+            return [doctor.skipped("face model", f"mode = {cfg.mode!r}: no model needed")]
+        if cfg.model_path is not None:
+            path = cfg.model_path.expanduser()
+            fix = "fix interpreters.facial_emotion.model_path"
+        else:
+            path = paths.face_model_path(doctor.environ)
+            fix = (
+                "run `emobot models fetch` as the user that runs emobot (or set EMOBOT_MODEL_DIR "
+                "to where the model is; the service unit uses /var/lib/emobot/models)"
+            )
+        probe = functools.partial(check_onnx_model, path, fix)
+        return [doctor.check("face model", str(path), probe, device=False)]
 
     def __init__(self, config: PluginConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
