@@ -24,7 +24,6 @@ from __future__ import annotations
 
 from typing import Any, ClassVar
 
-import numpy as np
 from pydantic import Field
 
 from emobot.errors import PluginError
@@ -75,10 +74,6 @@ class BoardState(Component):
         self._errors_seen: set[str] = set()
         self.frames_read = 0
         self.frames_unconfident = 0
-        #: frames whose reading was the previous frame's (the same read-only array; see _read)
-        self.frames_reused = 0
-        self._last_image: Any = None
-        self._last_reading: BoardReading | None = None
 
     def _reset(self) -> None:
         self._candidate = None
@@ -92,7 +87,8 @@ class BoardState(Component):
             self._reset()
             return
         try:
-            reading = await self._read(event.image)
+            reading: BoardReading = await self.ctx.clock.run_blocking(
+                self._reader.read, event.image)
         except BoardImageError as err:
             # A bad frame is not worth a crash, nor a log line per frame: once per kind.
             self._reset()
@@ -120,29 +116,7 @@ class BoardState(Component):
             self.ctx.log.debug("board_state.observed", pieces=reading.pieces,
                                method=reading.method, frame_seq=event.seq)
 
-    async def _read(self, image: Any) -> BoardReading:
-        """The reader's reading of ``image``; the same read-only array as the frame before
-        gets that frame's reading again.
-
-        A fixed camera over a still scene is sent as one read-only array, frame after frame
-        (the simulator's scene cache). The reader's only state between frames is its grid
-        refinement cache, which a second read of the same pixels leaves as it was, so reading
-        them again gives the same reading: only the consecutive, unwritable, identical array
-        is reused (a writable array could have been changed in place; an earlier array read
-        again after another could meet a different refinement cache).
-        """
-        if (image is self._last_image and self._last_reading is not None
-                and isinstance(image, np.ndarray) and not image.flags.writeable):
-            self.frames_reused += 1
-            return self._last_reading
-        self._last_image, self._last_reading = None, None
-        reading: BoardReading = await self.ctx.clock.run_blocking(self._reader.read, image)
-        if isinstance(image, np.ndarray) and not image.flags.writeable:
-            self._last_image, self._last_reading = image, reading
-        return reading
-
     def status(self) -> dict[str, Any]:
         """Counters for diagnostics."""
         return {"frames_read": self.frames_read, "frames_unconfident": self.frames_unconfident,
-                "frames_reused": self.frames_reused,
                 "last_emitted": self._last_emitted}

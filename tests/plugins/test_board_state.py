@@ -152,35 +152,3 @@ def test_config_is_validated():
         BoardStateConfig.model_validate({"no_such_key": 1})
     cfg = BoardStateConfig.model_validate({"calibration": {"dark_square": [1, 2, 3]}})
     assert cfg.reader_config().calibration.dark_square == (1.0, 2.0, 3.0)
-
-
-async def test_the_same_read_only_frame_is_read_once_and_gives_the_same_observation(frames):
-    """A fixed camera over a still scene sends one read-only array again and again: it is read
-    once, and the observation (pieces and per-square confidence) is what reading every frame
-    gives. A writable array, or another array between two sends, is read afresh."""
-    still = frames["start"][0].copy()
-    still.setflags(write=False)
-    seen = {}
-    for reuse in (False, True):
-        ctx = make_context("board_state")
-        probe = EventProbe(ctx.bus, BoardObserved)
-        comp = _component(ctx)
-        calls = []
-        real = comp._reader.read
-        comp._reader.read = lambda img: (calls.append(1), real(img))[1]  # count the reads
-        for seq in range(3):
-            img = still if reuse else still.copy()  # a copy: writable, a new array each time
-            await comp.handle(_frame(ctx, seq, img))
-        seen[reuse] = probe.of(BoardObserved)
-        assert len(calls) == (1 if reuse else 3)
-        assert comp.status()["frames_reused"] == (2 if reuse else 0)
-    assert [(e.pieces, e.confidence) for e in seen[True]] == \
-        [(e.pieces, e.confidence) for e in seen[False]] != []
-
-    ctx = make_context("board_state")
-    comp = _component(ctx)
-    other = frames["start"][1].copy()
-    other.setflags(write=False)
-    for seq, img in enumerate((still, other, still)):
-        await comp.handle(_frame(ctx, seq, img))
-    assert comp.status()["frames_reused"] == 0 and comp.frames_read == 3
