@@ -12,7 +12,7 @@ from emobot import spaces
 from emobot.cli import main
 from emobot.learning import dataset, study
 from emobot.learning.batched import BatchedEngine
-from emobot.learning.batched.trainer import LOSS_NAMES, MemberData, run_group
+from emobot.learning.batched.trainer import FUSABLE, LOSS_NAMES, MemberData, run_group
 from emobot.learning.engines import (
     ALGOS,
     HyperParams,
@@ -67,8 +67,11 @@ def test_study_with_the_batched_engine_stores_every_run(batched_study: Path) -> 
         assert set(r["losses"]) == set(LOSS_NAMES[r["algo"]])
         assert r["primary_loss"] in r["losses"]
         assert r["best"] is not None and np.isfinite(r["best"]["v_hat"])
-        # one stack per algorithm: all its members of the study trained together
-        assert r["extra"]["stack_size"] == len(GRID) * 3
+        # one stack per algorithm, the four Q-family algorithms fused into one: all their
+        # members of the study trained together
+        per_algo = len(GRID) * 3
+        fused = len(FUSABLE) if r["algo"] in FUSABLE else 1
+        assert r["extra"]["stack_size"] == per_algo * fused
 
 
 def test_report_renders_a_batched_study(batched_study: Path, tmp_path: Path) -> None:

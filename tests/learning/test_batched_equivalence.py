@@ -133,7 +133,7 @@ def test_seed_for_seed_equals_d3rlpy(algo: str, folds: dict[int, study.FoldData]
 
 @pytest.mark.timeout(240)
 def test_fused_q_family_stack_equals_d3rlpy(folds: dict[int, study.FoldData]) -> None:
-    """NFQ, DQN, DoubleDQN and DiscreteCQL members in one stack: each still equals its d3rlpy run."""
+    """NFQ, DQN, DoubleDQN and DiscreteCQL in one stack: each member still equals its d3rlpy run."""
     members = [m for algo in ("NFQ", "DQN", "DoubleDQN", "DiscreteCQL") for m in _members(algo)]
     assert _compare_with_d3rlpy(members, folds) == FUSED
 

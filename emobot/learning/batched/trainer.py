@@ -146,7 +146,8 @@ class Group:
         kinds = set(self.algos)
         if len(kinds) > 1 and not kinds <= FUSABLE:
             raise ValueError(
-                f"a group holds members of one algorithm or of {sorted(FUSABLE)}, got {sorted(kinds)}"
+                f"a group holds members of one algorithm or of {sorted(FUSABLE)}, "
+                f"got {sorted(kinds)}"
             )
         self.algo = self.algos[0] if len(kinds) == 1 else FUSED
         #: loss names reported for each member (its algorithm's)
