@@ -36,8 +36,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, ClassVar
 
 from pydantic import Field
@@ -45,8 +46,11 @@ from pydantic import Field
 from drivers.e4 import protocol as p
 from drivers.e4.capture import Capture
 from drivers.e4.config import E4LinkConfig
+from drivers.e4.doctor import check_e4_server
 from drivers.e4.driver import E4Driver, Packet, PacketSink
 from drivers.e4.guard import implausible
+from drivers.e4.offline import decode_tcp_capture
+from emobot.checks import Check, DoctorContext
 from emobot.errors import DeviceUnavailable
 from emobot.plugin import PluginConfig
 from emobot.retry import Backoff
@@ -473,6 +477,15 @@ class E4TcpDriver(E4Driver):
     link_name = "tcp"
     plugin_name = "e4_tcp"
 
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``e4 server <where>``: the streaming server answers ``device_list``."""
+        cfg = doctor.config
+        if not isinstance(cfg, E4TcpConfig):
+            return [doctor.invalid("e4 server")]
+        probe = functools.partial(check_e4_server, cfg.host, cfg.port, doctor.timeout_s)
+        return [doctor.check("e4 server", f"{cfg.host}:{cfg.port}", probe, device=True)]
+
     @property
     def device_id(self) -> str | None:
         assert isinstance(self.link, TcpLink)
@@ -481,6 +494,4 @@ class E4TcpDriver(E4Driver):
     @classmethod
     def decode(cls, capture: Capture, cfg: Any) -> dict[str, Any]:
         """Re-parse a streaming-server capture line by line, as the live link would."""
-        from drivers.e4.offline import decode_tcp_capture
-
-        return decode_tcp_capture(capture, cfg)
+        return decode_tcp_capture(capture, cfg, LineDecoder)
