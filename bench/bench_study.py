@@ -9,7 +9,14 @@ model build) is measured apart and added once. Projections for the full study (6
 Baseline measured when the issue was filed: ≈ 102 s per (config, fold) for all six
 algorithms, ≈ 2.1 h for the full study on 2 processes.
 
+Evaluation (issue 18, ``emobot report --ope --truth-subjects N``): per chosen policy, the cost
+of FQE + PDWIS + WDR with the report's 200-resample bootstrap (``ope``, measured by
+``bench/bench_ope.py``'s code) and of its ground truth in the simulator per subject (``truth``,
+``emobot run --policy onnx``; ``--truth-subjects 0`` skips it), projected for the report's six
+policies with ``--project-truth-subjects`` subjects each.
+
     .venv/bin/python bench/bench_study.py [--steps 1000] [--configs 2] [--seed 0]
+        [--truth-subjects 1] [--project-truth-subjects 20]
 """
 
 from __future__ import annotations
@@ -30,6 +37,10 @@ def main() -> None:
     )
     ap.add_argument("--configs", type=int, default=2, help="grid points sampled per algorithm")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--truth-subjects", type=int, default=1,
+                    help="subjects simulated to measure the ground-truth cost (0: skip)")
+    ap.add_argument("--project-truth-subjects", type=int, default=20,
+                    help="subjects per policy the projection of the report's cost assumes")
     args = ap.parse_args()
 
     import torch
@@ -75,6 +86,7 @@ def main() -> None:
             "fixed_s_per_run": round(float(np.mean(fixed)), 3),
             "s_per_run_paper": round(per_step_s * paper.n_steps + float(np.mean(fixed)), 2),
         }
+    evaluation = _evaluation_cost(args.truth_subjects, args.project_truth_subjects, len(ALGOS))
     per_config_fold = sum(v["s_per_run_paper"] for v in per_algo.values())
     n_config_folds = len(grid) * 3
     one = per_config_fold * n_config_folds
@@ -97,6 +109,7 @@ def main() -> None:
                     "workers_2": round(one / 2 / 3600, 2),
                 },
                 "baseline": {"s_per_config_fold_all_algos": 102, "full_study_h_workers_2": 2.1},
+                "evaluation_per_policy": evaluation,
                 "machine": {
                     "cpus": os.cpu_count(),
                     "loadavg_1m": round(os.getloadavg()[0], 2),
@@ -105,9 +118,30 @@ def main() -> None:
                     "torch_threads": torch.get_num_threads(),
                 },
             },
-            indent=1,
         )
     )
+
+
+def _evaluation_cost(truth_subjects: int, project_subjects: int, n_policies: int) -> dict:
+    """OPE and ground-truth cost per policy (bench_ope's measurement), and the report's total."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("bench_ope", Path(__file__).with_name("bench_ope.py"))
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    m = mod.main(truth_subjects)
+    out = {"ope_s": m["ope_s"], "ope_cpu_s": m["ope_cpu_s"], "ope_episodes": m["episodes"]}
+    if truth_subjects:
+        out.update(truth_s_per_subject=m["truth_s_per_subject"],
+                   truth_cpu_s_per_subject=m["truth_cpu_s_per_subject"])
+        per_policy = m["ope_s"] + project_subjects * m["truth_s_per_subject"]
+        out["projected_report_min"] = {
+            "policies": n_policies, "truth_subjects": project_subjects,
+            "total": round(n_policies * per_policy / 60, 1),
+        }
+    return out
 
 
 if __name__ == "__main__":
