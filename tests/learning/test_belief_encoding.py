@@ -170,3 +170,36 @@ def test_belief_policy_acts_on_the_sessions_belief(belief_study: Path, tmp_path:
     err = capsys.readouterr().err
     assert "trained on the belief encoding but state.encoding is onehot" in err
     assert "Traceback" not in err
+
+
+def test_report_compares_the_encodings_with_cis_and_tracking(
+    belief_study: Path, belief_csv: Path, tmp_path: Path, capsys
+) -> None:
+    """``report ONEHOT --ope --truth-subjects 1 --compare BELIEF``: both chosen policies run in
+    the simulator; encodings.md sets their true values side by side with the difference's CI
+    and the filter's tracking of the latent affect."""
+    (tmp_path / "grid.json").write_text(json.dumps(GRID))
+    onehot = tmp_path / "onehot"
+    assert main(["--log-level", "warning", "study", str(belief_csv), "-o", str(onehot), "--grid",
+                 str(tmp_path / "grid.json"), "--steps", "200", "--eval-every", "100",
+                 "--no-progress", "--algos", "DQN", "--folds", "2"]) == 0
+    out = tmp_path / "rep"
+    assert main(["--log-level", "warning", "report", str(onehot), "-o", str(out), "--ope",
+                 "--truth-subjects", "1", "--truth-seed", "6", "--sim-config",
+                 str(_short_config(tmp_path, "onehot")), "--compare", str(belief_study)]) == 0
+    cmp = json.loads((out / "encodings.json").read_text())
+    (row,) = cmp["rows"]
+    assert row["algorithm"] == "DQN"
+    d = row["diff"]
+    assert d["value"] == pytest.approx(row["belief"]["value"] - row["onehot"]["value"])
+    assert d["ci_low"] <= d["value"] <= d["ci_high"]
+    assert row["verdict"] in ("belief better", "one-hot better", "no significant difference")
+    assert cmp["belief_tracking"]["n_decisions"] >= 1
+    md = (out / "encodings.md").read_text()
+    assert "| DQN |" in md and "Belief accuracy" in md
+    # the belief study's Table IV: per-step OPE, its truth from belief-observing runs
+    ope_json = json.loads((out / "compare" / "ope.json").read_text())
+    assert ope_json["encoding"] == "belief" and "belief_tracking" in ope_json
+    assert ope_json["rows"][0]["true_value"]["n_games"] >= 1
+    assert main(["report", str(onehot), "--compare", str(belief_study)]) == 2
+    assert "--compare needs --ope --truth-subjects" in capsys.readouterr().err

@@ -89,3 +89,32 @@ def test_bad_inputs() -> None:
         LoggedEpisodes.from_lists([[(0, 0, 0.0, 0, True, 0.0)]])
     with pytest.raises(ValueError):
         greedy_matrix([9] * 18)
+
+
+def test_per_step_targets_equal_the_state_policy_they_encode() -> None:
+    """A belief-driven policy is given per step; when its choices happen to be a function of the
+    state, every estimate equals the 18×9 matrix's, and IS weights follow the per-step choice."""
+    from emobot.learning import ope
+    from emobot.learning.synthetic import synthetic_dataset
+
+    ds = synthetic_dataset(n_subjects=4, games_per_subject=3, steps_per_game=(3, 6), seed=2)
+    rng = np.random.default_rng(1)
+    greedy = rng.integers(0, 9, 18)
+    pi = ope.greedy_matrix(greedy)
+    ep = ope.episodes_from_dataset(ds)
+    rows = ope.episode_rows(ds)
+    per_step = ep.with_target(ope.step_targets(ds, rows, greedy[ds.state]))
+    np.testing.assert_array_equal(per_step.state_average()[np.unique(ds.state)],
+                                  pi[np.unique(ds.state)])
+    a = ope.evaluate(ep, pi, 0.9, n_boot=20, seed=3)
+    b = ope.evaluate(per_step, pi, 0.9, n_boot=20, seed=3)
+    for k in ("fqe", "pdwis", "wdr"):
+        assert getattr(b, k).value == pytest.approx(getattr(a, k).value, abs=1e-12)
+    assert b.ess == pytest.approx(a.ess)
+    # a choice that differs from the state policy at one logged step zeroes that step's weight
+    acts = greedy[ds.state].copy()
+    i = rows[0][0]
+    acts[i] = (ds.action[i] + 1) % 9 if acts[i] == ds.action[i] else ds.action[i]
+    w = ope.importance_weights(ep.with_target(ope.step_targets(ds, rows, acts)), pi)
+    expected = 9.0 if acts[i] == ds.action[i] else 0.0
+    assert w[0, 0] == pytest.approx(expected)
