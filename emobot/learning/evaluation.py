@@ -459,8 +459,11 @@ def compare_encodings(onehot: dict[str, Any], belief_: dict[str, Any], *, seed: 
         a = np.asarray(r["true_value"]["returns"])
         b = np.asarray(other["true_value"]["returns"])
         d, lo, hi = bootstrap_diff(a, b, seed=seed)
-        verdict = ("belief better" if lo > 0 else "one-hot better" if hi < 0
-                   else "no significant difference")
+        if min(len(a), len(b)) < 2:  # a bootstrap of one game has no spread: no verdict
+            verdict = "too few games for a CI"
+        else:
+            verdict = ("belief better" if lo > 0 else "one-hot better" if hi < 0
+                       else "no significant difference")
         rows.append({"algorithm": r["algorithm"], "onehot": r["true_value"],
                      "belief": other["true_value"], "diff": {"value": d, "ci_low": lo, "ci_high": hi},
                      "verdict": verdict})

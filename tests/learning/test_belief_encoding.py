@@ -193,7 +193,9 @@ def test_report_compares_the_encodings_with_cis_and_tracking(
     d = row["diff"]
     assert d["value"] == pytest.approx(row["belief"]["value"] - row["onehot"]["value"])
     assert d["ci_low"] <= d["value"] <= d["ci_high"]
-    assert row["verdict"] in ("belief better", "one-hot better", "no significant difference")
+    n = min(row["onehot"]["n_games"], row["belief"]["n_games"])
+    assert row["verdict"] in (("too few games for a CI",) if n < 2 else
+                              ("belief better", "one-hot better", "no significant difference"))
     assert cmp["belief_tracking"]["n_decisions"] >= 1
     md = (out / "encodings.md").read_text()
     assert "| DQN |" in md and "Belief accuracy" in md
@@ -203,3 +205,26 @@ def test_report_compares_the_encodings_with_cis_and_tracking(
     assert ope_json["rows"][0]["true_value"]["n_games"] >= 1
     assert main(["report", str(onehot), "--compare", str(belief_study)]) == 2
     assert "--compare needs --ope --truth-subjects" in capsys.readouterr().err
+
+
+def test_compare_encodings_verdicts() -> None:
+    def summary(encoding: str, returns: list[float]) -> dict:
+        tv = {"value": float(np.mean(returns)), "ci_low": 0.0, "ci_high": 0.0,
+              "n_games": len(returns), "returns": returns}
+        return {"encoding": encoding, "rows": [{"algorithm": "DQN", "true_value": tv}]}
+
+    low, high = [0.1, 0.2, 0.3, 0.1], [0.9, 1.0, 0.8, 0.95]
+    (row,) = evaluation.compare_encodings(summary("onehot", low), summary("belief", high))["rows"]
+    assert row["verdict"] == "belief better" and row["diff"]["value"] == pytest.approx(0.7375)
+    assert 0 < row["diff"]["ci_low"] <= 0.7375 <= row["diff"]["ci_high"]
+    # the order of the arguments does not matter: belief − one-hot either way
+    (again,) = evaluation.compare_encodings(summary("belief", high), summary("onehot", low))["rows"]
+    assert again["diff"] == row["diff"]
+    (worse,) = evaluation.compare_encodings(summary("onehot", high), summary("belief", low))["rows"]
+    assert worse["verdict"] == "one-hot better"
+    (same,) = evaluation.compare_encodings(summary("onehot", low), summary("belief", low[::-1]))["rows"]
+    assert same["verdict"] == "no significant difference"
+    (one,) = evaluation.compare_encodings(summary("onehot", low), summary("belief", [0.9]))["rows"]
+    assert one["verdict"] == "too few games for a CI"
+    with pytest.raises(UserInputError, match="one one-hot and one belief"):
+        evaluation.compare_encodings(summary("onehot", low), summary("onehot", high))
