@@ -4,6 +4,11 @@ A dataset is the rows of ``transitions.csv`` (the file ``emobot run`` writes, co
 :data:`emobot.recording.transitions.COLUMNS`) or the ``Transition`` events of recordings
 (JSONL). Every command that takes a dataset accepts either, and several files at once.
 
+Each row also carries the affect beliefs ``belief`` / ``next_belief`` (:mod:`emobot.belief`;
+NaN where the source predates the filter), so one dataset serves both observation encodings:
+``encoding = "onehot"`` (the paper's 8-slot one-hot of the state) and ``"belief"``
+(:meth:`TransitionsDataset.with_encoding`, :meth:`TransitionsDataset.observations`).
+
 Episodes are games: ``(subject, episode)`` is unique, rows are ordered by ``step``. Inside an
 episode the transitions must chain (``next_state`` of step t is ``state`` of step t+1) because
 the d3rlpy layout stores one observation per step; only the last row may be terminal.
