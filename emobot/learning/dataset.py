@@ -210,11 +210,17 @@ class TransitionsDataset:
         ]
 
     def sha256(self) -> str:
-        """Content hash of the rows (the canonical CSV text), independent of the source format."""
+        """Content hash of the rows (the canonical CSV text), independent of the source format.
+
+        Rows without any belief hash as the columns before the belief filter existed did, so a
+        study made from such a dataset before then still resumes (its manifest's sha256).
+        """
+        legacy = not np.isfinite(self.belief).any() and not np.isfinite(self.next_belief).any()
+        cols = LEGACY_COLUMNS if legacy else COLUMNS
         h = hashlib.sha256()
-        h.update((",".join(COLUMNS) + "\n").encode())
+        h.update((",".join(cols) + "\n").encode())
         for t in self.transitions():
-            h.update((",".join(row(t)) + "\n").encode())
+            h.update((",".join(row(t)[: len(cols)]) + "\n").encode())
         return h.hexdigest()
 
 
