@@ -4,6 +4,11 @@ A dataset is the rows of ``transitions.csv`` (the file ``emobot run`` writes, co
 :data:`emobot.recording.transitions.COLUMNS`) or the ``Transition`` events of recordings
 (JSONL). Every command that takes a dataset accepts either, and several files at once.
 
+Each row also carries the affect beliefs ``belief`` / ``next_belief`` (:mod:`emobot.belief`;
+NaN where the source predates the filter), so one dataset serves both observation encodings:
+``encoding = "onehot"`` (the paper's 8-slot one-hot of the state) and ``"belief"``
+(:meth:`TransitionsDataset.with_encoding`, :meth:`TransitionsDataset.observations`).
+
 Episodes are games: ``(subject, episode)`` is unique, rows are ordered by ``step``. Inside an
 episode the transitions must chain (``next_state`` of step t is ``state`` of step t+1) because
 the d3rlpy layout stores one observation per step; only the last row may be terminal.
@@ -205,11 +210,17 @@ class TransitionsDataset:
         ]
 
     def sha256(self) -> str:
-        """Content hash of the rows (the canonical CSV text), independent of the source format."""
+        """Content hash of the rows (the canonical CSV text), independent of the source format.
+
+        Rows without any belief hash as the columns before the belief filter existed did, so a
+        study made from such a dataset before then still resumes (its manifest's sha256).
+        """
+        legacy = not np.isfinite(self.belief).any() and not np.isfinite(self.next_belief).any()
+        cols = LEGACY_COLUMNS if legacy else COLUMNS
         h = hashlib.sha256()
-        h.update((",".join(COLUMNS) + "\n").encode())
+        h.update((",".join(cols) + "\n").encode())
         for t in self.transitions():
-            h.update((",".join(row(t)) + "\n").encode())
+            h.update((",".join(row(t)[: len(cols)]) + "\n").encode())
         return h.hexdigest()
 
 
