@@ -7,7 +7,8 @@ starts it on a bus, feeds it events, cancels it, and checks that
 * ``run()`` starts and stops promptly on cancellation (no swallowed ``CancelledError``);
 * ``handle()`` accepts every fed event of its ``consumes`` types without raising;
 * it publishes only kinds it declared in ``emits``;
-* ``safe_stop()`` completes within the timeout.
+* ``safe_stop()`` completes within the timeout (by default the runtime's own shutdown deadline,
+  ``[runtime] shutdown_timeout_s``: an actuator may have to reconnect to make its robot safe).
 
 It returns the :class:`~emobot.testing.EventProbe` so a test can assert more.
 """
@@ -20,6 +21,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from emobot.bus import Bus
+from emobot.config import RuntimeConfig
 from emobot.events import Event
 from emobot.plugin import Component, Context
 from emobot.testing.probe import EventProbe, make_context
@@ -35,11 +37,13 @@ async def check_component(
     *,
     feed: Sequence[Event | Callable[[Context], Event]] = (),
     run_for_s: float = 0.05,
-    stop_timeout_s: float = 2.0,
+    stop_timeout_s: float | None = None,
     ctx: Context | None = None,
     factory: Callable[[Any, Context], Component] | None = None,
 ) -> EventProbe:
     """Run the conformance checks on ``cls`` (see the module docstring)."""
+    if stop_timeout_s is None:
+        stop_timeout_s = RuntimeConfig().shutdown_timeout_s
     for attr in ("Config", "consumes", "emits"):
         if not hasattr(cls, attr):
             raise ConformanceError(f"{cls.__name__} has no {attr}")
