@@ -27,6 +27,7 @@ import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -171,7 +172,7 @@ def evaluate_study(
     return summary
 
 
-_CRITERIA = {
+_CRITERIA: dict[str, Callable[[dict[str, Any]], float]] = {
     "v_hat": lambda r: r["v_hat"],
     "fqe": lambda r: r["fqe"]["value"],
     "pdwis": lambda r: r["pdwis"]["value"],

@@ -71,22 +71,27 @@ class QNet:
 
     def q(self, obs: np.ndarray) -> np.ndarray:
         """[N, 8] -> [N, 9] float32."""
-        return np.mean([c(obs) for c in self.critics], axis=0).astype(np.float32)
+        q: np.ndarray = np.mean([c(obs) for c in self.critics], axis=0).astype(np.float32)
+        return q
 
     def action(self, obs: np.ndarray) -> np.ndarray:
         """[N, 8] -> [N] int64, the greedy action."""
         q = self.q(obs)
+        greedy: np.ndarray
         if self.greedy == "argmax_q":
-            return np.argmax(q, axis=1).astype(np.int64)
+            greedy = np.argmax(q, axis=1).astype(np.int64)
+            return greedy
         assert self.actor is not None
         logits = self.actor(obs)
         if self.greedy == "policy":
-            return np.argmax(logits, axis=1).astype(np.int64)
+            greedy = np.argmax(logits, axis=1).astype(np.int64)
+            return greedy
         logp = logits - logits.max(axis=1, keepdims=True)
         logp = logp - np.log(np.exp(logp).sum(axis=1, keepdims=True))
         mask = (logp - logp.max(axis=1, keepdims=True)) > math.log(self.action_flexibility)
         norm = q - q.min(axis=1, keepdims=True) + 1e-5
-        return np.argmax(norm * mask, axis=1).astype(np.int64)
+        greedy = np.argmax(norm * mask, axis=1).astype(np.int64)
+        return greedy
 
     def q_table(self) -> np.ndarray:
         """Q on all 18 states, [18, 9]."""

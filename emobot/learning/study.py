@@ -588,7 +588,7 @@ def run_study(
         else None
     )
     with contextlib.ExitStack() as stack:
-        pool = None
+        pool: _Pool | _RayPool | None = None
         if todo and executor == "ray":
             if bar is not None:
                 stack.callback(bar.close)

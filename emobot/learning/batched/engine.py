@@ -17,6 +17,7 @@ from emobot.errors import UserInputError
 from emobot.learning.dataset import TransitionsDataset
 from emobot.learning.engines import (
     ALGOS,
+    Activation,
     FoldData,
     Member,
     MemberResult,
@@ -257,7 +258,7 @@ class BatchedEngine:
         return TrainedModel(qnet=to_qnet(member, g.impl.export(0)), native=None)
 
 
-def _mlp(p: Mapping[str, np.ndarray], activation: str, head: str = "o") -> Mlp:
+def _mlp(p: Mapping[str, np.ndarray], activation: Activation, head: str = "o") -> Mlp:
     hidden = sorted(k for k in p if k.startswith("W") and k[1:].isdigit())
     ws = [p[k] for k in hidden] + [p[f"W{head}"]]
     bs = [p[f"b{k[1:]}"] for k in hidden] + [p[f"b{head}"]]
@@ -265,7 +266,7 @@ def _mlp(p: Mapping[str, np.ndarray], activation: str, head: str = "o") -> Mlp:
         weights=[np.asarray(w, np.float32) for w in ws],
         biases=[np.asarray(b, np.float32) for b in bs],
         activation=activation,
-    )  # type: ignore[arg-type]
+    )
 
 
 def to_qnet(member: Member, params: Mapping[str, Any]) -> QNet:

@@ -50,8 +50,15 @@ class Cache:
 
     __slots__ = ("extra", "h1", "hd", "out", "z1", "z2")
 
-    def __init__(self) -> None:
-        self.z1 = self.h1 = self.z2 = self.hd = self.out = self.extra = None
+    # Set by ``MlpStack.forward``: ``out`` always, ``extra`` with an extra head, ``h1``/``z2``
+    # with two-layer rows, ``z1``/``hd`` when kept for the backward pass. Reading one that was
+    # not set raises AttributeError (a slot left empty), never a silent None.
+    out: torch.Tensor
+    extra: torch.Tensor
+    h1: torch.Tensor
+    z2: torch.Tensor
+    z1: torch.Tensor
+    hd: torch.Tensor
 
 
 def _runs(flags: np.ndarray) -> list[tuple[int, int, bool]]:
@@ -76,9 +83,9 @@ class MlpStack:
 
     def __init__(
         self,
-        units: Sequence[int],
-        layers: Sequence[int],
-        relu: Sequence[bool],
+        units: Sequence[int] | np.ndarray,
+        layers: Sequence[int] | np.ndarray,
+        relu: Sequence[bool] | np.ndarray,
         n_out: int = NA,
         n_extra: int = 0,
     ) -> None:

@@ -418,7 +418,7 @@ class _DiscreteSAC:
         }
 
 
-_IMPLS: dict[str, Any] = {
+_IMPLS: dict[str, type[_QFamily] | type[_DiscreteSAC]] = {
     "NFQ": _QFamily,
     "DQN": _QFamily,
     "DoubleDQN": _QFamily,
