@@ -600,8 +600,9 @@ class BaxterDriver(Component):
     ) -> dict[tuple[int, str], dict[str, float]]:
         keys = [(i, wp) for i, wps in enumerate(plan) for wp in wps if wp.position is not None]
         poses = [
-            protocol.pose_stamped(wp.position, self.cfg.board.orientation_xyzw) for _, wp in keys
-        ]  # type: ignore[arg-type]
+            protocol.pose_stamped(pos, self.cfg.board.orientation_xyzw)
+            for _, wp in keys if (pos := wp.position) is not None
+        ]
         last: Exception | None = None
         for attempt in range(self.cfg.ik_retries + 1):
             try:

@@ -337,7 +337,7 @@ class BleLink:
                     started = True
             except (BleakError, OSError, TimeoutError) as err:
                 raise DeviceUnavailable(
-                    f"E4 {device.address}: setup failed: {err or type(err).__name__}"
+                    f"E4 {device.address}: setup failed: {str(err) or type(err).__name__}"
                 ) from err
             backoff.reset()
             self.log.info(

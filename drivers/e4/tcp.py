@@ -254,7 +254,7 @@ class TcpLink:
         except (OSError, TimeoutError) as err:
             raise DeviceUnavailable(
                 f"cannot reach the E4 streaming server at {cfg.host}:{cfg.port} "
-                f"({err or 'timeout'})"
+                f"({str(err) or 'timeout'})"
             ) from err
         driver.stats["connects"] += 1
         self._responses.clear()

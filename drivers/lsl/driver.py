@@ -208,7 +208,7 @@ class LslInlet(Component):
             total = sum(vals)
             if all(math.isfinite(v) and v >= 0 for v in vals) and total > 0:
                 probs = (vals[0] / total, vals[1] / total, vals[2] / total)
-                label = _LABELS[max(range(3), key=lambda i: probs[i])]  # type: ignore[index]
+                label = _LABELS[max(range(3), key=lambda i: probs[i])]
         elif sample and isinstance(sample[0], str) and sample[0].strip().lower() in _LABELS:
             label = sample[0].strip().lower()
         self.ctx.emit(FaceEmotion, t_ns=t_ns, frame_seq=self._frame_seq, label=label, probs=probs)

@@ -279,6 +279,7 @@ class FragmentBuffer:
             raise ProtocolError(f"malformed fragment {id_!r}: data is {type(data).__name__}")
         total = frame.get("total")
         count = fragment_count(total)
+        assert isinstance(total, int | float)  # fragment_count refused anything else
         if isinstance(num, bool) or not isinstance(num, int) or not 0 <= num < count:
             raise ProtocolError(f"malformed fragment {id_!r}: num={num!r} of total={total!r}")
         if count > self.max_parts:

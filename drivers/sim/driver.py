@@ -60,7 +60,7 @@ from emobot.events import (
     ShownFace,
     TempSamples,
 )
-from emobot.perception.board_render import BoardLook, render_board
+from emobot.perception.board_render import BoardLook, Occluder, render_board
 from emobot.perception.eda_synth import EdaStream
 from emobot.plugin import Component, Context, PluginConfig
 
@@ -151,7 +151,7 @@ class SimWorld(Component):
         self.rng = np.random.default_rng(ctx.seed)
         self.look = BoardLook()
         self.board = START_PIECES
-        self.occluder: str | None = None
+        self.occluder: Occluder | None = None
         self.active_until_s = 0.0
         self.user: UserModel | None = None
         self.subject: str | None = None
@@ -314,8 +314,10 @@ class SimWorld(Component):
         await self.ctx.clock.sleep(self.user.think_time_s(len(moves)))
         if self.status is None or self.status.event_id != status.event_id:
             return  # the game moved on (abort, new game) while the user was thinking
+        user = self.user
+        assert user is not None
         move = await self.ctx.clock.run_blocking(
-            lambda: choose_move(pos, self.user.p.skill_level, self.user.move_rng()))
+            lambda: choose_move(pos, user.p.skill_level, user.move_rng()))
         self._set_occluder("hand")
         await self.ctx.clock.sleep(self.user.p.move_s)
         self.board = pos.apply(move).pieces()
@@ -373,7 +375,7 @@ class SimWorld(Component):
         self.ctx.emit(ArmStatus, move=plan.move, step_index=-1, phase="done", ok=True,
                       cause_id=plan.event_id)
 
-    def _set_occluder(self, kind: str | None) -> None:
+    def _set_occluder(self, kind: Occluder | None) -> None:
         self.occluder = kind
         self.active_until_s = self.ctx.clock.now_s() + self.cfg.arm_active_s
 
@@ -444,22 +446,23 @@ class SimWorld(Component):
         clock = self.ctx.clock
         rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 4])
         pose_seed = int(rng.integers(2**31)) if c.arm_fixed_pose else None
-        cache: dict[tuple[str, str | None], np.ndarray] = {}  # scene -> its frame
+        cache: dict[tuple[str, Occluder | None], np.ndarray] = {}  # scene -> its frame
         caching = c.arm_cache_scenes and c.arm_fixed_pose
         while True:
             scene = (self.board, self.occluder)
             settling = self.occluder is not None or clock.now_s() < self.active_until_s
             image = cache.get(scene) if caching and settling else None
             if image is None:
-                image = await clock.run_blocking(lambda: render_board(
+                rendered: np.ndarray = await clock.run_blocking(lambda: render_board(
                     self.board, rng=rng, width=c.arm_width, height=c.arm_height,
                     perspective=c.arm_perspective, blur=c.arm_blur, noise=c.arm_noise,
-                    occluder=self.occluder, config=self.look, pose_seed=pose_seed))  # type: ignore[arg-type]
+                    occluder=self.occluder, config=self.look, pose_seed=pose_seed))
+                image = rendered
                 if caching and (self.board, self.occluder) == scene:
-                    image.setflags(write=False)  # shared by every frame of this scene
+                    rendered.setflags(write=False)  # shared by every frame of this scene
                     if len(cache) >= _SCENE_CACHE:
                         del cache[next(iter(cache))]
-                    cache[scene] = image
+                    cache[scene] = rendered
             self._arm_seq += 1
             self.ctx.emit(Frame, camera="arm", seq=self._arm_seq, width=c.arm_width,
                           height=c.arm_height, image=image)
