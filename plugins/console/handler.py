@@ -179,8 +179,8 @@ class Console(Component):
         site = web.TCPSite(runner, self.cfg.host, self.cfg.port)
         await site.start()
         try:
-            sockets = site._server.sockets if site._server else []  # noqa: SLF001 - the bound port
-            self.port = sockets[0].getsockname()[1] if sockets else self.cfg.port
+            addresses = runner.addresses  # the bound sockets' names (port 0: the one chosen)
+            self.port = int(addresses[0][1]) if addresses else self.cfg.port
             host = self.cfg.host if ":" not in self.cfg.host else f"[{self.cfg.host}]"
             self.url = f"http://{host}:{self.port}/?token={self.token}"
             self.ctx.log.info("console.listening", url=f"http://{host}:{self.port}/")

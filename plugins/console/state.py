@@ -145,12 +145,13 @@ class ConsoleState:
                 out.append({"type": "scr", "peak": list(peak)})
             case StepStarted():
                 gs, fe, pa = spaces.state_components(event.state)
-                row = {"game": event.game_id, "step": event.step, "state": event.state,
-                       "gs": gs, "fe": fe, "pa": pa, "n_scr": event.n_scr, "level": event.level,
-                       "terminal": event.terminal, "flags": list(event.flags),
-                       "action": None, "reward": None, "chooser": None, "t_s": event.t_ns / 1e9}
-                self._pending_step[(event.game_id, event.step)] = row
-                out.append({"type": "step", "row": row})
+                new_row: dict[str, Any] = {
+                    "game": event.game_id, "step": event.step, "state": event.state,
+                    "gs": gs, "fe": fe, "pa": pa, "n_scr": event.n_scr, "level": event.level,
+                    "terminal": event.terminal, "flags": list(event.flags),
+                    "action": None, "reward": None, "chooser": None, "t_s": event.t_ns / 1e9}
+                self._pending_step[(event.game_id, event.step)] = new_row
+                out.append({"type": "step", "row": new_row})
             case ActionProposed():
                 # A proposal means Wizard-of-Oz is on, whoever switched it on (config or page).
                 out.append({"type": "wizard", "enabled": True})
