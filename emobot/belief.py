@@ -105,7 +105,8 @@ class AffectModel:
         if freq.sum() <= 0:
             return np.ones(3)
         freq /= freq.sum()
-        return np.asarray(self.confusion, dtype=float) @ freq
+        likelihood: np.ndarray = np.asarray(self.confusion, dtype=float) @ freq
+        return likelihood
 
     def scr_likelihood(self, n_scr: int, interval_s: float) -> np.ndarray:
         """``P(n_scr | calm), P(n_scr | aroused)`` over ``interval_s`` (Poisson)."""

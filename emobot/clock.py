@@ -80,7 +80,7 @@ class RealClock:
         yield
 
 
-class _VirtualSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
+class _VirtualSelector(selectors.DefaultSelector):
     """A selector that, instead of sleeping, advances the virtual time by the timeout."""
 
     def __init__(self, clock: VirtualClock) -> None:

@@ -159,7 +159,7 @@ class LoadedConfig:
     @property
     def behaviour(self) -> dict[str, Any]:
         """The effective configuration minus where outputs go (which changes no decision)."""
-        data = json.loads(json.dumps(self.raw, default=str))
+        data: dict[str, Any] = json.loads(json.dumps(self.raw, default=str))
         rec = data.get("recording")
         if isinstance(rec, dict):
             rec.pop("dir", None)

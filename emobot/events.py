@@ -120,7 +120,8 @@ class SamplePacket(Event):
         """Clock time of every sample of this packet (int64 nanoseconds)."""
         n = len(self.columns()[0])
         step = 1e9 / self.rate_hz
-        return self.t0_ns + np.rint(np.arange(n) * step).astype(np.int64)
+        times: np.ndarray = self.t0_ns + np.rint(np.arange(n) * step).astype(np.int64)
+        return times
 
     def columns(self) -> tuple[tuple[float, ...], ...]:
         """The packet's channels, each a tuple of one value per sample (overridden per stream)."""
@@ -244,7 +245,7 @@ class Frame(Event):
     ) -> dict[str, Any]:
         image = self.image
         # The array itself must never reach pydantic's JSON encoder.
-        data = handler(self.model_copy(update={"image": None}))
+        data: dict[str, Any] = handler(self.model_copy(update={"image": None}))
         raw = bool(info.context and info.context.get("raw_frames"))
         if raw and image is not None:
             import cv2

@@ -207,7 +207,7 @@ class App:
         extra: list[tuple[str, Callable[[Context], Component]]] = (),  # type: ignore[assignment]
         record: bool | None = None,
         run_info: dict[str, Any] | None = None,
-        on_bus: Callable[[Bus], None] | None = None,
+        on_bus: Callable[[Bus], object] | None = None,
     ) -> None:
         self.loaded = loaded
         self.settings = loaded.settings
@@ -460,7 +460,7 @@ class App:
         return "signal" if self.stop_reason in ("SIGTERM", "SIGINT") else "shutdown"
 
     def _install_signals(self, loop: asyncio.AbstractEventLoop) -> list[int]:
-        installed = []
+        installed: list[int] = []
         for sig in (signal.SIGTERM, signal.SIGINT):
             try:
                 loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)

@@ -49,7 +49,7 @@ def state_index(gs: str, fe: str, pa: str | bool) -> int:
     """Index of the state (GS, FE, PA); ``pa`` may be a bool (present)."""
     pa_name = ("present" if pa else "absent") if isinstance(pa, bool) else pa
     try:
-        return GS.index(gs) * 6 + FE.index(fe) * 2 + PA.index(pa_name)  # type: ignore[arg-type]
+        return GS.index(gs) * 6 + FE.index(fe) * 2 + PA.index(pa_name)
     except ValueError:
         raise ValueError(f"not a state: gs={gs!r} fe={fe!r} pa={pa!r}") from None
 
@@ -64,7 +64,7 @@ def state_components(index: int) -> State:
 def action_index(fd: str, da: str) -> int:
     """Index of the action (FD, DA)."""
     try:
-        return FD.index(fd) * 3 + DA.index(da)  # type: ignore[arg-type]
+        return FD.index(fd) * 3 + DA.index(da)
     except ValueError:
         raise ValueError(f"not an action: fd={fd!r} da={da!r}") from None
 

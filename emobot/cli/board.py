@@ -120,8 +120,10 @@ def _markers(args: argparse.Namespace) -> int:
     if not out.parent.exists():
         raise UserInputError(f"{out.parent}: directory does not exist")
 
+    dpi: int = args.dpi
+
     def mm(v: float) -> int:
-        return round(v / 25.4 * args.dpi)
+        return round(v / 25.4 * dpi)
 
     sheet = np.full((mm(297), mm(210)), 255, np.uint8)
     dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, cfg.marker_dictionary))

@@ -15,7 +15,7 @@ import argparse
 import copy
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from emobot.clock import Clock, run
 from emobot.cli._common import non_negative_float
@@ -127,7 +127,7 @@ def _run(args: argparse.Namespace) -> int:
                   on_bus=lambda bus: bus.tap(derived.append, CHECKED, name="replay.check"))
         return await app.run()
 
-    mode = "virtual" if args.speed == 0 else "real"
+    mode: Literal["real", "virtual"] = "virtual" if args.speed == 0 else "real"
     run(main, mode, start_ns=start_ns, wall_anchor_ns=anchor)
     problems = recording.check()  # the whole file, after the replay read it
     for p in problems:

@@ -482,7 +482,8 @@ def _region_offsets(kind: str) -> np.ndarray:
 
 def _cell_index(cells: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     base = cells[:, 0] * TOP_PX * 8 * TOP_PX + cells[:, 1] * TOP_PX
-    return base[:, None] + offsets[None, :]
+    index: np.ndarray = base[:, None] + offsets[None, :]
+    return index
 
 
 _IDX_INNER = _cell_index(SQUARE_CELLS, _region_offsets("inner"))
@@ -892,7 +893,7 @@ class BoardReader:
             if ids is None:
                 continue
             seen: dict[int, list[np.ndarray]] = {}
-            for marker_id, quad in zip(ids.ravel().tolist(), corners, strict=True):
+            for marker_id, quad in zip((int(i) for i in ids.ravel()), corners, strict=True):
                 if marker_id in self._marker_corners:
                     seen.setdefault(marker_id, []).append(quad.reshape(4, 2))
             # An id seen twice is ambiguous (a stray printed sheet in view): use neither copy.
@@ -1144,8 +1145,7 @@ class BoardReader:
         if not mono:
             # Keep the king mark's ratio to the light squares under the new lighting.
             old_light = np.array(old.light_square)
-            king = tuple(float(np.clip(x, 0, 255)) for x in
-                         np.array(king) / old_light * light_mean)
+            king = _rgb(np.clip(np.array(king) / old_light * light_mean, 0, 255))
         # The men's looks (centre, rim, skirt), as colours at this photo's light level.
         dark_ratio = means["dark_square"].astype(np.float32)
         feats = _features(top, look=True)
@@ -1167,8 +1167,11 @@ class BoardReader:
         marker_corners = old.marker_corners
         if how == "aruco" and self._last_refined and self._last_quads:
             marker_corners = self.measure_markers(homography, self._last_quads)
-        return Calibration(light_square=tuple(float(x) for x in light_mean), king_mark=king,
-                           marker_corners=marker_corners, **man_looks, **kept, **colours)
+        # Validated by the model at run time: the keys are the model's fields named above.
+        looks_and_colours: dict[str, Any] = {**man_looks, **kept, **colours}
+        return Calibration(light_square=_rgb(light_mean), king_mark=king,
+                           marker_corners=marker_corners, **looks_and_colours)
+
 
     def measure_markers(self, homography: np.ndarray,
                         quads: dict[int, np.ndarray]) -> tuple[tuple[float, ...], ...]:
@@ -1272,7 +1275,8 @@ def _local_brightness(corner: np.ndarray, dark: np.ndarray) -> np.ndarray:
     """Per square light level of the bare board at its corners, relative to ``dark`` (the dark
     square's ratio colour): a shadow or a lamp's hot spot, after the light-square fit."""
     s = (corner @ dark) / float(dark @ dark)
-    return np.clip(s, 0.05, None)
+    level: np.ndarray = np.clip(s, 0.05, None)
+    return level
 
 
 def _contrast_channel(cal: Calibration) -> int:
@@ -1305,3 +1309,9 @@ def _edge_score(homography: np.ndarray, edge: Edge) -> float:
     p = cv2.perspectiveTransform(np.array([[[4.0, 0.5], [4.0, 7.5]]]), homography)[0]
     d = p[0] - p[1]  # from White's home row towards Black's
     return float({"top": -d[1], "bottom": d[1], "left": -d[0], "right": d[0]}[edge])
+
+
+def _rgb(values: np.ndarray) -> tuple[float, float, float]:
+    """Three channel values as floats."""
+    r, g, b = (float(x) for x in values)
+    return r, g, b

@@ -171,7 +171,7 @@ def _texture(look: BoardLook, markers: bool) -> np.ndarray:
             patch = np.full((side + 2 * quiet, side + 2 * quiet), 245, np.uint8)
             patch[quiet:quiet + side, quiet:quiet + side] = img
             centre = ((patch.shape[1] - 1) / 2, (patch.shape[0] - 1) / 2)
-            affine = cv2.getRotationMatrix2D(centre, -float(angle), 1.0)
+            affine = np.asarray(cv2.getRotationMatrix2D(centre, -float(angle), 1.0), np.float64)
             affine[:, 2] += np.array([(b + cx + dx) * px, (b + cy + dy) * px]) - 0.5 - centre
             warped = cv2.warpAffine(patch, affine, (size, size), flags=cv2.INTER_LINEAR)
             cover = cv2.warpAffine(np.full(patch.shape, 255, np.uint8), affine, (size, size),
@@ -277,8 +277,8 @@ def _draw_pieces(tex: np.ndarray, pieces: str, look: BoardLook, rng: np.random.G
                       round((o + (r + 0.5 + jit[i, 1] + d) * px) * scale))
             rad = round((look.piece_radius_sq + (0.03 if stacked else 0.01)) * px * scale)
             cv2.circle(shade, centre, rad, 255 if stacked else 170, -1, cv2.LINE_AA, _SHIFT)
-        shade = cv2.GaussianBlur(shade, (0, 0), max(1.0, px / 20))
-        mult = (255 - 0.45 * shade.astype(np.float32)) / 255.0
+        blurred = cv2.GaussianBlur(shade, (0, 0), max(1.0, px / 20))
+        mult = (255 - 0.45 * blurred.astype(np.float32)) / 255.0
         tex[:] = (tex.astype(np.float32) * mult[:, :, None]).astype(np.uint8)
     shift = np.array(look.stack_shift_sq)
     for i, ch in enumerate(pieces):
@@ -361,7 +361,7 @@ def _occluder_mask(kind: Occluder, rng: np.random.Generator, board_to_image: np.
             _ellipse(mask, tip, (length * 0.55, 0.17 * sq), angle)
         thumb = target + normal * 0.9 * sq * rng.choice([-1.0, 1.0])
         _ellipse(mask, thumb, (0.55 * sq, 0.2 * sq), angle + 40)
-        colour = tuple(float(v) for v in np.clip(np.array(skin) * rng.uniform(0.85, 1.15), 0, 255))
+        colour = _rgb(np.clip(np.array(skin) * rng.uniform(0.85, 1.15), 0, 255))
     else:
         # The robot's arm comes in from the robot's side (top) with a two-finger gripper.
         start = np.array([rng.uniform(0.2, 0.8) * width, -20.0])
@@ -378,8 +378,13 @@ def _occluder_mask(kind: Occluder, rng: np.random.Generator, board_to_image: np.
             fp = np.array([f0 + normal * 0.12 * sq, f0 - normal * 0.12 * sq,
                            f1 - normal * 0.12 * sq, f1 + normal * 0.12 * sq])
             cv2.fillConvexPoly(mask, np.round(fp).astype(np.int32), 255)
-        colour = tuple(float(v) for v in np.array([70.0, 72.0, 78.0]) * rng.uniform(0.8, 1.3))
+        colour = _rgb(np.array([70.0, 72.0, 78.0]) * rng.uniform(0.8, 1.3))
     return mask, colour
+
+
+def _rgb(values: np.ndarray) -> tuple[float, float, float]:
+    r, g, b = (float(v) for v in values)
+    return r, g, b
 
 
 def render_board_scene(

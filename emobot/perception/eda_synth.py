@@ -127,7 +127,8 @@ class _Wander:
         if self.amplitude_us == 0:
             return np.zeros_like(t_s)
         waves = np.sin(2 * np.pi * self.freqs_hz[:, None] * t_s[None, :] + self.phases[:, None])
-        return self.amplitude_us / 3 * waves.sum(axis=0)
+        out: np.ndarray = self.amplitude_us / 3 * waves.sum(axis=0)
+        return out
 
 
 def _in_ranges(t_s: np.ndarray, ranges: Sequence[TimeRange]) -> np.ndarray:

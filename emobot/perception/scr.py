@@ -52,7 +52,7 @@ from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Literal, TypeAlias
+from typing import Literal, TypeAlias, TypedDict
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -418,6 +418,16 @@ def detect_scrs(
     return out + det.finish()
 
 
+class _QualityCounts(TypedDict):
+    """The keyword arguments of :func:`_quality` that a window's statistics supply."""
+
+    n_received: int
+    n_valid: int
+    n_off_wrist: int
+    lo: float
+    hi: float
+
+
 def _quality(
     params: ScrParams,
     *,
@@ -513,7 +523,7 @@ class _WindowStats:
         elif status == "off_wrist":
             self.n_off_wrist += 1
 
-    def as_kwargs(self) -> dict[str, float]:
+    def as_kwargs(self) -> _QualityCounts:
         return {
             "n_received": self.n_received,
             "n_valid": self.n_valid,

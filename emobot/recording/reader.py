@@ -220,7 +220,9 @@ def read_recording(path: str | Path, *, max_span_s: float | None = None) -> Reco
         if value is None:
             continue
         if not isinstance(value, typ) or (typ is int and isinstance(value, bool)):
-            name = {dict: "a table", str: "a string", int: "an integer"}.get(typ, str(typ))  # type: ignore[call-overload]
+            names: dict[type | tuple[type, ...], str] = {
+                dict: "a table", str: "a string", int: "an integer"}
+            name = names.get(typ, str(typ))
             raise RecordingError(
                 f"{p}:1: header field {key!r} must be {name}, got {type(value).__name__} {value!r:.60}"
             )

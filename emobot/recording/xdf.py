@@ -67,7 +67,8 @@ def _xml(root: str, items: dict[str, Any], desc: ET.Element | None = None) -> by
         ET.SubElement(el, key).text = str(value)
     if desc is not None:
         el.append(desc)
-    return b'<?xml version="1.0"?>' + ET.tostring(el, encoding="utf-8", xml_declaration=False)
+    text: bytes = ET.tostring(el, encoding="utf-8", xml_declaration=False)
+    return b'<?xml version="1.0"?>' + text
 
 
 @dataclass
@@ -135,7 +136,8 @@ class XdfStream:
             off = ET.SubElement(offsets, "offset")
             ET.SubElement(off, "time").text = repr(t)
             ET.SubElement(off, "value").text = "0.0"
-        body = b'<?xml version="1.0"?>' + ET.tostring(el, encoding="utf-8")
+        text: bytes = ET.tostring(el, encoding="utf-8")
+        body = b'<?xml version="1.0"?>' + text
         return struct.pack("<I", self.stream_id) + body
 
 

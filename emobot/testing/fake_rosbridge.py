@@ -61,6 +61,7 @@ them.
 
 from __future__ import annotations
 
+import functools
 import asyncio
 import base64
 import binascii
@@ -401,7 +402,7 @@ class FakeRosbridge:
         except TypeError:
             self._log("error", "received invalid fragment!", conn)
             return None
-        parts: dict[Any, str] = entry["parts"]
+        parts: dict[Any, Any] = entry["parts"]  # as untyped as the real server's dict
         try:
             ok = num not in parts and num <= entry["total"] and total == entry["total"]
         except TypeError:
@@ -633,23 +634,23 @@ class SimulatedBaxter:
             server.on_publish(
                 f"/robot/limb/{limb}/joint_command",
                 "baxter_core_msgs/JointCommand",
-                lambda m, limb=limb: self._on_joint_command(limb, m),
+                functools.partial(self._on_joint_command, limb),
             )
             server.on_publish(
                 f"/robot/limb/{limb}/set_speed_ratio",
                 "std_msgs/Float64",
-                lambda m, limb=limb: self._on_speed_ratio(limb, m),
+                functools.partial(self._on_speed_ratio, limb),
             )
             server.on_publish(
                 f"/robot/end_effector/{limb}_gripper/command",
                 "baxter_core_msgs/EndEffectorCommand",
-                lambda m, limb=limb: self._on_gripper_command(limb, m),
+                functools.partial(self._on_gripper_command, limb),
             )
             server.serve_topic(
                 f"/robot/end_effector/{limb}_gripper/state", "baxter_core_msgs/EndEffectorState"
             )
             ik = f"/ExternalTools/{limb}/PositionKinematicsNode/IKService"
-            server.services[ik] = lambda args, limb=limb: self._ik(limb, args)
+            server.services[ik] = functools.partial(self._ik, limb)
             server.service_types[ik] = "baxter_core_msgs/SolvePositionIK"
 
     def start(self) -> None:

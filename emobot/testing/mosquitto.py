@@ -34,7 +34,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 #: where Debian/Ubuntu's ``apt-get install mosquitto`` puts the broker
 _SEARCH = ("/usr/sbin/mosquitto", "/usr/local/sbin/mosquitto", "/opt/homebrew/sbin/mosquitto")
@@ -396,14 +396,16 @@ def running_mosquitto(users: Sequence[MqttUser], **options: Any) -> Iterator[Mos
 
 
 def mosquitto_fixture(
-    *users: MqttUser, scope: str = "function", **options: Any
-) -> Callable[..., Any]:
+    *users: MqttUser,
+    scope: Literal["session", "package", "module", "class", "function"] = "function",
+    **options: Any,
+) -> Callable[..., object]:
     """A pytest fixture yielding a started :class:`Mosquitto` with ``users`` (see module doc)."""
     import pytest
 
-    @pytest.fixture(scope=scope)  # type: ignore[misc]
+    @pytest.fixture(scope=scope)
     def _fixture() -> Iterator[Mosquitto]:
         with running_mosquitto(users, **options) as broker:
             yield broker
 
-    return _fixture  # type: ignore[no-any-return]
+    return _fixture
