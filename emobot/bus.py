@@ -23,7 +23,7 @@ import contextlib
 import itertools
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterable
-from typing import TYPE_CHECKING, Literal, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, Literal, TypeVar, overload
 
 import structlog
 
@@ -35,12 +35,18 @@ if TYPE_CHECKING:
 
 Overflow = Literal["drop_oldest", "never"]
 E = TypeVar("E", bound=Event)
+E2 = TypeVar("E2", bound=Event)
+E3 = TypeVar("E3", bound=Event)
 
 _LOGGER = structlog.get_logger("emobot.bus")
 
 
-class Subscription:
-    """A bounded queue of events for one consumer. Iterate it with ``async for``."""
+class Subscription(Generic[E]):
+    """A bounded queue of events for one consumer. Iterate it with ``async for``.
+
+    Generic over the events it yields: ``bus.subscribe(Fault)`` is a ``Subscription[Fault]``,
+    ``bus.subscribe((Fault, BusStats))`` a ``Subscription[Fault | BusStats]``.
+    """
 
     __slots__ = (
         "_bus",
@@ -75,7 +81,7 @@ class Subscription:
         self.maxsize = maxsize
         self.overflow = overflow
         self.name = name
-        self._items: deque[Event] = deque()
+        self._items: deque[E] = deque()
         self._waiter: asyncio.Future[None] | None = None
         self._closed = False
         #: events dropped because the queue was full (``drop_oldest``) or refused (``never``)
@@ -92,7 +98,7 @@ class Subscription:
 
     # -- producer side (called by the bus, on the loop thread)
 
-    def _offer(self, event: Event) -> bool:
+    def _offer(self, event: E) -> bool:
         items = self._items
         if len(items) >= self.maxsize:
             self.drops += 1
@@ -120,10 +126,10 @@ class Subscription:
     def __len__(self) -> int:
         return len(self._items)
 
-    def __aiter__(self) -> Subscription:
+    def __aiter__(self) -> Subscription[E]:
         return self
 
-    async def __anext__(self) -> Event:
+    async def __anext__(self) -> E:
         while True:
             if self._items:
                 self.delivered += 1
@@ -138,7 +144,7 @@ class Subscription:
                 if self._waiter is waiter:
                     self._waiter = None
 
-    def get_nowait(self) -> Event | None:
+    def get_nowait(self) -> E | None:
         """The next queued event, or None when the queue is empty."""
         if self._items:
             self.delivered += 1
@@ -194,7 +200,7 @@ class Subscription:
     def closed(self) -> bool:
         return self._closed
 
-    def __enter__(self) -> Subscription:
+    def __enter__(self) -> Subscription[E]:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -228,9 +234,9 @@ class Bus:
     """Publish/subscribe over typed events, single event loop, non-blocking publishers."""
 
     def __init__(self) -> None:
-        self._subs: list[Subscription] = []
+        self._subs: list[Subscription[Any]] = []
         # concrete event class -> subscriptions that want it (rebuilt on (un)subscribe)
-        self._routes: dict[type[Event], tuple[Subscription, ...]] = {}
+        self._routes: dict[type[Event], tuple[Subscription[Any], ...]] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._fault_seq = itertools.count(1)
         self._stats_seq = itertools.count(1)
@@ -238,6 +244,25 @@ class Bus:
         self._taps: tuple[Tap, ...] = ()
         self.published = 0
 
+    @overload
+    def subscribe(
+        self, types: type[E], *, maxsize: int = ..., overflow: Overflow = ..., name: str = ...
+    ) -> Subscription[E]: ...
+    @overload
+    def subscribe(
+        self, types: tuple[type[E], type[E2]], *, maxsize: int = ..., overflow: Overflow = ...,
+        name: str = ...,
+    ) -> Subscription[E | E2]: ...
+    @overload
+    def subscribe(
+        self, types: tuple[type[E], type[E2], type[E3]], *, maxsize: int = ...,
+        overflow: Overflow = ..., name: str = ...,
+    ) -> Subscription[E | E2 | E3]: ...
+    @overload
+    def subscribe(
+        self, types: Iterable[type[Event]], *, maxsize: int = ..., overflow: Overflow = ...,
+        name: str = ...,
+    ) -> Subscription[Event]: ...
     def subscribe(
         self,
         types: type[Event] | Iterable[type[Event]],
@@ -245,12 +270,13 @@ class Bus:
         maxsize: int = 1024,
         overflow: Overflow = "drop_oldest",
         name: str = "",
-    ) -> Subscription:
+    ) -> Subscription[Any]:
         """Subscribe to events of ``types`` (and their subclasses)."""
         wanted = (types,) if isinstance(types, type) else tuple(types)
         if not wanted:
             raise ValueError("subscribe() needs at least one event type")
-        sub = Subscription(self, wanted, maxsize, overflow, name or "+".join(t.__name__ for t in wanted))
+        sub: Subscription[Any] = Subscription(
+            self, wanted, maxsize, overflow, name or "+".join(t.__name__ for t in wanted))
         if self._closed:
             sub._closed = True
             return sub
@@ -275,12 +301,12 @@ class Bus:
     def _untap(self, t: Tap) -> None:
         self._taps = tuple(x for x in self._taps if x is not t)
 
-    def _remove(self, sub: Subscription) -> None:
+    def _remove(self, sub: Subscription[Any]) -> None:
         if sub in self._subs:
             self._subs.remove(sub)
             self._routes.clear()
 
-    def _route(self, cls: type[Event]) -> tuple[Subscription, ...]:
+    def _route(self, cls: type[Event]) -> tuple[Subscription[Any], ...]:
         subs = tuple(s for s in self._subs if issubclass(cls, s.types))
         self._routes[cls] = subs
         return subs
@@ -307,7 +333,7 @@ class Bus:
         subs = self._routes.get(cls)
         if subs is None:
             subs = self._route(cls)
-        refused: list[Subscription] | None = None
+        refused: list[Subscription[Any]] | None = None
         for sub in subs:
             if not sub._offer(event) and sub.overflow == "never":
                 if refused is None:

@@ -32,14 +32,14 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-from collections.abc import Mapping
+from collections.abc import Coroutine, Mapping
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from collections.abc import Coroutine
-from typing import Any, ClassVar, Literal, Protocol, TypeVar
+from typing import Any, ClassVar, Generic, Literal, Protocol, TypeVar
 
 import structlog
 from pydantic import BaseModel, ConfigDict, ValidationError
+from structlog.typing import FilteringBoundLogger
 
 from emobot.bus import Bus, Overflow
 from emobot.clock import Clock
@@ -111,8 +111,10 @@ class Context:
         return failed
 
     @property
-    def log(self) -> Any:
-        return structlog.get_logger(self.source)
+    def log(self) -> FilteringBoundLogger:
+        """The structlog logger of this component (named by its source)."""
+        logger: FilteringBoundLogger = structlog.get_logger(self.source)
+        return logger
 
     def backoff(self, initial_s: float, maximum_s: float, *, limit: int = 0,
                 multiplier: float = 2.0) -> Backoff:
@@ -135,8 +137,17 @@ class Context:
         return event
 
 
-class Component:
-    """Base of drivers and handlers (see the module docstring)."""
+ConfigT = TypeVar("ConfigT", bound=PluginConfig)
+
+
+class Component(Generic[ConfigT]):
+    """Base of drivers and handlers (see the module docstring).
+
+    Generic over its configuration model: ``class Sim(Component[SimConfig])`` with
+    ``Config = SimConfig`` gets ``self.config: SimConfig`` (the runtime builds it from
+    ``Config``; a ``ClassVar`` cannot name the type variable, so the two are kept in step by
+    hand).
+    """
 
     Config: ClassVar[type[PluginConfig]] = PluginConfig
     consumes: ClassVar[tuple[type[Event], ...]] = ()
@@ -149,8 +160,8 @@ class Component:
     #: handlers only: rebuilt (fresh state, per-session seed) at every ``SessionStarted``
     session_scoped: ClassVar[bool] = True
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
-        self.config = config
+    def __init__(self, config: ConfigT, ctx: Context) -> None:
+        self.config: ConfigT = config
         self.ctx = ctx
 
     async def run(self) -> None:

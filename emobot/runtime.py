@@ -32,7 +32,7 @@ import random
 import signal
 import socket
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -71,7 +71,7 @@ class Prepared:
     """A plugin loaded and validated, not yet started."""
 
     spec: ComponentSpec
-    cls: type[Component]
+    cls: type[Component[Any]]
     config: PluginConfig
 
 
@@ -145,8 +145,8 @@ def _camera_problems(prepared: list[Prepared], loaded: LoadedConfig) -> list[str
 class _Running:
     name: str
     kind: str  # "driver" or "handler"
-    component: Component
-    subscription: Subscription | None
+    component: Component[Any]
+    subscription: Subscription[Any] | None
     prepared: Prepared | None = None
     run_task: asyncio.Task[Any] | None = None
     dispatch_task: asyncio.Task[Any] | None = None
@@ -204,7 +204,7 @@ class App:
         clock: Clock,
         *,
         prepared: list[Prepared] | None = None,
-        extra: list[tuple[str, Callable[[Context], Component]]] = (),  # type: ignore[assignment]
+        extra: Sequence[tuple[str, Callable[[Context], Component[Any]]]] = (),
         record: bool | None = None,
         run_info: dict[str, Any] | None = None,
         on_bus: Callable[[Bus], object] | None = None,
@@ -261,7 +261,7 @@ class App:
             comp = factory(self._context(name, f"extra.{name}"))
             self._add(name, "driver" if comp.role == "sensor" else "handler", comp, None)
 
-    def _add(self, name: str, kind: str, comp: Component, prepared: Prepared | None) -> None:
+    def _add(self, name: str, kind: str, comp: Component[Any], prepared: Prepared | None) -> None:
         sub = None
         if comp.consumes:
             # Subscribe before any task starts so no early event is missed.
@@ -317,7 +317,9 @@ class App:
             self._spawn(self._retire(r.name, comp, old_tasks), f"retire:{r.name}")
             self._start(r)
 
-    async def _retire(self, name: str, comp: Component, tasks: list[asyncio.Task[Any]]) -> None:
+    async def _retire(
+        self, name: str, comp: Component[Any], tasks: list[asyncio.Task[Any]]
+    ) -> None:
         timeout = self.settings.runtime.shutdown_timeout_s
         await self._stop_tasks(name, [*tasks, *comp.ctx.tasks], timeout)
         await self._call_safe_stop(name, comp, timeout)
@@ -488,7 +490,7 @@ class App:
             self.stragglers += late
             _LOGGER.error("runtime.stragglers", component=owner, tasks=late, timeout_s=timeout)
 
-    async def _call_safe_stop(self, name: str, comp: Component, timeout: float) -> None:
+    async def _call_safe_stop(self, name: str, comp: Component[Any], timeout: float) -> None:
         try:
             async with wall_timeout(timeout):
                 await comp.safe_stop()

@@ -21,7 +21,7 @@ from emobot.events import (
     SessionStarted,
     Transition,
 )
-from emobot.plugin import Component, Context
+from emobot.plugin import Component, Context, PluginConfig
 from emobot.recording.summary import Row, format_summary, summarize
 
 
@@ -53,7 +53,7 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.set_defaults(func=_run, log_level_default="warning")
 
 
-class Progress(Component):
+class Progress(Component[PluginConfig]):
     """Shows the run's progress and collects what the summary needs.
 
     On a terminal: one tqdm bar per subject session, in simulated minutes of the session's time

@@ -55,7 +55,7 @@ class Recorder:
         self.want_csv = transitions_csv
         self.header_extra = dict(header_extra or {})
         self.suffix = recio.suffix(compress)
-        self.subscription: Subscription = bus.subscribe(Event, maxsize=1_000_000, overflow="never",
+        self.subscription: Subscription[Event] = bus.subscribe(Event, maxsize=1_000_000, overflow="never",
                                                         name="recorder")
         self._session: RecordingWriter | None = None
         self._daemon: RecordingWriter | None = None

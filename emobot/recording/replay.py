@@ -33,7 +33,7 @@ class ReplayConfig(PluginConfig):
     exclude_kinds: tuple[str, ...] = ()
 
 
-class ReplayDriver(Component):
+class ReplayDriver(Component[ReplayConfig]):
     """Publish the recorded events of ``path`` in order, keeping their ids and timestamps."""
 
     Config: ClassVar[type[PluginConfig]] = ReplayConfig
@@ -41,7 +41,7 @@ class ReplayDriver(Component):
     role = "sensor"
 
     async def run(self) -> None:
-        cfg: ReplayConfig = self.config  # type: ignore[assignment]
+        cfg = self.config
         recording = read_recording(cfg.path)
         want = frozenset(cfg.kinds)
         skip = frozenset(cfg.exclude_kinds)

@@ -30,14 +30,14 @@ class ConformanceError(AssertionError):
 
 
 async def check_component(
-    cls: type[Component],
+    cls: type[Component[Any]],
     raw_config: dict[str, Any] | None = None,
     *,
     feed: Sequence[Event | Callable[[Context], Event]] = (),
     run_for_s: float = 0.05,
     stop_timeout_s: float = 2.0,
     ctx: Context | None = None,
-    factory: Callable[[Any, Context], Component] | None = None,
+    factory: Callable[[Any, Context], Component[Any]] | None = None,
 ) -> EventProbe:
     """Run the conformance checks on ``cls`` (see the module docstring)."""
     for attr in ("Config", "consumes", "emits"):

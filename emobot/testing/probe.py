@@ -132,7 +132,7 @@ class ScriptedConfig(PluginConfig):
     pass
 
 
-class ScriptedDriver(Component):
+class ScriptedDriver(Component[ScriptedConfig]):
     """Publishes ``script`` — (delay_s, event-factory) pairs — then returns.
 
     Each factory gets the Context and returns the event (use ``ctx.make``).
@@ -141,7 +141,7 @@ class ScriptedDriver(Component):
     Config: ClassVar[type[PluginConfig]] = ScriptedConfig
     role = "sensor"
 
-    def __init__(self, config: PluginConfig, ctx: Context,
+    def __init__(self, config: ScriptedConfig, ctx: Context,
                  script: Sequence[tuple[float, Callable[[Context], Event]]] = ()) -> None:
         super().__init__(config, ctx)
         self.script = list(script)
