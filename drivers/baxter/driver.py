@@ -146,7 +146,7 @@ class _LinkDown(Exception):
     """The rosbridge link went down mid-waypoint (the waypoint may be retried once)."""
 
 
-class BaxterDriver(Component):
+class BaxterDriver(Component[BaxterConfig]):
     """Baxter's head display and one arm as an emobot actuator (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = BaxterConfig
@@ -155,7 +155,7 @@ class BaxterDriver(Component):
     overflow = "never"
     role = "actuator"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: BaxterConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, BaxterConfig)
         self.cfg = config

@@ -109,14 +109,14 @@ def _kind(source: int | str) -> Literal["device", "url", "path"]:
     return "url" if "://" in source else "path"
 
 
-class CameraDriver(Component):
+class CameraDriver(Component[CameraConfig]):
     """An OpenCV ``VideoCapture`` publishing ``Frame`` events (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = CameraConfig
     emits: ClassVar[tuple[type[Event], ...]] = (Frame, DriverStatus)
     role = "sensor"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: CameraConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, CameraConfig)
         self.cfg: CameraConfig = config

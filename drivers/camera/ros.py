@@ -66,7 +66,7 @@ def decode_image(msg: dict[str, Any]) -> tuple[np.ndarray, Literal["bgr8", "mono
     return cv2.cvtColor(np.ascontiguousarray(pixels), _TO_BGR[encoding]), "bgr8"
 
 
-class RosImageCamera(Component):
+class RosImageCamera(Component[RosCameraConfig]):
     """Frames from a rosbridge image topic (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = RosCameraConfig
@@ -74,7 +74,7 @@ class RosImageCamera(Component):
     emits = (Frame, DriverStatus)
     role = "sensor"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: RosCameraConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, RosCameraConfig)
         self.cfg = config

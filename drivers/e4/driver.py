@@ -91,7 +91,7 @@ class E4Link(Protocol):
         when it ends. Cancellation must leave the device free for the next central/client."""
 
 
-class E4Driver(Component):
+class E4Driver(Component[E4LinkConfig]):
     """Empatica E4 through a link backend (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = E4LinkConfig
@@ -108,7 +108,7 @@ class E4Driver(Component):
     #: a link's name in log event names (``driver.e4.<name>.…``)
     link_name: ClassVar[str] = "link"
 
-    def __init__(self, config: PluginConfig, ctx: Context, **link_options: Any) -> None:
+    def __init__(self, config: E4LinkConfig, ctx: Context, **link_options: Any) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, E4LinkConfig)
         self.cfg: E4LinkConfig = config

@@ -90,7 +90,7 @@ class LslInletConfig(PluginConfig):
         return " and ".join(parts)
 
 
-class LslInlet(Component):
+class LslInlet(Component[LslInletConfig]):
     """Reads one LSL stream and publishes it as emobot events."""
 
     Config: ClassVar[type[PluginConfig]] = LslInletConfig
@@ -99,7 +99,7 @@ class LslInlet(Component):
     )
     role = "sensor"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: LslInletConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, LslInletConfig)
         self.cfg = config

@@ -217,7 +217,7 @@ def make_client(cfg: MqttConfig, *, will: aiomqtt.Will | None = None) -> aiomqtt
     return client
 
 
-class MqttBridge(Component):
+class MqttBridge(Component[MqttConfig]):
     """Bridge selected bus events to MQTT and whitelisted MQTT commands to the bus."""
 
     Config: ClassVar[type[PluginConfig]] = MqttConfig
@@ -230,7 +230,7 @@ class MqttBridge(Component):
     # Stops after the bus has drained, so the last transitions and faults still go out.
     role: ClassVar[Literal["sensor", "handler", "actuator"]] = "handler"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: MqttConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, MqttConfig)
         self.cfg: MqttConfig = config

@@ -130,7 +130,7 @@ class SimConfig(PluginConfig):
     keep_face_images: int = Field(default=4, ge=0, le=1000, description="last ShowFace images kept")
 
 
-class SimWorld(Component):
+class SimWorld(Component[SimConfig]):
     """The simulated lab (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = SimConfig
@@ -145,9 +145,9 @@ class SimWorld(Component):
     #: the cameras whose frames it emits (checked against the interpreters' ``camera``)
     cameras: ClassVar[tuple[str, ...]] = ("arm", "head")
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: SimConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
-        self.cfg: SimConfig = config  # type: ignore[assignment]
+        self.cfg = config
         self.rng = np.random.default_rng(ctx.seed)
         self.look = BoardLook()
         self.board = START_PIECES
