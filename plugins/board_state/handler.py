@@ -50,7 +50,7 @@ class BoardStateConfig(PluginConfig, BoardReaderConfig):
             self.model_dump(include=set(BoardReaderConfig.model_fields)))
 
 
-class BoardState(Component):
+class BoardState(Component[BoardStateConfig]):
     """Arm-camera frames in, stable board positions out (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = BoardStateConfig
@@ -59,7 +59,7 @@ class BoardState(Component):
     queue_size: ClassVar[int] = 2
     overflow = "drop_oldest"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: BoardStateConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, BoardStateConfig)
         self.cfg = config

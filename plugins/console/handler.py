@@ -92,7 +92,7 @@ class _Client:
     queue: asyncio.Queue[list[dict[str, Any]]] = field(default_factory=lambda: asyncio.Queue(256))
 
 
-class Console(Component):
+class Console(Component[ConsoleConfig]):
     """Serves the operator console and turns its controls into commands."""
 
     Config: ClassVar[type[PluginConfig]] = ConsoleConfig
@@ -112,7 +112,7 @@ class Console(Component):
     # What the page shows is a view: under overload the oldest sensor packet is the thing to lose.
     overflow = "drop_oldest"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: ConsoleConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, ConsoleConfig)
         self.cfg = config

@@ -56,7 +56,7 @@ class EdaArousalConfig(PluginConfig, ScrParams):
         return ScrParams.model_validate(self.model_dump(include=set(ScrParams.model_fields)))
 
 
-class EdaArousal(Component):
+class EdaArousal(Component[EdaArousalConfig]):
     """Counts SCRs in the EDA stream and reports arousal per window."""
 
     Config: ClassVar[type[PluginConfig]] = EdaArousalConfig
@@ -65,7 +65,7 @@ class EdaArousal(Component):
     # A sensor stream: losing the oldest samples under overload beats blocking the bus.
     overflow = "drop_oldest"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: EdaArousalConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         if not isinstance(config, EdaArousalConfig):
             raise TypeError(f"EdaArousal needs an EdaArousalConfig, got {type(config).__name__}")

@@ -102,7 +102,7 @@ class FacialEmotionConfig(PluginConfig):
         return value
 
 
-class FacialEmotion(Component):
+class FacialEmotion(Component[FacialEmotionConfig]):
     """Head-camera frames in, one ``FaceEmotion`` per interpreted frame out."""
 
     Config: ClassVar[type[PluginConfig]] = FacialEmotionConfig
@@ -112,7 +112,7 @@ class FacialEmotion(Component):
     queue_size: ClassVar[int] = 4
     overflow: ClassVar[Literal["drop_oldest", "never"]] = "drop_oldest"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: FacialEmotionConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, FacialEmotionConfig)
         self.cfg: FacialEmotionConfig = config

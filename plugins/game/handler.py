@@ -125,7 +125,7 @@ def arm_plan(position: Position, move: Move, crown_mode: str = "robot") -> tuple
     return tuple(steps)
 
 
-class GameControl(Component):
+class GameControl(Component[GameControlConfig]):
     """The game-control handler (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = GameControlConfig
@@ -139,7 +139,7 @@ class GameControl(Component):
     emits: ClassVar[tuple[type[Event], ...]] = (GameStatus, ArmMove, Fault)
     overflow = "never"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: GameControlConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, GameControlConfig)
         self.cfg: GameControlConfig = config

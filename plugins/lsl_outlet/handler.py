@@ -69,7 +69,7 @@ class LslConfig(PluginConfig):
     )
 
 
-class LslOutlets(Component):
+class LslOutlets(Component[LslConfig]):
     """Pushes emobot's streams and markers to LSL outlets."""
 
     Config: ClassVar[type[PluginConfig]] = LslConfig
@@ -84,7 +84,7 @@ class LslOutlets(Component):
     # Sensor packets dominate this queue; under overload an old packet is the thing to lose.
     overflow = "drop_oldest"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: LslConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, LslConfig)
         self.cfg = config

@@ -23,8 +23,8 @@ class MirrorPolicy:
 
     Config: ClassVar[type[PluginConfig]] = MirrorConfig
 
-    def __init__(self, config: PluginConfig, *, seed: int) -> None:
-        self.cfg: MirrorConfig = config  # type: ignore[assignment]
+    def __init__(self, config: MirrorConfig, *, seed: int) -> None:
+        self.cfg = config
 
     def act(self, state: int) -> tuple[int, float]:
         fe = spaces.state_components(state).fe

@@ -82,16 +82,16 @@ class PolicyHandlerConfig(PluginConfig):
         return opts
 
 
-class PolicyHandler(Component):
+class PolicyHandler(Component[PolicyHandlerConfig]):
     """Turns decision points into the robot's face and difficulty commands."""
 
     Config: ClassVar[type[PluginConfig]] = PolicyHandlerConfig
     consumes: ClassVar[tuple[type[Event], ...]] = (StepStarted,)
     emits: ClassVar[tuple[type[Event], ...]] = (RobotAction, ActionProposed, ShowFace, SetDifficulty)
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: PolicyHandlerConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
-        cfg: PolicyHandlerConfig = config  # type: ignore[assignment]
+        cfg = config
         self.cfg = cfg
         cls = load("emobot.policies", cfg.policy)
         self.policy = cls(cls.Config.model_validate(cfg.policy_options(cls)), seed=ctx.seed)

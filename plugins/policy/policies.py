@@ -50,8 +50,8 @@ class GreedyConfig(PluginConfig):
 class _Greedy:
     Config: ClassVar[type[PluginConfig]] = GreedyConfig
 
-    def __init__(self, config: PluginConfig, *, seed: int) -> None:
-        self.cfg: GreedyConfig = config  # type: ignore[assignment]
+    def __init__(self, config: GreedyConfig, *, seed: int) -> None:
+        self.cfg = config
         self.rng = np.random.default_rng(seed)
         self.q = self._load(Path(self.cfg.model))
         if self.q.shape != (spaces.N_STATES, spaces.N_ACTIONS):

@@ -126,7 +126,7 @@ class _Window:
     peaks: int = 0
 
 
-class SessionMachine(Component):
+class SessionMachine(Component[SessionConfig]):
     """Sessions, games, user-move acceptance and decision points."""
 
     Config: ClassVar[type[PluginConfig]] = SessionConfig
@@ -140,9 +140,9 @@ class SessionMachine(Component):
     )
     queue_size = 4096
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: SessionConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
-        self.cfg: SessionConfig = config  # type: ignore[assignment]
+        self.cfg = config
         self.subject: str | None = None
         self.session_id = ""
         self.games_played = 0
