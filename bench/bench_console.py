@@ -80,7 +80,14 @@ async def main(seconds: float) -> dict:
             if tick % 172 == 0:
                 emit(BvpSamples, t0_ns=now, rate_hz=64.0, values=(0.0,) * 11)
             if tick % 188 == 0:
-                emit(AccSamples, t0_ns=now, rate_hz=32.0, x_g=(0.0,) * 6, y_g=(0.0,) * 6, z_g=(1.0,) * 6)
+                emit(
+                    AccSamples,
+                    t0_ns=now,
+                    rate_hz=32.0,
+                    x_g=(0.0,) * 6,
+                    y_g=(0.0,) * 6,
+                    z_g=(1.0,) * 6,
+                )
             if tick % 1000 == 0:
                 emit(TempSamples, t0_ns=now, rate_hz=4.0, values_c=(33.0,) * 4)
                 for _ in range(200):  # bench_bus's burst: 200 EDA events at once

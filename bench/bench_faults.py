@@ -128,7 +128,10 @@ def _seeds(name: str) -> list[bytes]:
     if name == "config_loader":
         return [CONFIG]
     if name == "mqtt_commands":
-        return [b"\x00" + b'{"action": "set_subject", "subject": "P01"}', b"\x01" + b'{"reason": "x"}']
+        return [
+            b"\x00" + b'{"action": "set_subject", "subject": "P01"}',
+            b"\x01" + b'{"reason": "x"}',
+        ]
     if name == "fen":
         return [b"B:W21,22,23:B1,2,K3", b"W:W18,22,26,27,31:B3,6,9,10,13"]
     if name == "pdn":
@@ -136,7 +139,12 @@ def _seeds(name: str) -> list[bytes]:
     if name == "cli_args":
         return [b"replay x --speed -1", b"checkers perft --depth 2", b"run --subjects 0",
                 b"study a -o b --gamma 2"]
-    return [b"", b"{}", b'{"op": "publish", "topic": "/robot/state", "msg": {}}', b"E4_Gsr 1.0 0.5\n"]
+    return [
+        b"",
+        b"{}",
+        b'{"op": "publish", "topic": "/robot/state", "msg": {}}',
+        b"E4_Gsr 1.0 0.5\n",
+    ]
 
 
 def _other(module: str, func: str) -> Callable[[bytes], None] | None:
@@ -192,9 +200,14 @@ def fuzz_target(name: str, fn: Callable[[bytes], None], cases: int, hang_s: floa
         finally:
             signal.setitimer(signal.ITIMER_REAL, 0)
         slowest = max(slowest, time.perf_counter() - t0)
-    return {"cases": cases, "crashes": crashes, "hangs": hangs,
-            "wall_s": round(time.perf_counter() - start, 2), "slowest_case_ms": round(slowest * 1e3, 1),
-            **({"first_crash": first} if first else {})}
+    return {
+        "cases": cases,
+        "crashes": crashes,
+        "hangs": hangs,
+        "wall_s": round(time.perf_counter() - start, 2),
+        "slowest_case_ms": round(slowest * 1e3, 1),
+        **({"first_crash": first} if first else {}),
+    }
 
 
 # ------------------------------------------------------------------ MQTT through broker restarts
@@ -269,10 +282,14 @@ async def _mqtt_restarts(restarts: int, per_round: int) -> dict[str, Any]:
         await asyncio.gather(checker, runner, return_exceptions=True)
         sub.close()
         await feeder
-    return {"restarts": restarts, "qos1_sent": len(sent), "qos1_lost": len(set(sent) - set(got)),
-            "qos1_duplicates": len(got) - len(set(got)),
-            "reconnect_ms_median": round(statistics.median(reconnect_ms), 1) if reconnect_ms else None,
-            "reconnect_ms_max": round(max(reconnect_ms), 1) if reconnect_ms else None}
+    return {
+        "restarts": restarts,
+        "qos1_sent": len(sent),
+        "qos1_lost": len(set(sent) - set(got)),
+        "qos1_duplicates": len(got) - len(set(got)),
+        "reconnect_ms_median": round(statistics.median(reconnect_ms), 1) if reconnect_ms else None,
+        "reconnect_ms_max": round(max(reconnect_ms), 1) if reconnect_ms else None,
+    }
 
 
 def main() -> None:

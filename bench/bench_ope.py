@@ -58,7 +58,9 @@ def main(truth_subjects: int) -> dict:
             model = Path(tmp) / "policy.onnx"
             onnx.save(net.to_onnx(), str(model))
             t0, c0 = time.perf_counter(), _child_cpu()
-            truth = simulate_policy(model, subjects=truth_subjects, seed=1, gamma=0.99, workdir=Path(tmp))
+            truth = simulate_policy(
+                model, subjects=truth_subjects, seed=1, gamma=0.99, workdir=Path(tmp)
+            )
             wall, cpu = time.perf_counter() - t0, _child_cpu() - c0
         out.update(
             truth_subjects=truth_subjects,

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _combine import run_parts  # noqa: E402
+from _combine import run_parts
 
 
 def main() -> None:

@@ -191,32 +191,43 @@ def child(args: argparse.Namespace) -> None:
                if p.name.endswith((".jsonl", ".jsonl.gz")))
     compress = getattr(loaded.settings.recording, "compress", "none")
     sim_h = sim_s["t"] / 3600
-    print(json.dumps({
-        "exit_code": code,
-        "simulated_s": round(sim_s["t"], 1),
-        "run_wall_s": round(run_wall, 2),
-        "run_cpu_s": round(run_cpu, 2),
-        "process_cpu_s": round(time.process_time(), 2),
-        "sim_x_realtime": round(sim_s["t"] / run_wall, 1),
-        "sim_x_cpu": round(sim_s["t"] / run_cpu, 1),
-        "split_cpu_s": {k: round(v, 2) for k, v in sorted(split.cpu.items(), key=lambda kv: -kv[1])},
-        "split_groups_cpu_s": {group: round(sum(split.cpu.get(k, 0.0) for k in keys), 2)
-                               for group, keys in _GROUPS.items()},
-        "events": buses[0].published if buses else None,
-        "arm_frames": counts["arm_frames"],
-        "arm_renders": split.renders,
-        "recording_mb": round(size / 1e6, 2),
-        "recording_compress": compress,
-        "recording_mb_per_sim_hour": round(size / 1e6 / sim_h, 2) if sim_h else None,
-        "recording_mb_per_sim_hour_compressed": (
-            round(size / 1e6 / sim_h, 2) if sim_h and compress != "none" else None),
-        "decisions_measured": len(total),
-        "decision_latency_ms": {"p50": _pct(total, 0.5), "p95": _pct(total, 0.95)},
-        "decision_latency_excl_engine_ms": {
-            "p50": _pct(excl, 0.5), "p95": _pct(excl, 0.95),
-            "mean": round(statistics.fmean(excl), 2) if excl else None},
-        "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
-    }))
+    print(
+        json.dumps(
+            {
+                "exit_code": code,
+                "simulated_s": round(sim_s["t"], 1),
+                "run_wall_s": round(run_wall, 2),
+                "run_cpu_s": round(run_cpu, 2),
+                "process_cpu_s": round(time.process_time(), 2),
+                "sim_x_realtime": round(sim_s["t"] / run_wall, 1),
+                "sim_x_cpu": round(sim_s["t"] / run_cpu, 1),
+                "split_cpu_s": {
+                    k: round(v, 2) for k, v in sorted(split.cpu.items(), key=lambda kv: -kv[1])
+                },
+                "split_groups_cpu_s": {
+                    group: round(sum(split.cpu.get(k, 0.0) for k in keys), 2)
+                    for group, keys in _GROUPS.items()
+                },
+                "events": buses[0].published if buses else None,
+                "arm_frames": counts["arm_frames"],
+                "arm_renders": split.renders,
+                "recording_mb": round(size / 1e6, 2),
+                "recording_compress": compress,
+                "recording_mb_per_sim_hour": round(size / 1e6 / sim_h, 2) if sim_h else None,
+                "recording_mb_per_sim_hour_compressed": (
+                    round(size / 1e6 / sim_h, 2) if sim_h and compress != "none" else None
+                ),
+                "decisions_measured": len(total),
+                "decision_latency_ms": {"p50": _pct(total, 0.5), "p95": _pct(total, 0.95)},
+                "decision_latency_excl_engine_ms": {
+                    "p50": _pct(excl, 0.5),
+                    "p95": _pct(excl, 0.95),
+                    "mean": round(statistics.fmean(excl), 2) if excl else None,
+                },
+                "peak_rss_mib": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+            }
+        )
+    )
 
 
 def _latencies(marks: list[tuple[str, float]]) -> tuple[list[float], list[float]]:

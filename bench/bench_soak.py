@@ -65,7 +65,9 @@ class Monitor(Component):
                 "wall_s": round(time.perf_counter() - wall0, 1),
             })
             # progress, one JSON line per simulated hour (stderr; the verdict goes to stdout)
-            print(json.dumps({"bench": "soak.hour", **self.samples[-1]}), file=sys.stderr, flush=True)
+            print(
+                json.dumps({"bench": "soak.hour", **self.samples[-1]}), file=sys.stderr, flush=True
+            )
         self.app_box[0].request_stop("soak done")
 
 

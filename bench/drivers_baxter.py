@@ -38,8 +38,8 @@ import json
 import statistics
 from typing import Any
 
-from drivers.ros import protocol
 from drivers.baxter.driver import BaxterConfig, BaxterDriver
+from drivers.ros import protocol
 from emobot.bus import Bus
 from emobot.clock import RealClock
 from emobot.display import render_face

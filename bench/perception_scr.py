@@ -52,7 +52,9 @@ def _stats_ms(samples_s: list[float]) -> dict[str, float]:
     }
 
 
-def run(n_windows: int = 50, repeats: int = 3, *, neurokit: bool = True, seed: int = 0) -> dict[str, Any]:
+def run(
+    n_windows: int = 50, repeats: int = 3, *, neurokit: bool = True, seed: int = 0
+) -> dict[str, Any]:
     """Time the SCR counter; returns the JSON-able result."""
     params = ScrParams()
     windows = _windows(n_windows, seed)

@@ -45,8 +45,12 @@ EMOTIONS: tuple[str, ...] = ("angry", "happy", "neutral")
 AROUSAL: tuple[str, ...] = ("calm", "aroused")
 N_LATENT = len(EMOTIONS) * len(AROUSAL)
 
+_Row = tuple[float, float, float]
+#: A 3×3 confusion matrix: rows the true emotion, columns the reading (order of EMOTIONS).
+Confusion = tuple[_Row, _Row, _Row]
+
 #: The simulator's face-interpreter confusion (plugins.facial_emotion's default; rows true).
-DEFAULT_CONFUSION: tuple[tuple[float, float, float], ...] = (
+DEFAULT_CONFUSION: Confusion = (
     (0.56, 0.06, 0.38),
     (0.03, 0.86, 0.11),
     (0.22, 0.20, 0.58),

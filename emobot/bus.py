@@ -55,11 +55,11 @@ class Subscription(Generic[E]):
         "_items",
         "_refusing",
         "_reported_drops",
-        "joinable",
         "_unfinished",
         "_waiter",
         "delivered",
         "drops",
+        "joinable",
         "maxsize",
         "name",
         "overflow",
@@ -93,7 +93,8 @@ class Subscription(Generic[E]):
         # events queued or being handled (asyncio.Queue's join()/task_done() contract)
         self._unfinished = 0
         self._idle: asyncio.Future[None] | None = None
-        #: set by a consumer that calls ``task_done()`` (the runtime's dispatch): ``Bus.join`` waits on it
+        #: set by a consumer that calls ``task_done()`` (the runtime's dispatch): ``Bus.join``
+        #: waits on it
         self.joinable = False
 
     # -- producer side (called by the bus, on the loop thread)
@@ -343,7 +344,9 @@ class Bus:
             names = ", ".join(s.name for s in refused)
             fresh = [s for s in refused if not s._refusing]
             if not fresh:  # already reported: fail fast, count, no flood of Faults and logs
-                raise QueueFull(f"{event.kind} {event.event_id} refused by full subscription(s) {names}")
+                raise QueueFull(
+                    f"{event.kind} {event.event_id} refused by full subscription(s) {names}"
+                )
             for s in fresh:
                 s._refusing = True
             names_new = ", ".join(s.name for s in fresh)
@@ -363,7 +366,9 @@ class Bus:
                         component="bus",
                     )
                 )
-            raise QueueFull(f"{event.kind} {event.event_id} refused by full subscription(s) {names}")
+            raise QueueFull(
+                f"{event.kind} {event.event_id} refused by full subscription(s) {names}"
+            )
 
     def publish_threadsafe(self, event: Event) -> None:
         """``publish`` from another thread (OpenCV capture, BLE backends, rospy callbacks)."""
@@ -402,7 +407,8 @@ class Bus:
     def stats(self) -> dict[str, dict[str, int]]:
         """Per-subscription queue length, delivered and dropped counts."""
         return {
-            s.name: {"queued": len(s), "delivered": s.delivered, "drops": s.drops} for s in self._subs
+            s.name: {"queued": len(s), "delivered": s.delivered, "drops": s.drops}
+            for s in self._subs
         }
 
     def stats_event(self, *, t_ns: int, source: str = "emobot.bus") -> BusStats:
@@ -436,7 +442,9 @@ async def report_stats(bus: Bus, clock: Clock, interval_s: float) -> None:
         last = state
         event = bus.stats_event(t_ns=clock.now_ns())
         if any(q.new_drops for q in event.queues):
-            _LOGGER.warning("bus.drops", **{q.name: q.new_drops for q in event.queues if q.new_drops})
+            _LOGGER.warning(
+                "bus.drops", **{q.name: q.new_drops for q in event.queues if q.new_drops}
+            )
         own += 1
         with contextlib.suppress(QueueFull):  # already counted and reported by publish
             bus.publish(event)

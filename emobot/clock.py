@@ -108,7 +108,9 @@ class VirtualClock:
 
     def __init__(self, *, start_ns: int = 0, wall_anchor_ns: int | None = None) -> None:
         self._now_ns = start_ns
-        self._wall_anchor_ns = 1_700_000_000_000_000_000 if wall_anchor_ns is None else wall_anchor_ns
+        self._wall_anchor_ns = (
+            1_700_000_000_000_000_000 if wall_anchor_ns is None else wall_anchor_ns
+        )
         self._pending_threads = 0
         self._lock = threading.Lock()
 

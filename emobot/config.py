@@ -71,8 +71,8 @@ class TomlModel(BaseModel):
         if fld is None:
             return value
         allowed = _plain(fld.annotation)
-        if bool in allowed and not isinstance(value, bool) and not allowed & {int, float, str}:
-            if value is not None or type(None) not in allowed:
+        if (bool in allowed and not isinstance(value, bool) and not allowed & {int, float, str}
+                and (value is not None or type(None) not in allowed)):
                 raise ValueError(f"must be true or false, not {value!r:.40}")
         if isinstance(value, bool) and bool not in allowed and allowed & {int, float}:
             raise ValueError(f"must be a number, not {str(value).lower()}")
@@ -217,7 +217,9 @@ def locate_key(text: str, key_path: str) -> int | None:
     lines = text.splitlines()
 
     def header_line(table: list[str]) -> int | None:
-        pat = re.compile(r"^\s*\[\s*" + r"\s*\.\s*".join(map(re.escape, table)) + r"\s*\]\s*(#.*)?$")
+        pat = re.compile(
+            r"^\s*\[\s*" + r"\s*\.\s*".join(map(re.escape, table)) + r"\s*\]\s*(#.*)?$"
+        )
         return next((i for i, ln in enumerate(lines) if pat.match(ln)), None)
 
     whole = header_line(parts)
@@ -264,8 +266,14 @@ def where(file: str, text: str, key_path: str, sources: Mapping[str, str] | None
     return f"{origin + ': ' if origin else ''}{key_path}: "
 
 
-def format_validation_error(err: ValidationError, *, prefix: str = "", file: str = "", text: str = "",
-                            sources: Mapping[str, str] | None = None) -> str:
+def format_validation_error(
+    err: ValidationError,
+    *,
+    prefix: str = "",
+    file: str = "",
+    text: str = "",
+    sources: Mapping[str, str] | None = None,
+) -> str:
     """One line per problem: ``file:line: key.path: message (got value)``.
 
     A key set by an environment variable or a command-line option (``sources``) names that
@@ -359,8 +367,12 @@ def parse(text: str, *, file: str = "<config>", environ: Mapping[str, str] | Non
     try:
         settings = Settings.model_validate(raw)
     except ValidationError as err:
-        raise ConfigError(format_validation_error(err, file=file, text=text, sources=sources)) from None
-    return LoadedConfig(settings=settings, path=path, raw=raw, text=text, file=file, sources=sources)
+        raise ConfigError(
+            format_validation_error(err, file=file, text=text, sources=sources)
+        ) from None
+    return LoadedConfig(
+        settings=settings, path=path, raw=raw, text=text, file=file, sources=sources
+    )
 
 
 def from_mapping(raw: Mapping[str, Any], *, file: str = "<config>") -> LoadedConfig:

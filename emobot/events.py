@@ -26,8 +26,8 @@ from pydantic import (
     TypeAdapter,
     ValidationInfo,
     field_validator,
-    model_validator,
     model_serializer,
+    model_validator,
 )
 
 FaceLabel: TypeAlias = Literal["angry", "happy", "neutral"]
@@ -217,7 +217,9 @@ class Frame(Event):
             raise ValueError('image must be {"png_b64": "<base64 PNG>"} or null')
         b64 = value["png_b64"]
         if not isinstance(b64, str) or len(b64) > _MAX_IMAGE_B64:
-            raise ValueError(f"image.png_b64 must be a base64 string of at most {_MAX_IMAGE_B64} chars")
+            raise ValueError(
+                f"image.png_b64 must be a base64 string of at most {_MAX_IMAGE_B64} chars"
+            )
         try:
             png = base64.b64decode(b64, validate=True)
         except (binascii.Error, ValueError) as err:

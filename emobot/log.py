@@ -26,7 +26,9 @@ def configure(fmt: Literal["auto", "console", "json"] | str = "auto", level: str
     if fmt == "auto":
         fmt = "console" if sys.stderr.isatty() else "json"
     renderer: structlog.types.Processor = (
-        structlog.processors.JSONRenderer() if fmt == "json" else structlog.dev.ConsoleRenderer(colors=False)
+        structlog.processors.JSONRenderer()
+        if fmt == "json"
+        else structlog.dev.ConsoleRenderer(colors=False)
     )
     structlog.configure(
         processors=[
@@ -41,7 +43,9 @@ def configure(fmt: Literal["auto", "console", "json"] | str = "auto", level: str
         logger_factory=structlog.PrintLoggerFactory(file=sys.stderr),
         cache_logger_on_first_use=False,
     )
-    logging.basicConfig(level=lvl, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s", force=True)
+    logging.basicConfig(
+        level=lvl, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s", force=True
+    )
     # third-party chatter that says nothing to a user (fontTools logs every PDF font subset)
     for name in _QUIET:
         logging.getLogger(name).setLevel(max(lvl, logging.WARNING))

@@ -38,7 +38,7 @@ from importlib.metadata import entry_points
 from typing import Any, ClassVar, Generic, Literal, Protocol, TypeVar
 
 import structlog
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import ValidationError
 from structlog.typing import FilteringBoundLogger
 
 from emobot.bus import Bus, Overflow

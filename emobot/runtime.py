@@ -28,12 +28,11 @@ import contextlib
 import dataclasses
 import hashlib
 import os
-import random
 import signal
 import socket
 import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -175,7 +174,11 @@ def model_files(behaviour: dict[str, Any], *, base: Path | None = None) -> list[
             where = f"{prefix}.{key}" if prefix else str(key)
             if isinstance(value, dict):
                 walk(value, where)
-            elif isinstance(value, str) and value and (key in _MODEL_KEYS or str(key).endswith("_model")):
+            elif (
+                isinstance(value, str)
+                and value
+                and (key in _MODEL_KEYS or str(key).endswith("_model"))
+            ):
                 path = Path(value).expanduser()
                 if not path.is_absolute() and base is not None:
                     path = base / path
@@ -245,10 +248,19 @@ class App:
         return (self.settings.seed * 1_000_003 + zlib.crc32(name.encode())) % (2**31)
 
     def _context(self, name: str, source: str) -> Context:
-        return Context(bus=self.bus, clock=self.clock, name=name, source=source, seed=self._seed(name),
-                       run_info={"recording_dir": str(self.settings.recording.dir),
-                                 "raw_frames": self.settings.recording.raw_frames,
-                                 "master_seed": self.settings.seed, **self.run_info})
+        return Context(
+            bus=self.bus,
+            clock=self.clock,
+            name=name,
+            source=source,
+            seed=self._seed(name),
+            run_info={
+                "recording_dir": str(self.settings.recording.dir),
+                "raw_frames": self.settings.recording.raw_frames,
+                "master_seed": self.settings.seed,
+                **self.run_info,
+            },
+        )
 
     def _build(self) -> None:
         for p in self.prepared:
@@ -300,8 +312,10 @@ class App:
                 continue
             base = self._seed(r.name)
             ctx = dataclasses.replace(
-                comp.ctx, seed=zlib.crc32(f"{base}:{event.subject}:{event.session_id}".encode()) % (2**31),
-                _tasks=set())
+                comp.ctx,
+                seed=zlib.crc32(f"{base}:{event.subject}:{event.session_id}".encode()) % (2**31),
+                _tasks=set(),
+            )
             try:
                 fresh = r.prepared.cls(r.prepared.config, ctx)
             except Exception:
@@ -348,7 +362,9 @@ class App:
                 if backoff.limit and attempt >= backoff.limit:
                     self._give_up(r, err, attempt)
                     return
-                self._status(comp.ctx, r.name, "restarting", str(err) or type(err).__name__, attempt)
+                self._status(
+                    comp.ctx, r.name, "restarting", str(err) or type(err).__name__, attempt
+                )
                 await backoff.wait(self.clock)
 
     def _give_up(self, r: _Running, err: BaseException, attempt: int) -> None:
@@ -359,8 +375,15 @@ class App:
                       error=repr(err), then=rt.on_give_up)
         self._status(ctx, r.name, "failed", detail, attempt)
         with contextlib.suppress(Exception):
-            self.bus.publish(ctx.make(Fault, code="component_given_up", message=f"{r.name}: {detail}",
-                                      severity="critical", component=r.name))
+            self.bus.publish(
+                ctx.make(
+                    Fault,
+                    code="component_given_up",
+                    message=f"{r.name}: {detail}",
+                    severity="critical",
+                    component=r.name,
+                )
+            )
         if rt.on_give_up == "stop":
             self.request_stop(f"{r.name} failed")
 
@@ -392,7 +415,11 @@ class App:
     async def _watchdog(self) -> None:
         # systemd tells us its WatchdogSec= through WATCHDOG_USEC; ping at half of it.
         usec = os.environ.get("WATCHDOG_USEC", "")
-        interval = (int(usec) / 2e6) if usec.isdigit() and int(usec) > 0 else self.settings.runtime.watchdog_s / 2
+        interval = (
+            (int(usec) / 2e6)
+            if usec.isdigit() and int(usec) > 0
+            else self.settings.runtime.watchdog_s / 2
+        )
         while True:
             sd_notify("WATCHDOG=1")
             # Wall time on purpose: systemd's watchdog counts real seconds, even in simulations
@@ -433,8 +460,11 @@ class App:
                 for r in self.running:
                     self._start(r)
                 # Only producers end a run: actuators and bridges wait for work forever.
-                driver_tasks = [r.run_task for r in self.running
-                                if r.kind == "driver" and r.component.role == "sensor" and r.run_task]
+                driver_tasks = [
+                    r.run_task
+                    for r in self.running
+                    if r.kind == "driver" and r.component.role == "sensor" and r.run_task
+                ]
                 if settings.runtime.exit_when_drivers_done:
                     self._spawn(self._watch_drivers(driver_tasks), "watch:drivers")
                 if os.environ.get("NOTIFY_SOCKET"):
@@ -443,7 +473,9 @@ class App:
                     self._spawn(report_stats(self.bus, self.clock, settings.runtime.bus_stats_s),
                                 "bus_stats")
                 sd_notify("READY=1")
-                _LOGGER.info("runtime.started", components=[f"{r.kind}:{r.name}" for r in self.running])
+                _LOGGER.info(
+                    "runtime.started", components=[f"{r.kind}:{r.name}" for r in self.running]
+                )
                 await self._stop.wait()
                 await self._shutdown()
         finally:

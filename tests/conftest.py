@@ -1,4 +1,4 @@
-"""Shared test set-up: hardware tests are opt-in, fuzz budgets, structlog is reset around every test.
+"""Shared test set-up: hardware tests are opt-in, fuzz budgets, structlog reset around each test.
 
 Fuzzing convention (issue 12), for every area:
 
@@ -6,9 +6,9 @@ Fuzzing convention (issue 12), for every area:
   and slow; the too-slow health check is off for the same reason). ``fuzz`` is the nightly profile:
   ``pytest --fuzz`` (or ``HYPOTHESIS_PROFILE=fuzz``) loads it, and every ``@given`` test without an
   explicit ``max_examples`` then runs :data:`emobot.testing.fuzz.NIGHTLY_CASES` cases.
-* A fuzz target in the ordinary suite feeds :data:`emobot.testing.fuzz.CI_CASES` (10,000) inputs over
-  the suite: ``@fuzz.ci_settings(share)`` on ``@given(fuzz.batch(strategy))`` tests (ten inputs per
-  example) whose shares add up to 1.
+* A fuzz target in the ordinary suite feeds :data:`emobot.testing.fuzz.CI_CASES` (10,000)
+  inputs over the suite: ``@fuzz.ci_settings(share)`` on ``@given(fuzz.batch(strategy))``
+  tests (ten inputs per example) whose shares add up to 1.
 * Tests marked ``@pytest.mark.fuzz`` are the long nightly runs (``@fuzz.nightly_settings()``,
   :data:`emobot.testing.fuzz.NIGHTLY_CASES` inputs): deselected unless ``--fuzz`` (or ``-m fuzz``).
 """
@@ -38,8 +38,12 @@ os.environ["LSLAPICFG"] = str(loopback_config(tempfile.mkdtemp(prefix="emobot-ls
 def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--hardware", action="store_true", default=False,
                      help="run tests that need a real E4, Baxter or camera")
-    parser.addoption("--fuzz", action="store_true", default=False,
-                     help="run the nightly fuzz tests (marker 'fuzz') with the 'fuzz' hypothesis profile")
+    parser.addoption(
+        "--fuzz",
+        action="store_true",
+        default=False,
+        help="run the nightly fuzz tests (marker 'fuzz') with the 'fuzz' hypothesis profile",
+    )
 
 
 def pytest_configure(config: pytest.Config) -> None:

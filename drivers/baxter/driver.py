@@ -112,7 +112,9 @@ class BaxterConfig(PluginConfig):
     motion_timeout_s: float = Field(default=10.0, gt=0, le=600, description="per waypoint")
     joint_tolerance_rad: float = Field(default=0.02, gt=0, le=0.5)
     command_rate_hz: float = Field(default=50.0, ge=10, le=500)
-    state_stale_s: float = Field(default=1.0, gt=0, le=60, description="older /robot/state is unknown")
+    state_stale_s: float = Field(
+        default=1.0, gt=0, le=60, description="older /robot/state is unknown"
+    )
     gripper_timeout_s: float = Field(default=3.0, gt=0, le=60)
     gripper_open_pct: float = Field(default=100.0, ge=0, le=100)
     gripper_closed_pct: float = Field(default=0.0, ge=0, le=100)

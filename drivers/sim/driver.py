@@ -39,6 +39,7 @@ from typing import Annotated, Any, ClassVar
 import numpy as np
 from pydantic import Field
 
+from drivers.sim.user import SubjectParams, UserModel, jitter
 from emobot.checkers import Position
 from emobot.checkers.levels import choose_move
 from emobot.events import (
@@ -63,8 +64,6 @@ from emobot.events import (
 from emobot.perception.board_render import BoardLook, Occluder, render_board
 from emobot.perception.eda_synth import EdaStream
 from emobot.plugin import Component, Context, PluginConfig
-
-from drivers.sim.user import SubjectParams, UserModel, jitter
 
 START_PIECES = "b" * 12 + "." * 8 + "w" * 12
 #: rendered scenes kept per subject (a static scene's frames come one after another)
@@ -138,8 +137,17 @@ class SimWorld(Component[SimConfig]):
         ShowFace, ArmMove, Abort, GameStarted, GameStatus, SessionEnded,
     )
     emits: ClassVar[tuple[type[Event], ...]] = (
-        SessionControl, EdaSamples, BvpSamples, AccSamples, TempSamples, Frame, ArmStatus, ShownFace,
-        DriverStatus, Fault, Abort,
+        SessionControl,
+        EdaSamples,
+        BvpSamples,
+        AccSamples,
+        TempSamples,
+        Frame,
+        ArmStatus,
+        ShownFace,
+        DriverStatus,
+        Fault,
+        Abort,
     )
     role = "sensor"
     #: the cameras whose frames it emits (checked against the interpreters' ``camera``)
@@ -176,10 +184,16 @@ class SimWorld(Component[SimConfig]):
     def subject_params(self, index: int) -> SubjectParams:
         base = self.cfg.defaults
         if self.cfg.skill_levels:
-            base = base.model_copy(update={"skill_level": self.cfg.skill_levels[index % len(self.cfg.skill_levels)]})
-        params = jitter(base, np.random.default_rng([self.ctx.seed, index, 1]), self.cfg.subject_spread)
+            base = base.model_copy(
+                update={"skill_level": self.cfg.skill_levels[index % len(self.cfg.skill_levels)]}
+            )
+        params = jitter(
+            base, np.random.default_rng([self.ctx.seed, index, 1]), self.cfg.subject_spread
+        )
         if index < len(self.cfg.subject):
-            params = SubjectParams.model_validate({**params.model_dump(), **self.cfg.subject[index]})
+            params = SubjectParams.model_validate(
+                {**params.model_dump(), **self.cfg.subject[index]}
+            )
         return params
 
     def pseudonym(self, index: int) -> str:
@@ -219,8 +233,13 @@ class SimWorld(Component[SimConfig]):
                 async with asyncio.timeout(c.max_session_s):
                     await self._session_over.wait()
             except TimeoutError:
-                self.ctx.emit(Fault, code="sim_session_timeout", severity="warning",
-                              component="sim", message=f"{self.subject}: session exceeded {c.max_session_s}s")
+                self.ctx.emit(
+                    Fault,
+                    code="sim_session_timeout",
+                    severity="warning",
+                    component="sim",
+                    message=f"{self.subject}: session exceeded {c.max_session_s}s",
+                )
                 self.ctx.emit(Abort, reason="simulated session too long", scope="session")
                 await self._session_over.wait()
             for t in [*tasks, *self._owned]:
@@ -328,7 +347,10 @@ class SimWorld(Component[SimConfig]):
 
         image = render_face(cmd.face, cmd.message)
         if self.cfg.keep_face_images:
-            self.face_images = [*self.face_images[-(self.cfg.keep_face_images - 1):], (cmd.face, image)]
+            self.face_images = [
+                *self.face_images[-(self.cfg.keep_face_images - 1) :],
+                (cmd.face, image),
+            ]
         await self.ctx.clock.sleep(self.cfg.display_latency_s)
         self.shown_face = cmd.face
         self.ctx.emit(ShownFace, face=cmd.face, message=cmd.message, cause_id=cmd.event_id)
@@ -544,7 +566,7 @@ class _FastStream:
                               + np.concatenate(self.noise), 3)
             fields = {"values": tuple(values.tolist())}
         elif self.name == "acc":
-            xyz = np.round(np.concatenate(self.noise) + [0.0, 0.0, 1.0], 4).T.tolist()
+            xyz = np.round(np.concatenate(self.noise) + [0.0, 0.0, 1.0], 4).T.tolist()  # noqa: RUF005 - numpy addition
             fields = {"x_g": tuple(xyz[0]), "y_g": tuple(xyz[1]), "z_g": tuple(xyz[2])}
         else:
             fields = {"values_c": tuple(np.round(33.0 + 0.3 * np.sin(dev_t / 600), 3).tolist())}

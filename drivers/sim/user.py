@@ -65,7 +65,9 @@ class SubjectParams(BaseModel):
     annoyance: float = Field(default=0.12, ge=0, le=100)
     expression_hold_s: float = Field(default=6.0, gt=0, le=3600)
     scr_rate_calm: float = Field(default=0.3, ge=0, le=60, description="SCRs per minute at a = 0")
-    scr_rate_aroused: float = Field(default=3.5, ge=0, le=60, description="SCRs per minute at a = 1")
+    scr_rate_aroused: float = Field(
+        default=3.5, ge=0, le=60, description="SCRs per minute at a = 1"
+    )
     scr_amplitude_us: float = Field(default=0.25, gt=0, le=10)
     tonic_us: float = Field(default=2.0, gt=0, le=100)
     think_median_s: float = Field(default=28.0, gt=0, le=3600)
@@ -81,7 +83,9 @@ def jitter(params: SubjectParams, rng: np.random.Generator, spread: float) -> Su
     for key in ("reactivity", "expressiveness", "scr_rate_calm", "scr_rate_aroused",
                 "scr_amplitude_us", "think_median_s", "empathy", "annoyance"):
         data[key] = float(data[key] * math.exp(rng.normal(0.0, spread)))
-    data["baseline_valence"] = float(np.clip(data["baseline_valence"] + rng.normal(0, spread / 3), -1, 1))
+    data["baseline_valence"] = float(
+        np.clip(data["baseline_valence"] + rng.normal(0, spread / 3), -1, 1)
+    )
     data["tonic_us"] = float(data["tonic_us"] * math.exp(rng.normal(0, spread)))
     data["skill_level"] = int(np.clip(data["skill_level"] + rng.integers(-1, 2), 0, 7))
     return SubjectParams.model_validate(data)
@@ -110,15 +114,18 @@ class UserModel:
             return
         target_v = self.p.baseline_valence + self.p.game_weight * math.tanh(self.score / 2)
         self.valence = target_v + (self.valence - target_v) * math.exp(-dt / self.p.valence_tau_s)
-        self.arousal = self.p.baseline_arousal + (self.arousal - self.p.baseline_arousal) * math.exp(
-            -dt / self.p.arousal_tau_s)
+        self.arousal = self.p.baseline_arousal + (
+            self.arousal - self.p.baseline_arousal
+        ) * math.exp(-dt / self.p.arousal_tau_s)
 
     def _kick(self, dv: float = 0.0, da: float = 0.0) -> None:
         r = self.p.reactivity
         self.valence = float(np.clip(self.valence + r * dv, -1.0, 1.0))
         self.arousal = float(np.clip(self.arousal + r * da, 0.0, 1.0))
 
-    def on_material(self, t_s: float, *, captured_by_user: int, lost_by_user: int, score: float) -> None:
+    def on_material(
+        self, t_s: float, *, captured_by_user: int, lost_by_user: int, score: float
+    ) -> None:
         self.advance(t_s)
         self.score = score
         if captured_by_user:
@@ -175,7 +182,9 @@ class UserModel:
 
     def think_time_s(self, n_moves: int) -> float:
         extra = 1.0 + 0.15 * math.log1p(max(0, n_moves - 1))
-        return float(self.p.think_median_s * extra * math.exp(self.rng.normal(0.0, self.p.think_sigma)))
+        return float(
+            self.p.think_median_s * extra * math.exp(self.rng.normal(0.0, self.p.think_sigma))
+        )
 
     def move_rng(self) -> random.Random:
         return random.Random(int(self.rng.integers(2**31)))

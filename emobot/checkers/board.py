@@ -189,7 +189,7 @@ def _extend(
         if opp & mid and empty & land:
             found = True
             ncaps = caps | mid
-            npath = path + (j,)
+            npath = (*path, j)
             # ``stop``: a man reaching the crown row ends the move there (ACF rule).
             if land & stop or not _extend(
                 j, opp ^ mid, empty, table, stop, fbit, ncaps, npath, out

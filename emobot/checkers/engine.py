@@ -148,7 +148,7 @@ def evaluate_black(b: int, w: int, k: int, wt: Weights = DEFAULT_WEIGHTS) -> int
         score -= wt.guard * (wm & _W_GUARD).bit_count() + wt.back * (wm & _W_BACK).bit_count()
     score += wt.centre_man * ((bm & _CENTRE).bit_count() - (wm & _CENTRE).bit_count())
     score += wt.centre_king * (
-        ((bk & (_CENTRE | _NEAR_CENTRE)).bit_count() - (wk & (_CENTRE | _NEAR_CENTRE)).bit_count())
+        (bk & (_CENTRE | _NEAR_CENTRE)).bit_count() - (wk & (_CENTRE | _NEAR_CENTRE)).bit_count()
     )
     score -= wt.edge_king * ((bk & _EDGE).bit_count() - (wk & _EDGE).bit_count())
     empty = bb.FULL ^ (b | w)
@@ -365,7 +365,11 @@ class Engine:
         self._nodes += 1
         if self._nodes >= self._node_limit:
             raise _Stop
-        if self._deadline is not None and not self._nodes & 255 and self.time_fn() >= self._deadline:
+        if (
+            self._deadline is not None
+            and not self._nodes & 255
+            and self.time_fn() >= self._deadline
+        ):
             raise _Stop
 
     def _order(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 from typing import Literal, NamedTuple
 
@@ -59,7 +60,7 @@ def _captured_in_order(raw: bb.RawMove) -> tuple[int, ...]:
     if path is None:
         return ()
     out = []
-    for a, b in zip(path, path[1:], strict=False):
+    for a, b in itertools.pairwise(path):
         # The jumped square is the common diagonal neighbour of two consecutive landings.
         mid = next(
             m for m in bb.NEIGHBOURS[a] if m is not None and b in bb.NEIGHBOURS[m]

@@ -37,7 +37,8 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
-        prog="emobot", description="Emotion-adaptive checkers robot: daemon, tools and research kit."
+        prog="emobot",
+        description="Emotion-adaptive checkers robot: daemon, tools and research kit.",
     )
     parser.add_argument("--log-format", choices=("auto", "console", "json"), default="auto",
                         help="log rendering (auto: console on a terminal, JSON otherwise)")

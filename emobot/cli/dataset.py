@@ -6,9 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from emobot.errors import UserInputError
-
 from emobot.cli._common import input_files, output_file
+from emobot.errors import UserInputError
 
 
 def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]

@@ -48,6 +48,7 @@ def _export(args: argparse.Namespace) -> int:
         else ""
     )
     print(
-        f"{path}: {sidecar['run_id']} seed {sidecar['seed']}, {sidecar['n_steps']} steps{v}; sidecar {path}.json"
+        f"{path}: {sidecar['run_id']} seed {sidecar['seed']}, {sidecar['n_steps']} steps{v}; "
+        f"sidecar {path}.json"
     )
     return 0

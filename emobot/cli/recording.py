@@ -36,7 +36,9 @@ def _export(args: argparse.Namespace) -> int:
         raise UserInputError(f"{out.parent}: no such directory")
     for path in map(Path, args.inputs):
         if path.is_dir():
-            raise UserInputError(f"{path}: is a directory (name the recordings, e.g. {path}/*.jsonl)")
+            raise UserInputError(
+                f"{path}: is a directory (name the recordings, e.g. {path}/*.jsonl)"
+            )
     written, counts = export_recordings(args.inputs, out)
     summary = ", ".join(f"{name} {n}" for name, n in counts.items())
     print(f"{written}: {len(counts)} streams ({summary})")

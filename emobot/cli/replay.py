@@ -1,7 +1,7 @@
 """``emobot replay FILE [--speed X] [--check]``: feed a recording back through the handlers.
 
-The replay driver republishes the recording's *sensor-level* facts (E4 sample packets, camera frames,
-arm and display confirmations, session start/end, operator commands) and the handlers of the
+The replay driver republishes the recording's *sensor-level* facts (E4 sample packets, camera
+frames, arm and display confirmations, session start/end, operator commands) and the handlers of the
 recorded configuration run again. Handlers that need camera pixels the recording does not hold
 (frames are stored without pixels unless raw-frame recording was on) are not re-run: their
 recorded outputs are republished instead. ``--check`` compares every re-derived ``StepStarted``,
@@ -17,16 +17,16 @@ import sys
 from pathlib import Path
 from typing import Any, Literal
 
-from emobot.clock import Clock, run
 from emobot.cli._common import non_negative_float
+from emobot.clock import Clock, run
 from emobot.config import from_mapping
 from emobot.errors import ConfigError
 from emobot.events import Event, Frame, RobotAction, StepStarted, Transition
 from emobot.recording.reader import read_recording
 
 SENSOR_KINDS = (
-    "eda_samples", "bvp_samples", "acc_samples", "temp_samples", "frame", "arm_status", "shown_face",
-    "driver_status", "session_control", "abort",
+    "eda_samples", "bvp_samples", "acc_samples", "temp_samples", "frame", "arm_status",
+    "shown_face", "driver_status", "session_control", "abort",
 )  # fmt: skip
 CHECKED = (StepStarted, RobotAction, Transition)
 IGNORED_FIELDS = {"event_id", "cause_id"}
@@ -37,8 +37,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("file", type=Path)
     p.add_argument("--speed", type=non_negative_float, default=0.0,
                    help="0: as fast as possible on the virtual clock (default); N: N x real time")
-    p.add_argument("--check", action="store_true",
-                   help="verify that the decisions come out identical (exit 1 on the first difference)")
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="verify that the decisions come out identical (exit 1 on the first difference)",
+    )
     p.add_argument("--console", metavar="[HOST:]PORT",
                    help="show the replayed session on the operator console (use with --speed)")
     p.set_defaults(func=_run)
@@ -147,11 +150,16 @@ def _run(args: argparse.Namespace) -> int:
             return 1
         got = derived[i]
         if type(got) is not type(want):
-            print(f"{args.file}:{lineno}: recorded {want.kind}, replay produced {got.kind}", file=sys.stderr)
+            print(
+                f"{args.file}:{lineno}: recorded {want.kind}, replay produced {got.kind}",
+                file=sys.stderr,
+            )
             return 1
         d = _diff(want, got)
         if d != "identical":
-            print(f"{args.file}:{lineno}: {want.kind} {want.event_id} differs: {d}", file=sys.stderr)
+            print(
+                f"{args.file}:{lineno}: {want.kind} {want.event_id} differs: {d}", file=sys.stderr
+            )
             return 1
     if len(derived) > len(expected):
         extra = derived[len(expected)]

@@ -27,7 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     )
     p.add_argument("--truth-seed", type=int, default=1000, help="seed of the ground-truth runs")
     p.add_argument(
-        "--sim-config", metavar="FILE", help="simulator config of the ground truth (default: config.toml)"
+        "--sim-config",
+        metavar="FILE",
+        help="simulator config of the ground truth (default: config.toml)",
     )
     p.add_argument("--algos", help="with --ope: comma-separated algorithms (default all)")
     p.set_defaults(func=_run)
@@ -45,7 +47,8 @@ def _run(args: argparse.Namespace) -> int:
     print("Table II — V̂(s0) per algorithm across the grid (folds averaged)\n")
     print(report.to_markdown(summary["table2"], report._T2))
     print(
-        f"Table III — best configuration per algorithm (ground truth {summary['ground_truth_mean']:.2f})\n"
+        "Table III — best configuration per algorithm (ground truth "
+        f"{summary['ground_truth_mean']:.2f})\n"
     )
     print(report.to_markdown(summary["table3"], report._T3))
     if summary["diverged_runs"]:

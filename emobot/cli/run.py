@@ -67,8 +67,16 @@ class Progress(Component[PluginConfig]):
     overflow = "drop_oldest"
     queue_size = 100_000
 
-    def __init__(self, ctx: Context, *, quiet: bool, bars: bool = False, subjects: int | None = None,
-                 games: int | None = None, budget_s: float | None = None) -> None:
+    def __init__(
+        self,
+        ctx: Context,
+        *,
+        quiet: bool,
+        bars: bool = False,
+        subjects: int | None = None,
+        games: int | None = None,
+        budget_s: float | None = None,
+    ) -> None:
         super().__init__(Component.Config(), ctx)
         self.quiet = quiet
         self.use_bars = bars and not quiet
@@ -116,7 +124,9 @@ class Progress(Component[PluginConfig]):
     def _close_bar(self, s: str) -> None:
         if self._bar is not None:
             self._bar.total = self._bar.n  # a session may end before its time budget
-            self._bar.set_postfix_str(f"games {self._games_text(s)}, {sum(r.subject == s for r in self.rows)} steps")
+            self._bar.set_postfix_str(
+                f"games {self._games_text(s)}, {sum(r.subject == s for r in self.rows)} steps"
+            )
             self._bar.close()
             self._bar = None
 
@@ -136,8 +146,11 @@ class Progress(Component[PluginConfig]):
                     self._advance(s, t)
                     self._close_bar(s)
                 else:
-                    self._say(f"[{t / 6e10:7.1f} min] session {s} ended ({why}): "
-                              f"{self._games_text(s)} games, {n} steps, {self.durations_s[s] / 60:.1f} min")
+                    self._say(
+                        f"[{t / 6e10:7.1f} min] session {s} ended ({why}): "
+                        f"{self._games_text(s)} games, {n} steps, "
+                        f"{self.durations_s[s] / 60:.1f} min"
+                    )
             case GameStatus(over=True, game_id=g, result=res, t_ns=t, ply=ply):
                 s = self.current or ""
                 self.games_over[s] = self.games_over.get(s, 0) + 1
@@ -167,7 +180,9 @@ def _run(args: argparse.Namespace) -> int:
         overrides["policy.policy"] = args.policy
     if args.policy_model:
         overrides["policy.model"] = str(args.policy_model)
-        overrides.setdefault("policy.policy", "onnx" if args.policy_model.suffix == ".onnx" else "table")
+        overrides.setdefault(
+            "policy.policy", "onnx" if args.policy_model.suffix == ".onnx" else "table"
+        )
     if args.console:
         host, port = parse_console_address(args.console)
         overrides["console.host"], overrides["console.port"] = host, port
@@ -208,7 +223,11 @@ def _run(args: argparse.Namespace) -> int:
         _write_marker(Path(out), marker)
     holder: dict[str, Progress] = {}
     session = loaded.settings.session or {}
-    bars = sys.stderr.isatty() and not getattr(args, "verbose", False) and args.log_level in (None, "warning", "error", "critical")
+    bars = (
+        sys.stderr.isatty()
+        and not getattr(args, "verbose", False)
+        and args.log_level in (None, "warning", "error", "critical")
+    )
 
     def progress(ctx: Context) -> Progress:
         holder["p"] = Progress(
@@ -261,7 +280,7 @@ MARKER = "run.json"
 
 
 def _run_marker(loaded: Any) -> dict[str, Any]:
-    """What decides the simulated recordings: the config (minus output paths) and the model bytes."""
+    """What decides the simulated recordings: the config (minus output paths), the model bytes."""
     pol = loaded.settings.policy or {}
     model = pol.get("model")
     sha = None

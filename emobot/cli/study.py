@@ -34,13 +34,19 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--steps", type=positive_int, default=10_000, help="gradient steps per run (default 10000)"
     )
-    p.add_argument("--eval-every", type=positive_int, default=200, help="evaluation interval (default 200)")
+    p.add_argument(
+        "--eval-every", type=positive_int, default=200, help="evaluation interval (default 200)"
+    )
     p.add_argument("--gamma", type=positive_float, default=0.99, help="discount (default 0.99)")
-    p.add_argument("--folds", type=positive_int, default=3, help="StratifiedGroupKFold splits (default 3)")
+    p.add_argument(
+        "--folds", type=positive_int, default=3, help="StratifiedGroupKFold splits (default 3)"
+    )
     p.add_argument(
         "--seed", type=int, default=0, help="study seed: folds and per-run seeds (default 0)"
     )
-    p.add_argument("--workers", type=positive_int, default=1, help="worker processes, one torch thread each")
+    p.add_argument(
+        "--workers", type=positive_int, default=1, help="worker processes, one torch thread each"
+    )
     p.add_argument(
         "--seeds",
         type=int,
@@ -128,6 +134,7 @@ def _run(args: argparse.Namespace) -> int:
         address=args.address,
     )
     print(
-        f"{args.output}: {len(plan.members)} runs ({len(plan.done)} already done, {len(plan.todo)} run now)"
+        f"{args.output}: {len(plan.members)} runs ({len(plan.done)} already done, "
+        f"{len(plan.todo)} run now)"
     )
     return 0

@@ -383,7 +383,9 @@ def _read_recording(path: Path) -> tuple[list[Transition], dict[str, float]]:
 OPERATOR_FLAGS = ("operator_accept", "operator_override", "operator_veto")
 
 
-def drop_flagged(ds: TransitionsDataset, flags: Sequence[str] = OPERATOR_FLAGS) -> TransitionsDataset:
+def drop_flagged(
+    ds: TransitionsDataset, flags: Sequence[str] = OPERATOR_FLAGS
+) -> TransitionsDataset:
     """The dataset without the steps carrying any of ``flags`` (e.g. the operator's choices).
 
     Dropping a step from the middle of a game breaks its chain (``next_state`` of the step
@@ -412,7 +414,7 @@ def drop_flagged(ds: TransitionsDataset, flags: Sequence[str] = OPERATOR_FLAGS) 
                 keep += segment
                 next_id += 1
     idx = np.asarray(sorted(keep), dtype=np.int64)
-    out = ds._take(idx)  # noqa: SLF001 - same module's helper
+    out = ds._take(idx)  # the same module's helper
     return TransitionsDataset(
         **{name: getattr(out, name) for name in _ARRAY_FIELDS if name != "episode"},
         episode=episode[idx], flags=out.flags, durations_s=out.durations_s, sources=out.sources,
@@ -631,7 +633,7 @@ def d3rlpy_episodes(ds: TransitionsDataset) -> list[Any]:
 
 
 def replay_buffer(episodes: Sequence[Any]) -> Any:
-    """A d3rlpy ``ReplayBuffer`` over ``episodes`` with ``action_size=9`` and explicit signatures."""
+    """A d3rlpy ``ReplayBuffer`` over ``episodes``: ``action_size=9``, explicit signatures."""
     from emobot.learning._d3rlpy import import_d3rlpy
 
     d3rlpy = import_d3rlpy()

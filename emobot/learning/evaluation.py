@@ -25,9 +25,9 @@ import json
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -55,7 +55,9 @@ class TruthEstimate:
                 "n_games": self.n_games}
 
 
-def bootstrap_mean(x: np.ndarray, *, n_boot: int = 1000, level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+def bootstrap_mean(
+    x: np.ndarray, *, n_boot: int = 1000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
     rng = np.random.default_rng(seed)
     means = np.array([x[rng.integers(0, len(x), len(x))].mean() for _ in range(n_boot)])
     lo, hi = (1 - level) / 2 * 100, (1 + level) / 2 * 100
@@ -68,8 +70,26 @@ def simulate_policy(
 ) -> TruthEstimate:
     """The true value of an exported policy: a seeded simulated study run with it."""
     out = workdir / f"truth-{model.stem}-seed{seed}"
-    cmd = [sys.executable, "-m", "emobot.cli", "--log-level", "warning", "run", "--policy", "onnx", "--policy-model", str(model),
-           "--subjects", str(subjects), "--seed", str(seed), "--out", str(out), "--overwrite", "-q"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "emobot.cli",
+        "--log-level",
+        "warning",
+        "run",
+        "--policy",
+        "onnx",
+        "--policy-model",
+        str(model),
+        "--subjects",
+        str(subjects),
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+        "--overwrite",
+        "-q",
+    ]
     if config is not None:
         cmd[6:6] = ["--config", str(config)]
     proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
@@ -139,8 +159,12 @@ def evaluate_study(
         gamma = float(sidecar["gamma"])
         fold = folds[int(sidecar["fold"])]
         test = data.subset(fold.test_subjects)
-        episodes = ope.episodes_from_dataset(test, exclude_flags=("operator_override", "operator_accept"))
-        res = ope.evaluate(episodes, ope.greedy_matrix(greedy), gamma, n_boot=n_boot, seed=truth_seed)
+        episodes = ope.episodes_from_dataset(
+            test, exclude_flags=("operator_override", "operator_accept")
+        )
+        res = ope.evaluate(
+            episodes, ope.greedy_matrix(greedy), gamma, n_boot=n_boot, seed=truth_seed
+        )
         row: dict[str, Any] = {
             "algorithm": sidecar["algorithm_short"],
             "config": sidecar["config_id"],
@@ -204,7 +228,9 @@ def _ci(e: dict[str, float]) -> str:
 
 def table4_rows(summary: dict[str, Any]) -> list[dict[str, str]]:
     """Table IV as text cells (one row per algorithm)."""
-    best = max((r["true_value"]["value"] for r in summary["rows"] if "true_value" in r), default=None)
+    best = max(
+        (r["true_value"]["value"] for r in summary["rows"] if "true_value" in r), default=None
+    )
     out = []
     for r in summary["rows"]:
         row = {
@@ -232,7 +258,8 @@ def write_table4(summary: dict[str, Any], out_dir: str | Path) -> list[Path]:
     caption = (
         "Table IV — the chosen greedy policy of each algorithm: the paper's V̂(s0), off-policy "
         "estimates on the held-out games (95% bootstrap CIs; ESS of the importance weights / "
-        "games)" + (", and its true value in the simulator" if summary.get("truth_subjects") else "")
+        "games)"
+        + (", and its true value in the simulator" if summary.get("truth_subjects") else "")
         + "."
     )
     md = [caption, "", "| " + " | ".join(cols) + " |", "|" + "|".join(":---" for _ in cols) + "|"]
@@ -278,7 +305,12 @@ def _figure(summary: dict[str, Any], out: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6.0, 4.5), constrained_layout=True)
     truth = np.array([r["true_value"]["value"] for r in rows])
-    markers = {"v_hat": ("o", "V̂(s0)"), "fqe": ("s", "FQE"), "pdwis": ("^", "PDWIS"), "wdr": ("D", "WDR")}
+    markers = {
+        "v_hat": ("o", "V̂(s0)"),
+        "fqe": ("s", "FQE"),
+        "pdwis": ("^", "PDWIS"),
+        "wdr": ("D", "WDR"),
+    }
     for key, (m, label) in markers.items():
         if key == "v_hat":
             y = np.array([r["v_hat"] for r in rows])
@@ -289,7 +321,9 @@ def _figure(summary: dict[str, Any], out: Path) -> list[Path]:
                             [r[key]["ci_high"] - r[key]["value"] for r in rows]])
             ax.errorbar(truth, y, yerr=err, fmt=m, label=label, capsize=3, zorder=3)
     for r, t in zip(rows, truth, strict=True):
-        ax.annotate(r["algorithm"], (t, r["v_hat"]), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax.annotate(
+            r["algorithm"], (t, r["v_hat"]), textcoords="offset points", xytext=(4, 4), fontsize=8
+        )
     lo = min(ax.get_xlim()[0], ax.get_ylim()[0])
     hi = max(ax.get_xlim()[1], ax.get_ylim()[1])
     ax.plot([lo, hi], [lo, hi], color="grey", lw=0.8, ls="--", label="estimate = truth")

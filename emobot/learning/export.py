@@ -120,7 +120,8 @@ def export_policy(
         scale = max(1.0, abs(rec["best"]["v_hat"]))
         if abs(v - rec["best"]["v_hat"]) > tolerance * scale:
             raise UserInputError(
-                f"retraining {rec['run_id']} (seed {rec['seed']}, {n_steps} steps) gave V̂ {v:.6g}, the study "
+                f"retraining {rec['run_id']} (seed {rec['seed']}, {n_steps} steps) gave V̂ "
+                f"{v:.6g}, the study "
                 f"recorded {rec['best']['v_hat']:.6g}: different software versions or hardware?"
             )
     out_path = Path(out)

@@ -64,7 +64,9 @@ class LoggedEpisodes:
         return LoggedEpisodes(*(getattr(self, f)[idx] for f in _FIELDS))
 
     @classmethod
-    def from_lists(cls, episodes: Sequence[Sequence[tuple[int, int, float, int, bool, float]]]) -> LoggedEpisodes:
+    def from_lists(
+        cls, episodes: Sequence[Sequence[tuple[int, int, float, int, bool, float]]]
+    ) -> LoggedEpisodes:
         """From ``[(s, a, r, s', terminal, μ(a|s)), ...]`` per episode."""
         if not episodes or any(len(e) == 0 for e in episodes):
             raise ValueError("OPE needs at least one non-empty episode")
@@ -73,7 +75,9 @@ class LoggedEpisodes:
         for i, ep in enumerate(episodes):
             for k, (s, a, r, s2, term, mu) in enumerate(ep):
                 if not 0 < mu <= 1:
-                    raise ValueError(f"episode {i} step {k}: behaviour probability {mu} not in (0, 1]")
+                    raise ValueError(
+                        f"episode {i} step {k}: behaviour probability {mu} not in (0, 1]"
+                    )
                 arr["states"][i, k], arr["actions"][i, k], arr["rewards"][i, k] = s, a, r
                 arr["next_states"][i, k], arr["terminals"][i, k] = s2, float(term)
                 arr["behaviour"][i, k], arr["mask"][i, k] = mu, 1.0
@@ -88,7 +92,9 @@ def greedy_matrix(actions: Sequence[int]) -> np.ndarray:
     """The 18×9 one-hot matrix of a deterministic policy ``state -> action``."""
     a = np.asarray(actions, dtype=np.int64)
     if a.shape != (N_STATES,) or a.min() < 0 or a.max() >= N_ACTIONS:
-        raise ValueError(f"a greedy policy names one action in 0..{N_ACTIONS - 1} for each of {N_STATES} states")
+        raise ValueError(
+            f"a greedy policy names one action in 0..{N_ACTIONS - 1} for each of {N_STATES} states"
+        )
     pi = np.zeros((N_STATES, N_ACTIONS))
     pi[np.arange(N_STATES), a] = 1.0
     return pi
@@ -101,7 +107,9 @@ def importance_weights(ep: LoggedEpisodes, pi: np.ndarray) -> np.ndarray:
     return np.cumprod(ratio, axis=1)
 
 
-def fqe(ep: LoggedEpisodes, pi: np.ndarray, gamma: float, *, iters: int = 1000, tol: float = 1e-10) -> np.ndarray:
+def fqe(
+    ep: LoggedEpisodes, pi: np.ndarray, gamma: float, *, iters: int = 1000, tol: float = 1e-10
+) -> np.ndarray:
     """Tabular fitted Q evaluation: the 18×9 Q-table of ``pi`` on the logged transitions."""
     m = ep.mask > 0
     sa = ep.states[m] * N_ACTIONS + ep.actions[m]
@@ -199,13 +207,17 @@ def evaluate(
     boots = np.array([point(ep.take(rng.integers(0, ep.n, ep.n))) for _ in range(n_boot)])
     lo, hi = (1 - level) / 2 * 100, (1 + level) / 2 * 100
     est = [
-        Estimate(values[k], float(np.percentile(boots[:, k], lo)), float(np.percentile(boots[:, k], hi)))
+        Estimate(
+            values[k], float(np.percentile(boots[:, k], lo)), float(np.percentile(boots[:, k], hi))
+        )
         for k in range(3)
     ]
     return OpeResult(est[0], est[1], est[2], ess(ep, pi), ep.n)
 
 
-def episodes_from_dataset(ds: TransitionsDataset, *, exclude_flags: Sequence[str] = ()) -> LoggedEpisodes:
+def episodes_from_dataset(
+    ds: TransitionsDataset, *, exclude_flags: Sequence[str] = ()
+) -> LoggedEpisodes:
     """:class:`LoggedEpisodes` of a transitions dataset, one per game.
 
     A step flagged with any of ``exclude_flags`` (e.g. ``operator_override``) ends its episode

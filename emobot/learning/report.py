@@ -30,9 +30,9 @@ import io
 import json
 import math
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -394,7 +394,9 @@ def _save(fig: Any, path: Path) -> list[Path]:
     for ext in FIGURE_FORMATS:
         p = path.with_suffix("." + ext)
         # fixed metadata: the same figure gives the same bytes
-        meta = {"png": {"Software": None}, "pdf": {"CreationDate": None}, "svg": {"Date": None}}[ext]
+        meta = {"png": {"Software": None}, "pdf": {"CreationDate": None}, "svg": {"Date": None}}[
+            ext
+        ]
         fig.savefig(p, dpi=150, metadata=meta)
         paths.append(p)
     plt.close(fig)
@@ -422,7 +424,8 @@ def write_report(study_dir: str | Path, out_dir: str | Path | None = None) -> di
     scores, diverged = config_scores(runs, n_folds)
     if not scores:
         raise UserInputError(
-            f"{store.root}: no configuration has all {n_folds} folds finished yet ({len(runs)} runs)"
+            f"{store.root}: no configuration has all {n_folds} folds finished yet ({len(runs)} "
+            "runs)"
         )
     out = Path(out_dir) if out_dir is not None else store.root / "report"
     out.mkdir(parents=True, exist_ok=True)

@@ -41,13 +41,16 @@ def peak_delay_s(tau_rise_s: float = 0.75, tau_decay_s: float = 2.0) -> float:
         ValueError: the time constants are not positive or ``tau_decay_s <= tau_rise_s``.
     """
     _check_taus(tau_rise_s, tau_decay_s)
-    return tau_rise_s * tau_decay_s / (tau_decay_s - tau_rise_s) * math.log(tau_decay_s / tau_rise_s)
+    return (
+        tau_rise_s * tau_decay_s / (tau_decay_s - tau_rise_s) * math.log(tau_decay_s / tau_rise_s)
+    )
 
 
 def _check_taus(tau_rise_s: float, tau_decay_s: float) -> None:
     if tau_rise_s <= 0 or tau_decay_s <= tau_rise_s:
         raise ValueError(
-            f"need 0 < tau_rise_s < tau_decay_s, got tau_rise_s={tau_rise_s}, tau_decay_s={tau_decay_s}"
+            f"need 0 < tau_rise_s < tau_decay_s, got tau_rise_s={tau_rise_s}, "
+            f"tau_decay_s={tau_decay_s}"
         )
 
 

@@ -68,31 +68,55 @@ class ScrParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    sampling_rate_hz: float = Field(default=4.0, gt=0, le=1000, description="nominal EDA rate (E4: 4 Hz)")
+    sampling_rate_hz: float = Field(
+        default=4.0, gt=0, le=1000, description="nominal EDA rate (E4: 4 Hz)"
+    )
     amplitude_min_us: float = Field(
         default=0.05, gt=0, le=10, description="absolute onset-to-peak amplitude threshold, µS"
     )
     lowpass_hz: float = Field(default=1.0, gt=0, le=500, description="FIR low-pass cutoff, Hz")
-    filter_taps: int = Field(default=9, ge=1, le=255, description="odd FIR length; 1 disables the filter")
-    hysteresis_us: float = Field(
-        default=0.01, gt=0, le=10, description="rise/fall needed to start a rise or confirm a peak, µS"
+    filter_taps: int = Field(
+        default=9, ge=1, le=255, description="odd FIR length; 1 disables the filter"
     )
-    confirm_s: float = Field(default=2.0, gt=0, le=60, description="a plateau this long confirms a peak")
-    min_rise_s: float = Field(default=0.5, ge=0, le=60, description="shortest accepted onset-to-peak time")
-    max_rise_s: float = Field(default=5.0, gt=0, le=60, description="longest onset look-back before a peak")
-    refractory_s: float = Field(default=1.0, ge=0, le=60, description="minimum time between two peaks")
-    max_fill_s: float = Field(default=1.0, ge=0, le=3600, description="longest NaN run forward-filled")
-    max_gap_s: float = Field(default=1.0, gt=0, le=3600, description="timestamp jump that breaks the signal")
+    hysteresis_us: float = Field(
+        default=0.01,
+        gt=0,
+        le=10,
+        description="rise/fall needed to start a rise or confirm a peak, µS",
+    )
+    confirm_s: float = Field(
+        default=2.0, gt=0, le=60, description="a plateau this long confirms a peak"
+    )
+    min_rise_s: float = Field(
+        default=0.5, ge=0, le=60, description="shortest accepted onset-to-peak time"
+    )
+    max_rise_s: float = Field(
+        default=5.0, gt=0, le=60, description="longest onset look-back before a peak"
+    )
+    refractory_s: float = Field(
+        default=1.0, ge=0, le=60, description="minimum time between two peaks"
+    )
+    max_fill_s: float = Field(
+        default=1.0, ge=0, le=3600, description="longest NaN run forward-filled"
+    )
+    max_gap_s: float = Field(
+        default=1.0, gt=0, le=3600, description="timestamp jump that breaks the signal"
+    )
     off_wrist_us: float = Field(
         default=0.02, ge=0, le=100, description="values at or below this mean no skin contact, µS"
     )
     flat_tolerance_us: float = Field(
-        default=0.0005, ge=0, le=10, description="a window whose valid range is below this is flat, µS"
+        default=0.0005,
+        ge=0,
+        le=10,
+        description="a window whose valid range is below this is flat, µS",
     )
     min_coverage: float = Field(
         default=0.8, gt=0, le=1, description="fraction of expected samples a window needs to be ok"
     )
-    min_window_s: float = Field(default=4.0, gt=0, le=3600, description="shorter batch windows are 'short'")
+    min_window_s: float = Field(
+        default=4.0, gt=0, le=3600, description="shorter batch windows are 'short'"
+    )
 
     @model_validator(mode="after")
     def _check(self) -> ScrParams:
@@ -110,7 +134,9 @@ class ScrParams(BaseModel):
                 f"({1 / self.sampling_rate_hz} s): every sample would be a gap"
             )
         if self.min_rise_s > self.max_rise_s:
-            raise ValueError(f"min_rise_s ({self.min_rise_s}) exceeds max_rise_s ({self.max_rise_s})")
+            raise ValueError(
+                f"min_rise_s ({self.min_rise_s}) exceeds max_rise_s ({self.max_rise_s})"
+            )
         return self
 
     @property
@@ -167,7 +193,9 @@ def lowpass_taps(params: ScrParams) -> tuple[float, ...]:
         return (1.0,)
     from scipy.signal import firwin  # imported lazily: only needed once per parameter set
 
-    taps = firwin(params.filter_taps, params.lowpass_hz, fs=params.sampling_rate_hz, window="hamming")
+    taps = firwin(
+        params.filter_taps, params.lowpass_hz, fs=params.sampling_rate_hz, window="hamming"
+    )
     taps = taps / taps.sum()
     return tuple(float(c) for c in taps)
 
@@ -556,7 +584,11 @@ class ScrCounter:
     """
 
     def __init__(
-        self, params: ScrParams | None = None, *, window_s: float = 10.0, stale_timeout_s: float = 5.0
+        self,
+        params: ScrParams | None = None,
+        *,
+        window_s: float = 10.0,
+        stale_timeout_s: float = 5.0,
     ) -> None:
         if window_s <= 0:
             raise ValueError(f"window_s must be positive, got {window_s}")

@@ -9,4 +9,11 @@ per line, file mode 0600. Readers report a torn or corrupt line with its number 
 from emobot.recording.reader import LineProblem, Recording, read_recording
 from emobot.recording.writer import SCHEMA, SCHEMA_VERSION, RecordingWriter
 
-__all__ = ["SCHEMA", "SCHEMA_VERSION", "LineProblem", "Recording", "RecordingWriter", "read_recording"]
+__all__ = [
+    "SCHEMA",
+    "SCHEMA_VERSION",
+    "LineProblem",
+    "Recording",
+    "RecordingWriter",
+    "read_recording",
+]

@@ -14,19 +14,20 @@ flush, and on ``flush()``/``close()``. Sync-flushing after every line, as the pl
 costs about 6x the plain writer's time (measured on a simulated session: 124k lines, 20 MB), and
 ``GzipFile`` adds Python overhead per call; a flush every 64 KiB costs about 1.3x the plain
 writer in isolation and compresses 20 MB to 2.4 MB (level 1); in the whole simulated session
-(``bench/bench_sim.py --compress gzip|none``) the difference in CPU time is within the noise. After a crash, at most the lines written since
-the last flush are lost; the gzip trailer is missing, which :func:`open_read` accepts (the
-standard :mod:`gzip` reader raises ``EOFError`` there and loses its buffered tail, hence the
-small reader here). A torn last piece comes back as a line without ``\\n``, like a torn plain
-line, so the recording reader reports it the same way.
+(``bench/bench_sim.py --compress gzip|none``) the difference in CPU time is within the noise.
+After a crash, at most the lines written since the last flush are lost; the gzip trailer is
+missing, which :func:`open_read` accepts (the standard :mod:`gzip` reader raises ``EOFError``
+there and loses its buffered tail, hence the small reader here). A torn last piece comes back
+as a line without ``\\n``, like a torn plain line, so the recording reader reports it the same
+way.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections import deque
 import zlib
+from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any, Literal

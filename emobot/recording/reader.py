@@ -75,11 +75,12 @@ def _read_line(f: IO[bytes], limit: int, *, skip: bool = True) -> tuple[bytes, b
         raw = f.readline(limit + 1)
     except TypeError:  # the gzip line reader takes no limit (its lines are whole already)
         raw = f.readline()
-    if len(raw) <= limit or raw.endswith(b"\n") and len(raw) == limit + 1:
+    if len(raw) <= limit or (raw.endswith(b"\n") and len(raw) == limit + 1):
         return raw, False
     if raw.endswith(b"\n"):
         return b"", True
-    while skip and raw and not raw.endswith(b"\n"):  # discard the rest of it, a bounded chunk at a time
+    # discard the rest of it, a bounded chunk at a time
+    while skip and raw and not raw.endswith(b"\n"):
         raw = f.readline(1 << 20)
     return b"", True
 
@@ -132,10 +133,18 @@ class Recording:
                 except ValidationError as err:
                     first = err.errors()[0]
                     if first["type"].startswith("json_") or first["type"] == "recursion_loop":
-                        what = "torn last line (incomplete write)" if torn else f"not JSON: {first['msg']}"
+                        what = (
+                            "torn last line (incomplete write)"
+                            if torn
+                            else f"not JSON: {first['msg']}"
+                        )
                     else:
                         loc = ".".join(str(p) for p in first["loc"])
-                        what = "torn last line (incomplete write)" if torn else f"corrupt event: {loc}: {first['msg']}"
+                        what = (
+                            "torn last line (incomplete write)"
+                            if torn
+                            else f"corrupt event: {loc}: {first['msg']}"
+                        )
                     self._problem(lineno, what)
                     continue
                 except ValueError as err:  # not JSON at all
@@ -146,7 +155,8 @@ class Recording:
                     self._problem(
                         lineno,
                         f"{event.kind} t_ns={t} is outside the session "
-                        f"(header mono_anchor_ns={anchor}, at most {self.span_ns // 10**9} s later)",
+                        f"(header mono_anchor_ns={anchor}, at most {self.span_ns // 10**9} s "
+                        "later)",
                     )
                     continue
                 stream = (event.kind, event.source)
@@ -202,7 +212,9 @@ def read_recording(path: str | Path, *, max_span_s: float | None = None) -> Reco
     except OSError as err:
         raise RecordingError(f"{p}: cannot read: {err.strerror or err}") from None
     if too_long:
-        raise RecordingError(f"{p}:1: not an emobot recording (first line over {MAX_HEADER_BYTES} bytes)")
+        raise RecordingError(
+            f"{p}:1: not an emobot recording (first line over {MAX_HEADER_BYTES} bytes)"
+        )
     try:
         header = wirejson.loads(first, max_bytes=MAX_HEADER_BYTES, max_depth=64,
                                 allow_nonfinite=True, what="header")
@@ -213,7 +225,8 @@ def read_recording(path: str | Path, *, max_span_s: float | None = None) -> Reco
     version = header.get("schema_version")
     if version != SCHEMA_VERSION or isinstance(version, bool):
         raise RecordingError(
-            f"{p}:1: recording schema version {version!r}, this emobot reads version {SCHEMA_VERSION}"
+            f"{p}:1: recording schema version {version!r}, this emobot reads version "
+            f"{SCHEMA_VERSION}"
         )
     for key, typ in _HEADER_TYPES.items():
         value = header.get(key)
@@ -224,6 +237,7 @@ def read_recording(path: str | Path, *, max_span_s: float | None = None) -> Reco
                 dict: "a table", str: "a string", int: "an integer"}
             name = names.get(typ, str(typ))
             raise RecordingError(
-                f"{p}:1: header field {key!r} must be {name}, got {type(value).__name__} {value!r:.60}"
+                f"{p}:1: header field {key!r} must be {name}, got {type(value).__name__} "
+                f"{value!r:.60}"
             )
     return Recording(path=p, header=header, max_span_s=max_span_s)

@@ -55,8 +55,9 @@ class Recorder:
         self.want_csv = transitions_csv
         self.header_extra = dict(header_extra or {})
         self.suffix = recio.suffix(compress)
-        self.subscription: Subscription[Event] = bus.subscribe(Event, maxsize=1_000_000, overflow="never",
-                                                        name="recorder")
+        self.subscription: Subscription[Event] = bus.subscribe(
+            Event, maxsize=1_000_000, overflow="never", name="recorder"
+        )
         self._session: RecordingWriter | None = None
         self._daemon: RecordingWriter | None = None
         self._csv: TransitionsCsv | None = None
@@ -92,7 +93,11 @@ class Recorder:
         return writer
 
     def write(self, event: Event) -> None:
-        if isinstance(event, SessionControl) and event.action == "set_subject" and self._session is None:
+        if (
+            isinstance(event, SessionControl)
+            and event.action == "set_subject"
+            and self._session is None
+        ):
             # The command that starts a session belongs to that session's file (replay needs
             # it); hold it until the session starts.
             self._pending.append(event)
@@ -140,7 +145,9 @@ class Recorder:
     def _close_session(self) -> None:
         if self._session is not None:
             self._session.close()
-            _LOGGER.info("recording.closed", file=str(self._session.path), lines=self._session.lines)
+            _LOGGER.info(
+                "recording.closed", file=str(self._session.path), lines=self._session.lines
+            )
             self._session = None
             self._session_started = None
 
@@ -161,7 +168,7 @@ class Recorder:
                 raise
 
     def close(self, reason: str = "shutdown") -> None:
-        """Write what is queued, end a session left open (``reason``), flush and fsync (idempotent)."""
+        """Write what is queued, end a session left open (``reason``), flush, fsync (idempotent)."""
         if self._closed:
             return
         self._closed = True
@@ -175,9 +182,17 @@ class Recorder:
         self._pending = []
         started = self._session_started
         if self._session is not None and started is not None:
-            self._write_to(self._session, SessionEnded(
-                t_ns=self.clock.now_ns(), source="emobot.recording", event_id="emobot.recording#end",
-                subject=started.subject, session_id=started.session_id, reason=reason))
+            self._write_to(
+                self._session,
+                SessionEnded(
+                    t_ns=self.clock.now_ns(),
+                    source="emobot.recording",
+                    event_id="emobot.recording#end",
+                    subject=started.subject,
+                    session_id=started.session_id,
+                    reason=reason,
+                ),
+            )
             _LOGGER.info("recording.session_cut", file=str(self._session.path), reason=reason)
         self._close_session()
         if self._daemon is not None:

@@ -86,7 +86,9 @@ class ReplayDriver(Component[ReplayConfig]):
             elif cfg.speed == 0:
                 delay_ns = 0
             else:
-                delay_ns = round((event.t_ns - first_t) / cfg.speed) - (clock.now_ns() - start_clock)
+                delay_ns = round((event.t_ns - first_t) / cfg.speed) - (
+                    clock.now_ns() - start_clock
+                )
             if delay_ns > 0:
                 await clock.sleep(delay_ns / 1e9)
             # The handlers catch up with what was recorded before this event, no further.
@@ -127,13 +129,20 @@ def resolve_models(header: dict[str, Any], recording: str | os.PathLike[str]) ->
     """
     models = header.get("models") or []
     if not isinstance(models, list):
-        raise UserInputError(f"{recording}: header 'models' must be a list, got {type(models).__name__}")
+        raise UserInputError(
+            f"{recording}: header 'models' must be a list, got {type(models).__name__}"
+        )
     here = Path(recording).resolve().parent
     out: dict[str, str] = {}
     problems: list[str] = []
     for i, m in enumerate(models):
-        if not (isinstance(m, dict) and all(isinstance(m.get(k), str) for k in ("key", "path", "sha256"))):
-            raise UserInputError(f"{recording}: header models[{i}] needs string key, path and sha256")
+        if not (
+            isinstance(m, dict)
+            and all(isinstance(m.get(k), str) for k in ("key", "path", "sha256"))
+        ):
+            raise UserInputError(
+                f"{recording}: header models[{i}] needs string key, path and sha256"
+            )
         name = Path(m["path"]).name
         candidates = [here / name, model_dir() / name]
         if isinstance(m.get("resolved"), str):

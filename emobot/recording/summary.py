@@ -38,12 +38,16 @@ def read_transitions_csv(path: str | Path) -> list[Row]:
         reader = csv.reader(f)
         header = next(reader, None)
         if header is None or tuple(header[: len(COLUMNS)]) != COLUMNS:
-            raise UserInputError(f"{p}:1: not a transitions file (expected columns {','.join(COLUMNS)})")
+            raise UserInputError(
+                f"{p}:1: not a transitions file (expected columns {','.join(COLUMNS)})"
+            )
         for lineno, rec in enumerate(reader, start=2):
             if not rec:
                 continue
             if len(rec) != len(COLUMNS):
-                raise UserInputError(f"{p}:{lineno}: expected {len(COLUMNS)} columns, got {len(rec)}")
+                raise UserInputError(
+                    f"{p}:{lineno}: expected {len(COLUMNS)} columns, got {len(rec)}"
+                )
             d = dict(zip(COLUMNS, rec, strict=True))
             try:
                 rows.append(Row(d["subject"], int(d["episode"]), int(d["step"]), int(d["state"]),
@@ -62,7 +66,9 @@ def _mean_sd(xs: list[float]) -> tuple[float, float]:
     return (m, sd)
 
 
-def summarize(rows: Iterable[Row], durations_s: Mapping[str, float] | None = None) -> dict[str, object]:
+def summarize(
+    rows: Iterable[Row], durations_s: Mapping[str, float] | None = None
+) -> dict[str, object]:
     """Steps per subject, coverage of the 18x9 table, reward signs, session minutes."""
     rows = list(rows)
     per_subject: Counter[str] = Counter(r.subject for r in rows)
@@ -107,7 +113,10 @@ def format_summary(s: Mapping[str, object]) -> str:
         f"steps per subject: {s['steps_per_subject_mean']} ± {s['steps_per_subject_sd']}",
     ]
     if "session_minutes_mean" in s:
-        lines.append(f"session duration: {s['session_minutes_mean']} ± {s['session_minutes_sd']} min (simulated)")
+        lines.append(
+            f"session duration: {s['session_minutes_mean']} ± {s['session_minutes_sd']} min "
+            "(simulated)"
+        )
     lines += [
         f"state-action coverage: {s['state_action_coverage_pct']}% of 162 pairs "
         f"({s['states_visited']}/18 states visited)",

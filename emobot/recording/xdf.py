@@ -220,7 +220,9 @@ def read_marker_events(path: str | Path) -> list[Event]:
         if name != lsl.MARKER_STREAM:
             continue
         found = True
-        for i, (sample, ts) in enumerate(zip(stream["time_series"], stream["time_stamps"], strict=False)):
+        for i, (sample, ts) in enumerate(
+            zip(stream["time_series"], stream["time_stamps"], strict=False)
+        ):
             event = lsl.decode_marker(sample[0]) if sample else None
             if event is not None:
                 events.append((float(ts), i, event))

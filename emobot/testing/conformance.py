@@ -47,7 +47,9 @@ async def check_component(
     dumped = config.model_dump(mode="json")
     again = cls.Config.model_validate(json.loads(json.dumps(dumped)))
     if again != config:
-        raise ConformanceError(f"{cls.__name__}.Config does not round-trip: {config!r} != {again!r}")
+        raise ConformanceError(
+            f"{cls.__name__}.Config does not round-trip: {config!r} != {again!r}"
+        )
 
     ctx = ctx or make_context(cls.__name__.lower(), bus=Bus())
     probe = EventProbe(ctx.bus)
@@ -72,7 +74,9 @@ async def check_component(
         async with asyncio.timeout(stop_timeout_s):
             await asyncio.gather(run_task, return_exceptions=True)
     except TimeoutError:
-        raise ConformanceError(f"{cls.__name__}.run() ignored cancellation for {stop_timeout_s}s") from None
+        raise ConformanceError(
+            f"{cls.__name__}.run() ignored cancellation for {stop_timeout_s}s"
+        ) from None
     if not run_task.cancelled() and not run_task.done():
         raise ConformanceError(f"{cls.__name__}.run() still running after cancel")
     try:

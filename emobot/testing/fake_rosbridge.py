@@ -61,11 +61,11 @@ them.
 
 from __future__ import annotations
 
-import functools
 import asyncio
 import base64
 import binascii
 import contextlib
+import functools
 import http
 import itertools
 import json

@@ -1,1 +1,1 @@
-"""plugins.console: the operator console, a browser page served by the daemon (``handler.Console``)."""
+"""plugins.console: the operator console, a browser page served by the daemon (handler.Console)."""

@@ -208,7 +208,9 @@ class Console(Component[ConsoleConfig]):
     def _refuse(self) -> Any:
         from aiohttp import web
 
-        return web.Response(status=401, text="emobot console: the console token is required (?token=...)\n")
+        return web.Response(
+            status=401, text="emobot console: the console token is required (?token=...)\n"
+        )
 
     async def _page(self, request: Any) -> Any:
         from aiohttp import web
@@ -230,7 +232,9 @@ class Console(Component[ConsoleConfig]):
         if name not in _STATIC:
             raise web.HTTPNotFound()
         text = resources.files("plugins.console").joinpath(f"static/{name}").read_text()
-        ctype = {"js": "application/javascript", "css": "text/css"}.get(name.rsplit(".", 1)[-1], "text/html")
+        ctype = {"js": "application/javascript", "css": "text/css"}.get(
+            name.rsplit(".", 1)[-1], "text/html"
+        )
         return web.Response(text=text, content_type=ctype)
 
     async def _api_state(self, request: Any) -> Any:
@@ -262,7 +266,11 @@ class Console(Component[ConsoleConfig]):
         finally:
             sender.cancel()
             self.clients.remove(client)
-            if role == "control" and self.clients and not any(c.role == "control" for c in self.clients):
+            if (
+                role == "control"
+                and self.clients
+                and not any(c.role == "control" for c in self.clients)
+            ):
                 nxt = self.clients[0]
                 nxt.role = "control"
                 nxt.queue.put_nowait([{"type": "role", "role": "control"}])
@@ -307,8 +315,10 @@ class Console(Component[ConsoleConfig]):
         if action == "start":
             subject = str(msg.get("subject", ""))
             if not PSEUDONYM.match(subject):
-                raise ValueError("a pseudonym is a letter then up to 31 letters, digits, '-' or '_' "
-                                 "(never a real name)")
+                raise ValueError(
+                    "a pseudonym is a letter then up to 31 letters, digits, '-' or '_' "
+                    "(never a real name)"
+                )
             if (self.state.sections["session"] or {}).get("ended", "") is None:
                 raise ValueError("a session is running: end it first")
             emit(SessionControl, action="set_subject", subject=subject)
@@ -318,8 +328,11 @@ class Console(Component[ConsoleConfig]):
             return ""
         if action in ("end_game", "end_session", "abort"):
             scope = "game" if action == "end_game" else "session"
-            reason = {"end_game": "operator ended the game", "end_session": "operator ended the session",
-                      "abort": "operator abort"}[action]
+            reason = {
+                "end_game": "operator ended the game",
+                "end_session": "operator ended the session",
+                "abort": "operator abort",
+            }[action]
             emit(Abort, scope=scope, reason=reason)
             return reason
         if action == "wizard":

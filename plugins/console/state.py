@@ -43,7 +43,7 @@ MAX_FAULTS = 100
 def _pieces_of(fen: str) -> str | None:
     try:
         return parse_fen(fen).pieces()
-    except Exception:  # noqa: BLE001 - a position the console cannot draw is shown as unknown
+    except Exception:  # a position the console cannot draw is shown as unknown
         return None
 
 

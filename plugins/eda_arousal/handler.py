@@ -33,11 +33,15 @@ class EdaArousalConfig(PluginConfig, ScrParams):
     """``[interpreters.eda_arousal]``: the SCR method's constants plus the windowing."""
 
     window_s: float = Field(default=10.0, gt=0, le=3600, description="length of one arousal window")
-    min_peaks: int = Field(default=1, ge=1, le=1000, description="SCRs per window that mean 'present'")
+    min_peaks: int = Field(
+        default=1, ge=1, le=1000, description="SCRs per window that mean 'present'"
+    )
     stale_timeout_s: float = Field(
         default=5.0, gt=0, le=3600, description="no sample for this long (clock time): stream stale"
     )
-    poll_interval_s: float = Field(default=1.0, gt=0, le=3600, description="how often staleness is checked")
+    poll_interval_s: float = Field(
+        default=1.0, gt=0, le=3600, description="how often staleness is checked"
+    )
     restart_after_s: float = Field(
         default=3600.0, gt=0, le=7 * 86400,
         description="silence after which the stream restarts (no windows are closed across it)",
@@ -78,7 +82,9 @@ class EdaArousal(Component[EdaArousalConfig]):
 
     def _new_counter(self) -> ScrCounter:
         cfg = self.cfg
-        return ScrCounter(cfg.scr_params(), window_s=cfg.window_s, stale_timeout_s=cfg.stale_timeout_s)
+        return ScrCounter(
+            cfg.scr_params(), window_s=cfg.window_s, stale_timeout_s=cfg.stale_timeout_s
+        )
 
     async def run(self) -> None:
         """Check for a stale stream every ``poll_interval_s`` of clock time."""

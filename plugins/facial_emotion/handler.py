@@ -40,9 +40,8 @@ deliberately imperfect stand-in that a lab should replace with its own measured 
 
 from __future__ import annotations
 
-import zlib
-
 import asyncio
+import zlib
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 

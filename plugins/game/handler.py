@@ -14,8 +14,9 @@ and the current level, and talks to the rest of the system only through events:
   no ``GameStatus``; the next one carries it). Then, if it is the robot's
   turn, the move at the current level is chosen within its budget (off the loop through
   ``ctx.clock.run_blocking``) and sent as ``ArmMove``. On a virtual clock only the node
-  budget bounds the search (a wall-time limit would make simulations irreproducible). A move still pending from a failed
-  arm run is sent again unchanged (the position has not changed, so neither has the move).
+  budget bounds the search (a wall-time limit would make simulations irreproducible). A move
+  still pending from a failed arm run is sent again unchanged (the position has not changed,
+  so neither has the move).
 * ``ArmStatus`` for the whole plan (``step_index == -1``) of the pending move: ``ok`` with
   ``phase == "done"`` applies the move and emits ``GameStatus``; ``ok=False`` emits
   ``Fault(code="arm_failed")`` and keeps the move pending. With ``confirm_arm_moves = false``

@@ -1,1 +1,1 @@
-"""plugins.lsl_outlet: emobot's streams as Lab Streaming Layer outlets (see ``handler.LslOutlets``)."""
+"""plugins.lsl_outlet: emobot's streams as Lab Streaming Layer outlets (handler.LslOutlets)."""

@@ -62,7 +62,9 @@ class LslConfig(PluginConfig):
         default="emobot",
         min_length=1,
         max_length=200,
-        description="prefix of every outlet's source_id: lets LabRecorder re-find a restarted daemon",
+        description=(
+            "prefix of every outlet's source_id: lets LabRecorder re-find a restarted daemon"
+        ),
     )
     max_buffered_s: int = Field(
         default=360, gt=0, le=3600, description="seconds liblsl keeps for a slow consumer"

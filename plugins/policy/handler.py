@@ -29,6 +29,7 @@ from typing import Any, ClassVar
 from pydantic import Field, model_validator
 
 from emobot import spaces
+from emobot.errors import PluginError
 from emobot.events import (
     ActionProposed,
     Event,
@@ -39,7 +40,6 @@ from emobot.events import (
     ShowFace,
     StepStarted,
 )
-from emobot.errors import PluginError
 from emobot.plugin import Component, Context, PluginConfig, load
 
 DEFAULT_MESSAGES = {
@@ -87,7 +87,12 @@ class PolicyHandler(Component[PolicyHandlerConfig]):
 
     Config: ClassVar[type[PluginConfig]] = PolicyHandlerConfig
     consumes: ClassVar[tuple[type[Event], ...]] = (StepStarted,)
-    emits: ClassVar[tuple[type[Event], ...]] = (RobotAction, ActionProposed, ShowFace, SetDifficulty)
+    emits: ClassVar[tuple[type[Event], ...]] = (
+        RobotAction,
+        ActionProposed,
+        ShowFace,
+        SetDifficulty,
+    )
 
     def __init__(self, config: PolicyHandlerConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
@@ -114,7 +119,9 @@ class PolicyHandler(Component[PolicyHandlerConfig]):
                 if fut is not None and not fut.done():
                     fut.set_result(event)
 
-    async def _ask_operator(self, step: StepStarted, action: int, prob: float) -> OperatorDecision | None:
+    async def _ask_operator(
+        self, step: StepStarted, action: int, prob: float
+    ) -> OperatorDecision | None:
         loop = asyncio.get_running_loop()
         key = (step.subject, step.game_id, step.step)
         fut: asyncio.Future[OperatorDecision | None] = loop.create_future()
@@ -148,10 +155,18 @@ class PolicyHandler(Component[PolicyHandlerConfig]):
             decision = await self._ask_operator(event, action, prob)
             if decision is not None and decision.decision == "accept":
                 chooser = "operator_accept"
-            elif decision is not None and decision.decision == "override" and decision.action is not None:
+            elif (
+                decision is not None
+                and decision.decision == "override"
+                and decision.action is not None
+            ):
                 action, prob, chooser = decision.action, 1.0, "operator_override"
             elif decision is not None and decision.decision == "veto":
-                action, prob, chooser = spaces.action_index("neutral", "constant"), 1.0, "operator_veto"
+                action, prob, chooser = (
+                    spaces.action_index("neutral", "constant"),
+                    1.0,
+                    "operator_veto",
+                )
         fd, da = spaces.action_components(action)
         act = self.ctx.emit(RobotAction, subject=event.subject, game_id=event.game_id,
                             step=event.step, state=event.state, action=action, fd=fd, da=da,

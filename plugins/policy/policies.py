@@ -117,14 +117,22 @@ class OnnxPolicy(_Greedy):
             raise UserInputError(f"{path}: not a loadable ONNX model: {err}") from None
         inp = sess.get_inputs()[0]
         if inp.shape[-1] not in (spaces.OBS_SIZE, "8"):
-            raise UserInputError(f"{path}: input must have {spaces.OBS_SIZE} features, got {inp.shape}")
+            raise UserInputError(
+                f"{path}: input must have {spaces.OBS_SIZE} features, got {inp.shape}"
+            )
         names = [o.name for o in sess.get_outputs()]
         # The network is a pure function of 18 possible inputs: evaluate it once.
-        outputs = dict(zip(names, sess.run(None, {inp.name: spaces.all_observations()}), strict=True))
+        outputs = dict(
+            zip(names, sess.run(None, {inp.name: spaces.all_observations()}), strict=True)
+        )
         q = outputs.get("q", outputs[names[0]])
         if "action" in outputs:
             actions = np.asarray(outputs["action"]).reshape(-1).astype(np.int64)
-            if actions.shape != (spaces.N_STATES,) or actions.min() < 0 or actions.max() >= spaces.N_ACTIONS:
+            if (
+                actions.shape != (spaces.N_STATES,)
+                or actions.min() < 0
+                or actions.max() >= spaces.N_ACTIONS
+            ):
                 raise UserInputError(f"{path}: output 'action' must hold one action 0..8 per state")
             self.actions = actions
         return np.asarray(q, dtype=np.float64).reshape(spaces.N_STATES, -1)

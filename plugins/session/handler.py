@@ -63,9 +63,7 @@ class BeliefConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    confusion: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] = (
-        belief.DEFAULT_CONFUSION  # type: ignore[assignment]
-    )
+    confusion: belief.Confusion = belief.DEFAULT_CONFUSION
     emotion_stay: float = Field(default=0.7, ge=0, le=1)
     arousal_stay: float = Field(default=0.8, ge=0, le=1)
     scr_rate_calm_per_min: float = Field(default=0.3, ge=0, le=60, allow_inf_nan=False)
@@ -203,7 +201,9 @@ class SessionMachine(Component[SessionConfig]):
         if self.subject is not None:
             self._end_session("replaced")
         self.subject = subject
-        stamp = datetime.fromtimestamp(self.ctx.clock.wall_ns() / 1e9, tz=UTC).strftime("%Y%m%dT%H%M%S")
+        stamp = datetime.fromtimestamp(self.ctx.clock.wall_ns() / 1e9, tz=UTC).strftime(
+            "%Y%m%dT%H%M%S"
+        )
         self.session_id = f"{stamp}"
         self.games_played = 0
         self.session_started_s = self.ctx.clock.now_s()
@@ -236,7 +236,9 @@ class SessionMachine(Component[SessionConfig]):
         if self.cfg.first_move == "random":
             user_first = bool(self._rng.random() < 0.5)
         else:
-            user_first = {"user": True, "robot": False, "alternate": n % 2 == 0}[self.cfg.first_move]
+            user_first = {"user": True, "robot": False, "alternate": n % 2 == 0}[
+                self.cfg.first_move
+            ]
         user_color: Literal["black", "white"] = "black" if user_first else "white"
         self.game = _GameState(self.next_game_id, user_color)
         self.next_game_id += 1
@@ -293,7 +295,9 @@ class SessionMachine(Component[SessionConfig]):
                 present = False
                 n = 0
         pa = "present" if present else "absent"
-        self.current_belief = self._update_belief(self.eda_flag not in ("eda_stale", "eda_no_signal"))
+        self.current_belief = self._update_belief(
+            self.eda_flag not in ("eda_stale", "eda_no_signal")
+        )
         self.window = _Window()
         return spaces.state_index(gs, fe, pa), gs, fe, pa, n, flags
 
@@ -304,12 +308,23 @@ class SessionMachine(Component[SessionConfig]):
             return
         assert self.subject is not None
         self.ctx.emit(
-            Transition, subject=self.subject, game_id=g.game_id, step=prev.index,
-            state=prev.state, action=prev.action.action, reward=spaces.reward(gs, fe, n),
-            next_state=state, terminal=terminal, behaviour_prob=prev.action.behaviour_prob,
-            level=prev.started.level, game_score=spaces.game_score(gs), fe_score=spaces.fe_score(fe),
-            n_scr=n, flags=tuple(sorted(set(prev.started.flags) | set(flags) | _chooser(prev.action))),
-            belief=prev.started.belief, next_belief=self.current_belief,
+            Transition,
+            subject=self.subject,
+            game_id=g.game_id,
+            step=prev.index,
+            state=prev.state,
+            action=prev.action.action,
+            reward=spaces.reward(gs, fe, n),
+            next_state=state,
+            terminal=terminal,
+            behaviour_prob=prev.action.behaviour_prob,
+            level=prev.started.level,
+            game_score=spaces.game_score(gs),
+            fe_score=spaces.fe_score(fe),
+            n_scr=n,
+            flags=tuple(sorted(set(prev.started.flags) | set(flags) | _chooser(prev.action))),
+            belief=prev.started.belief,
+            next_belief=self.current_belief,
             cause_id=prev.action.event_id,
         )
 
@@ -343,7 +358,9 @@ class SessionMachine(Component[SessionConfig]):
         if not self.cfg.carry_level:
             self.level = self.cfg.start_level
         budget = self.cfg.session_budget_s
-        out_of_time = budget is not None and self.ctx.clock.now_s() - self.session_started_s >= budget
+        out_of_time = (
+            budget is not None and self.ctx.clock.now_s() - self.session_started_s >= budget
+        )
         if self.games_played >= self.cfg.games_per_session or out_of_time:
             self._end_session("completed")
         else:

@@ -11,7 +11,9 @@ from emobot.checkers import Game, Position
 draughts = pytest.importorskip("draughts")
 
 
-def _key(origin: int, dest: int, caps: list[int] | tuple[int, ...]) -> tuple[int, int, frozenset[int]]:
+def _key(
+    origin: int, dest: int, caps: list[int] | tuple[int, ...]
+) -> tuple[int, int, frozenset[int]]:
     # Compare by effect: pydraughts lists both routes of a king loop that takes the same
     # pieces; we list that move once (see emobot.checkers.board.captures).
     return (origin, dest, frozenset(caps))

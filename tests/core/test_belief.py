@@ -1,4 +1,4 @@
-"""The affect belief filter: exact forward filtering, honest evidence, better than the mode label."""
+"""The affect belief filter: exact forward filtering, honest evidence, beats the mode label."""
 
 from __future__ import annotations
 

@@ -81,9 +81,9 @@ def test_bus_stats_are_published_periodically_with_new_drops() -> None:
 
     got = run_virtual(main)
     assert [s.t_ns for s in got] == [10_000_000_000, 20_000_000_000]
-    slow = [q for q in got[0].queues if q.name == "slow"][0]
+    slow = next(q for q in got[0].queues if q.name == "slow")
     assert (slow.queued, slow.drops, slow.new_drops, slow.maxsize) == (3, 7, 7, 3)
-    assert [q for q in got[1].queues if q.name == "slow"][0].new_drops == 0
+    assert next(q for q in got[1].queues if q.name == "slow").new_drops == 0
     assert from_json(to_json(got[0])) == got[0]  # recordable
 
 
@@ -92,7 +92,11 @@ def test_bus_stats_reach_the_recording_of_a_run_and_idle_periods_are_skipped(tmp
     from emobot.recording import read_recording
     from emobot.runtime import App
 
-    cfg = parse(f"[recording]\ndir = '{tmp_path}'\n[runtime]\nbus_stats_s = 1.0\nexit_when_drivers_done = false\n", environ={})
+    cfg = parse(
+        f"[recording]\ndir = '{tmp_path}'\n[runtime]\nbus_stats_s = 1.0\nexit_when_drivers_done "
+        "= false\n",
+        environ={},
+    )
 
     async def main(clock: Clock) -> int:
         app = App(cfg, clock)
@@ -101,8 +105,10 @@ def test_bus_stats_reach_the_recording_of_a_run_and_idle_periods_are_skipped(tmp
             await clock.sleep(3.5)
             app.request_stop("test")
 
-        asyncio.create_task(stop_later())
-        return await app.run()
+        stopper = asyncio.create_task(stop_later())
+        code = await app.run()
+        await stopper
+        return code
 
     assert run_virtual(main) == 0
     files = sorted(tmp_path.glob("*.jsonl"))

@@ -75,8 +75,14 @@ def cases(j: dict[str, str]) -> list[tuple[str, list[str]]]:
         ("study", ["study", SAMPLE, "-o", j["root"] + "/s", "--gamma", "1.5"]),
         ("study", ["study", SAMPLE, "-o", j["root"] + "/s", "--grid", j["grid.json"]]),
         ("study", ["study", SAMPLE, "-o", j["root"] + "/s", "--algos", "NOPE"]),
-        ("policy export", ["policy", "export", j["dir"], "--algo", "DQN", "-o", "/nonexistent/p.onnx"]),
-        ("policy export", ["policy", "export", SAMPLE, "--algo", "DQN", "-o", j["root"] + "/p.onnx"]),
+        (
+            "policy export",
+            ["policy", "export", j["dir"], "--algo", "DQN", "-o", "/nonexistent/p.onnx"],
+        ),
+        (
+            "policy export",
+            ["policy", "export", SAMPLE, "--algo", "DQN", "-o", j["root"] + "/p.onnx"],
+        ),
         ("checkers perft", ["checkers", "perft", "--depth", "-1"]),
         ("checkers perft", ["checkers", "perft", "--depth", "2", "--fen", "B:W99:B1"]),
         ("checkers perft", ["checkers", "perft", "--depth", "x"]),

@@ -23,7 +23,16 @@ def test_lab_config_file_is_valid():
     cfg = load(REPO / "config.lab.toml", environ={})
     assert cfg.settings.clock.mode == "real"
     names = {p.spec.name for p in prepare(cfg)}
-    assert {"e4", "baxter", "head_camera", "arm_camera", "mqtt", "session", "policy", "game"} <= names
+    assert {
+        "e4",
+        "baxter",
+        "head_camera",
+        "arm_camera",
+        "mqtt",
+        "session",
+        "policy",
+        "game",
+    } <= names
 
 
 def test_env_overrides_parse_toml_values():
@@ -60,7 +69,7 @@ def test_unknown_key_is_refused(tmp_path):
 def test_toml_syntax_error_names_the_file(tmp_path):
     f = tmp_path / "broken.toml"
     f.write_text("[clock\nmode = 1\n")
-    with pytest.raises(ConfigError, match="broken.toml: invalid TOML"):
+    with pytest.raises(ConfigError, match=r"broken\.toml: invalid TOML"):
         load(f, environ={})
 
 
@@ -80,7 +89,8 @@ def test_unknown_plugin_and_bad_plugin_config_are_reported_before_start(tmp_path
 
     register("emobot.drivers", "fake_port", Fake)
     try:
-        text = "[drivers.nope]\nx = 1\n\n[drivers.fake_port]\nport = 'abc'\n\n[drivers.off]\nenabled = false\n"
+        text = ("[drivers.nope]\nx = 1\n\n[drivers.fake_port]\nport = 'abc'\n\n"
+                "[drivers.off]\nenabled = false\n")
         cfg = parse(text, file="lab.toml", environ={})
         with pytest.raises(PluginError) as err:
             prepare(cfg)

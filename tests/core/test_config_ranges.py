@@ -64,7 +64,7 @@ CHECKED_BY_A_VALIDATOR = {
 
 
 def _exempt(where: str) -> bool:
-    return any(where == e or where.startswith(e + ".") or where.startswith(e + "[")
+    return any(where == e or where.startswith((e + ".", e + "["))
                for e in CHECKED_BY_A_VALIDATOR)
 
 

@@ -101,7 +101,9 @@ def test_replay_republishes_the_same_events_in_the_same_order(tmp_path):
     async def main(clock):
         bus = Bus()
         probe = EventProbe(bus)
-        driver = ReplayDriver(ReplayConfig(path=str(p)), make_context("replay", bus=bus, clock=clock))
+        driver = ReplayDriver(
+            ReplayConfig(path=str(p)), make_context("replay", bus=bus, clock=clock)
+        )
         await driver.run()
         return probe.events, clock.now_ns()
 

@@ -1,4 +1,4 @@
-"""The recordings' file layer: plain and gzip JSONL, read back line by line, also after a SIGKILL."""
+"""The recordings' file layer: plain and gzip JSONL, read back line by line, even after SIGKILL."""
 
 from __future__ import annotations
 
@@ -47,7 +47,10 @@ def test_never_clobbers(tmp_path: Path) -> None:
 
 def test_recording_writer_and_reader_on_gzip(tmp_path: Path) -> None:
     path = tmp_path / "S01.jsonl.gz"
-    events = [Fault(event_id=f"e{i}", t_ns=i, source="test", code="x", message=f"fault {i}") for i in range(50)]
+    events = [
+        Fault(event_id=f"e{i}", t_ns=i, source="test", code="x", message=f"fault {i}")
+        for i in range(50)
+    ]
     with RecordingWriter(path, {"subject": "S01"}) as w:
         for e in events:
             w.write(e)

@@ -91,7 +91,10 @@ def test_overlong_line_is_skipped_without_reading_it_whole(tmp_path: Path, monke
     append(p, b"x" * 5000 + b"\n", to_json(eda(1)).encode() + b"\n", b"y" * 3000)
     rec = read_recording(p)
     assert [e.event_id for e in rec] == ["e#0", "e#1"]
-    assert [(q.line, "longer than 1000" in q.message) for q in rec.problems] == [(3, True), (5, True)]
+    assert [(q.line, "longer than 1000" in q.message) for q in rec.problems] == [
+        (3, True),
+        (5, True),
+    ]
 
 
 def test_dev_zero_and_directories_are_clear_errors(tmp_path: Path) -> None:

@@ -114,7 +114,9 @@ def test_a_policy_run_replays_from_another_directory_finding_the_model_by_hash(t
     assert proc.returncode == 0, proc.stderr[-2000:]
     header = read_recording(next(out.glob("S01-*.jsonl"))).header
     (model,) = header["models"]
-    assert model["key"] == "policy.model" and model["path"] == "q.json" and len(model["sha256"]) == 64
+    assert (
+        model["key"] == "policy.model" and model["path"] == "q.json" and len(model["sha256"]) == 64
+    )
     # move the recordings and the model away from where they were made: found next to the file
     moved = tmp_path / "elsewhere"
     shutil.copytree(out, moved)
@@ -125,7 +127,11 @@ def test_a_policy_run_replays_from_another_directory_finding_the_model_by_hash(t
     (moved / "q.json").unlink()
     proc = emobot("replay", str(next(moved.glob("S01-*.jsonl"))), "--check", cwd=tmp_path)
     assert proc.returncode == 2
-    assert "q.json" in proc.stderr and model["sha256"] in proc.stderr and "Traceback" not in proc.stderr
+    assert (
+        "q.json" in proc.stderr
+        and model["sha256"] in proc.stderr
+        and "Traceback" not in proc.stderr
+    )
 
 
 def test_a_run_stopped_by_sigterm_mid_session_replays_and_says_how_it_ended(tmp_path):

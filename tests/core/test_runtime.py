@@ -1,7 +1,7 @@
 """Runtime: lifecycle, restarts, contained handler errors, determinism, SIGTERM, sd_notify."""
 
 import asyncio
-import json
+import itertools
 import os
 import signal
 import socket
@@ -120,21 +120,21 @@ def test_same_seed_gives_byte_identical_recordings(tmp_path):
 
 
 def test_failing_driver_is_restarted_with_backoff_and_reports_status(tmp_path):
-    code, app = run_app(config(tmp_path, extra="fail_first = 3"))
+    code, _ = run_app(config(tmp_path, extra="fail_first = 3"))
     assert code == 0
     daemon = next(tmp_path.glob("daemon-*.jsonl"))
     statuses = [e for e in read_recording(daemon) if isinstance(e, DriverStatus)]
     assert [s.attempt for s in statuses] == [1, 2, 3]
     assert all(s.status == "restarting" and "device went away" in s.detail for s in statuses)
     # the backoff grew: restarts are spread out in (virtual) time
-    gaps = [b.t_ns - a.t_ns for a, b in zip(statuses, statuses[1:], strict=False)]
+    gaps = [b.t_ns - a.t_ns for a, b in itertools.pairwise(statuses)]
     assert all(g > 0 for g in gaps)
     assert len(next(tmp_path.glob("S01-*.jsonl")).read_text().splitlines()) > 40
 
 
 def test_handler_exception_does_not_stop_the_run(tmp_path):
     # seed 3's stream contains values > 1.9 (the handler raises on those) and still completes
-    code, app = run_app(config(tmp_path, seed=3))
+    code, _ = run_app(config(tmp_path, seed=3))
     events = read_recording(next(tmp_path.glob("S01-*.jsonl"))).events()
     assert code == 0 and any(e.kind == "eda_sample" and e.value_us > 1.9 for e in events)
     assert events[-1].kind == "session_ended"
@@ -142,7 +142,7 @@ def test_handler_exception_does_not_stop_the_run(tmp_path):
 
 def test_empty_configuration_starts_and_exits_cleanly(tmp_path):
     loaded = parse(f"[recording]\ndir = '{tmp_path}'\n", environ={})
-    code, app = run_app(loaded)
+    code, _ = run_app(loaded)
     assert code == 0 and list(tmp_path.iterdir()) == []
 
 
@@ -160,13 +160,21 @@ def test_sd_notify_sends_datagrams(tmp_path):
 
 def _long_recording(path, seconds=600):
     with RecordingWriter(path, {"subject": "S09"}) as w:
-        w.write(SessionStarted(t_ns=0, source="drivers.e4", event_id="e#0", subject="S09", session_id="long"))
+        w.write(
+            SessionStarted(
+                t_ns=0, source="drivers.e4", event_id="e#0", subject="S09", session_id="long"
+            )
+        )
         for i in range(1, seconds * 4):
-            w.write(EdaSample(t_ns=i * 250_000_000, source="drivers.e4", event_id=f"e#{i}", value_us=1.0))
+            w.write(
+                EdaSample(
+                    t_ns=i * 250_000_000, source="drivers.e4", event_id=f"e#{i}", value_us=1.0
+                )
+            )
 
 
 def test_sigterm_during_recording_leaves_a_complete_readable_file(tmp_path):
-    """The real CLI, real clock: SIGTERM mid-session → exit 0, every line complete, watchdog pinged."""
+    """Real CLI, real clock: SIGTERM mid-session → exit 0, every line complete, watchdog pinged."""
     source = tmp_path / "source.jsonl"
     _long_recording(source)
     out = tmp_path / "out"
@@ -188,9 +196,23 @@ speed = 1.0
     server.settimeout(90)  # a loaded 2-core machine can take 20 s to import and start
     env = {**os.environ, "NOTIFY_SOCKET": str(notify)}
     # -v: `emobot run` logs warnings only by default; the info line runtime.stopped is asserted
-    proc = subprocess.Popen([sys.executable, "-m", "emobot.cli", "--log-format", "json", "run", "-v",
-                             "--config", str(cfg)], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "emobot.cli",
+            "--log-format",
+            "json",
+            "run",
+            "-v",
+            "--config",
+            str(cfg),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         messages = set()
         deadline = time.monotonic() + 90
@@ -241,7 +263,11 @@ fail_first = 100000
     assert [s.status for s in statuses[-2:]] == ["restarting", "failed"]
     assert statuses[-1].attempt == 1100 and "gave up after 1100 failures" in statuses[-1].detail
     faults = [e for e in events if e.kind == "fault"]
-    assert len(faults) == 1 and faults[0].code == "component_given_up" and faults[0].component == "ticker"
+    assert (
+        len(faults) == 1
+        and faults[0].code == "component_given_up"
+        and faults[0].component == "ticker"
+    )
 
 
 def test_given_up_component_stops_the_daemon_when_configured(tmp_path):
@@ -329,7 +355,11 @@ def lifecycle_plugins():
     register("emobot.handlers", "roleprobe", RoleProbe)
     SlowHandler.handled, BadStop.stopped, BadStop.side_cancelled, RoleProbe.stopped = [], [], [], 0
     yield
-    for g, n in (("emobot.handlers", "slow"), ("emobot.drivers", "badstop"), ("emobot.handlers", "roleprobe")):
+    for g, n in (
+        ("emobot.handlers", "slow"),
+        ("emobot.drivers", "badstop"),
+        ("emobot.handlers", "roleprobe"),
+    ):
         unregister(g, n)
 
 
@@ -365,9 +395,12 @@ def test_shutdown_drains_handlers_that_sleep_on_the_clock(tmp_path, lifecycle_pl
 
 
 @pytest.mark.parametrize("mode", ["virtual", "real"])
-def test_a_handler_that_never_finishes_is_cut_off_by_a_wall_clock_deadline(tmp_path, lifecycle_plugins,
-                                                                           mode):
-    loaded = _lifecycle_config(tmp_path, "[interpreters.slow]\nforever = true", mode=mode, timeout=0.3)
+def test_a_handler_that_never_finishes_is_cut_off_by_a_wall_clock_deadline(
+    tmp_path, lifecycle_plugins, mode
+):
+    loaded = _lifecycle_config(
+        tmp_path, "[interpreters.slow]\nforever = true", mode=mode, timeout=0.3
+    )
     app_box = []
 
     async def main(clock):
@@ -385,10 +418,12 @@ def test_a_handler_that_never_finishes_is_cut_off_by_a_wall_clock_deadline(tmp_p
 
 
 @pytest.mark.parametrize("how", ["raise", "hang"])
-def test_a_component_whose_stop_fails_cannot_keep_the_recorder_from_closing(tmp_path, lifecycle_plugins,
-                                                                             how):
-    loaded = _lifecycle_config(tmp_path, f"[drivers.badstop]\nhow = '{how}'\n[interpreters.roleprobe]",
-                               timeout=0.3)
+def test_a_component_whose_stop_fails_cannot_keep_the_recorder_from_closing(
+    tmp_path, lifecycle_plugins, how
+):
+    loaded = _lifecycle_config(
+        tmp_path, f"[drivers.badstop]\nhow = '{how}'\n[interpreters.roleprobe]", timeout=0.3
+    )
     wall = time.monotonic()
     code, app = run_app(loaded)
     assert code == 0 and time.monotonic() - wall < 10

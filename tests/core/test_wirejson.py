@@ -16,7 +16,9 @@ def test_deep_nesting_is_refused_before_parsing() -> None:
 
 def test_brackets_inside_strings_do_not_count() -> None:
     assert nesting_depth(b'{"a": "[[[[[[[[[[\\"]]]]"}') == 1
-    assert loads('{"a": "[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[["}', max_depth=2) == {"a": "[" * 40}
+    assert loads('{"a": "[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[[["}', max_depth=2) == {
+        "a": "[" * 40
+    }
 
 
 def test_size_limit() -> None:

@@ -24,18 +24,54 @@ def _events() -> list:
     return [
         ctx.make(EdaSamples, t_ns=t0, t0_ns=t0, rate_hz=4.0, values_us=(0.5, 0.51, math.nan, 0.6)),
         ctx.make(EdaSamples, t_ns=t0 + 10**9, t0_ns=t0 + 10**9, rate_hz=4.0, values_us=(0.7,) * 4),
-        ctx.make(AccSamples, t_ns=t0, t0_ns=t0, rate_hz=32.0, x_g=(0.0, 1.0), y_g=(0.5, 0.5), z_g=(-1.0, 1.0)),
-        ctx.make(ScrPeak, t_ns=t0 + 2 * 10**9, peak_t_ns=t0 + 1_500_000_000, onset_t_ns=t0, amplitude_us=0.2),
+        ctx.make(
+            AccSamples,
+            t_ns=t0,
+            t0_ns=t0,
+            rate_hz=32.0,
+            x_g=(0.0, 1.0),
+            y_g=(0.5, 0.5),
+            z_g=(-1.0, 1.0),
+        ),
+        ctx.make(
+            ScrPeak,
+            t_ns=t0 + 2 * 10**9,
+            peak_t_ns=t0 + 1_500_000_000,
+            onset_t_ns=t0,
+            amplitude_us=0.2,
+        ),
         ctx.make(FaceEmotion, t_ns=t0 + 5, frame_seq=1, label="happy", probs=(0.1, 0.8, 0.1)),
         ctx.make(FaceEmotion, t_ns=t0 + 6, frame_seq=2, label=None),
         ctx.make(
-            StepStarted, t_ns=t0 + 3 * 10**9, subject="S01", game_id=0, step=0, state=7, gs="winning",
-            fe="happy", pa="present", n_scr=2, level=3, flags=("a<b>&\"c\"",),
+            StepStarted,
+            t_ns=t0 + 3 * 10**9,
+            subject="S01",
+            game_id=0,
+            step=0,
+            state=7,
+            gs="winning",
+            fe="happy",
+            pa="present",
+            n_scr=2,
+            level=3,
+            flags=('a<b>&"c"',),
         ),
         ctx.make(
-            Transition, t_ns=t0 + 4 * 10**9, subject="S01", game_id=0, step=0, state=7, action=4,
-            reward=-0.25, next_state=1, terminal=True, behaviour_prob=1 / 9, level=3,
-            game_score=-1, fe_score=1, n_scr=0,
+            Transition,
+            t_ns=t0 + 4 * 10**9,
+            subject="S01",
+            game_id=0,
+            step=0,
+            state=7,
+            action=4,
+            reward=-0.25,
+            next_state=1,
+            terminal=True,
+            behaviour_prob=1 / 9,
+            level=3,
+            game_score=-1,
+            fe_score=1,
+            n_scr=0,
         ),
     ]
 
@@ -70,7 +106,7 @@ def test_pyxdf_reads_what_the_writer_writes(tmp_path: Path) -> None:
 
 
 def test_dataset_rebuilt_from_xdf_equals_the_one_from_recordings(tmp_path: Path, capsys) -> None:
-    """`recording export --xdf` then `dataset build --from-xdf` gives the recording's transitions."""
+    """`recording export --xdf`, then `dataset build --from-xdf`: the recording's transitions."""
     out = tmp_path / "sample.xdf"
     assert main(["recording", "export", str(SAMPLE), "--xdf", str(out)]) == 0
     assert "emobot-markers" in capsys.readouterr().out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import itertools
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -461,7 +462,7 @@ async def test_faces_wait_for_moves_and_the_decision_face_shows_before_the_arm_m
     first, last = log[0][0], log[-1][0]
     assert robot.display_images[0][0] < first  # the decision's face came first
     assert robot.display_images[1][0] > last  # the mid-move face waited for the move
-    gaps = [b[0] - a[0] for a, b in zip(log, log[1:], strict=False) if a[1] == b[1]]
+    gaps = [b[0] - a[0] for a, b in itertools.pairwise(log) if a[1] == b[1]]
     assert max(gaps) < 0.1
     # faces travel as fragments; none was sent while joint commands streamed
     assert all(s < 0.05 for _, s in fake.stalls)

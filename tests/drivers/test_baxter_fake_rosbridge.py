@@ -214,28 +214,31 @@ async def test_client_fragments_are_reassembled_in_arrival_order(fake: FakeRosbr
 
 async def test_large_text_frames_stall_every_client_in_proportion_to_size() -> None:
     """≈ 0.25 s per MB of text frame; nothing from any client is handled meanwhile."""
-    async with FakeRosbridge() as fake:
-        async with connect(fake.url, max_size=None) as a, connect(fake.url) as b:
-            await send(b, {"op": "advertise", "topic": "/robot/set_super_enable",
-                           "type": "std_msgs/Bool"})
-            await asyncio.sleep(0.05)
-            big = json.dumps({"op": "publish", "topic": "/elsewhere",
-                              "msg": {"data": "x" * 2_000_000}})
-            loop = asyncio.get_running_loop()
-            t0 = loop.time()
-            await a.send(big)
-            await asyncio.sleep(0.02)  # the big frame is in first
-            await send(b, {"op": "publish", "topic": "/robot/set_super_enable",
-                           "msg": {"data": True}})
-            await until(lambda: fake.robot.enabled)
-            waited = loop.time() - t0
-            text_stall = fake.stalls[-1][1]
-            assert text_stall == pytest.approx(2.0 * (0.25 + 0.015), rel=0.05)
-            assert waited >= text_stall * 0.95
-            # the same frame as binary costs only the parse
-            await a.send(big.encode())
-            await until(lambda: fake.stalls[-1][1] < 0.1)
-            assert fake.stalls[-1][1] == pytest.approx(2.0 * 0.015, rel=0.05)
+    async with (
+        FakeRosbridge() as fake,
+        connect(fake.url, max_size=None) as a,
+        connect(fake.url) as b,
+    ):
+        await send(b, {"op": "advertise", "topic": "/robot/set_super_enable",
+                       "type": "std_msgs/Bool"})
+        await asyncio.sleep(0.05)
+        big = json.dumps({"op": "publish", "topic": "/elsewhere",
+                          "msg": {"data": "x" * 2_000_000}})
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        await a.send(big)
+        await asyncio.sleep(0.02)  # the big frame is in first
+        await send(b, {"op": "publish", "topic": "/robot/set_super_enable",
+                       "msg": {"data": True}})
+        await until(lambda: fake.robot.enabled)
+        waited = loop.time() - t0
+        text_stall = fake.stalls[-1][1]
+        assert text_stall == pytest.approx(2.0 * (0.25 + 0.015), rel=0.05)
+        assert waited >= text_stall * 0.95
+        # the same frame as binary costs only the parse
+        await a.send(big.encode())
+        await until(lambda: fake.stalls[-1][1] < 0.1)
+        assert fake.stalls[-1][1] == pytest.approx(2.0 * 0.015, rel=0.05)
 
 
 def test_schema_comes_from_the_real_definitions_with_its_sources() -> None:

@@ -56,7 +56,7 @@ def _pull(inlet: pylsl.StreamInlet, n: int, timeout_s: float = 5.0) -> tuple[lis
 
 
 async def test_outlets_are_read_back_with_values_and_times_within_1ms() -> None:
-    """EDA, ACC, SCR peaks and markers arrive at a real inlet as pushed, stamped on the LSL clock."""
+    """EDA, ACC, SCR peaks and markers reach a real inlet as pushed, stamped on the LSL clock."""
     sid = f"emobot-test-{uuid.uuid4().hex[:8]}"
     ctx = make_context("lsl")
     out = LslOutlets(LslConfig(source_id=sid), ctx)
@@ -70,7 +70,9 @@ async def test_outlets_are_read_back_with_values_and_times_within_1ms() -> None:
     await asyncio.sleep(0.5)
     t0 = ctx.clock.now_ns()
     eda = ctx.make(EdaSamples, t0_ns=t0, rate_hz=4.0, values_us=(0.51, 0.52, 0.6, 0.58))
-    acc = ctx.make(AccSamples, t0_ns=t0, rate_hz=32.0, x_g=(0.0, 0.5), y_g=(1.0, -1.0), z_g=(0.25, 2.0))
+    acc = ctx.make(
+        AccSamples, t0_ns=t0, rate_hz=32.0, x_g=(0.0, 0.5), y_g=(1.0, -1.0), z_g=(0.25, 2.0)
+    )
     peak = ctx.make(ScrPeak, peak_t_ns=t0 + 700_000_000, onset_t_ns=t0, amplitude_us=0.12)
     action = ctx.make(
         RobotAction, subject="S01", game_id=0, step=3, state=7, action=4, fd="happy",

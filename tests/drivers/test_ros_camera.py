@@ -11,8 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.ros import protocol as P
 from drivers.camera.ros import RosCameraConfig, RosImageCamera
+from drivers.ros import protocol as P
 from emobot.bus import Bus
 from emobot.events import DriverStatus, Frame
 from emobot.testing import EventProbe, make_context

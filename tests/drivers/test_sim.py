@@ -2,6 +2,7 @@
 E4's sample packets and the arm camera's scene cache."""
 
 import csv
+import itertools
 import json
 import math
 import shutil
@@ -14,7 +15,15 @@ import pytest
 from emobot import spaces
 from emobot.clock import run
 from emobot.config import load
-from emobot.events import AccSamples, BvpSamples, EdaSamples, Frame, SamplePacket, ScrPeak, TempSamples
+from emobot.events import (
+    AccSamples,
+    BvpSamples,
+    EdaSamples,
+    Frame,
+    SamplePacket,
+    ScrPeak,
+    TempSamples,
+)
 from emobot.recording import read_recording
 from emobot.runtime import App
 from emobot.testing import EventProbe
@@ -76,11 +85,17 @@ def test_every_transition_obeys_the_mdp(sims, which):
         state, action, nxt = int(r["state"]), int(r["action"]), int(r["next_state"])
         assert 0 <= state < 18 and 0 <= nxt < 18 and 0 <= action < 9
         game, fe, n = int(r["game_score"]), int(r["fe_score"]), int(r["n_scr"])
-        assert float(r["reward"]) == pytest.approx((game + 2 * fe * (1 - math.exp(-n))) / 3, abs=1e-12)
+        assert float(r["reward"]) == pytest.approx(
+            (game + 2 * fe * (1 - math.exp(-n))) / 3, abs=1e-12
+        )
         # the logged components are those of the next state
         gs, fe_name, pa = spaces.state_components(nxt)
         assert game == spaces.game_score(gs) and fe == spaces.fe_score(fe_name)
-        assert (pa == "present") == (n >= 1) or "eda_stale" in r["flags"] or "eda_no_signal" in r["flags"]
+        assert (
+            (pa == "present") == (n >= 1)
+            or "eda_stale" in r["flags"]
+            or "eda_no_signal" in r["flags"]
+        )
         assert float(r["behaviour_prob"]) == pytest.approx(1 / 9)
     # exactly one terminal transition per game, and it is the game's last
     by_game: dict[tuple[str, str], list[dict]] = {}
@@ -90,7 +105,7 @@ def test_every_transition_obeys_the_mdp(sims, which):
         terminals = [int(r["terminal"]) for r in steps]
         assert terminals[-1] == 1 and sum(terminals) == 1
         assert [int(r["step"]) for r in steps] == list(range(len(steps)))
-        for prev, nxt in zip(steps, steps[1:], strict=False):
+        for prev, nxt in itertools.pairwise(steps):
             assert prev["next_state"] == nxt["state"]
 
 
@@ -172,7 +187,7 @@ def streams(tmp_path_factory):
 def _contiguous(packets: list[SamplePacket], rate: float) -> None:
     """Packets follow each other sample for sample: no gap, no overlap, nominal spacing."""
     step_ns = 1e9 / rate
-    for a, b in zip(packets, packets[1:], strict=False):
+    for a, b in itertools.pairwise(packets):
         assert b.t0_ns == pytest.approx(a.t0_ns + len(a) * step_ns, abs=2)
         assert b.device_t0_s == pytest.approx(a.device_t0_s + len(a) / rate, abs=1e-6)
         assert b.rate_hz == rate and b.gap_before == 0
@@ -233,4 +248,6 @@ def test_the_scene_cache_renders_each_scene_once_and_changes_no_result(streams, 
     plain_arm = [f for f in plain.of(Frame) if f.camera == "arm"]
     assert len({id(f.image) for f in plain_arm}) == len(plain_arm)
     # The reader reads the cached frames as it reads fresh renders: the same study as sims["a"].
-    assert (sims["a"] / "transitions.csv").read_bytes() == (plain_out / "transitions.csv").read_bytes()
+    assert (sims["a"] / "transitions.csv").read_bytes() == (
+        plain_out / "transitions.csv"
+    ).read_bytes()

@@ -67,7 +67,7 @@ _envs = st.dictionaries(
 
 
 @functools.cache
-def _plugin(group: str, name: str):  # noqa: ANN202
+def _plugin(group: str, name: str):
     return load_plugin(group, name)  # type: ignore[arg-type]
 
 
@@ -109,7 +109,7 @@ _argvs = st.lists(st.sampled_from(_WORDS) | st.text(max_size=6), max_size=6)
 
 
 @functools.cache
-def _parser():  # noqa: ANN202
+def _parser():
     return build_parser()
 
 

@@ -9,9 +9,14 @@ from hypothesis import strategies as st
 from emobot.checkers.notation import NotationError, parse_fen, parse_pdn, to_fen
 from emobot.testing import fuzz
 
-_squares = st.lists(st.one_of(st.integers(-5, 40).map(str), st.integers(1, 32).map(lambda n: f"K{n}"),
-                              st.sampled_from(["", "K", "1-4", "x", "99999999999999999999"])),
-                    max_size=14).map(",".join)
+_squares = st.lists(
+    st.one_of(
+        st.integers(-5, 40).map(str),
+        st.integers(1, 32).map(lambda n: f"K{n}"),
+        st.sampled_from(["", "K", "1-4", "x", "99999999999999999999"]),
+    ),
+    max_size=14,
+).map(",".join)
 _fens = st.one_of(
     st.text(max_size=60),
     st.tuples(st.sampled_from(["B", "W", "X", ""]), _squares, _squares).map(

@@ -1,4 +1,4 @@
-"""Table IV end to end: a reduced study, OPE of the chosen policies, their truth in the simulator."""
+"""Table IV end to end: a reduced study, OPE of the chosen policies, their simulator truth."""
 
 from __future__ import annotations
 
@@ -52,7 +52,9 @@ def _short_sim_config(tmp_path: Path) -> Path:
     return path
 
 
-def test_ground_truth_by_simulation_is_reproducible_by_seed(small_study: Path, tmp_path: Path) -> None:
+def test_ground_truth_by_simulation_is_reproducible_by_seed(
+    small_study: Path, tmp_path: Path
+) -> None:
     """The simulator's true value of a policy: same seed, same number; the table gains it."""
     cfg = _short_sim_config(tmp_path)
     summary = evaluation.evaluate_study(
@@ -83,4 +85,6 @@ def test_spearman() -> None:
 def test_ope_user_mistakes(tmp_path: Path, small_study: Path, capsys) -> None:
     assert main(["report", str(tmp_path), "--ope"]) == 2
     assert main(["report", str(small_study), "--ope", "--truth-subjects", "-1"]) == 2
-    assert main(["report", str(small_study), "--ope", "--sim-config", str(tmp_path / "no.toml")]) == 2
+    assert (
+        main(["report", str(small_study), "--ope", "--sim-config", str(tmp_path / "no.toml")]) == 2
+    )

@@ -80,7 +80,7 @@ def test_bad_csv_is_a_user_error_naming_file_and_line(
 
 
 def test_build_from_recordings_reads_transitions_and_duration(tmp_path: Path) -> None:
-    """`dataset build` collects the Transition events of recordings; stats show the session length."""
+    """`dataset build` collects recordings' Transition events; stats show the session length."""
     rec = tmp_path / "s1.jsonl"
     with RecordingWriter(rec, {"subject": "S1"}) as w:
         w.write(EdaSample(t_ns=0, source="e4", event_id="e#0", value_us=0.3))
@@ -131,7 +131,7 @@ def test_unchained_game_is_refused_with_its_location() -> None:
 
 
 def test_d3rlpy_hdf5_round_trip_gives_every_transition_back(tmp_path: Path) -> None:
-    """Loaded with d3rlpy itself (action_size=9), the export yields exactly the logged transitions."""
+    """Loaded with d3rlpy itself (action_size=9), the export yields exactly the logged steps."""
     from emobot.learning._d3rlpy import import_d3rlpy
 
     d3rlpy = import_d3rlpy()
@@ -209,10 +209,16 @@ def test_drop_flagged_splits_games_at_operator_steps() -> None:
                           terminal=terminal, behaviour_prob=1 / 9 if not flags else 1.0, level=3,
                           game_score=0, fe_score=0, n_scr=0, flags=tuple(flags))
 
-    ds = from_transitions([
-        t(0, 0, 1, 2), t(0, 1, 2, 3, ["operator_override"]), t(0, 2, 3, 4), t(0, 3, 4, 5, terminal=True),
-        t(1, 0, 7, 8, ["operator_veto"]), t(1, 1, 8, 9, terminal=True),
-    ])
+    ds = from_transitions(
+        [
+            t(0, 0, 1, 2),
+            t(0, 1, 2, 3, ["operator_override"]),
+            t(0, 2, 3, 4),
+            t(0, 3, 4, 5, terminal=True),
+            t(1, 0, 7, 8, ["operator_veto"]),
+            t(1, 1, 8, 9, terminal=True),
+        ]
+    )
     out = drop_flagged(ds)
     assert len(out) == 4
     assert [(int(e.episode), len(e.rows)) for e in out.episodes()] == [(0, 1), (1, 2), (2, 1)]

@@ -157,7 +157,7 @@ def test_tables_aggregate_folds_then_configs() -> None:
 
 
 def test_batched_initial_value_equals_d3rlpy_evaluator() -> None:
-    """Our one-batch V̂(s0) is d3rlpy's InitialStateValueEstimationEvaluator, for every greedy rule."""
+    """Our one-batch V̂(s0) is d3rlpy's InitialStateValueEstimationEvaluator, every greedy rule."""
     from emobot.learning._d3rlpy import import_d3rlpy
     from emobot.learning.engines.d3rlpy_engine import InitialValueEvaluator, make_config
 

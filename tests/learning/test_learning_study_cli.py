@@ -105,7 +105,7 @@ def test_interrupted_study_resumes_only_the_missing_runs(study_run: dict) -> Non
 
 
 def test_run_records_follow_the_protocol(study_run: dict) -> None:
-    """Each run: its recorded seed, V̂ and loss every 200 steps, scored at its lowest squared error."""
+    """Each run: its recorded seed, V̂ and loss every 200 steps, scored at its lowest sq. error."""
     store = ResultsStore(study_run["out"])
     manifest = store.manifest()
     truth = {f["index"]: f["ground_truth"] for f in manifest["folds"]}
@@ -217,8 +217,9 @@ def test_a_session_with_the_exported_policy_takes_its_greedy_actions(
     assert sidecar["greedy"] == "argmax_q"
     config = Path(__file__).resolve().parents[2] / "config.toml"
     env = {**os.environ, "EMOBOT__SESSION__GAMES_PER_SESSION": "1"}
-    cmd = [sys.executable, "-m", "emobot.cli", "--log-level", "warning", "run", "--config", str(config),
-           "--out", str(tmp_path / "run"), "--subjects", "1", "--seed", "3", "--policy", "onnx",
+    cmd = [sys.executable, "-m", "emobot.cli", "--log-level", "warning", "run",
+           "--config", str(config), "--out", str(tmp_path / "run"), "--subjects", "1",
+           "--seed", "3", "--policy", "onnx",
            "--policy-model", str(onnx_path), "--quiet"]  # fmt: skip
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-2000:]

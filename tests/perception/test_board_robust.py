@@ -43,7 +43,7 @@ def _true_marker_corners(look: BoardLook, k: int) -> np.ndarray:
     a = np.radians(look.marker_rotation_deg[k])
     rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
     quad = np.array([(-h, -h), (h, -h), (h, h), (-h, h)]) @ rot.T
-    return quad + (cx, cy)
+    return quad + (cx, cy)  # noqa: RUF005 - numpy addition, not concatenation
 
 
 # --------------------------------------------------------------------------- registration
@@ -177,7 +177,7 @@ def test_kings_that_look_like_men_are_refused_not_guessed():
     cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, config=look,
                                                         pose_seed=8).image)
     kings = render_board_scene(KINGS_LAYOUT, rng=rng, config=look, pose_seed=8).image
-    with pytest.raises(CalibrationError, match="black kings look too much like black men|"
+    with pytest.raises(CalibrationError, match=r"black kings look too much like black men|"
                                                "not read back confidently"):
         BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(kings,
                                                                                  KINGS_LAYOUT)

@@ -64,7 +64,8 @@ def test_drift_noise_and_quantisation() -> None:
 def test_faults_dropouts_flat_and_off_wrist() -> None:
     """Dropouts are NaN, flat ranges are constant, off-wrist ranges read about 0 µS."""
     spec = EdaSpec(duration_s=30, noise_us=0.01, wander_us=0.1,
-                   dropouts=((2.0, 3.0),), flat=((10.0, 15.0),), off_wrist=((20.0, 25.0),))  # fmt: skip
+                   dropouts=((2.0, 3.0),), flat=((10.0, 15.0),),
+                   off_wrist=((20.0, 25.0),))  # fmt: skip
     eda = synthesize(spec, seed=1)
     t, x = eda.t_s, eda.values_us
     assert np.isnan(x[(t >= 2) & (t < 3)]).all()

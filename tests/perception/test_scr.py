@@ -213,9 +213,12 @@ def test_response_across_a_window_boundary_is_counted_once_by_its_peak() -> None
     # Onsets 0.9 s before each boundary: the peak lands ~0.3 s after it.
     truth = _scrs((9.1, 0.2), (19.1, 0.1), (29.5, 0.3), (38.0, 0.15))
     eda = synthesize(_spec(60, truth, noise_us=0.002), seed=9)
-    windows = [o for o in _stream(ScrCounter(window_s=10), eda.values_us) if isinstance(o, WindowResult)]
+    windows = [
+        o for o in _stream(ScrCounter(window_s=10), eda.values_us) if isinstance(o, WindowResult)
+    ]
     counts = [w.n_scr for w in windows]
-    expected = [int(np.sum((eda.peak_times_s >= w.start_ns / NS) & (eda.peak_times_s < w.end_ns / NS)))
+    expected = [int(np.sum((eda.peak_times_s >= w.start_ns / NS)
+                           & (eda.peak_times_s < w.end_ns / NS)))
                 for w in windows]  # fmt: skip
     assert counts == expected
     assert counts[:4] == [0, 1, 1, 2]
@@ -269,7 +272,11 @@ def test_stale_stream_is_flagged_by_the_clock_without_any_sample() -> None:
     later = _poll_until(counter, 27, 45)
     windows = [o for o in later if isinstance(o, WindowResult)]
     # [10, 20) was fully covered by data: settled normally once the stream died.
-    assert [(w.start_ns // NS, w.signal) for w in windows] == [(10, "ok"), (20, "stale"), (30, "stale")]
+    assert [(w.start_ns // NS, w.signal) for w in windows] == [
+        (10, "ok"),
+        (20, "stale"),
+        (30, "stale"),
+    ]
     assert windows[0].n_scr == 1
     assert windows[1].n_received == 8
     assert windows[2].n_received == 0

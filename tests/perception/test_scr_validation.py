@@ -129,7 +129,9 @@ def test_counts_agree_with_known_scr_numbers(
     assert 0.0 <= agreement.nk_exact <= 1.0
 
 
-def test_realistic_shapes_from_our_generator(record_property: Callable[[str, object], None]) -> None:
+def test_realistic_shapes_from_our_generator(
+    record_property: Callable[[str, object], None],
+) -> None:
     """Slower, varied responses (τ_rise 0.5-1.5 s, τ_decay 2-6 s, 0.08-1 µS, ≥ 6 s apart) on a
     wandering, drifting, quantised tonic level: ≥ 90% exact, ≥ 95% present/absent.
 

@@ -54,7 +54,7 @@ async def _recv_until(ws, pred, timeout=5.0) -> list[dict]:
 
 
 async def test_everything_needs_the_token() -> None:
-    console, task, probe, base = await _start()
+    _console, task, _probe, base = await _start()
     try:
         # unsafe: keep cookies of an IP-address host (127.0.0.1), as browsers do
         async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as http:
@@ -70,7 +70,9 @@ async def test_everything_needs_the_token() -> None:
             # The page's cookie now authorises the static files and the websocket.
             async with http.get(base + "/static/console.js") as r:
                 assert r.status == 200
-            async with http.get(base + "/api/state", headers={"Authorization": f"Bearer {TOKEN}"}) as r:
+            async with http.get(
+                base + "/api/state", headers={"Authorization": f"Bearer {TOKEN}"}
+            ) as r:
                 assert r.status == 200 and "state" in await r.json()
     finally:
         await _stop(task)
@@ -101,9 +103,17 @@ async def test_live_sections_and_controls() -> None:
             assert not ack["ok"] and "read-only" in ack["detail"]
             assert not probe.of(SessionControl)
             # The controller's pause goes on the bus as a command.
-            for ctl in ({"action": "pause"}, {"action": "end_game"}, {"action": "start", "subject": "Bob Smith"}):
+            for ctl in (
+                {"action": "pause"},
+                {"action": "end_game"},
+                {"action": "start", "subject": "Bob Smith"},
+            ):
                 await ws.send_str(json.dumps({"type": "control", **ctl}))
-            acks = [m for m in await _recv_until(ws, lambda m: m.get("action") == "start") if m["type"] == "ack"]
+            acks = [
+                m
+                for m in await _recv_until(ws, lambda m: m.get("action") == "start")
+                if m["type"] == "ack"
+            ]
             assert [a["ok"] for a in acks][-3:] == [True, True, False]
             assert probe.of(SessionControl)[0].action == "pause"
             assert probe.of(Abort)[0].scope == "game"
@@ -124,7 +134,9 @@ async def test_wizard_decisions_name_the_proposal() -> None:
         async with aiohttp.ClientSession() as http:
             ws = await http.ws_connect(base + f"/ws?token={TOKEN}")
             await _recv_until(ws, lambda m: m["type"] == "hello")
-            await ws.send_str(json.dumps({"type": "control", "action": "decide", "decision": "accept"}))
+            await ws.send_str(
+                json.dumps({"type": "control", "action": "decide", "decision": "accept"})
+            )
             ack = (await _recv_until(ws, lambda m: m["type"] == "ack"))[-1]
             assert not ack["ok"] and "no proposal" in ack["detail"]
             await ws.send_str(json.dumps({"type": "control", "action": "wizard", "enabled": True}))
@@ -133,13 +145,31 @@ async def test_wizard_decisions_name_the_proposal() -> None:
                 behaviour_prob=1 / 9, policy="random", timeout_s=10,
             ))
             await _recv_until(ws, lambda m: m.get("section") == "proposal")
-            await ws.send_str(json.dumps({"type": "control", "action": "decide", "decision": "override", "override": 9}))
-            await ws.send_str(json.dumps({"type": "control", "action": "decide", "decision": "override", "override": 7}))
-            acks = [m for m in await _recv_until(ws, lambda m: m.get("detail") == "override 7") if m["type"] == "ack"]
+            await ws.send_str(
+                json.dumps(
+                    {"type": "control", "action": "decide", "decision": "override", "override": 9}
+                )
+            )
+            await ws.send_str(
+                json.dumps(
+                    {"type": "control", "action": "decide", "decision": "override", "override": 7}
+                )
+            )
+            acks = [
+                m
+                for m in await _recv_until(ws, lambda m: m.get("detail") == "override 7")
+                if m["type"] == "ack"
+            ]
             assert acks[-2]["ok"] is False
             assert probe.of(SetWizardMode)[0].enabled is True
             d = probe.of(OperatorDecision)[0]
-            assert (d.subject, d.game_id, d.step, d.decision, d.action) == ("S01", 2, 5, "override", 7)
+            assert (d.subject, d.game_id, d.step, d.decision, d.action) == (
+                "S01",
+                2,
+                5,
+                "override",
+                7,
+            )
             await ws.close()
     finally:
         await _stop(task)
@@ -170,12 +200,21 @@ async def test_replay_shows_a_recorded_session_on_the_console(tmp_path) -> None:
         async with aiohttp.ClientSession() as http:
             ws = await http.ws_connect(f"http://{m.group(1)}/ws?token={m.group(2)}")
             msgs = await _recv_until(
-                ws, lambda x: x.get("section") == "game" and (x.get("value") or {}).get("ply", 0) > 0,
+                ws,
+                lambda x: x.get("section") == "game" and (x.get("value") or {}).get("ply", 0) > 0,
                 timeout=60,
             )
-            sessions = [x["value"] for x in msgs if x.get("section") == "session" and x.get("value")]
-            sessions += [x["state"]["session"] for x in msgs if x["type"] == "hello" and x["state"]["session"]]
-            assert sessions and sessions[-1]["subject"] == "S02"  # recordings/sample.jsonl is the second subject
+            sessions = [
+                x["value"] for x in msgs if x.get("section") == "session" and x.get("value")
+            ]
+            sessions += [
+                x["state"]["session"]
+                for x in msgs
+                if x["type"] == "hello" and x["state"]["session"]
+            ]
+            assert (
+                sessions and sessions[-1]["subject"] == "S02"
+            )  # recordings/sample.jsonl is the second subject
             await ws.close()
     finally:
         proc.terminate()

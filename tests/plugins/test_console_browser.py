@@ -49,7 +49,9 @@ async def _console_url(proc: subprocess.Popen, timeout: float = 60) -> str:
                 return m.group(1)
 
 
-@pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (.ci/setup installs it)")
+@pytest.mark.skipif(
+    not Path(CHROMIUM).exists(), reason="needs Debian's chromium (.ci/setup installs it)"
+)
 async def test_console_page_drives_a_wizard_session(tmp_path: Path) -> None:
     from playwright.async_api import async_playwright
 
@@ -80,7 +82,8 @@ async def test_console_page_drives_a_wizard_session(tmp_path: Path) -> None:
             # Wait for a proposal after the user's first move (the game has moved on).
             await page.wait_for_selector("#proposal:not([hidden])", timeout=60_000)
             await page.wait_for_function(
-                "() => { const m = document.getElementById('game-line').textContent.match(/ply (\\d+)/);"
+                "() => { const m = document.getElementById('game-line').textContent"
+                ".match(/ply (\\d+)/);"
                 " return m && Number(m[1]) >= 1 && !document.getElementById('proposal').hidden; }",
                 timeout=60_000,
             )
@@ -89,7 +92,9 @@ async def test_console_page_drives_a_wizard_session(tmp_path: Path) -> None:
             dom_pieces = "".join(await page.eval_on_selector_all(
                 "#board g[data-square]", "els => els.map(e => e.dataset.piece)"))
             await page.screenshot(path=str(shots / "proposal.png"), full_page=True)
-            proposed = await page.eval_on_selector("#alternatives button.proposed", "b => Number(b.dataset.override)")
+            proposed = await page.eval_on_selector(
+                "#alternatives button.proposed", "b => Number(b.dataset.override)"
+            )
             choice = (proposed + 4) % 9
             await page.click(f"#override-{choice}")
             await page.wait_for_selector("#step-log tr.operator", timeout=30_000)
@@ -104,7 +109,10 @@ async def test_console_page_drives_a_wizard_session(tmp_path: Path) -> None:
             )
             await page.screenshot(path=str(shots / "after-override.png"), full_page=True)
             await page.click("button[data-control='end_session']")
-            await page.wait_for_function("document.getElementById('session-line').textContent.includes('ended')", timeout=60_000)
+            await page.wait_for_function(
+                "document.getElementById('session-line').textContent.includes('ended')",
+                timeout=60_000,
+            )
             await page.screenshot(path=str(shots / "ended.png"), full_page=True)
             await browser.close()
         proc.wait(timeout=120)
@@ -120,10 +128,14 @@ async def test_console_page_drives_a_wizard_session(tmp_path: Path) -> None:
     # override is the robot's action with its flag.
     from emobot.recording import read_recording
 
-    events = [e.model_dump(mode="json") for f in sorted(out.glob("S*.jsonl*")) for e in read_recording(f)]
+    events = [
+        e.model_dump(mode="json") for f in sorted(out.glob("S*.jsonl*")) for e in read_recording(f)
+    ]
     statuses = [e for e in events if e["kind"] == "game_status" and e["ply"] == shown_ply]
     assert statuses and parse_fen(statuses[-1]["fen"]).pieces() == dom_pieces
-    acts = [e for e in events if e["kind"] == "robot_action" and e["chooser"] == "operator_override"]
+    acts = [
+        e for e in events if e["kind"] == "robot_action" and e["chooser"] == "operator_override"
+    ]
     assert [a["action"] for a in acts] == [choice] and acts[0]["behaviour_prob"] == 1.0
     flagged = [e for e in events if e["kind"] == "transition" and "operator_override" in e["flags"]]
     assert len(flagged) == 1 and flagged[0]["action"] == choice

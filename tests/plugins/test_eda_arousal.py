@@ -65,7 +65,7 @@ class FakeE4(Component):
 
 
 @pytest.fixture
-def fake_e4():  # noqa: ANN201 - fixture
+def fake_e4():
     register("emobot.drivers", "fake_e4", FakeE4)
     yield
     unregister("emobot.drivers", "fake_e4")
@@ -123,9 +123,9 @@ def test_full_run_through_the_runtime(fake_e4: None) -> None:
 
     # Every response once, its peak near the truth, caused by the packet that confirmed it.
     truth = [o + peak_delay_s() for o in ONSETS_S]
-    assert [round(p.peak_t_ns / NS - t, 1) for p, t in zip(peaks, truth, strict=True)] == pytest.approx(
-        [0.0] * 4, abs=0.5
-    )
+    assert [
+        round(p.peak_t_ns / NS - t, 1) for p, t in zip(peaks, truth, strict=True)
+    ] == pytest.approx([0.0] * 4, abs=0.5)
     packet_ids = {s.event_id for s in packets}
     assert all(p.cause_id in packet_ids for p in peaks)
     assert all(p.amplitude_us == pytest.approx(0.25, rel=0.25) for p in peaks)

@@ -364,7 +364,7 @@ def test_whole_game_against_a_random_user_and_reproducibility() -> None:
 
 def test_bad_config_is_refused() -> None:
     """A bad start FEN, level or repetition count fails validation with a clear message."""
-    with pytest.raises(ValidationError, match="outside 1..32"):
+    with pytest.raises(ValidationError, match=r"outside 1\.\.32"):
         GameControl.Config.model_validate({"start_fen": "B:W40:B1"})
     with pytest.raises(ValidationError):
         GameControl.Config.model_validate({"start_level": 8})

@@ -3,10 +3,10 @@
 import math
 
 import numpy as np
-
 import pytest
 
 from emobot import spaces
+from emobot.belief import marginals
 from emobot.checkers import Position
 from emobot.events import (
     BoardObserved,
@@ -26,13 +26,15 @@ from emobot.events import (
 )
 from emobot.testing import EventProbe, make_context
 from emobot.testing.conformance import check_component
-from emobot.belief import marginals
 from plugins.session.handler import SessionConfig, SessionMachine
 
 START = Position.initial()
 
 
-def status(ctx, *, ply, turn, fen=START.fen(), score=0.0, over=False, result=None, game_id=0,
+START_FEN = START.fen()
+
+
+def status(ctx, *, ply, turn, fen=START_FEN, score=0.0, over=False, result=None, game_id=0,
            level=3, last_mover=None):
     return ctx.make(GameStatus, game_id=game_id, fen=fen, turn=turn, user_color="black",
                     user_pieces=12, robot_pieces=12, score=score, situation=spaces.situation(score),
@@ -53,15 +55,31 @@ def peak(ctx):
 
 def action(ctx, started, a):
     fd, da = spaces.action_components(a)
-    return ctx.make(RobotAction, subject=started.subject, game_id=started.game_id, step=started.step,
-                    state=started.state, action=a, fd=fd, da=da, behaviour_prob=1 / 9, policy="random")
+    return ctx.make(
+        RobotAction,
+        subject=started.subject,
+        game_id=started.game_id,
+        step=started.step,
+        state=started.state,
+        action=a,
+        fd=fd,
+        da=da,
+        behaviour_prob=1 / 9,
+        policy="random",
+    )
 
 
 @pytest.fixture
 def machine():
     ctx = make_context("session", source="plugins.session")
     probe = EventProbe(ctx.bus)
-    return SessionMachine(SessionConfig(games_per_session=1, between_games_s=0, first_move="user"), ctx), ctx, probe
+    return (
+        SessionMachine(
+            SessionConfig(games_per_session=1, between_games_s=0, first_move="user"), ctx
+        ),
+        ctx,
+        probe,
+    )
 
 
 async def test_session_start_opens_the_first_game(machine):
@@ -105,7 +123,9 @@ async def test_a_board_matching_no_legal_move_is_a_fault_and_never_a_move(machin
 async def test_board_readings_on_the_robots_turn_are_ignored(machine):
     m, ctx, probe = machine
     await m.handle(ctx.make(SessionControl, action="set_subject", subject="S01"))
-    await m.handle(status(ctx, ply=1, turn="robot", fen=START.play("11-15").fen(), last_mover="user"))
+    await m.handle(
+        status(ctx, ply=1, turn="robot", fen=START.play("11-15").fen(), last_mover="user")
+    )
     await m.handle(board(ctx, START.pieces()))
     assert probe.of(UserMoved) == [] and probe.of(Fault) == []
 
@@ -153,7 +173,9 @@ async def test_decision_points_state_reward_and_terminal_transition(machine):
 async def test_second_game_alternates_who_moves_first():
     ctx = make_context("session")
     probe = EventProbe(ctx.bus)
-    m = SessionMachine(SessionConfig(games_per_session=2, between_games_s=0, first_move="alternate"), ctx)
+    m = SessionMachine(
+        SessionConfig(games_per_session=2, between_games_s=0, first_move="alternate"), ctx
+    )
     await m.handle(ctx.make(SessionControl, action="set_subject", subject="S01"))
     await m.handle(status(ctx, ply=0, turn="user", over=True, result="draw"))
     await probe.wait_for(GameStarted, 2)
@@ -163,8 +185,11 @@ async def test_second_game_alternates_who_moves_first():
 
 
 async def test_session_conformance():
-    await check_component(SessionMachine, {"games_per_session": 1},
-                          feed=[lambda c: c.make(SessionControl, action="set_subject", subject="S01")])
+    await check_component(
+        SessionMachine,
+        {"games_per_session": 1},
+        feed=[lambda c: c.make(SessionControl, action="set_subject", subject="S01")],
+    )
 
 
 async def test_session_budget_stops_starting_new_games():
@@ -173,7 +198,9 @@ async def test_session_budget_stops_starting_new_games():
     clock = VirtualClock()
     ctx = make_context("session", clock=clock)
     probe = EventProbe(ctx.bus)
-    m = SessionMachine(SessionConfig(games_per_session=3, session_budget_s=600, between_games_s=0), ctx)
+    m = SessionMachine(
+        SessionConfig(games_per_session=3, session_budget_s=600, between_games_s=0), ctx
+    )
     await m.handle(ctx.make(SessionControl, action="set_subject", subject="S01"))
     clock._advance_ns(700 * 10**9)  # the first game took longer than the budget
     await m.handle(status(ctx, ply=0, turn="user", over=True, result="draw"))
@@ -193,7 +220,7 @@ async def test_steps_and_transitions_carry_the_affect_belief(machine):
     s0 = probe.of(StepStarted)[0]
     b0 = np.asarray(s0.belief)
     assert b0.shape == (6,) and b0.sum() == pytest.approx(1.0, abs=1e-5)
-    (_, p_happy, _), (_, p_aroused) = marginals(b0)
+    (_, p_happy, _), (_, _p_aroused) = marginals(b0)
     assert p_happy > 0.5
     await m.handle(action(ctx, s0, 4))
     for label in ("angry",) * 5:

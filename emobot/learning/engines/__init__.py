@@ -117,7 +117,8 @@ class Schedule:
     def __post_init__(self) -> None:
         if self.n_steps < 1 or self.eval_every < 1 or self.n_steps % self.eval_every:
             raise UserInputError(
-                f"--steps ({self.n_steps}) must be a positive multiple of --eval-every ({self.eval_every})"
+                f"--steps ({self.n_steps}) must be a positive multiple of --eval-every "
+                f"({self.eval_every})"
             )
 
     @property
