@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import os
 import shutil
@@ -473,7 +474,7 @@ def build_checks(
         checks.append(Check(name, target, probe, timeout_s if device else max(timeout_s, 10.0)))
 
     for spec in specs:
-        add(f"plugin {spec.where}", spec.plugin, lambda spec=spec: check_plugin(spec, loaded))
+        add(f"plugin {spec.where}", spec.plugin, functools.partial(check_plugin, spec, loaded))
 
     hardware = [
         sp for sp in specs if sp.group == "emobot.drivers" and sp.plugin not in SOFT_DRIVERS
@@ -504,7 +505,8 @@ def build_checks(
                 add(
                     f"ble {where}",
                     target,
-                    lambda cfg=cfg, scan_s=scan_s: check_ble(
+                    functools.partial(
+                        check_ble,
                         address=cfg.address,
                         name=cfg.name,
                         adapter=cfg.adapter,
@@ -520,7 +522,7 @@ def build_checks(
                 add(
                     f"e4 server {where}",
                     f"{cfg.host}:{cfg.port}",
-                    lambda cfg=cfg: check_e4_server(cfg.host, cfg.port, timeout_s),
+                    functools.partial(check_e4_server, cfg.host, cfg.port, timeout_s),
                     device=True,
                 )
         elif spec.plugin == "camera":
@@ -530,7 +532,7 @@ def build_checks(
                 add(
                     f"camera {where}",
                     repr(cfg.source),
-                    lambda cfg=cfg: check_camera(cfg.source, getattr(cfg, "api", "any")),
+                    functools.partial(check_camera, cfg.source, getattr(cfg, "api", "any")),
                     device=True,
                 )
         elif spec.plugin in ("baxter", "ros_camera"):
@@ -541,11 +543,11 @@ def build_checks(
                 add(
                     f"rosbridge {where}",
                     url,
-                    lambda url=url: check_rosbridge(url, timeout_s),
+                    functools.partial(check_rosbridge, url, timeout_s),
                     device=True,
                 )
         elif spec.plugin == "facial_emotion":
-            add(f"face model {where}", "", lambda cfg=cfg: _face_model(cfg, env))
+            add(f"face model {where}", "", functools.partial(_face_model, cfg, env))
         elif spec.plugin == "policy":
             model = getattr(cfg, "model", None) if cfg is not None else None
             if model:
@@ -554,10 +556,8 @@ def build_checks(
                 add(
                     f"policy model {where}",
                     str(path),
-                    lambda path=path, fix=fix: (
-                        check_onnx_model(path, fix)
-                        if path.suffix == ".onnx"
-                        else check_file(path, fix)
+                    functools.partial(
+                        check_onnx_model if path.suffix == ".onnx" else check_file, path, fix
                     ),
                 )
 
