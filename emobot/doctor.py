@@ -119,7 +119,7 @@ def _settle(fut: asyncio.Future[T], result: T | None, err: BaseException | None)
     if err is not None:
         fut.set_exception(err)
     else:
-        fut.set_result(result)  # type: ignore[arg-type]
+        fut.set_result(result)  # type: ignore[arg-type]  # a T whenever err is None
 
 
 def _err(err: BaseException) -> str:

@@ -674,4 +674,5 @@ def to_json(event: Event, *, raw_frames: bool = False) -> str:
 
 def from_json(line: str | bytes) -> Event:
     """Parse one JSON event; raises ``pydantic.ValidationError`` on anything malformed."""
-    return EVENT_ADAPTER.validate_json(line)  # type: ignore[no-any-return]
+    event: Event = EVENT_ADAPTER.validate_json(line)
+    return event

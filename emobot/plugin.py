@@ -218,12 +218,12 @@ def load(group: Group, name: str) -> type[Any]:
         known = ", ".join(available(group)) or "none"
         raise PluginError(f"no plugin named {name!r} in {group} (available: {known})")
     try:
-        cls = matches[0].load()
+        cls: type[Any] = matches[0].load()
     except Exception as err:  # an import error inside a plugin is the plugin's fault
         raise PluginError(f"plugin {name!r} ({matches[0].value}) failed to import: {err}") from err
     if not hasattr(cls, "Config"):
         raise PluginError(f"plugin {name!r} ({matches[0].value}) has no Config model")
-    return cls  # type: ignore[no-any-return]
+    return cls
 
 
 def validate_config(
@@ -233,7 +233,8 @@ def validate_config(
     """Validate ``raw`` against ``cls.Config``; errors name the file and the key path (or the
     environment variable / option of ``sources`` that set the key)."""
     try:
-        return cls.Config.model_validate(raw)  # type: ignore[no-any-return]
+        config: PluginConfig = cls.Config.model_validate(raw)
+        return config
     except ValidationError as err:
         from emobot.config import format_validation_error
 

@@ -16,6 +16,7 @@ import math
 import random
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 from emobot.checkers.engine import Engine, SearchResult
 from emobot.checkers.position import Move, Position
@@ -126,8 +127,8 @@ def think(
 
 
 def choose_move(
-    position: Position, level: Level | int, rng: random.Random | None = None, **kwargs: object
+    position: Position, level: Level | int, rng: random.Random | None = None, **kwargs: Any
 ) -> Move:
     """The move ``level`` plays in ``position`` (see :func:`think` for the options)."""
-    move, _ = think(position, level, rng, **kwargs)  # type: ignore[arg-type]
+    move, _ = think(position, level, rng, **kwargs)
     return move

@@ -21,7 +21,7 @@ from emobot.checkers import board as bb
 from emobot.checkers.position import NotationError, Position
 
 if TYPE_CHECKING:
-    from emobot.checkers.game import DrawRules, Game
+    from emobot.checkers.game import DrawRules, Game, Result
 
 START_FEN = "B:W21,22,23,24,25,26,27,28,29,30,31,32:B1,2,3,4,5,6,7,8,9,10,11,12"
 
@@ -120,7 +120,7 @@ def to_fen(position: Position) -> str:
 # --------------------------------------------------------------------------- PDN
 
 _TAG = re.compile(r'\[\s*(\w+)\s+"((?:[^"\\]|\\.)*)"\s*\]')
-_RESULTS = {
+_RESULTS: dict[str, Result | None] = {
     "1-0": "black",
     "2-0": "black",
     "0-1": "white",
@@ -207,9 +207,9 @@ def parse_pdn(text: str, rules: DrawRules | None = None) -> Game:
             game.play(token)
         except NotationError as err:
             raise NotationError(f"PDN: ply {game.ply + 1}: {err}") from None
-    if declared is not None and game.result is None and _RESULTS[declared] is not None:
+    if declared is not None and game.result is None and (result := _RESULTS[declared]) is not None:
         # A result decided over the board (resignation, adjudication) rather than by the rules.
-        game.declare(_RESULTS[declared], reason="declared")  # type: ignore[arg-type]
+        game.declare(result, reason="declared")
     return game
 
 

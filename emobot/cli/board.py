@@ -35,7 +35,7 @@ SECTION = "interpreters.board_state"
 CAL_TABLE = f"{SECTION}.calibration"
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("board", help="board markers, reading and colour calibration",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     bsub = p.add_subparsers(dest="board_command", metavar="ACTION")

@@ -8,7 +8,7 @@ import time
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("checkers", help="checkers rules tools (perft)")
     csub = p.add_subparsers(dest="checkers_command", metavar="ACTION", required=True)
     pp = csub.add_parser("perft", help="count the leaf nodes of the move tree (rules self-test)")

@@ -10,7 +10,7 @@ from emobot.cli._common import input_files, output_file
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("dataset", help="build, describe and export the transitions dataset")
     dsub = p.add_subparsers(dest="dataset_command", metavar="ACTION", required=True)
 

@@ -10,7 +10,7 @@ from emobot.cli._common import add_config_option, load_config, positive_float
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "doctor",
         help="check that the configured devices, broker, models and folders are there",

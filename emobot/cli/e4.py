@@ -19,7 +19,7 @@ from emobot.errors import PluginError, UserInputError
 from emobot.wirejson import WireFormatError, loads_object
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("e4", help="Empatica E4 tools (re-decode raw captures)")
     e4 = p.add_subparsers(dest="e4_command", metavar="SUBCOMMAND")
     d = e4.add_parser("decode", help="re-decode a raw E4 capture and summarise each stream")

@@ -10,7 +10,7 @@ from pathlib import Path
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("face", help="facial-expression tools")
     fsub = p.add_subparsers(dest="face_command", metavar="ACTION")
     c = fsub.add_parser(
@@ -32,7 +32,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="paz's offset per side, as a fraction of the squared face box "
                         "(--crop paz only; default 0.1)")
     c.set_defaults(func=_classify)
-    p.set_defaults(func=lambda _args: (p.print_help(), 2)[1])
+    def _usage(_args: argparse.Namespace) -> int:
+        p.print_help()
+        return 2
+
+    p.set_defaults(func=_usage)
 
 
 def _classify(args: argparse.Namespace) -> int:

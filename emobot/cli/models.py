@@ -9,7 +9,7 @@ from pathlib import Path
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("models", help="manage the models emobot downloads (face expression)")
     msub = p.add_subparsers(dest="models_command", metavar="ACTION")
     f = msub.add_parser(
@@ -34,7 +34,11 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     w = msub.add_parser("path", help="print where the face model is (or would be) cached")
     w.add_argument("--dir", type=Path, metavar="DIR")
     w.set_defaults(func=_path)
-    p.set_defaults(func=lambda _args: (p.print_help(), 2)[1])
+    def _usage(_args: argparse.Namespace) -> int:
+        p.print_help()
+        return 2
+
+    p.set_defaults(func=_usage)
 
 
 def _progress(msg: str) -> None:

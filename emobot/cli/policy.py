@@ -7,7 +7,7 @@ import argparse
 from emobot.cli._common import output_file, study_dir
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("policy", help="export learned policies")
     psub = p.add_subparsers(dest="policy_command", metavar="ACTION", required=True)
     e = psub.add_parser(

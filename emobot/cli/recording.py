@@ -8,7 +8,7 @@ from pathlib import Path
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("recording", help="convert recordings to other formats")
     rsub = p.add_subparsers(dest="recording_command", metavar="ACTION", required=True)
     e = rsub.add_parser(

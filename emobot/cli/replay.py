@@ -32,7 +32,7 @@ CHECKED = (StepStarted, RobotAction, Transition)
 IGNORED_FIELDS = {"event_id", "cause_id"}
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("replay", help="replay a recording through the handlers")
     p.add_argument("file", type=Path)
     p.add_argument("--speed", type=non_negative_float, default=0.0,

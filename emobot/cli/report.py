@@ -7,7 +7,7 @@ import argparse
 from emobot.cli._common import output_dir, study_dir
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("report", help="tables and figures of a study (emobot study -o DIR)")
     p.add_argument("study", metavar="DIR", help="the study's results store")
     p.add_argument("-o", "--output", metavar="OUT", help="where to write (default DIR/report)")

@@ -25,7 +25,7 @@ from emobot.plugin import Component, Context, PluginConfig
 from emobot.recording.summary import Row, format_summary, summarize
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "run",
         help="run the daemon (default config: the simulated study)",

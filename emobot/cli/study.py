@@ -9,7 +9,7 @@ from emobot.cli._common import input_files, output_dir, positive_float, positive
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "study",
         help="run (or resume) the offline-RL study: algorithms × grid × folds",

@@ -9,7 +9,7 @@ from emobot import __version__
 from emobot.spaces import SPACES_VERSION
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("version", help="print the software version")
     p.set_defaults(func=_run)
 

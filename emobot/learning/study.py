@@ -36,6 +36,7 @@ with more algorithms or grid points adds them; a different dataset or protocol i
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import itertools
 import json
@@ -310,7 +311,7 @@ class ResultsStore:
             UserInputError: no study in this directory, or an unreadable manifest.
         """
         try:
-            data = json.loads(self.manifest_path.read_text())
+            data: dict[str, Any] = json.loads(self.manifest_path.read_text())
         except FileNotFoundError:
             raise UserInputError(f"{self.root}: no study here (no manifest.json)") from None
         except ValueError as err:
@@ -319,7 +320,7 @@ class ResultsStore:
             raise UserInputError(
                 f"{self.manifest_path}: not an emobot study (version {STORE_VERSION})"
             )
-        return data  # type: ignore[no-any-return]
+        return data
 
     def write_json(self, path: Path, data: Any) -> None:
         """Write atomically (temp file + rename): a killed study never leaves half a run."""
@@ -723,7 +724,7 @@ def _run_here(
                 unit,
                 {m.fold: fdata[m.fold] for m in unit},
                 schedule,
-                progress=lambda n, uid=uid: bar.steps(uid, n),  # type: ignore[misc]
+                progress=functools.partial(bar.steps, uid),
                 on_results=store_results,
             )
             store_results(results)

@@ -32,6 +32,7 @@ from typing import Any, Literal
 import numpy as np
 
 from emobot.errors import UserInputError
+from emobot.events import FaceLabel
 from emobot.perception.facemodel import (
     FER_CLASSES,
     ModelError,
@@ -39,9 +40,10 @@ from emobot.perception.facemodel import (
     onnx_session,
 )
 
-LABELS: tuple[str, str, str] = ("angry", "happy", "neutral")
+LABELS: tuple[FaceLabel, FaceLabel, FaceLabel] = ("angry", "happy", "neutral")
 #: indices of angry, happy, neutral among mini-Xception's 7 FER2013 outputs
-FER7_TO_3: tuple[int, int, int] = tuple(FER_CLASSES.index(n) for n in LABELS)  # type: ignore[assignment]
+FER7_TO_3: tuple[int, int, int] = (
+    FER_CLASSES.index(LABELS[0]), FER_CLASSES.index(LABELS[1]), FER_CLASSES.index(LABELS[2]))
 CROP_SIZE = 64
 CASCADE_FILE = "haarcascade_frontalface_default.xml"
 #: the frontal-face cascade's detection window
@@ -348,8 +350,8 @@ def reduce_scores(scores: np.ndarray) -> np.ndarray:
 
 
 def _result(box: Box, probs: np.ndarray) -> FaceResult:
-    p = tuple(float(v) for v in probs)
-    return FaceResult(box=box, label=LABELS[int(np.argmax(probs))], probs=p)  # type: ignore[arg-type]
+    a, h, n = (float(v) for v in probs)
+    return FaceResult(box=box, label=LABELS[int(np.argmax(probs))], probs=(a, h, n))
 
 
 class FaceTracker:

@@ -368,9 +368,11 @@ class FakeE4BleClient(BaseBleakClient):
             collection.add_service(service)
             handle += 1
             for char_uuid, props in chars.items():
-                collection.add_characteristic(
-                    BleakGATTCharacteristic(None, handle, char_uuid, props, lambda: 20, service)  # type: ignore[arg-type]
+                # bleak types ``obj`` as its backends' native object; a fake has none (None)
+                char = BleakGATTCharacteristic(
+                    None, handle, char_uuid, props, lambda: 20, service  # type: ignore[arg-type]
                 )
+                collection.add_characteristic(char)
                 handle += 2
         return collection
 

@@ -228,4 +228,5 @@ def get_engine(name: str) -> Engine:
     factory = getattr(module, "engine", None)
     if factory is None:
         raise UserInputError(f"--engine {name}: {module_name} defines no engine()")
-    return factory()  # type: ignore[no-any-return]
+    engine: Engine = factory()
+    return engine

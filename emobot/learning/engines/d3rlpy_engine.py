@@ -36,6 +36,7 @@ from emobot.learning._d3rlpy import import_d3rlpy
 from emobot.learning.dataset import TransitionsDataset, d3rlpy_episodes, replay_buffer
 from emobot.learning.engines import (
     ALGOS,
+    Activation,
     FoldData,
     Member,
     MemberResult,
@@ -85,7 +86,7 @@ class InitialValueEvaluator:
         return float(np.mean(algo.predict_value(self._obs, actions)))
 
 
-def _mlp(encoder: Any, head: Any, activation: str) -> Mlp:
+def _mlp(encoder: Any, head: Any, activation: Activation) -> Mlp:
     """Flatten a d3rlpy VectorEncoder + Linear head into an :class:`Mlp`."""
     import torch
 
@@ -101,11 +102,11 @@ def _mlp(encoder: Any, head: Any, activation: str) -> Mlp:
     return Mlp(
         weights=[m.weight.detach().cpu().numpy().astype(np.float32).copy() for m in layers],
         biases=[m.bias.detach().cpu().numpy().astype(np.float32).copy() for m in layers],
-        activation=activation,  # type: ignore[arg-type]
+        activation=activation,
     )
 
 
-def to_qnet(algo_name: str, algo: Any, activation: str) -> QNet:
+def to_qnet(algo_name: str, algo: Any, activation: Activation) -> QNet:
     """The engine-neutral network of a trained d3rlpy algorithm."""
     modules = algo.impl.modules
     critics = [_mlp(q.encoder, q._fc, activation) for q in modules.q_funcs]
