@@ -637,7 +637,8 @@ class BaxterDriver(Component[BaxterConfig]):
         out: dict[tuple[int, str], dict[str, float]] = {}
         for (i, wp), sol in zip(keys, solutions, strict=True):
             if sol is None:
-                x, y, z = wp.position  # type: ignore[misc]
+                assert wp.position is not None  # keys hold only waypoints with a position
+                x, y, z = wp.position
                 raise self._at(
                     _StepFailed(
                         "ik_invalid",

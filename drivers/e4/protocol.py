@@ -235,7 +235,8 @@ def parse_data(line: str) -> Reading:
     if math.isnan(t_s) or not 0 <= t_s <= MAX_UNIX_S:
         raise ProtocolError(f"bad timestamp {parts[1]!r} in line {line!r}")
     values = [_number(p, line) for p in parts[2:]]
-    return cls(t_s, *values)  # type: ignore[no-any-return]
+    reading: Reading = cls(t_s, *values)
+    return reading
 
 
 def _parse_devices(rest: str, line: str) -> tuple[int, tuple[DeviceInfo, ...]]:

@@ -368,7 +368,7 @@ def int_field(msg: Mapping[str, Any], key: str, *, lo: int, hi: int, default: An
     if key not in msg:
         if default is ...:
             raise ProtocolError(f"field {key!r} is missing")
-        return default  # type: ignore[no-any-return]
+        return default  # type: ignore[no-any-return]  # the caller's default, as given
     v = msg[key]
     if isinstance(v, bool) or not isinstance(v, int):
         raise ProtocolError(f"field {key!r} must be an integer, got {type(v).__name__}")

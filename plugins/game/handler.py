@@ -170,9 +170,9 @@ class GameControl(Component[GameControlConfig]):
     def _active(self) -> bool:
         return self.game is not None and not self.game.over and self.aborted is None
 
-    def _side_score(self, color: str) -> tuple[int, float]:
+    def _side_score(self, color: Literal["black", "white"]) -> tuple[int, float]:
         assert self.game is not None
-        men, kings = self.game.position.count(color)  # type: ignore[arg-type]
+        men, kings = self.game.position.count(color)
         return men + kings, men + self.cfg.king_weight * kings
 
     def _status(self, cause: Event) -> GameStatus:
