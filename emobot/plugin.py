@@ -35,7 +35,7 @@ import itertools
 from collections.abc import Coroutine, Mapping
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from typing import Any, ClassVar, Generic, Literal, Protocol, TypeVar
+from typing import Any, ClassVar, Generic, Literal, Protocol, TypedDict, TypeVar
 
 import structlog
 from pydantic import ValidationError
@@ -60,6 +60,19 @@ class PluginConfig(TomlModel):
     enabled: bool = True
 
 
+class RunInfo(TypedDict, total=False):
+    """Run-level facts the runtime hands every component (``ctx.run_info``); all optional."""
+
+    #: where recordings go (``[recording] dir``): drivers that log raw data write next to them
+    recording_dir: str
+    #: ``[recording] raw_frames``: whether camera pixels may be recorded
+    raw_frames: bool
+    #: the run's master seed (``[runtime] seed``), from which per-session seeds derive
+    master_seed: int
+    #: a replay's counters to resume from (a recording header's ``ids``: ``first_game_id``)
+    resume_ids: dict[str, int]
+
+
 @dataclass
 class Context:
     """What a component gets from the runtime: bus, clock, its name and a seed."""
@@ -70,7 +83,7 @@ class Context:
     source: str
     seed: int = 0
     #: paths and other run-level facts a component may need (output dir, raw-frame flag, ...)
-    run_info: dict[str, Any] = field(default_factory=dict)
+    run_info: RunInfo = field(default_factory=lambda: RunInfo())
     _seq: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
     _tasks: set[asyncio.Task[Any]] = field(default_factory=set)
 

@@ -44,7 +44,7 @@ from emobot.config import ComponentSpec, LoadedConfig
 from emobot.config import where as config_where
 from emobot.errors import PluginError
 from emobot.events import DriverStatus, Event, Fault, Frame, SessionStarted
-from emobot.plugin import Component, Context, PluginConfig, load, validate_config
+from emobot.plugin import Component, Context, PluginConfig, RunInfo, load, validate_config
 from emobot.recording.recorder import Recorder
 from emobot.retry import Backoff, derive_rng
 
@@ -209,7 +209,7 @@ class App:
         prepared: list[Prepared] | None = None,
         extra: Sequence[tuple[str, Callable[[Context], Component[Any]]]] = (),
         record: bool | None = None,
-        run_info: dict[str, Any] | None = None,
+        run_info: RunInfo | None = None,
         on_bus: Callable[[Bus], object] | None = None,
     ) -> None:
         self.loaded = loaded
@@ -218,7 +218,7 @@ class App:
         self.prepared = prepare(loaded) if prepared is None else prepared
         self.extra = list(extra)
         self.record = self.settings.recording.enabled if record is None else record
-        self.run_info = dict(run_info or {})
+        self.run_info: RunInfo = run_info.copy() if run_info is not None else {}
         self.bus = Bus()
         if on_bus is not None:
             on_bus(self.bus)

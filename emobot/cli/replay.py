@@ -109,7 +109,8 @@ def _run(args: argparse.Namespace) -> int:
         console = parse_console_address(args.console)
     loaded, prepared, kinds = plan(recording.header, args.file, console=console)
     header = recording.header
-    ids = header.get("ids") if isinstance(header.get("ids"), dict) else {}
+    raw_ids = header.get("ids")
+    ids: dict[str, int] = raw_ids if isinstance(raw_ids, dict) else {}
     origin = header.get("clock_origin_ns")
     wall = header.get("wall_origin_ns")
     # The session starts where it started: same clock origin, same wall time, same counters.

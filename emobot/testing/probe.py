@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import asyncio
 from collections.abc import Callable, Coroutine, Iterable, Sequence
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, Unpack
 
 from emobot.bus import Bus
 from emobot.clock import Clock, RealClock, VirtualClock, new_event_loop, run, wall_timeout
 from emobot.events import Event
-from emobot.plugin import Component, Context, PluginConfig
+from emobot.plugin import Component, Context, PluginConfig, RunInfo
 
 E = TypeVar("E", bound=Event)
 T = TypeVar("T")
@@ -84,7 +84,8 @@ async def until(predicate: Callable[[], Any], *, timeout_s: float = 5.0, what: s
 
 
 def make_context(name: str = "test", *, bus: Bus | None = None, clock: Clock | None = None,
-                 seed: int = 0, source: str | None = None, **run_info: Any) -> Context:
+                 seed: int = 0, source: str | None = None,
+                 **run_info: Unpack[RunInfo]) -> Context:
     """A Context for unit-testing one component.
 
     Defaults: a fresh bus; the clock of the running loop when it is a virtual-clock loop (see
@@ -93,7 +94,7 @@ def make_context(name: str = "test", *, bus: Bus | None = None, clock: Clock | N
     if clock is None:
         clock = current_clock()
     return Context(bus=bus or Bus(), clock=clock, name=name,
-                   source=source or f"test.{name}", seed=seed, run_info=dict(run_info))
+                   source=source or f"test.{name}", seed=seed, run_info=run_info)
 
 
 def current_clock() -> Clock:
