@@ -258,6 +258,7 @@ class App:
                 "recording_dir": str(self.settings.recording.dir),
                 "raw_frames": self.settings.recording.raw_frames,
                 "master_seed": self.settings.seed,
+                "state_encoding": self.settings.state.encoding,
                 **self.run_info,
             },
         )

@@ -16,6 +16,7 @@ from drivers.ros import protocol as P
 from emobot.bus import Bus
 from emobot.events import DriverStatus, Frame
 from emobot.testing import EventProbe, make_context
+from emobot.testing import until as _until
 from emobot.testing.conformance import check_component
 from emobot.testing.fake_rosbridge import FakeRosbridge
 
@@ -54,9 +55,7 @@ async def camera(
 
 
 async def until(cond: Callable[[], bool], timeout_s: float = 3.0) -> None:
-    async with asyncio.timeout(timeout_s):
-        while not cond():
-            await asyncio.sleep(0.01)
+    await _until(cond, timeout_s=timeout_s)
 
 
 def picture(h: int = 80, w: int = 128) -> np.ndarray:
