@@ -9,7 +9,7 @@ from emobot.cli._common import output_dir, positive_int, study_dir
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "conclusions",
         help="do the paper's conclusions (CQL closest, NFQ diverging, DDQN/BCQ robust) hold "

@@ -403,11 +403,10 @@ def belief_tracking(
             for line in f:  # bytes; only the two kinds are parsed (recordings are mostly sensors)
                 if b'"kind":"step_started"' in line or b'"kind":"sim_latent_affect"' in line:
                     ev = from_json(line)
-                    key = (ev.subject, ev.game_id, ev.step)  # type: ignore[attr-defined]
                     if isinstance(ev, StepStarted) and ev.belief is not None:
-                        steps[key] = ev
+                        steps[(ev.subject, ev.game_id, ev.step)] = ev
                     elif isinstance(ev, SimLatentAffect):
-                        truth[key] = ev
+                        truth[(ev.subject, ev.game_id, ev.step)] = ev
     keys = sorted(steps.keys() & truth.keys())
     if not keys:
         return None
@@ -429,7 +428,8 @@ def belief_tracking(
     }
     for k in keys:
         st, gt = steps[k], truth[k]
-        pe, pa = belief.marginals(st.belief)  # type: ignore[arg-type]
+        assert st.belief is not None  # only steps with a belief were kept
+        pe, pa = belief.marginals(st.belief)
         e_true = emo[gt.emotion]
         cols["belief_emotion_acc"].append(float(int(np.argmax(pe)) == e_true))
         cols["label_emotion_acc"].append(float(emo[st.fe] == e_true))
