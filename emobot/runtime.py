@@ -45,6 +45,7 @@ from emobot.config import where as config_where
 from emobot.errors import PluginError
 from emobot.events import DriverStatus, Event, Fault, Frame, SessionStarted
 from emobot.plugin import Component, Context, PluginConfig, RunInfo, load, validate_config
+from emobot.recording.header import ModelFile, RecordingHeader
 from emobot.recording.recorder import Recorder
 from emobot.retry import Backoff, derive_rng
 
@@ -159,13 +160,13 @@ class _Running:
 _MODEL_KEYS = ("model", "model_path")
 
 
-def model_files(behaviour: dict[str, Any], *, base: Path | None = None) -> list[dict[str, str]]:
+def model_files(behaviour: dict[str, Any], *, base: Path | None = None) -> list[ModelFile]:
     """Every model file the configuration names (keys ``model``, ``model_path``, ``*_model``).
 
     Each entry: ``key`` (dotted config path), ``path`` (as configured), ``resolved`` (absolute)
     and ``sha256`` — what a replay needs to find the very same file elsewhere.
     """
-    out: list[dict[str, str]] = []
+    out: list[ModelFile] = []
 
     def walk(node: Any, prefix: str) -> None:
         if not isinstance(node, dict):
@@ -431,7 +432,7 @@ class App:
 
     # -- the run
 
-    def _session_header(self) -> dict[str, Any]:
+    def _session_header(self) -> RecordingHeader:
         # Plugins open relative model paths from the working directory, as given on the CLI.
         return {"models": model_files(self.loaded.behaviour, base=Path.cwd())}
 

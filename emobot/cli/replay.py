@@ -22,6 +22,7 @@ from emobot.clock import Clock, run
 from emobot.config import from_mapping
 from emobot.errors import ConfigError
 from emobot.events import Event, Frame, RobotAction, StepStarted, Transition
+from emobot.recording.header import RecordingHeader
 from emobot.recording.reader import read_recording
 
 SENSOR_KINDS = (
@@ -48,7 +49,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def plan(
-    header: dict[str, Any], path: Path | None = None, *, console: tuple[str, int] | None = None
+    header: RecordingHeader, path: Path | None = None, *,
+    console: tuple[str, int] | None = None,
 ) -> tuple[Any, list[Any], tuple[str, ...]]:
     """The config, prepared handlers and republished kinds for replaying a recording."""
     from emobot.recording.replay import resolve_models

@@ -22,7 +22,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, cast
 
 import structlog
 from pydantic import ValidationError
@@ -30,6 +30,7 @@ from pydantic import ValidationError
 from emobot import wirejson
 from emobot.errors import RecordingError
 from emobot.events import RETIRED_KINDS, Event, from_json
+from emobot.recording.header import RecordingHeader
 from emobot.recording.io import open_read
 from emobot.recording.writer import SCHEMA, SCHEMA_VERSION
 
@@ -89,7 +90,7 @@ class Recording:
     """An opened recording: its header, and its events through iteration."""
 
     path: Path
-    header: dict[str, Any]
+    header: RecordingHeader
     problems: list[LineProblem] = field(default_factory=list)
     #: events read by the last complete pass
     lines_read: int = 0
@@ -243,4 +244,5 @@ def read_recording(path: str | Path, *, max_span_s: float | None = None) -> Reco
                 f"{p}:1: header field {key!r} must be {name}, got {type(value).__name__} "
                 f"{value!r:.60}"
             )
-    return Recording(path=p, header=header, max_span_s=max_span_s)
+    # the fields read above are checked; the rest is kept as the file has it
+    return Recording(path=p, header=cast(RecordingHeader, header), max_span_s=max_span_s)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Unpack
 
 import structlog
 
@@ -27,6 +27,7 @@ from emobot.bus import Bus, Subscription
 from emobot.clock import Clock
 from emobot.events import Event, SessionControl, SessionEnded, SessionStarted, Transition
 from emobot.recording import io as recio
+from emobot.recording.header import RecordingHeader
 from emobot.recording.transitions import TransitionsCsv
 from emobot.recording.writer import RecordingWriter
 
@@ -44,7 +45,7 @@ class Recorder:
     def __init__(self, bus: Bus, clock: Clock, directory: Path, *, config_digest: str,
                  config: dict[str, Any], seed: int, raw_frames: bool = False,
                  transitions_csv: bool = True, exclude_kinds: tuple[str, ...] = (),
-                 header_extra: dict[str, Any] | None = None, compress: str = "none") -> None:
+                 header_extra: RecordingHeader | None = None, compress: str = "none") -> None:
         self.directory = Path(directory)
         self.clock = clock
         self.config_digest = config_digest
@@ -53,7 +54,8 @@ class Recorder:
         self.raw_frames = raw_frames
         self.exclude = frozenset(exclude_kinds)
         self.want_csv = transitions_csv
-        self.header_extra = dict(header_extra or {})
+        self.header_extra: RecordingHeader = (
+            header_extra.copy() if header_extra is not None else {})
         self.suffix = recio.suffix(compress)
         self.subscription: Subscription[Event] = bus.subscribe(
             Event, maxsize=1_000_000, overflow="never", name="recorder"
@@ -67,7 +69,7 @@ class Recorder:
         self._closed = False
         self.events_written = 0
 
-    def _header(self, **extra: Any) -> dict[str, Any]:
+    def _header(self, **extra: Unpack[RecordingHeader]) -> RecordingHeader:
         return {
             "software_version": __version__,
             "config_digest": self.config_digest,
@@ -80,7 +82,7 @@ class Recorder:
             **extra,
         }
 
-    def _open(self, name: str, **extra: Any) -> RecordingWriter:
+    def _open(self, name: str, **extra: Unpack[RecordingHeader]) -> RecordingWriter:
         stem = name.removesuffix(".jsonl")
         path = self.directory / (stem + self.suffix)
         n = 1

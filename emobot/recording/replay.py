@@ -22,6 +22,7 @@ from pydantic import Field
 from emobot.errors import UserInputError
 from emobot.events import Event
 from emobot.plugin import Component, PluginConfig
+from emobot.recording.header import RecordingHeader
 from emobot.recording.reader import read_recording
 
 
@@ -116,7 +117,9 @@ def model_dir() -> Path:
     return default_model_dir()
 
 
-def resolve_models(header: dict[str, Any], recording: str | os.PathLike[str]) -> dict[str, str]:
+def resolve_models(
+    header: RecordingHeader, recording: str | os.PathLike[str]
+) -> dict[str, str]:
     """Find every model file the recording's header names, by sha256; ``{config key: path}``.
 
     Looked for, in order: next to the recording (same file name), in the model directory

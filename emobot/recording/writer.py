@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import Any
 
 from emobot.events import Event, to_json
+from emobot.recording.header import RecordingHeader
 from emobot.recording.io import open_write
 
 SCHEMA = "emobot.recording"
@@ -17,14 +17,14 @@ SCHEMA_VERSION = 1
 class RecordingWriter:
     """Writes one recording file. Every line is flushed as written; ``close`` fsyncs."""
 
-    def __init__(self, path: str | os.PathLike[str], header: dict[str, Any], *,
+    def __init__(self, path: str | os.PathLike[str], header: RecordingHeader, *,
                  raw_frames: bool = False) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.raw_frames = raw_frames
         self._file = open_write(self.path)  # 0600, O_EXCL; gzip for a *.gz name
         self.lines = 0
-        full = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, **header}
+        full: RecordingHeader = {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, **header}
         self._write_line(json.dumps(full, sort_keys=True, default=str))
 
     def _write_line(self, line: str) -> None:
