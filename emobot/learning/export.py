@@ -35,6 +35,7 @@ import structlog
 from emobot import __version__, spaces
 from emobot.errors import UserInputError
 from emobot.learning.engines import SHORT_NAMES, HyperParams, Member, TrainedModel, get_engine
+from emobot.learning.records import RunRecord
 from emobot.learning.report import best_config, config_scores
 from emobot.learning.study import ResultsStore, resolve_algo
 
@@ -53,7 +54,7 @@ _INPUTS = {
 
 def choose_run(
     store: ResultsStore, algo: str, config_id: str | None, fold: int | None
-) -> dict[str, Any]:
+) -> RunRecord:
     """The run record to export (see the module docstring for the defaults).
 
     Raises:
@@ -81,7 +82,12 @@ def choose_run(
     scored = [r for r in cand if r["best"] is not None]
     if not scored:
         raise UserInputError(f"{algo}/{config_id}: no run with a finite V̂(s0) to export")
-    return min(scored, key=lambda r: (r["best"]["abs_error"], r["fold"]))
+    return min(scored, key=lambda r: (_abs_error(r), r["fold"]))
+
+
+def _abs_error(rec: RunRecord) -> float:
+    assert rec["best"] is not None  # only scored runs are compared
+    return rec["best"]["abs_error"]
 
 
 def export_policy(
@@ -108,12 +114,14 @@ def export_policy(
     manifest = store.manifest()
     algo = resolve_algo(algo_name)
     rec = choose_run(store, algo, config_id, fold)
+    best = rec["best"]
+    assert best is not None  # choose_run returns only a run with a finite V̂
     data = store.dataset()
     folds = {f.index: f for f in store.folds()}
     f = folds[rec["fold"]]
     hp = HyperParams.from_json(rec["config"])
     member = Member(algo, hp, rec["fold"], rec["seed"])
-    n_steps = int(rec["best"]["step"])
+    n_steps = int(best["step"])
     gamma = float(rec["schedule"]["gamma"])
     engine = get_engine(rec["engine"])
     train = data if full_data else data.subset(f.train_subjects)
@@ -122,17 +130,17 @@ def export_policy(
     )
     model = engine.train_model(member, train, n_steps, gamma)
 
-    check: dict[str, Any] = {"recorded_v_hat": rec["best"]["v_hat"], "ground_truth": f.ground_truth}
+    check: dict[str, Any] = {"recorded_v_hat": best["v_hat"], "ground_truth": f.ground_truth}
     if not full_data:
         s0 = data.subset(f.test_subjects).initial_observations()
         v = float(np.mean(model.qnet.q(s0)[np.arange(len(s0)), model.qnet.action(s0)]))
         check["reproduced_v_hat"] = v
-        scale = max(1.0, abs(rec["best"]["v_hat"]))
-        if abs(v - rec["best"]["v_hat"]) > tolerance * scale:
+        scale = max(1.0, abs(best["v_hat"]))
+        if abs(v - best["v_hat"]) > tolerance * scale:
             raise UserInputError(
                 f"retraining {rec['run_id']} (seed {rec['seed']}, {n_steps} steps) gave V̂ "
                 f"{v:.6g}, the study "
-                f"recorded {rec['best']['v_hat']:.6g}: different software versions or hardware?"
+                f"recorded {best['v_hat']:.6g}: different software versions or hardware?"
             )
     out_path = Path(out)
     out_path.parent.mkdir(parents=True, exist_ok=True)

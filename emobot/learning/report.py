@@ -41,6 +41,7 @@ from emobot import spaces
 from emobot.errors import UserInputError
 from emobot.learning import dataset as dsmod
 from emobot.learning.engines import ALGOS, SHORT_NAMES
+from emobot.learning.records import RunRecord
 from emobot.learning.study import ResultsStore
 
 
@@ -54,7 +55,7 @@ class ConfigScore:
     v_hat: float
     truth: float
     error: float
-    runs: list[dict[str, Any]]
+    runs: list[RunRecord]
     #: per seed repetition with every fold finished: seed index -> folds-averaged V̂
     seed_v_hat: dict[int, float] = field(default_factory=dict)
 
@@ -63,9 +64,11 @@ class ConfigScore:
         return [abs(v - self.truth) for v in self.seed_v_hat.values()]
 
 
-def config_scores(runs: list[dict[str, Any]], n_folds: int) -> tuple[list[ConfigScore], list[str]]:
+def config_scores(
+    runs: Sequence[RunRecord], n_folds: int
+) -> tuple[list[ConfigScore], list[str]]:
     """Fold-averaged scores of every complete configuration, and the ids of diverged runs."""
-    groups: dict[tuple[str, str], dict[int, list[dict[str, Any]]]] = defaultdict(
+    groups: dict[tuple[str, str], dict[int, list[RunRecord]]] = defaultdict(
         lambda: defaultdict(list)
     )
     for r in runs:
@@ -82,7 +85,7 @@ def config_scores(runs: list[dict[str, Any]], n_folds: int) -> tuple[list[Config
             all_runs += sorted(rs, key=lambda r: r["fold"])
             if not good:
                 continue
-            seed_v[j] = float(np.mean([r["best"]["v_hat"] for r in good]))
+            seed_v[j] = float(np.mean([b["v_hat"] for r in good if (b := r["best"]) is not None]))
             truths.append(float(np.mean([r["ground_truth"] for r in good])))
         if not seed_v:
             continue
@@ -356,7 +359,8 @@ def _figures(
         best = best_config(scores, algo)
         key = best.runs[0]["primary_loss"]
         curves = [
-            np.array([np.nan if v is None else v for v in r["losses"].get(key, [])], dtype=float)
+            np.array([np.nan if v is None else v for v in r["losses"].get(key or "", [])],
+                     dtype=np.float64)
             for r in best.runs
         ]
         length = min(len(c) for c in curves)

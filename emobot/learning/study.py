@@ -70,6 +70,7 @@ from emobot.learning.engines import (
     get_engine,
     member_seed,
 )
+from emobot.learning.records import BestPoint, RunRecord, StudyManifest, StudyProtocol
 
 _LOGGER = structlog.get_logger("emobot.learning.study")
 
@@ -240,11 +241,11 @@ def _finite_or_none(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
-def run_record(result: MemberResult, fold: Fold, schedule: Schedule) -> dict[str, Any]:
+def run_record(result: MemberResult, fold: Fold, schedule: Schedule) -> RunRecord:
     """The JSON record of a finished run (non-finite numbers stored as null)."""
     m = result.member
     i = best_index(result.v_hat, fold.ground_truth)
-    best = None
+    best: BestPoint | None = None
     if i is not None:
         v = result.v_hat[i]
         best = {
@@ -305,14 +306,14 @@ class ResultsStore:
     def exists(self) -> bool:
         return self.manifest_path.exists()
 
-    def manifest(self) -> dict[str, Any]:
+    def manifest(self) -> StudyManifest:
         """The manifest.
 
         Raises:
             UserInputError: no study in this directory, or an unreadable manifest.
         """
         try:
-            data: dict[str, Any] = json.loads(self.manifest_path.read_text())
+            data: StudyManifest = json.loads(self.manifest_path.read_text())
         except FileNotFoundError:
             raise UserInputError(f"{self.root}: no study here (no manifest.json)") from None
         except ValueError as err:
@@ -330,9 +331,9 @@ class ResultsStore:
         tmp.write_text(json.dumps(data, indent=1, allow_nan=False) + "\n")
         os.replace(tmp, path)
 
-    def runs(self) -> list[dict[str, Any]]:
+    def runs(self) -> list[RunRecord]:
         """Every finished run record."""
-        out = []
+        out: list[RunRecord] = []
         runs = self.root / "runs"
         for p in sorted([*runs.glob("*/*/fold*.json"), *runs.glob("*/*/fold*/seed*.json")]):
             try:
@@ -514,7 +515,7 @@ def run_study(
     workers: int = 1,
     only: Iterable[str] | None = None,
     progress: bool = True,
-    on_result: Callable[[dict[str, Any]], None] | None = None,
+    on_result: Callable[[RunRecord], None] | None = None,
     seeds: int = 1,
     executor: str = "pool",
     address: str | None = None,
@@ -564,7 +565,7 @@ def run_study(
     if n_folds < 2 or len(data.subjects) < n_folds:
         make_folds(data, n_folds, seed, schedule.gamma)  # raises the user error
     sha = data.sha256()
-    protocol = {
+    protocol: StudyProtocol = {
         "schedule": schedule.__dict__,
         "n_folds": n_folds,
         "seed": seed,
@@ -685,15 +686,15 @@ def _split_todo(
 def _write_manifest(
     store: ResultsStore,
     data: TransitionsDataset,
-    protocol: dict[str, Any],
+    protocol: StudyProtocol,
     folds: list[Fold],
     algos: Sequence[str],
     grid: Sequence[HyperParams],
-    old: dict[str, Any] | None,
+    old: StudyManifest | None,
     engine_name: str,
     seeds: int = 1,
 ) -> None:
-    manifest: dict[str, Any] = {
+    manifest: StudyManifest = {
         "schema": STORE_SCHEMA,
         "version": STORE_VERSION,
         "protocol": protocol,
@@ -709,7 +710,9 @@ def _write_manifest(
         algos_all, grid_all = list(algos), {}
         dsmod.write_csv(data, store.dataset_path)
     grid_all.update({hp.id: {"id": hp.id, **hp.to_json()} for hp in grid})
-    manifest.update(algos=algos_all, grid=list(grid_all.values()), engine_last=engine_name)
+    manifest["algos"] = algos_all
+    manifest["grid"] = list(grid_all.values())
+    manifest["engine_last"] = engine_name
     n_seeds = max(seeds, int(old.get("seeds", 1)) if old is not None else 1)
     if n_seeds > 1:
         manifest["seeds"] = n_seeds
