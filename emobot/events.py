@@ -213,7 +213,8 @@ class Frame(Event):
     ) -> dict[str, Any]:
         image = self.image
         # The array itself must never reach pydantic's JSON encoder.
-        data: dict[str, Any] = handler(self.model_copy(update={"image": None}))
+        data: dict[str, Any] = handler(
+            self if image is None else self.model_copy(update={"image": None}))
         raw = bool(info.context and info.context.get("raw_frames"))
         if raw and image is not None:
             import cv2
@@ -274,8 +275,30 @@ class BoardObserved(Event):
     method: Literal["aruco", "chessboard", "yolo", "sim"] = "aruco"
 
 
+class BoardVerdict(Event):
+    """Game control's judgement of a stable board reading on the user's turn.
+
+    Game control alone owns the rules: it matches ``pieces`` (the ``BoardObserved`` reading,
+    the cause) against the legal moves of the confirmed position ``fen``:
+
+    * ``legal`` — a legal user move leads to the reading (``move``; several moves can only do so
+      when they end identically, e.g. a king's jumps around a ring, and the first is taken);
+      ``UserMoved`` and ``GameStatus`` follow;
+    * ``illegal`` — no legal move does: the session reports a ``board_mismatch``;
+    * ``unchanged`` — the reading is the confirmed position.
+    """
+
+    kind: Literal["board_verdict"] = "board_verdict"
+    game_id: int = Field(ge=0)
+    verdict: Literal["legal", "illegal", "unchanged"]
+    pieces: str = Field(min_length=32, max_length=32, pattern=r"^[.bBwW]{32}$")
+    fen: str
+    move: str | None = None
+
+
 class UserMoved(Event):
-    """A legal user move recognised from the board (standard notation, e.g. ``22x15``)."""
+    """A legal user move (standard notation, e.g. ``22x15``): from game control when a board
+    reading is a legal move, or from another source (an operator) for game control to check."""
 
     kind: Literal["user_moved"] = "user_moved"
     game_id: int = Field(ge=0)
@@ -609,6 +632,7 @@ AnyEvent = Annotated[
     | ArousalState
     | FaceEmotion
     | BoardObserved
+    | BoardVerdict
     | UserMoved
     | GameStatus
     | SessionStarted
@@ -643,7 +667,8 @@ EVENT_TYPES: dict[str, type[Event]] = {
     cls.model_fields["kind"].default: cls
     for cls in (
         EdaSamples, BvpSamples, AccSamples, TempSamples, Frame, ScrPeak, ArousalState,
-        FaceEmotion, BoardObserved, UserMoved, GameStatus, SessionStarted, SessionEnded,
+        FaceEmotion, BoardObserved, BoardVerdict, UserMoved, GameStatus, SessionStarted,
+        SessionEnded,
         GameStarted, StepStarted, RobotAction, ActionProposed, Transition, DriverStatus, Fault,
         BusStats, ArmStatus, ShownFace, ExternalMarker, SimLatentAffect, ShowFace, SetDifficulty,
         ArmMove, Abort,

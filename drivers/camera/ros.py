@@ -21,6 +21,7 @@ handled by the rosbridge client (reconnect, re-subscribe) and reported the same 
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
 import cv2
@@ -29,6 +30,8 @@ from pydantic import Field
 
 from drivers.ros import protocol
 from drivers.ros.client import RosbridgeClient
+from drivers.ros.doctor import rosbridge_checks
+from emobot.checks import Check, DoctorContext
 from emobot.events import DriverStatus, Frame
 from emobot.plugin import Component, Context, PluginConfig
 
@@ -74,6 +77,11 @@ class RosImageCamera(Component[RosCameraConfig]):
     emits = (Frame, DriverStatus)
     role = "sensor"
 
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``rosbridge <where>``: rosbridge answers and publishes ``/robot/state``."""
+        return rosbridge_checks(doctor, RosCameraConfig)
+
     def __init__(self, config: RosCameraConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, RosCameraConfig)
@@ -82,9 +90,7 @@ class RosImageCamera(Component[RosCameraConfig]):
             config.url,
             clock=ctx.clock,
             name=ctx.name,
-            backoff_initial_s=config.backoff_initial_s,
-            backoff_max_s=config.backoff_max_s,
-            seed=ctx.seed,
+            backoff=ctx.backoff(config.backoff_initial_s, config.backoff_max_s),
             on_link=self._on_link,
             fragment_size=config.fragment_size,
         )

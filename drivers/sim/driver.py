@@ -40,7 +40,7 @@ import numpy as np
 from pydantic import Field
 
 from drivers.sim.user import FACES, SubjectParams, UserModel, jitter
-from emobot.checkers import Position
+from emobot.checkers import Position, squares
 from emobot.checkers.levels import choose_move
 from emobot.events import (
     Abort,
@@ -67,7 +67,7 @@ from emobot.perception.board_render import BoardLook, Occluder, render_board
 from emobot.perception.eda_synth import EdaStream
 from emobot.plugin import Component, Context, PluginConfig
 
-START_PIECES = "b" * 12 + "." * 8 + "w" * 12
+START_PIECES = squares.START_PIECES
 #: rendered scenes kept per subject (a static scene's frames come one after another)
 _SCENE_CACHE = 4
 
@@ -156,6 +156,7 @@ class SimWorld(Component[SimConfig]):
         SimLatentAffect,
     )
     role = "sensor"
+    hardware = False
     #: the cameras whose frames it emits (checked against the interpreters' ``camera``)
     cameras: ClassVar[tuple[str, ...]] = ("arm", "head")
 

@@ -34,26 +34,35 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from emobot.checkers.position import read_fen
+from emobot.checkers.squares import PIECE_CHARS as PIECE_CHARS
+from emobot.checkers.squares import SQUARE_CELLS as _SQUARE_CELLS
+from emobot.checkers.squares import START_PIECES as START_PIECES
+from emobot.checkers.squares import cell_square as cell_square
+from emobot.checkers.squares import pieces_from_bits, pieces_to_fen, validate_pieces
+from emobot.checkers.squares import square_cell as square_cell
 from emobot.errors import UserInputError
-
-if TYPE_CHECKING:
-    from emobot.perception.yolo import YoloDetector
 
 BGR = tuple[float, float, float]
 Method = Literal["aruco", "chessboard", "yolo"]
 Edge = Literal["top", "bottom", "left", "right"]
 
-#: numbers in a learned piece look (mean BGR ratios of the centre, the emblem ring and the
-#: whole square)
-LOOK_SIZE = 9
-#: characters of ``BoardObserved.pieces``: empty, black man/king, white man/king
-PIECE_CHARS = ".bBwW"
+#: numbers in a learned piece look (BGR ratios): the means of the centre, the emblem ring and
+#: the whole square; the mean absolute deviations within the centre and the emblem ring (an
+#: emblem's outline, at any turn of the piece); the means of four strips along the square's
+#: top, bottom, left and right edges, beyond a man's rim (a stacked king's upper man, seen
+#: from a camera off vertical, reaches over its base on the side away from the camera), and
+#: of the two opposite pairs together (a man placed off centre covers more of one strip and
+#: less of the other: the pair's mean hardly moves, and the king's reach shows against it)
+LOOK_SIZE = 33
+# Square geometry, the pieces string (``BoardObserved.pieces``: PIECE_CHARS) and FEN writing
+# are emobot.checkers.squares's, re-exported here for the reader's users.
 #: top-view resolution in pixels per square
 TOP_PX = 40
 
@@ -82,18 +91,41 @@ _LIGHT_HALF = 0.30
 # the ring an emblem covers, and the whole square.
 _EMBLEM_R = (0.10, 0.24)
 _SQUARE_HALF = 0.47
+#: the edge strips: from the rim of a centred man (0.40) plus placement play to the square's
+#: edge less the homography's error, and this wide across
+_STRIP = (0.43, 0.48)
+_STRIP_HALF = 0.2
 
 #: smallest spread of each learned-look number (ratio units) — about what camera noise,
 #: blur and placement alone move it: the centre and emblem ring (a few hundred pixels) more
 #: than the whole square's mean (some 1,500)
-_LOOK_SPREAD_MIN = np.array([0.03] * 6 + [0.015] * 3, dtype=np.float32)
+_LOOK_SPREAD_MIN = np.array([0.03] * 6 + [0.015] * 3 + [0.015] * 6 + [0.03] * 12
+                            + [0.015] * 6,
+                            dtype=np.float32)
 #: a look further than this (in spreads) from both man and king is nobody's look
 _LOOK_FAR = 20.0
 #: kings and men closer than this (in spreads) cannot be told apart honestly
 _LOOK_MIN_SEP = 6.0
+#: a kings photo must show them at least this far apart (a margin over the reading's limit:
+#: the photo's few kings measure the king's look less well than a dozen men measure a man's)
+_LOOK_CAL_SEP = 8.0
 
 # Luminance weights (BGR order) used when the image is grey.
 _LUMA = np.array([0.114, 0.587, 0.299], dtype=np.float32)
+
+
+class PieceDetector(Protocol):
+    """A detector of pieces in camera images that :class:`BoardReader` can use instead of its
+    colour classifier (``method = "yolo"``): :class:`emobot.perception.yolo.YoloDetector`
+    implements it, a lab may bring its own."""
+
+    def read_squares(self, bgr: np.ndarray, homography: np.ndarray, *,
+                     classes: tuple[str, ...], score_threshold: float,
+                     ) -> tuple[str, np.ndarray]:
+        """The 32-character pieces string and per-square confidence seen in ``bgr``, mapped
+        to squares through ``homography`` (board -> image); ``classes`` maps class ids to
+        piece characters; detections scoring under ``score_threshold`` only add doubt."""
+        ...
 
 
 class BoardImageError(UserInputError):
@@ -107,72 +139,26 @@ class CalibrationError(UserInputError):
 # --------------------------------------------------------------------------- squares and FEN
 
 
-def square_cell(square: int) -> tuple[int, int]:
-    """(row, col) of ``square`` (1..32) in the board frame: row 0 is Black's home row."""
-    if not 1 <= square <= 32:
-        raise ValueError(f"square must be 1..32, got {square}")
-    row, k = divmod(square - 1, 4)
-    return row, 2 * k + (1 if row % 2 == 0 else 0)
-
-
 #: (row, col) of squares 1..32, index square-1
-SQUARE_CELLS = np.array([square_cell(s) for s in range(1, 33)], dtype=np.int64)
+SQUARE_CELLS = np.array(_SQUARE_CELLS, dtype=np.int64)
 #: (row, col) of the 32 light cells
 LIGHT_CELLS = np.array([(r, c) for r in range(8) for c in range(8) if (r + c) % 2 == 0])
 
 
-def cell_square(row: int, col: int) -> int | None:
-    """The square number (1..32) of a board cell, or None for a light (unplayable) cell."""
-    if not (0 <= row < 8 and 0 <= col < 8) or (row + col) % 2 == 0:
-        return None
-    return row * 4 + col // 2 + 1
-
-
-def validate_pieces(pieces: str) -> str:
-    """``pieces`` if it is a 32-character ``.bBwW`` string, else ``ValueError``."""
-    if len(pieces) != 32 or any(ch not in PIECE_CHARS for ch in pieces):
-        raise ValueError(f"pieces must be 32 characters of {PIECE_CHARS!r}, got {pieces!r}")
-    return pieces
-
-
-def pieces_to_fen(pieces: str, turn: Literal["B", "W"] = "B") -> str:
-    """PDN-style FEN of a position, e.g. ``B:W21,22,K30:B1,2,3``.
-
-    The side to move cannot be seen on a board, hence ``turn``.
-    """
-    validate_pieces(pieces)
-    white = [("K" if ch == "W" else "") + str(i + 1) for i, ch in enumerate(pieces) if ch in "wW"]
-    black = [("K" if ch == "B" else "") + str(i + 1) for i, ch in enumerate(pieces) if ch in "bB"]
-    return f"{turn}:W{','.join(white)}:B{','.join(black)}"
-
-
 def fen_to_pieces(fen: str) -> str:
     """The ``.bBwW`` pieces string of a PDN-style FEN (``W:W21,K30:BK1,2``; the side to move is
-    ignored), the inverse of :func:`pieces_to_fen`.
+    ignored), the inverse of :func:`pieces_to_fen`. Read by the checkers FEN reader without
+    the rules' checks (a layout photo need not be a reachable position).
 
     Raises:
         ValueError: not a FEN of this form, a square outside 1..32, or a square given twice.
     """
-    parts = [p.strip() for p in fen.strip().rstrip(".").split(":")]
-    if len(parts) != 3 or parts[0] not in ("B", "W"):
-        raise ValueError(f"expected a FEN like 'W:W21,K30:BK1,2', got {fen!r}")
-    cells = ["."] * 32
-    for part in parts[1:]:
-        if not part or part[0] not in "BW":
-            raise ValueError(f"each side of a FEN starts with B or W, got {part!r} in {fen!r}")
-        colour = "b" if part[0] == "B" else "w"
-        for item in filter(None, (x.strip() for x in part[1:].split(","))):
-            king = item.startswith("K")
-            num = item[1:] if king else item
-            if not num.isdigit() or not 1 <= int(num) <= 32:
-                raise ValueError(f"{item!r} in {fen!r} is not a square 1..32")
-            if cells[int(num) - 1] != ".":
-                raise ValueError(f"square {num} is given twice in {fen!r}")
-            cells[int(num) - 1] = colour.upper() if king else colour
-    return "".join(cells)
+    black, white, kings, _ = read_fen(fen)  # NotationError is a ValueError
+    if both := black & white:
+        raise ValueError(f"square {(both & -both).bit_length()} is given twice in {fen!r}")
+    return pieces_from_bits(black, white, kings)
 
 
-START_PIECES = "b" * 12 + "." * 8 + "w" * 12
 #: the default layout of the kings photo (``board calibrate --kings``): black kings on 1, 12,
 #: 14, 23 and white kings on 10, 19, 21, 32 (spread over the board; 4 stacked kings a side use
 #: 8 of a set's 12 men), every other square empty
@@ -204,16 +190,18 @@ class Calibration(BaseModel):
     #: was not seen (the marker sheet's nominal geometry is used for it). Empty: all nominal.
     marker_corners: tuple[tuple[float, ...], ...] = ()
     #: how kings look, learned from a photo of kings (``board calibrate --kings``): per side
-    #: a king's and a man's look, 9 numbers each: the mean colours (BGR as ratios to the
-    #: light squares) of the piece's centre, of the ring where an emblem sits, and of the
-    #: whole square (a stacked king's second man and larger shadow cover more of it); means,
-    #: not medians, because a blur moves colour around but keeps its mean. Empty: kings are
-    #: men with a ``king_mark`` centre.
+    #: a king's and a man's look, :data:`LOOK_SIZE` numbers each (BGR as ratios to the
+    #: light squares): the mean colours of the piece's centre, of the ring where an emblem
+    #: sits and of the whole square (a stacked king's larger shadow), the texture of the centre
+    #: and the ring (an emblem's outline), and the mean colours of four strips along the
+    #: square's edges (a stacked king's upper man reaches past its base); means, not
+    #: medians, because a blur moves colour around but keeps its mean. Empty: kings are men
+    #: with a ``king_mark`` centre.
     black_king_look: tuple[float, ...] = ()
     white_king_look: tuple[float, ...] = ()
     black_man_look: tuple[float, ...] = ()
     white_man_look: tuple[float, ...] = ()
-    #: spread of those looks (9 numbers, same units); the man/king distance scale
+    #: spread of those looks (same size and units); the man/king distance scale
     look_spread: tuple[float, ...] = ()
 
     @field_validator("light_square", "dark_square", "black_piece", "white_piece", "king_mark")
@@ -241,8 +229,8 @@ class Calibration(BaseModel):
     @classmethod
     def _look(cls, value: tuple[float, ...]) -> tuple[float, ...]:
         if len(value) not in (0, LOOK_SIZE):
-            raise ValueError(f"a piece look is [] or {LOOK_SIZE} numbers (3 regions x BGR "
-                             f"ratios), got {len(value)}")
+            raise ValueError(f"a piece look is [] or {LOOK_SIZE} numbers (9 statistics x BGR "
+                             f"ratios), got {len(value)}; run board calibrate --kings again")
         if any(not math.isfinite(v) or not 0.0 <= v <= 10.0 for v in value):
             raise ValueError(f"piece look values must be within 0..10, got {list(value)}")
         return value
@@ -474,6 +462,11 @@ def _region_offsets(kind: str) -> np.ndarray:
         mask = (r > _EMBLEM_R[0]) & (r < _EMBLEM_R[1])
     elif kind == "square":
         mask = (np.abs(dx) < _SQUARE_HALF) & (np.abs(dy) < _SQUARE_HALF)
+    elif kind.startswith("strip_"):
+        along, across = (dy, dx) if kind in ("strip_top", "strip_bottom") else (dx, dy)
+        sign = -1.0 if kind in ("strip_top", "strip_left") else 1.0
+        mask = ((sign * along > _STRIP[0]) & (sign * along < _STRIP[1])
+                & (np.abs(across) < _STRIP_HALF))
     else:  # pragma: no cover - internal
         raise ValueError(kind)
     ys, xs = np.nonzero(mask)
@@ -493,6 +486,8 @@ _IDX_LIGHT = _cell_index(LIGHT_CELLS, _region_offsets("light"))
 _IDX_LIGHT_CORNER = _cell_index(LIGHT_CELLS, _region_offsets("corner"))
 _IDX_EMBLEM = _cell_index(SQUARE_CELLS, _region_offsets("emblem"))
 _IDX_SQUARE = _cell_index(SQUARE_CELLS, _region_offsets("square"))
+_IDX_STRIPS = tuple(_cell_index(SQUARE_CELLS, _region_offsets(f"strip_{side}"))
+                    for side in ("top", "bottom", "left", "right"))
 _TOP_SCALE = np.diag([float(TOP_PX), float(TOP_PX), 1.0])
 
 # Grid refinement (see refine_grid): the 7x7 inner corners of the squares in the board frame,
@@ -682,30 +677,85 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
     return np.maximum(field, 1.0), int((~keep).sum())
 
 
+def _cell_pixels(kind: str) -> np.ndarray:
+    """Flat pixel indices of a sampling region within one TOP_PX x TOP_PX cell."""
+    offsets = _region_offsets(kind)
+    pixels: np.ndarray = (offsets // (8 * TOP_PX)) * TOP_PX + offsets % (8 * TOP_PX)
+    return pixels
+
+
+_DARK_CELL = SQUARE_CELLS[:, 0] * 8 + SQUARE_CELLS[:, 1]
+_LIGHT_CELL = LIGHT_CELLS[:, 0] * 8 + LIGHT_CELLS[:, 1]
+_PIX = {kind: _cell_pixels(kind) for kind in (
+    "inner", "body", "corner", "light", "emblem", "square",
+    "strip_top", "strip_bottom", "strip_left", "strip_right")}
+#: regions whose mean is wanted: one matrix product gives them all for every square
+_MEAN_KINDS = ("inner", "emblem", "square", "strip_top", "strip_bottom", "strip_left",
+               "strip_right")
+
+
+def _mean_weights(kinds: tuple[str, ...]) -> np.ndarray:
+    w = np.zeros((TOP_PX * TOP_PX, len(kinds)), np.float32)
+    for j, kind in enumerate(kinds):
+        w[_PIX[kind], j] = 1.0 / len(_PIX[kind])
+    return w
+
+
+_W_DARK = _mean_weights(_MEAN_KINDS)
+_W_LIGHT = _mean_weights(("light",))
+
+
+def _median_last(x: np.ndarray) -> np.ndarray:
+    """``np.median(x, axis=-1)``, by a full sort: numpy's vectorised sort of short rows is
+    about ten times faster here than the partition ``np.median`` uses."""
+    n = x.shape[-1]
+    srt = np.sort(x, axis=-1)
+    median: np.ndarray = (
+        srt[..., n // 2] if n % 2 else 0.5 * (srt[..., n // 2 - 1] + srt[..., n // 2])
+    )
+    return median
+
+
+def _cells(top: np.ndarray) -> np.ndarray:
+    """The top view as (64 cells, channels, TOP_PX * TOP_PX pixels) float32, row-major cells."""
+    ch = top.shape[2]
+    return (top.reshape(8, TOP_PX, 8, TOP_PX, ch).transpose(0, 2, 4, 1, 3)
+            .reshape(64, ch, TOP_PX * TOP_PX).astype(np.float32))
+
+
 def _features(top: np.ndarray, *, look: bool = False) -> _Features:
     """Colours of the 32 dark squares; ``look`` also asks for the learned-look features
-    (:data:`LOOK_SIZE` per square)."""
-    flat = top.reshape(-1, top.shape[2])
-    light = flat[_IDX_LIGHT].mean(axis=1, dtype=np.float32)
+    (:data:`LOOK_SIZE` per square).
+
+    The region means come from one matrix product per cell set (the regions as weight
+    columns), not from gathering each region's pixels: the per-frame cost is a few
+    milliseconds less. Medians and deviations are taken on the few pixels they need.
+    """
+    cells = _cells(top)
+    light = (cells[_LIGHT_CELL] @ _W_LIGHT)[:, :, 0]
     fld, outliers = _fit_light(light)
     fld = fld.astype(np.float32)
+    dark = cells[_DARK_CELL]
+    means = dark @ _W_DARK  # (32, channels, len(_MEAN_KINDS))
+    inner_mean = means[:, :, 0]
     # Statistics first, then the division: the light field is constant within one square.
     # Medians for the ring and the corners: a king's mark, a piece's rim or the frame's wood
     # blurred into the edge of a region must not pull its colour.
-    body_px = flat[_IDX_BODY]
-    body_med = np.median(body_px, axis=1).astype(np.float32)
+    body_px = dark[:, :, _PIX["body"]]
+    body_med = _median_last(body_px)
     # Spread as the mean absolute deviation from the median (cheap, robust enough).
-    body_dev = np.abs(body_px.astype(np.float32) - body_med[:, None, :]).mean(axis=1)
+    body_dev = np.abs(body_px - body_med[:, :, None]).mean(axis=2)
+    corner = _median_last(dark[:, :, _PIX["corner"]]) / fld
+    inner_dev = np.abs(dark[:, :, _PIX["inner"]] - inner_mean[:, :, None]).mean(axis=2)
     looks = None
-    corner = np.median(flat[_IDX_CORNER], axis=1).astype(np.float32) / fld
     if look:
-        looks = np.concatenate([
-            flat[_IDX_INNER].mean(axis=1, dtype=np.float32) / fld,
-            flat[_IDX_EMBLEM].mean(axis=1, dtype=np.float32) / fld,
-            flat[_IDX_SQUARE].mean(axis=1, dtype=np.float32) / fld], axis=1)
-    inner_px = flat[_IDX_INNER].astype(np.float32)
-    inner_mean = inner_px.mean(axis=1)
-    inner_dev = np.abs(inner_px - inner_mean[:, None, :]).mean(axis=1)
+        emblem_dev = np.abs(dark[:, :, _PIX["emblem"]] - means[:, :, 1:2]).mean(axis=2)
+        looks = np.concatenate(
+            [means[:, :, 0], means[:, :, 1], means[:, :, 2], inner_dev, emblem_dev]
+            + [means[:, :, k] for k in range(3, 7)]
+            + [0.5 * (means[:, :, 3] + means[:, :, 4]), 0.5 * (means[:, :, 5] + means[:, :, 6])],
+            axis=1)
+        looks /= np.tile(fld, (1, LOOK_SIZE // 3))
     return _Features(
         inner=inner_mean / fld,
         inner_spread=(inner_dev / fld).mean(axis=1),
@@ -756,7 +806,7 @@ class _Refs:
             def look_ratio(v: tuple[float, ...]) -> np.ndarray:
                 arr = np.array(v, dtype=np.float32)
                 if mono:  # a grey camera: each region's luminance ratio in all three channels
-                    rings = arr.reshape(3, 3) * light
+                    rings = arr.reshape(-1, 3) * light
                     lum = (rings @ _LUMA) / max(float(light @ _LUMA), 1.0)
                     return np.repeat(lum, 3).astype(np.float32)
                 return arr
@@ -766,6 +816,47 @@ class _Refs:
         return cls(dark, black, white, king, tau, float(tau.min()),
                    max(float(np.linalg.norm(king - black)) / 2, 1e-3),
                    max(float(np.linalg.norm(king - white)) / 2, 1e-3), looks, spread)
+
+
+def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(king?, confidence of that) per square, its colours divided by the light level ``s``."""
+    looks = None if refs.looks is None or f.look is None else f.look / s[:, None]
+    if looks is not None and refs.looks is not None and refs.look_spread is not None:
+        # Learned looks, in units of their spread: the position along the man->king axis
+        # decides (1 at either reference, 0 half-way), and a look far off that axis is
+        # neither a man nor a king of this set (0: a hand, a stray object). All squares at
+        # once, each against its side's man and king.
+        man = np.where(is_black[:, None], refs.looks["b"], refs.looks["w"])
+        king = np.where(is_black[:, None], refs.looks["B"], refs.looks["W"])
+        axis = (king - man) / refs.look_spread
+        sep = np.linalg.norm(axis, axis=1)
+        v = (looks - man) / refs.look_spread
+        t = (v * axis).sum(axis=1) / np.maximum(sep, 1e-6)
+        off_axis = np.linalg.norm(v - axis * (t / np.maximum(sep, 1e-6))[:, None], axis=1)
+        # Beyond either reference is no clearer than at it: a man that looks "more king
+        # than the kings" is something the calibration did not see (a blur, a shadow).
+        near = np.minimum(np.abs(t), np.abs(t - sep))
+        conf_k = np.maximum(0.0, 1 - near / np.maximum(sep / 2, 1e-3))
+        conf_k[(off_axis > _LOOK_FAR) | (sep < _LOOK_MIN_SEP)] = 0.0
+        return t > sep / 2, conf_k
+    inner = f.inner / s[:, None]
+    body_ref = np.where(is_black[:, None], refs.black, refs.white)
+    tau_k = np.where(is_black, refs.tau_king_black, refs.tau_king_white)
+    d_man = np.linalg.norm(inner - body_ref, axis=1)
+    d_king = np.linalg.norm(inner - refs.king, axis=1)
+    # The scale is the nearer of half the man/king-mark distance and the scale of the
+    # classes themselves: a centre far from both a man's top and the king mark (a crown
+    # in a colour never calibrated) is nobody's look, even if it is nearer the man.
+    conf_k = np.maximum(0.0, 1 - np.minimum(d_man, d_king)
+                        / np.minimum(tau_k, 2.0 * refs.tau_cls))
+    if f.inner_spread is not None:
+        # A patterned centre (an emblem this calibration never saw) is neither a man's
+        # plain top nor the plain king mark: not confident, whatever its mean colour.
+        pattern = f.inner_spread / s
+        conf_k = np.minimum(conf_k, np.maximum(
+            0.0, 1 - (pattern - 0.5 * refs.tau_cls) / refs.tau_cls))
+    return d_king < d_man, conf_k
 
 
 def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -781,60 +872,40 @@ def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndar
                * np.clip(1 - np.abs(np.log(s)) / math.log(3.0), 0, 1))
 
     body = f.body / s[:, None]
-    inner = f.inner / s[:, None]
     classes = np.stack([refs.dark, refs.black, refs.white])  # empty, black, white
     d = np.linalg.norm(body[:, None, :] - classes[None, :, :], axis=2)  # (32, 3)
     best = d.argmin(axis=1)
     # Inside half the distance to the nearest other class the answer is unambiguous; the
     # confidence is 1 at the reference colour and 0 at that boundary.
     conf_cls = np.clip(1 - d[np.arange(32), best] / refs.tau[best], 0, 1)
+    # The same against the light field alone (see the man-or-king check below for why): where
+    # it names the same class, the surer of the two counts; where it names another, the
+    # local brightness decides as before (a dark square in a shadow is no black piece).
+    d1 = np.linalg.norm(f.body[:, None, :] - classes[None, :, :], axis=2)
+    best1 = d1.argmin(axis=1)
+    conf_cls1 = np.clip(1 - d1[np.arange(32), best1] / refs.tau[best1], 0, 1)
+    conf_cls = np.where(best1 == best, np.maximum(conf_cls, conf_cls1), conf_cls)
     # A ring that is not uniform is a partly covered square or a piece badly off-centre.
     conf_spread = np.clip(1 - (f.body_spread / s - 0.5 * refs.tau_cls) / refs.tau_cls, 0, 1)
 
-    pieces: list[str] = []
     conf = np.minimum(np.minimum(conf_bg, conf_cls), conf_spread)
-    looks = None if refs.looks is None or f.look is None else f.look / s[:, None]
-    for i in range(32):
-        if best[i] == 0:
-            pieces.append(".")
-            continue
-        if looks is not None and refs.looks is not None and refs.look_spread is not None:
-            # Learned looks, in units of their spread: the position along the man->king axis
-            # decides (1 at either reference, 0 half-way), and a look far off that axis is
-            # neither a man nor a king of this set (0: a hand, a stray object).
-            ch = "b" if best[i] == 1 else "w"
-            man, king = refs.looks[ch], refs.looks[ch.upper()]
-            axis = (king - man) / refs.look_spread
-            sep = float(np.linalg.norm(axis))
-            v = (looks[i] - man) / refs.look_spread
-            t = float(v @ axis) / max(sep, 1e-6)
-            off_axis = float(np.linalg.norm(v - axis * (t / max(sep, 1e-6))))
-            # Beyond either reference is no clearer than at it: a man that looks "more king
-            # than the kings" is something the calibration did not see (a blur, a shadow).
-            near = min(abs(t), abs(t - sep))
-            conf_k = max(0.0, 1 - near / max(sep / 2, 1e-3))
-            if off_axis > _LOOK_FAR or sep < _LOOK_MIN_SEP:
-                conf_k = 0.0
-            conf[i] = min(conf[i], conf_k)
-            pieces.append(ch.upper() if t > sep / 2 else ch)
-            continue
-        body_ref, tau_k = ((refs.black, refs.tau_king_black) if best[i] == 1
-                           else (refs.white, refs.tau_king_white))
-        d_man = float(np.linalg.norm(inner[i] - body_ref))
-        d_king = float(np.linalg.norm(inner[i] - refs.king))
-        is_king = d_king < d_man
-        # The scale is the nearer of half the man/king-mark distance and the scale of the
-        # classes themselves: a centre far from both a man's top and the king mark (a crown
-        # in a colour never calibrated) is nobody's look, even if it is nearer the man.
-        conf_k = max(0.0, 1 - min(d_man, d_king) / min(tau_k, 2.0 * refs.tau_cls))
-        if f.inner_spread is not None:
-            # A patterned centre (an emblem this calibration never saw) is neither a man's
-            # plain top nor the plain king mark: not confident, whatever its mean colour.
-            pattern = float(f.inner_spread[i]) / float(s[i])
-            conf_k = min(conf_k, max(0.0, 1 - (pattern - 0.5 * refs.tau_cls) / refs.tau_cls))
-        conf[i] = min(conf[i], conf_k)
-        ch = "b" if best[i] == 1 else "w"
-        pieces.append(ch.upper() if is_king else ch)
+    is_black = best == 1
+    side = np.where(is_black, "b", "w")
+    # Man or king, with the centre (and the learned look) taken both against the square's
+    # local brightness and against the light field alone, each square keeping the reading it
+    # is surer of. The local brightness comes from the square's corners, and a blur spreads
+    # a bright piece (or the light squares) into them: a white man under a blur looks a
+    # tenth too bright there, and divided by that, nothing like a white man. Either scale is
+    # a plausible light; neither makes one piece look like another (a man and a king differ
+    # by far more than a tenth of the light).
+    kingly, conf_k = _king_check(f, refs, s, is_black)
+    kingly1, conf_k1 = _king_check(f, refs, np.ones_like(s), is_black)
+    other = conf_k1 > conf_k
+    kingly, conf_k = np.where(other, kingly1, kingly), np.where(other, conf_k1, conf_k)
+    occupied = best != 0
+    conf = np.where(occupied, np.minimum(conf, conf_k), conf)
+    chars = np.where(kingly, np.char.upper(side), side)
+    pieces = [str(c) if o else "." for c, o in zip(chars, occupied, strict=True)]
     return pieces, conf, conf_bg
 
 
@@ -848,7 +919,7 @@ class BoardReader:
     """
 
     def __init__(self, config: BoardReaderConfig | None = None, *,
-                 detector: YoloDetector | None = None) -> None:
+                 detector: PieceDetector | None = None) -> None:
         self.config = config or BoardReaderConfig()
         dictionary = cv2.aruco.getPredefinedDictionary(
             getattr(cv2.aruco, self.config.marker_dictionary))
@@ -865,15 +936,21 @@ class BoardReader:
                               cv2.aruco.ArucoDetector(dictionary, full))
         self._marker_corners = marker_board_corners(self.config)
         self._last_quads: dict[int, np.ndarray] = {}
+        #: the markers of the last full-frame search (see :meth:`_markers_near_last`)
+        self._full_quads: dict[int, np.ndarray] = {}
+        self._since_full = 0
         self._last_refined = False
         self._needs_confirmation = False
-        #: (marker homography, refined homography) of the last frame: a fixed camera sees the
-        #: markers in the same place frame after frame, and the refinement need not be redone
-        self._refine_cache: tuple[np.ndarray, np.ndarray] | None = None
+        #: (marker quads, refined homography) of the last refined frame: a fixed camera sees
+        #: the markers in the same place frame after frame, and the refinement need not be redone
+        self._refine_cache: tuple[dict[int, np.ndarray], np.ndarray] | None = None
+        #: (image shape, homography, remap maps) of the last top view (see :meth:`top_view`)
+        self._warp_cache: tuple[tuple[int, ...], np.ndarray,
+                                tuple[np.ndarray, np.ndarray] | None] | None = None
         self._refs = {m: _Refs.from_calibration(self.config.calibration, mono=m)
                       for m in (False, True)}
         self._fallback_channel = _contrast_channel(self.config.calibration)
-        self._detector = detector
+        self._detector: PieceDetector | None = detector
         if self.config.method == "yolo" and detector is None:
             from emobot.perception.yolo import YoloDetector
 
@@ -887,19 +964,23 @@ class BoardReader:
 
     def locate_markers(self, grey: np.ndarray) -> tuple[np.ndarray | None, tuple[int, ...], str]:
         """Board->image homography from the ArUco markers (None when too few are seen)."""
-        usable: dict[int, np.ndarray] = {}
-        for detector in self._aruco_passes:
-            corners, ids, _ = detector.detectMarkers(grey)
-            if ids is None:
-                continue
-            seen: dict[int, list[np.ndarray]] = {}
-            for marker_id, quad in zip((int(i) for i in ids.ravel()), corners, strict=True):
-                if marker_id in self._marker_corners:
-                    seen.setdefault(marker_id, []).append(quad.reshape(4, 2))
-            # An id seen twice is ambiguous (a stray printed sheet in view): use neither copy.
-            usable = {k: v[0] for k, v in seen.items() if len(v) == 1}
-            if len(usable) >= self.config.min_markers:
-                break
+        usable = self._markers_near_last(grey)
+        if usable is None:
+            usable = {}
+            for detector in self._aruco_passes:
+                corners, ids, _ = detector.detectMarkers(grey)
+                if ids is None:
+                    continue
+                seen: dict[int, list[np.ndarray]] = {}
+                for marker_id, quad in zip((int(i) for i in ids.ravel()), corners, strict=True):
+                    if marker_id in self._marker_corners:
+                        seen.setdefault(marker_id, []).append(quad.reshape(4, 2))
+                # An id seen twice is ambiguous (a stray printed sheet in view): use neither.
+                usable = {k: v[0] for k, v in seen.items() if len(v) == 1}
+                if len(usable) >= self.config.min_markers:
+                    break
+            self._since_full = 0
+            self._full_quads = dict(usable) if len(usable) >= self.config.min_markers else {}
         found = tuple(sorted(usable))
         self._last_quads = usable
         self._needs_confirmation = False
@@ -930,21 +1011,69 @@ class BoardReader:
             return None, found, f"markers do not fit the board layout (error {err:.1f} px)"
         return homography, found, ""
 
-    _CACHE_PX = 0.3  # marker homographies this close (board corners, pixels) are the same view
+    #: a full-frame marker search at least this often (frames) while one is missing: it may
+    #: come back (a hand moved away), and the search near the last markers cannot see it
+    _FULL_EVERY = 15
+
+    def _markers_near_last(self, grey: np.ndarray) -> dict[int, np.ndarray] | None:
+        """The markers of the last full search, searched for again only around where they were.
+
+        A fixed camera sees its markers where it saw them last; the ArUco search's cost grows
+        with the image area, and a window of twice a marker's size around each costs a small
+        fraction of the frame's. None (search the whole frame) when there is no last search,
+        when any of its markers is not found again, or every :attr:`_FULL_EVERY` frames while
+        a marker is missing.
+        """
+        last = self._full_quads
+        if len(last) < self.config.min_markers:
+            return None
+        self._since_full += 1
+        if len(last) < len(self._marker_corners) and self._since_full >= self._FULL_EVERY:
+            return None
+        h, w = grey.shape[:2]
+        found: dict[int, np.ndarray] = {}
+        for marker_id, quad in last.items():
+            lo, hi = quad.min(axis=0), quad.max(axis=0)
+            pad = 0.6 * float((hi - lo).max()) + 4
+            x0, y0 = (max(0, int(v - pad)) for v in lo)
+            x1, y1 = min(w, int(hi[0] + pad) + 1), min(h, int(hi[1] + pad) + 1)
+            corners, ids, _ = self._aruco_passes[0].detectMarkers(grey[y0:y1, x0:x1])
+            if ids is None:
+                return None
+            hits = [c.reshape(4, 2) for i, c in zip(ids.ravel().tolist(), corners, strict=True)
+                    if i == marker_id]
+            if len(hits) != 1:
+                return None
+            found[marker_id] = hits[0] + np.array([x0, y0], np.float32)
+        return found
+
+    #: markers this close to where they were (image pixels, each marker's centre) are the same
+    #: view: marker centres move by a few tenths of a pixel with camera noise alone, and a
+    #: pixel is about 0.03 square on a board some 300 px wide, within what the refinement
+    #: achieves
+    _CACHE_PX = 1.0
 
     def _refined(self, homography: np.ndarray, channel: np.ndarray,
                  ) -> tuple[np.ndarray | None, str]:
-        """:func:`refine_grid` of ``homography``, reused while the markers stay where they were
-        (within :attr:`_CACHE_PX` at the board's corners: the same camera pose)."""
-        box = np.array([[[0.0, 0.0], [8.0, 0.0], [8.0, 8.0], [0.0, 8.0]]])
+        """:func:`refine_grid` of ``homography``, reused while the camera has not moved.
+
+        The camera has not moved when at least two markers seen now were seen in the frame
+        the refinement came from, each within :attr:`_CACHE_PX` of where it was. The markers
+        themselves, not the homography fitted to them, are compared: a marker that comes and
+        goes (a hand, a glare) changes the fit by the markers' own placement error, not the view.
+        """
+        quads = self._last_quads
         if self._refine_cache is not None:
             prev, refined = self._refine_cache
-            moved = np.linalg.norm(cv2.perspectiveTransform(box, homography)[0]
-                                   - cv2.perspectiveTransform(box, prev)[0], axis=1).max()
-            if moved < self._CACHE_PX:
+            common = [k for k in quads if k in prev]
+            # Each marker's centre: its corners' sub-pixel noise (up to a pixel or so) averages out.
+            if len(common) >= 2 and max(
+                    float(np.linalg.norm((quads[k] - prev[k]).mean(axis=0))) for k in common
+            ) < self._CACHE_PX:
                 return refined, ""
         refined_new, _, why = refine_grid(channel, homography)
-        self._refine_cache = None if refined_new is None else (homography, refined_new)
+        self._refine_cache = (None if refined_new is None or len(quads) < 2
+                              else ({k: v.copy() for k, v in quads.items()}, refined_new))
         return refined_new, why
 
     def chessboard_image(self, bgr: np.ndarray, mono: bool) -> np.ndarray:
@@ -1040,9 +1169,34 @@ class BoardReader:
     # ------------------------------------------------------------------ reading
 
     def top_view(self, image: np.ndarray, homography: np.ndarray) -> np.ndarray:
-        """The board's 8x8 squares seen from above, TOP_PX pixels per square."""
-        return cv2.warpPerspective(image, _TOP_SCALE @ np.linalg.inv(homography),
-                                   (8 * TOP_PX, 8 * TOP_PX), flags=cv2.INTER_LINEAR)
+        """The board's 8x8 squares seen from above, TOP_PX pixels per square.
+
+        From the second frame with the same homography on (a fixed camera: the refined grid is
+        reused), the per-pixel source coordinates are kept as fixed-point maps and the warp is
+        a ``cv2.remap`` of them, about half the cost of ``warpPerspective`` recomputing them
+        (the two agree to within 2 grey levels, in one pixel of some ten thousand).
+        """
+        n = 8 * TOP_PX
+        warp = _TOP_SCALE @ np.linalg.inv(homography)
+        cache = self._warp_cache
+        same = (cache is not None and cache[0] == image.shape[:2]
+                and np.array_equal(cache[1], homography))
+        if not same:
+            # A homography seen once may never come back (a moving camera): warp directly.
+            self._warp_cache = (tuple(image.shape[:2]), homography.copy(), None)
+            return cv2.warpPerspective(image, warp, (n, n), flags=cv2.INTER_LINEAR)
+        assert cache is not None
+        maps = cache[2]
+        if maps is None:
+            ys, xs = np.mgrid[0:n, 0:n]
+            src = np.linalg.inv(warp) @ np.stack([xs.ravel(), ys.ravel(), np.ones(n * n)])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                mx = (src[0] / src[2]).reshape(n, n).astype(np.float32)
+                my = (src[1] / src[2]).reshape(n, n).astype(np.float32)
+            maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+            self._warp_cache = (cache[0], cache[1], maps)
+        return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
 
     def read(self, image: Any) -> BoardReading:
         """Read the position in one camera image.
@@ -1069,13 +1223,9 @@ class BoardReader:
     def _read_yolo(self, bgr: np.ndarray, homography: np.ndarray,
                    conf_bg: np.ndarray) -> tuple[list[str], np.ndarray]:
         assert self._detector is not None
-        from emobot.perception.yolo import detections_to_squares
-
-        # Weak candidates down to 0.05 are kept as doubt about "empty" (see the mapping).
-        thr = self.config.yolo_score_threshold
-        dets = self._detector.detect(bgr, score_threshold=min(0.05, thr))
-        pieces, conf = detections_to_squares(dets, homography, self.config.yolo_classes,
-                                             score_threshold=thr)
+        pieces, conf = self._detector.read_squares(
+            bgr, homography, classes=self.config.yolo_classes,
+            score_threshold=self.config.yolo_score_threshold)
         # The detector cannot tell a hand from an empty square; the bare-board check can.
         return list(pieces), np.minimum(conf, conf_bg)
 
@@ -1098,6 +1248,7 @@ class BoardReader:
         bgr, grey, mono = as_bgr8(image)
         self._last_refined = False
         self._last_quads = {}
+        self._full_quads = {}
         self._refine_cache = None
         homography, how, _, detail = self.locate(grey, self.chessboard_image(bgr, mono))
         if homography is None:
@@ -1157,13 +1308,15 @@ class BoardReader:
                      for k, v in men.items()}
         spread = np.sqrt((np.concatenate([v - v.mean(axis=0) for v in men.values()]) ** 2)
                          .mean(axis=0))
-        kept: dict[str, Any] = {}
+        # The men's spread is kept even before kings are learned: a dozen men per side measure
+        # it better than the kings photo's few kings can.
+        kept: dict[str, Any] = {"look_spread": tuple(float(np.clip(x, 0, 10)) for x in spread)}
         if old.kings_learned:
             # Looks are ratios to the light squares: they carry over to the new light as they are.
             for key in ("black_king_look", "white_king_look"):
                 kept[key] = getattr(old, key)
-            kept["look_spread"] = tuple(float(x) for x in np.maximum(
-                spread, np.array(old.look_spread)))
+            kept["look_spread"] = tuple(float(x) for x in np.clip(np.maximum(
+                spread, np.array(old.look_spread)), 0, 10))
         marker_corners = old.marker_corners
         if how == "aruco" and self._last_refined and self._last_quads:
             marker_corners = self.measure_markers(homography, self._last_quads)
@@ -1253,10 +1406,10 @@ class BoardReader:
                                         ("white", "white_man_look", "white_king_look")):
             sep = float(np.linalg.norm((np.array(update[king_key]) - np.array(
                 getattr(cal, man_key))) / spread))
-            if sep < 2 * _LOOK_MIN_SEP:
+            if sep < _LOOK_CAL_SEP:
                 raise CalibrationError(
                     f"{side} kings look too much like {side} men in this photo (separation "
-                    f"{sep:.1f} spreads, need {2 * _LOOK_MIN_SEP:.0f}): use kings with a mark or "
+                    f"{sep:.1f} spreads, need {_LOOK_CAL_SEP:.0f}): use kings with a mark or "
                     "a crown in a contrasting colour, or a sharper, better lit photo")
         # Every man and king of the photo must now read back right and confidently, or the
         # looks do not separate (a king style the rings cannot tell from a man).

@@ -24,6 +24,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from emobot.checkers.squares import validate_pieces
 from emobot.perception.board import (
     BGR,
     DEFAULT_BLACK_PIECE,
@@ -38,7 +39,6 @@ from emobot.perception.board import (
     SQUARE_CELLS,
     BoardReaderConfig,
     Calibration,
-    validate_pieces,
 )
 
 Occluder = Literal["hand", "arm"]

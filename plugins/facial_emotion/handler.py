@@ -41,13 +41,17 @@ deliberately imperfect stand-in that a lab should replace with its own measured 
 from __future__ import annotations
 
 import asyncio
+import functools
 import zlib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field, field_validator
 
+from emobot import paths
+from emobot.checks import Check, DoctorContext, check_onnx_model
 from emobot.errors import EmobotError
 from emobot.events import Event, FaceEmotion, Fault, Frame
 from emobot.perception.face import (
@@ -111,6 +115,26 @@ class FacialEmotion(Component[FacialEmotionConfig]):
     queue_size: ClassVar[int] = 4
     overflow: ClassVar[Literal["drop_oldest", "never"]] = "drop_oldest"
 
+    @classmethod
+    def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
+        """``face model <where>``: the configured (or fetched) model loads; SKIP in sim mode."""
+        cfg = doctor.config
+        if not isinstance(cfg, FacialEmotionConfig):
+            return [doctor.invalid("face model")]
+        if cfg.mode != "model":
+            return [doctor.skipped("face model", f"mode = {cfg.mode!r}: no model needed")]
+        if cfg.model_path is not None:
+            path = cfg.model_path.expanduser()
+            fix = "fix interpreters.facial_emotion.model_path"
+        else:
+            path = paths.face_model_path(doctor.environ)
+            fix = (
+                "run `emobot models fetch` as the user that runs emobot (or set EMOBOT_MODEL_DIR "
+                "to where the model is; the service unit uses /var/lib/emobot/models)"
+            )
+        probe = functools.partial(check_onnx_model, path, fix)
+        return [doctor.check("face model", str(path), probe, device=False)]
+
     def __init__(self, config: FacialEmotionConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, FacialEmotionConfig)
@@ -120,6 +144,16 @@ class FacialEmotion(Component[FacialEmotionConfig]):
         # start) nor on when, so a replay reads every frame exactly as the live run did.
         self._sim_seed = [int(ctx.run_info.get("master_seed", ctx.seed)), 0xFACE]
         self._confusion = np.asarray(config.confusion, dtype=np.float64)
+        # Generator.choice(3, p=row) draws one uniform and looks it up in the row's normalised
+        # cumulative sums; done here with the sums computed once: the same draws, bit for bit
+        # (tests/plugins/test_facial_emotion.py), without choice's per-call checks of p.
+        self._confusion_cdf = [_cdf(row) for row in self._confusion]
+        # the Dirichlet's concentrations around each reported label (read-only, shared)
+        self._alphas = [
+            np.where(np.arange(3) == k, config.sim_concentration, 1.0) for k in range(3)
+        ]
+        for alpha in self._alphas:
+            alpha.setflags(write=False)
         self._pipeline: FacePipeline | None = None
         self._load_error: str | None = None
         self._lock = asyncio.Lock()
@@ -179,19 +213,18 @@ class FacialEmotion(Component[FacialEmotionConfig]):
 
     def _emit_sim(self, frame: Frame) -> None:
         assert frame.sim_expression is not None
-        rng = np.random.default_rng([*self._sim_seed, zlib.crc32(frame.camera.encode()), frame.seq])
+        rng = np.random.default_rng(_entropy([*self._sim_seed, zlib.crc32(frame.camera.encode()),
+                                              frame.seq]))
         if rng.random() < self.cfg.no_face_rate:
             self._emit(frame, None)
             return
         true = LABELS.index(frame.sim_expression)
-        reported = int(rng.choice(3, p=self._confusion[true]))
-        alpha = np.ones(3)
-        alpha[reported] = self.cfg.sim_concentration
-        probs = rng.dirichlet(alpha)
+        reported = int(self._confusion_cdf[true].searchsorted(rng.random(), side="right"))
+        probs = rng.dirichlet(self._alphas[reported])
         top = int(np.argmax(probs))
         if top != reported:  # the label must be the most probable class, as with the model
             probs[[top, reported]] = probs[[reported, top]]
-        p: Any = tuple(float(v) for v in probs)
+        p: Any = tuple(probs.tolist())
         self.ctx.emit(FaceEmotion, camera=frame.camera, frame_seq=frame.seq,
                       label=LABELS[reported], probs=p, cause_id=frame.event_id)
 
@@ -200,3 +233,22 @@ class FacialEmotion(Component[FacialEmotionConfig]):
         if message not in self._warned:
             self._warned.add(message)
             self.ctx.log.warning(event, error=message, **fields)
+
+
+def _cdf(p: np.ndarray) -> np.ndarray:
+    """The normalised cumulative sums ``Generator.choice`` looks a uniform draw up in."""
+    cdf = p.cumsum()
+    cdf /= cdf[-1]
+    return cdf
+
+
+def _entropy(words: list[int]) -> list[int] | np.ndarray:
+    """Seed entropy for ``default_rng``: as a uint32 array when every value is one 32-bit word.
+
+    ``SeedSequence`` turns a list of ints into such words one by one in Python; the array gives
+    the same words (and so the same generator) in one step. A value of 2**32 or more spans
+    several words: the list is kept then.
+    """
+    if all(0 <= w < 2**32 for w in words):
+        return np.array(words, dtype=np.uint32)
+    return words

@@ -2,9 +2,9 @@
 a lint finding or one driver importing another.
 
 Each case builds a small tree of the three top-level packages under a temporary directory with
-the project's own `pyproject.toml` (its `[tool.mypy]` and `[tool.ruff]` sections as they are;
-the import-linter section replaced by one contract over the tree's two drivers, since the real
-contracts name modules the small tree does not have), plants one fault and runs the real gate
+the project's own `pyproject.toml` (its `[tool.mypy]` and `[tool.ruff]` sections as they are,
+under a project table of its own: two drivers as entry points and one core layer, from which
+`.ci/import_contracts.py` derives the tree's contracts), plants one fault and runs the real gate
 script with the real tools on it. A clean tree passes, so each failure is the planted fault's.
 """
 
@@ -20,14 +20,19 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 GATE = REPO / ".ci" / "lint"
 
-_CONTRACT = """
-[tool.importlinter]
-root_packages = ["emobot", "drivers", "plugins"]
+# The tree's own project table: its two drivers are entry points (what makes a subpackage of
+# drivers/ a driver for .ci/import_contracts.py) and its one core module is a layer.
+_PROJECT = """[project]
+name = "gate-probe"
+version = "0"
 
-[[tool.importlinter.contracts]]
-name = "drivers never import each other"
-type = "independence"
-modules = ["drivers.a", "drivers.b"]
+[project.entry-points."emobot.drivers"]
+a = "drivers.a:Driver"
+b = "drivers.b:Driver"
+
+[tool.emobot.imports]
+core_layers = ["core"]
+
 """
 
 _CLEAN = {
@@ -41,13 +46,13 @@ _CLEAN = {
 
 
 def _pyproject() -> str:
-    """The project's pyproject.toml with its import-linter tables replaced by ``_CONTRACT``."""
+    """The project's mypy and ruff tables as they are, under ``_PROJECT``."""
     text = (REPO / "pyproject.toml").read_text()
-    kept = re.sub(r"(?ms)^\[\[?tool\.importlinter[^\n]*\n.*?(?=^\[(?!\[?tool\.importlinter))",
-                  "", text)
-    assert "importlinter" not in kept, "the import-linter tables were not all removed"
-    assert "[tool.mypy]" in kept and "[tool.ruff" in kept
-    return kept + _CONTRACT
+    tables = re.split(r"(?m)^(?=\[)", text)
+    kept = [t for t in tables if re.match(r"\[\[?tool\.(mypy|pydantic-mypy|ruff)\b", t)]
+    assert any(t.startswith("[tool.mypy]") for t in kept)
+    assert any(t.startswith("[tool.ruff]") for t in kept)
+    return _PROJECT + "".join(kept)
 
 
 def _tree(root: Path, **changes: str) -> Path:
@@ -74,7 +79,7 @@ def mypy_cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_a_clean_tree_passes(tmp_path: Path, mypy_cache: Path) -> None:
     done = _gate(_tree(tmp_path), mypy_cache)
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "static checks passed (ruff, mypy, lint-imports)" in done.stderr
+    assert "static checks passed (ruff, mypy, import contracts)" in done.stderr
 
 
 def test_a_type_error_fails_the_gate(tmp_path: Path, mypy_cache: Path) -> None:
@@ -112,7 +117,7 @@ def test_one_driver_importing_another_fails_the_gate(tmp_path: Path, mypy_cache:
     out = done.stdout + done.stderr
     assert done.returncode == 1, out
     assert "drivers.b -> drivers.a" in out
-    assert "static checks failed: lint-imports" in done.stderr
+    assert "static checks failed: import-contracts" in done.stderr
 
 
 def test_ci_runs_the_gate_before_the_tests() -> None:
