@@ -81,14 +81,20 @@ async def realistic(seconds: float) -> dict[str, float]:
         t = time.perf_counter_ns()
         eid = f"bench#{seq[0]}"
         if kind == "eda":
-            return EdaSamples(t_ns=t, t0_ns=t, rate_hz=4.0, source="e4", event_id=eid, values_us=(1.0,))
+            return EdaSamples(
+                t_ns=t, t0_ns=t, rate_hz=4.0, source="e4", event_id=eid, values_us=(1.0,)
+            )
         if kind == "bvp":
-            return BvpSamples(t_ns=t, t0_ns=t, rate_hz=64.0, source="e4", event_id=eid, values=(0.1,))
+            return BvpSamples(
+                t_ns=t, t0_ns=t, rate_hz=64.0, source="e4", event_id=eid, values=(0.1,)
+            )
         if kind == "acc":
             return AccSamples(t_ns=t, t0_ns=t, rate_hz=32.0, source="e4", event_id=eid, x_g=(0.0,),
                               y_g=(0.0,), z_g=(1.0,))
         if kind == "temp":
-            return TempSamples(t_ns=t, t0_ns=t, rate_hz=4.0, source="e4", event_id=eid, values_c=(33.0,))
+            return TempSamples(
+                t_ns=t, t0_ns=t, rate_hz=4.0, source="e4", event_id=eid, values_c=(33.0,)
+            )
         return Frame(t_ns=t, source=kind, event_id=eid, camera=kind, seq=seq[0], width=640,
                      height=480, image=img)
 

@@ -41,8 +41,8 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from drivers.ros import protocol
 from drivers.baxter.driver import BaxterConfig, BaxterDriver
+from drivers.ros import protocol
 from emobot.bus import Bus
 from emobot.clock import RealClock
 from emobot.display import render_face

@@ -48,7 +48,9 @@ USERS = (
 
 
 def _eda(i: int, event_id: str) -> EdaSamples:
-    return EdaSamples(t_ns=i, t0_ns=i, rate_hz=4.0, source="bench", event_id=event_id, values_us=(1.0,))
+    return EdaSamples(
+        t_ns=i, t0_ns=i, rate_hz=4.0, source="bench", event_id=event_id, values_us=(1.0,)
+    )
 
 
 def _pct(values: list[float]) -> dict[str, float]:

@@ -26,8 +26,8 @@ from pydantic import (
     TypeAdapter,
     ValidationInfo,
     field_validator,
-    model_validator,
     model_serializer,
+    model_validator,
 )
 
 FaceLabel: TypeAlias = Literal["angry", "happy", "neutral"]
@@ -86,7 +86,8 @@ class SamplePacket(Event):
         """Clock time of every sample of this packet (int64 nanoseconds)."""
         n = len(self.columns()[0])
         step = 1e9 / self.rate_hz
-        return self.t0_ns + np.rint(np.arange(n) * step).astype(np.int64)
+        times: np.ndarray = self.t0_ns + np.rint(np.arange(n) * step).astype(np.int64)
+        return times
 
     def columns(self) -> tuple[tuple[float, ...], ...]:
         """The packet's channels, each a tuple of one value per sample (overridden per stream)."""
@@ -182,7 +183,9 @@ class Frame(Event):
             raise ValueError('image must be {"png_b64": "<base64 PNG>"} or null')
         b64 = value["png_b64"]
         if not isinstance(b64, str) or len(b64) > _MAX_IMAGE_B64:
-            raise ValueError(f"image.png_b64 must be a base64 string of at most {_MAX_IMAGE_B64} chars")
+            raise ValueError(
+                f"image.png_b64 must be a base64 string of at most {_MAX_IMAGE_B64} chars"
+            )
         try:
             png = base64.b64decode(b64, validate=True)
         except (binascii.Error, ValueError) as err:
@@ -210,7 +213,8 @@ class Frame(Event):
     ) -> dict[str, Any]:
         image = self.image
         # The array itself must never reach pydantic's JSON encoder.
-        data = handler(self if image is None else self.model_copy(update={"image": None}))
+        data: dict[str, Any] = handler(
+            self if image is None else self.model_copy(update={"image": None}))
         raw = bool(info.context and info.context.get("raw_frames"))
         if raw and image is not None:
             import cv2
@@ -687,4 +691,5 @@ def to_json(event: Event, *, raw_frames: bool = False) -> str:
 
 def from_json(line: str | bytes) -> Event:
     """Parse one JSON event; raises ``pydantic.ValidationError`` on anything malformed."""
-    return EVENT_ADAPTER.validate_json(line)  # type: ignore[no-any-return]
+    event: Event = EVENT_ADAPTER.validate_json(line)
+    return event

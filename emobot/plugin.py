@@ -36,10 +36,11 @@ import itertools
 from collections.abc import Coroutine, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
-from typing import TYPE_CHECKING, Any, ClassVar, Literal, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, ClassVar, Generic, Literal, Protocol, TypedDict, TypeVar
 
 import structlog
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import ValidationError
+from structlog.typing import FilteringBoundLogger
 
 from emobot.bus import Bus, Overflow
 from emobot.clock import Clock
@@ -63,6 +64,21 @@ class PluginConfig(TomlModel):
     enabled: bool = True
 
 
+class RunInfo(TypedDict, total=False):
+    """Run-level facts the runtime hands every component (``ctx.run_info``); all optional."""
+
+    #: where recordings go (``[recording] dir``): drivers that log raw data write next to them
+    recording_dir: str
+    #: ``[recording] raw_frames``: whether camera pixels may be recorded
+    raw_frames: bool
+    #: the run's master seed (``[runtime] seed``), from which per-session seeds derive
+    master_seed: int
+    #: a replay's counters to resume from (a recording header's ``ids``: ``first_game_id``)
+    resume_ids: dict[str, int]
+    #: ``[state] encoding``: what a learned policy observes (``onehot`` or ``belief``)
+    state_encoding: str
+
+
 @dataclass
 class Context:
     """What a component gets from the runtime: bus, clock, its name and a seed."""
@@ -73,7 +89,7 @@ class Context:
     source: str
     seed: int = 0
     #: paths and other run-level facts a component may need (output dir, raw-frame flag, ...)
-    run_info: dict[str, Any] = field(default_factory=dict)
+    run_info: RunInfo = field(default_factory=lambda: RunInfo())
     _seq: itertools.count[int] = field(default_factory=lambda: itertools.count(1))
     _tasks: set[asyncio.Task[Any]] = field(default_factory=set)
 
@@ -114,8 +130,10 @@ class Context:
         return failed
 
     @property
-    def log(self) -> Any:
-        return structlog.get_logger(self.source)
+    def log(self) -> FilteringBoundLogger:
+        """The structlog logger of this component (named by its source)."""
+        logger: FilteringBoundLogger = structlog.get_logger(self.source)
+        return logger
 
     def backoff(self, initial_s: float, maximum_s: float, *, limit: int = 0,
                 multiplier: float = 2.0) -> Backoff:
@@ -138,8 +156,17 @@ class Context:
         return event
 
 
-class Component:
-    """Base of drivers and handlers (see the module docstring)."""
+ConfigT = TypeVar("ConfigT", bound=PluginConfig)
+
+
+class Component(Generic[ConfigT]):
+    """Base of drivers and handlers (see the module docstring).
+
+    Generic over its configuration model: ``class Sim(Component[SimConfig])`` with
+    ``Config = SimConfig`` gets ``self.config: SimConfig`` (the runtime builds it from
+    ``Config``; a ``ClassVar`` cannot name the type variable, so the two are kept in step by
+    hand).
+    """
 
     Config: ClassVar[type[PluginConfig]] = PluginConfig
     consumes: ClassVar[tuple[type[Event], ...]] = ()
@@ -165,8 +192,8 @@ class Component:
         """
         return ()
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
-        self.config = config
+    def __init__(self, config: ConfigT, ctx: Context) -> None:
+        self.config: ConfigT = config
         self.ctx = ctx
 
     async def run(self) -> None:
@@ -234,12 +261,12 @@ def load(group: Group, name: str) -> type[Any]:
         known = ", ".join(available(group)) or "none"
         raise PluginError(f"no plugin named {name!r} in {group} (available: {known})")
     try:
-        cls = matches[0].load()
+        cls: type[Any] = matches[0].load()
     except Exception as err:  # an import error inside a plugin is the plugin's fault
         raise PluginError(f"plugin {name!r} ({matches[0].value}) failed to import: {err}") from err
     if not hasattr(cls, "Config"):
         raise PluginError(f"plugin {name!r} ({matches[0].value}) has no Config model")
-    return cls  # type: ignore[no-any-return]
+    return cls
 
 
 def validate_config(
@@ -249,7 +276,8 @@ def validate_config(
     """Validate ``raw`` against ``cls.Config``; errors name the file and the key path (or the
     environment variable / option of ``sources`` that set the key)."""
     try:
-        return cls.Config.model_validate(raw)  # type: ignore[no-any-return]
+        config: PluginConfig = cls.Config.model_validate(raw)
+        return config
     except ValidationError as err:
         from emobot.config import format_validation_error
 

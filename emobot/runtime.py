@@ -28,12 +28,11 @@ import contextlib
 import dataclasses
 import hashlib
 import os
-import random
 import signal
 import socket
 import zlib
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,7 +44,8 @@ from emobot.config import ComponentSpec, LoadedConfig
 from emobot.config import where as config_where
 from emobot.errors import PluginError
 from emobot.events import DriverStatus, Event, Fault, Frame, SessionStarted
-from emobot.plugin import Component, Context, PluginConfig, load, validate_config
+from emobot.plugin import Component, Context, PluginConfig, RunInfo, load, validate_config
+from emobot.recording.header import ModelFile, RecordingHeader
 from emobot.recording.recorder import Recorder
 from emobot.retry import Backoff, derive_rng
 
@@ -71,7 +71,7 @@ class Prepared:
     """A plugin loaded and validated, not yet started."""
 
     spec: ComponentSpec
-    cls: type[Component]
+    cls: type[Component[Any]]
     config: PluginConfig
 
 
@@ -145,8 +145,8 @@ def _camera_problems(prepared: list[Prepared], loaded: LoadedConfig) -> list[str
 class _Running:
     name: str
     kind: str  # "driver" or "handler"
-    component: Component
-    subscription: Subscription | None
+    component: Component[Any]
+    subscription: Subscription[Any] | None
     prepared: Prepared | None = None
     run_task: asyncio.Task[Any] | None = None
     dispatch_task: asyncio.Task[Any] | None = None
@@ -160,13 +160,13 @@ class _Running:
 _MODEL_KEYS = ("model", "model_path")
 
 
-def model_files(behaviour: dict[str, Any], *, base: Path | None = None) -> list[dict[str, str]]:
+def model_files(behaviour: dict[str, Any], *, base: Path | None = None) -> list[ModelFile]:
     """Every model file the configuration names (keys ``model``, ``model_path``, ``*_model``).
 
     Each entry: ``key`` (dotted config path), ``path`` (as configured), ``resolved`` (absolute)
     and ``sha256`` — what a replay needs to find the very same file elsewhere.
     """
-    out: list[dict[str, str]] = []
+    out: list[ModelFile] = []
 
     def walk(node: Any, prefix: str) -> None:
         if not isinstance(node, dict):
@@ -175,7 +175,11 @@ def model_files(behaviour: dict[str, Any], *, base: Path | None = None) -> list[
             where = f"{prefix}.{key}" if prefix else str(key)
             if isinstance(value, dict):
                 walk(value, where)
-            elif isinstance(value, str) and value and (key in _MODEL_KEYS or str(key).endswith("_model")):
+            elif (
+                isinstance(value, str)
+                and value
+                and (key in _MODEL_KEYS or str(key).endswith("_model"))
+            ):
                 path = Path(value).expanduser()
                 if not path.is_absolute() and base is not None:
                     path = base / path
@@ -204,10 +208,10 @@ class App:
         clock: Clock,
         *,
         prepared: list[Prepared] | None = None,
-        extra: list[tuple[str, Callable[[Context], Component]]] = (),  # type: ignore[assignment]
+        extra: Sequence[tuple[str, Callable[[Context], Component[Any]]]] = (),
         record: bool | None = None,
-        run_info: dict[str, Any] | None = None,
-        on_bus: Callable[[Bus], None] | None = None,
+        run_info: RunInfo | None = None,
+        on_bus: Callable[[Bus], object] | None = None,
     ) -> None:
         self.loaded = loaded
         self.settings = loaded.settings
@@ -215,7 +219,7 @@ class App:
         self.prepared = prepare(loaded) if prepared is None else prepared
         self.extra = list(extra)
         self.record = self.settings.recording.enabled if record is None else record
-        self.run_info = dict(run_info or {})
+        self.run_info: RunInfo = run_info.copy() if run_info is not None else {}
         self.bus = Bus()
         if on_bus is not None:
             on_bus(self.bus)
@@ -245,11 +249,20 @@ class App:
         return (self.settings.seed * 1_000_003 + zlib.crc32(name.encode())) % (2**31)
 
     def _context(self, name: str, source: str) -> Context:
-        return Context(bus=self.bus, clock=self.clock, name=name, source=source, seed=self._seed(name),
-                       run_info={"recording_dir": str(self.settings.recording.dir),
-                                 "raw_frames": self.settings.recording.raw_frames,
-                                 "master_seed": self.settings.seed,
-                                 "state_encoding": self.settings.state.encoding, **self.run_info})
+        return Context(
+            bus=self.bus,
+            clock=self.clock,
+            name=name,
+            source=source,
+            seed=self._seed(name),
+            run_info={
+                "recording_dir": str(self.settings.recording.dir),
+                "raw_frames": self.settings.recording.raw_frames,
+                "master_seed": self.settings.seed,
+                "state_encoding": self.settings.state.encoding,
+                **self.run_info,
+            },
+        )
 
     def _build(self) -> None:
         for p in self.prepared:
@@ -262,7 +275,7 @@ class App:
             comp = factory(self._context(name, f"extra.{name}"))
             self._add(name, "driver" if comp.role == "sensor" else "handler", comp, None)
 
-    def _add(self, name: str, kind: str, comp: Component, prepared: Prepared | None) -> None:
+    def _add(self, name: str, kind: str, comp: Component[Any], prepared: Prepared | None) -> None:
         sub = None
         if comp.consumes:
             # Subscribe before any task starts so no early event is missed.
@@ -301,8 +314,10 @@ class App:
                 continue
             base = self._seed(r.name)
             ctx = dataclasses.replace(
-                comp.ctx, seed=zlib.crc32(f"{base}:{event.subject}:{event.session_id}".encode()) % (2**31),
-                _tasks=set())
+                comp.ctx,
+                seed=zlib.crc32(f"{base}:{event.subject}:{event.session_id}".encode()) % (2**31),
+                _tasks=set(),
+            )
             try:
                 fresh = r.prepared.cls(r.prepared.config, ctx)
             except Exception:
@@ -318,7 +333,9 @@ class App:
             self._spawn(self._retire(r.name, comp, old_tasks), f"retire:{r.name}")
             self._start(r)
 
-    async def _retire(self, name: str, comp: Component, tasks: list[asyncio.Task[Any]]) -> None:
+    async def _retire(
+        self, name: str, comp: Component[Any], tasks: list[asyncio.Task[Any]]
+    ) -> None:
         timeout = self.settings.runtime.shutdown_timeout_s
         await self._stop_tasks(name, [*tasks, *comp.ctx.tasks], timeout)
         await self._call_safe_stop(name, comp, timeout)
@@ -347,7 +364,9 @@ class App:
                 if backoff.limit and attempt >= backoff.limit:
                     self._give_up(r, err, attempt)
                     return
-                self._status(comp.ctx, r.name, "restarting", str(err) or type(err).__name__, attempt)
+                self._status(
+                    comp.ctx, r.name, "restarting", str(err) or type(err).__name__, attempt
+                )
                 await backoff.wait(self.clock)
 
     def _give_up(self, r: _Running, err: BaseException, attempt: int) -> None:
@@ -358,8 +377,15 @@ class App:
                       error=repr(err), then=rt.on_give_up)
         self._status(ctx, r.name, "failed", detail, attempt)
         with contextlib.suppress(Exception):
-            self.bus.publish(ctx.make(Fault, code="component_given_up", message=f"{r.name}: {detail}",
-                                      severity="critical", component=r.name))
+            self.bus.publish(
+                ctx.make(
+                    Fault,
+                    code="component_given_up",
+                    message=f"{r.name}: {detail}",
+                    severity="critical",
+                    component=r.name,
+                )
+            )
         if rt.on_give_up == "stop":
             self.request_stop(f"{r.name} failed")
 
@@ -391,7 +417,11 @@ class App:
     async def _watchdog(self) -> None:
         # systemd tells us its WatchdogSec= through WATCHDOG_USEC; ping at half of it.
         usec = os.environ.get("WATCHDOG_USEC", "")
-        interval = (int(usec) / 2e6) if usec.isdigit() and int(usec) > 0 else self.settings.runtime.watchdog_s / 2
+        interval = (
+            (int(usec) / 2e6)
+            if usec.isdigit() and int(usec) > 0
+            else self.settings.runtime.watchdog_s / 2
+        )
         while True:
             sd_notify("WATCHDOG=1")
             # Wall time on purpose: systemd's watchdog counts real seconds, even in simulations
@@ -402,7 +432,7 @@ class App:
 
     # -- the run
 
-    def _session_header(self) -> dict[str, Any]:
+    def _session_header(self) -> RecordingHeader:
         # Plugins open relative model paths from the working directory, as given on the CLI.
         return {"models": model_files(self.loaded.behaviour, base=Path.cwd())}
 
@@ -432,8 +462,11 @@ class App:
                 for r in self.running:
                     self._start(r)
                 # Only producers end a run: actuators and bridges wait for work forever.
-                driver_tasks = [r.run_task for r in self.running
-                                if r.kind == "driver" and r.component.role == "sensor" and r.run_task]
+                driver_tasks = [
+                    r.run_task
+                    for r in self.running
+                    if r.kind == "driver" and r.component.role == "sensor" and r.run_task
+                ]
                 if settings.runtime.exit_when_drivers_done:
                     self._spawn(self._watch_drivers(driver_tasks), "watch:drivers")
                 if os.environ.get("NOTIFY_SOCKET"):
@@ -442,7 +475,9 @@ class App:
                     self._spawn(report_stats(self.bus, self.clock, settings.runtime.bus_stats_s),
                                 "bus_stats")
                 sd_notify("READY=1")
-                _LOGGER.info("runtime.started", components=[f"{r.kind}:{r.name}" for r in self.running])
+                _LOGGER.info(
+                    "runtime.started", components=[f"{r.kind}:{r.name}" for r in self.running]
+                )
                 await self._stop.wait()
                 await self._shutdown()
         finally:
@@ -461,7 +496,7 @@ class App:
         return "signal" if self.stop_reason in ("SIGTERM", "SIGINT") else "shutdown"
 
     def _install_signals(self, loop: asyncio.AbstractEventLoop) -> list[int]:
-        installed = []
+        installed: list[int] = []
         for sig in (signal.SIGTERM, signal.SIGINT):
             try:
                 loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
@@ -489,7 +524,7 @@ class App:
             self.stragglers += late
             _LOGGER.error("runtime.stragglers", component=owner, tasks=late, timeout_s=timeout)
 
-    async def _call_safe_stop(self, name: str, comp: Component, timeout: float) -> None:
+    async def _call_safe_stop(self, name: str, comp: Component[Any], timeout: float) -> None:
         try:
             async with wall_timeout(timeout):
                 await comp.safe_stop()

@@ -115,7 +115,9 @@ class BaxterConfig(PluginConfig):
     motion_timeout_s: float = Field(default=10.0, gt=0, le=600, description="per waypoint")
     joint_tolerance_rad: float = Field(default=0.02, gt=0, le=0.5)
     command_rate_hz: float = Field(default=50.0, ge=10, le=500)
-    state_stale_s: float = Field(default=1.0, gt=0, le=60, description="older /robot/state is unknown")
+    state_stale_s: float = Field(
+        default=1.0, gt=0, le=60, description="older /robot/state is unknown"
+    )
     gripper_timeout_s: float = Field(default=3.0, gt=0, le=60)
     gripper_open_pct: float = Field(default=100.0, ge=0, le=100)
     gripper_closed_pct: float = Field(default=0.0, ge=0, le=100)
@@ -149,7 +151,7 @@ class _LinkDown(Exception):
     """The rosbridge link went down mid-waypoint (the waypoint may be retried once)."""
 
 
-class BaxterDriver(Component):
+class BaxterDriver(Component[BaxterConfig]):
     """Baxter's head display and one arm as an emobot actuator (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = BaxterConfig
@@ -163,7 +165,7 @@ class BaxterDriver(Component):
         """``rosbridge <where>``: rosbridge answers and publishes ``/robot/state``."""
         return rosbridge_checks(doctor, BaxterConfig)
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: BaxterConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, BaxterConfig)
         self.cfg = config
@@ -606,8 +608,9 @@ class BaxterDriver(Component):
     ) -> dict[tuple[int, str], dict[str, float]]:
         keys = [(i, wp) for i, wps in enumerate(plan) for wp in wps if wp.position is not None]
         poses = [
-            protocol.pose_stamped(wp.position, self.cfg.board.orientation_xyzw) for _, wp in keys
-        ]  # type: ignore[arg-type]
+            protocol.pose_stamped(pos, self.cfg.board.orientation_xyzw)
+            for _, wp in keys if (pos := wp.position) is not None
+        ]
         last: Exception | None = None
         for attempt in range(self.cfg.ik_retries + 1):
             try:
@@ -640,7 +643,8 @@ class BaxterDriver(Component):
         out: dict[tuple[int, str], dict[str, float]] = {}
         for (i, wp), sol in zip(keys, solutions, strict=True):
             if sol is None:
-                x, y, z = wp.position  # type: ignore[misc]
+                assert wp.position is not None  # keys hold only waypoints with a position
+                x, y, z = wp.position
                 raise self._at(
                     _StepFailed(
                         "ik_invalid",

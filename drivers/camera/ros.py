@@ -69,7 +69,7 @@ def decode_image(msg: dict[str, Any]) -> tuple[np.ndarray, Literal["bgr8", "mono
     return cv2.cvtColor(np.ascontiguousarray(pixels), _TO_BGR[encoding]), "bgr8"
 
 
-class RosImageCamera(Component):
+class RosImageCamera(Component[RosCameraConfig]):
     """Frames from a rosbridge image topic (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = RosCameraConfig
@@ -82,7 +82,7 @@ class RosImageCamera(Component):
         """``rosbridge <where>``: rosbridge answers and publishes ``/robot/state``."""
         return rosbridge_checks(doctor, RosCameraConfig)
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: RosCameraConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, RosCameraConfig)
         self.cfg = config

@@ -80,7 +80,8 @@ async def check_rosbridge(url: str, timeout_s: float) -> Outcome:
 
 
 class _HasUrl(Protocol):
-    url: str
+    @property
+    def url(self) -> str: ...
 
 
 def rosbridge_checks(doctor: DoctorContext, config_type: type[_HasUrl]) -> Sequence[Check]:

@@ -279,6 +279,7 @@ class FragmentBuffer:
             raise ProtocolError(f"malformed fragment {id_!r}: data is {type(data).__name__}")
         total = frame.get("total")
         count = fragment_count(total)
+        assert isinstance(total, int | float)  # fragment_count refused anything else
         if isinstance(num, bool) or not isinstance(num, int) or not 0 <= num < count:
             raise ProtocolError(f"malformed fragment {id_!r}: num={num!r} of total={total!r}")
         if count > self.max_parts:
@@ -367,7 +368,7 @@ def int_field(msg: Mapping[str, Any], key: str, *, lo: int, hi: int, default: An
     if key not in msg:
         if default is ...:
             raise ProtocolError(f"field {key!r} is missing")
-        return default  # type: ignore[no-any-return]
+        return default  # type: ignore[no-any-return]  # the caller's default, as given
     v = msg[key]
     if isinstance(v, bool) or not isinstance(v, int):
         raise ProtocolError(f"field {key!r} must be an integer, got {type(v).__name__}")

@@ -63,7 +63,7 @@ from emobot.events import (
     StepStarted,
     TempSamples,
 )
-from emobot.perception.board_render import BoardLook, render_board
+from emobot.perception.board_render import BoardLook, Occluder, render_board
 from emobot.perception.eda_synth import EdaStream
 from emobot.plugin import Component, Context, PluginConfig
 
@@ -134,7 +134,7 @@ class SimConfig(PluginConfig):
     keep_face_images: int = Field(default=4, ge=0, le=1000, description="last ShowFace images kept")
 
 
-class SimWorld(Component):
+class SimWorld(Component[SimConfig]):
     """The simulated lab (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = SimConfig
@@ -142,21 +142,31 @@ class SimWorld(Component):
         ShowFace, ArmMove, Abort, GameStarted, GameStatus, SessionEnded, StepStarted,
     )
     emits: ClassVar[tuple[type[Event], ...]] = (
-        SessionControl, EdaSamples, BvpSamples, AccSamples, TempSamples, Frame, ArmStatus, ShownFace,
-        DriverStatus, Fault, Abort, SimLatentAffect,
+        SessionControl,
+        EdaSamples,
+        BvpSamples,
+        AccSamples,
+        TempSamples,
+        Frame,
+        ArmStatus,
+        ShownFace,
+        DriverStatus,
+        Fault,
+        Abort,
+        SimLatentAffect,
     )
     role = "sensor"
     hardware = False
     #: the cameras whose frames it emits (checked against the interpreters' ``camera``)
     cameras: ClassVar[tuple[str, ...]] = ("arm", "head")
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: SimConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
-        self.cfg: SimConfig = config  # type: ignore[assignment]
+        self.cfg = config
         self.rng = np.random.default_rng(ctx.seed)
         self.look = BoardLook()
         self.board = START_PIECES
-        self.occluder: str | None = None
+        self.occluder: Occluder | None = None
         self.active_until_s = 0.0
         self.user: UserModel | None = None
         self.subject: str | None = None
@@ -181,10 +191,16 @@ class SimWorld(Component):
     def subject_params(self, index: int) -> SubjectParams:
         base = self.cfg.defaults
         if self.cfg.skill_levels:
-            base = base.model_copy(update={"skill_level": self.cfg.skill_levels[index % len(self.cfg.skill_levels)]})
-        params = jitter(base, np.random.default_rng([self.ctx.seed, index, 1]), self.cfg.subject_spread)
+            base = base.model_copy(
+                update={"skill_level": self.cfg.skill_levels[index % len(self.cfg.skill_levels)]}
+            )
+        params = jitter(
+            base, np.random.default_rng([self.ctx.seed, index, 1]), self.cfg.subject_spread
+        )
         if index < len(self.cfg.subject):
-            params = SubjectParams.model_validate({**params.model_dump(), **self.cfg.subject[index]})
+            params = SubjectParams.model_validate(
+                {**params.model_dump(), **self.cfg.subject[index]}
+            )
         return params
 
     def pseudonym(self, index: int) -> str:
@@ -224,8 +240,13 @@ class SimWorld(Component):
                 async with asyncio.timeout(c.max_session_s):
                     await self._session_over.wait()
             except TimeoutError:
-                self.ctx.emit(Fault, code="sim_session_timeout", severity="warning",
-                              component="sim", message=f"{self.subject}: session exceeded {c.max_session_s}s")
+                self.ctx.emit(
+                    Fault,
+                    code="sim_session_timeout",
+                    severity="warning",
+                    component="sim",
+                    message=f"{self.subject}: session exceeded {c.max_session_s}s",
+                )
                 self.ctx.emit(Abort, reason="simulated session too long", scope="session")
                 await self._session_over.wait()
             for t in [*tasks, *self._owned]:
@@ -331,8 +352,10 @@ class SimWorld(Component):
         await self.ctx.clock.sleep(self.user.think_time_s(len(moves)))
         if self.status is None or self.status.event_id != status.event_id:
             return  # the game moved on (abort, new game) while the user was thinking
+        user = self.user
+        assert user is not None
         move = await self.ctx.clock.run_blocking(
-            lambda: choose_move(pos, self.user.p.skill_level, self.user.move_rng()))
+            lambda: choose_move(pos, user.p.skill_level, user.move_rng()))
         self._set_occluder("hand")
         await self.ctx.clock.sleep(self.user.p.move_s)
         self.board = pos.apply(move).pieces()
@@ -343,7 +366,10 @@ class SimWorld(Component):
 
         image = render_face(cmd.face, cmd.message)
         if self.cfg.keep_face_images:
-            self.face_images = [*self.face_images[-(self.cfg.keep_face_images - 1):], (cmd.face, image)]
+            self.face_images = [
+                *self.face_images[-(self.cfg.keep_face_images - 1) :],
+                (cmd.face, image),
+            ]
         await self.ctx.clock.sleep(self.cfg.display_latency_s)
         self.shown_face = cmd.face
         self.ctx.emit(ShownFace, face=cmd.face, message=cmd.message, cause_id=cmd.event_id)
@@ -390,7 +416,7 @@ class SimWorld(Component):
         self.ctx.emit(ArmStatus, move=plan.move, step_index=-1, phase="done", ok=True,
                       cause_id=plan.event_id)
 
-    def _set_occluder(self, kind: str | None) -> None:
+    def _set_occluder(self, kind: Occluder | None) -> None:
         self.occluder = kind
         self.active_until_s = self.ctx.clock.now_s() + self.cfg.arm_active_s
 
@@ -461,22 +487,23 @@ class SimWorld(Component):
         clock = self.ctx.clock
         rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 4])
         pose_seed = int(rng.integers(2**31)) if c.arm_fixed_pose else None
-        cache: dict[tuple[str, str | None], np.ndarray] = {}  # scene -> its frame
+        cache: dict[tuple[str, Occluder | None], np.ndarray] = {}  # scene -> its frame
         caching = c.arm_cache_scenes and c.arm_fixed_pose
         while True:
             scene = (self.board, self.occluder)
             settling = self.occluder is not None or clock.now_s() < self.active_until_s
             image = cache.get(scene) if caching and settling else None
             if image is None:
-                image = await clock.run_blocking(lambda: render_board(
+                rendered: np.ndarray = await clock.run_blocking(lambda: render_board(
                     self.board, rng=rng, width=c.arm_width, height=c.arm_height,
                     perspective=c.arm_perspective, blur=c.arm_blur, noise=c.arm_noise,
-                    occluder=self.occluder, config=self.look, pose_seed=pose_seed))  # type: ignore[arg-type]
+                    occluder=self.occluder, config=self.look, pose_seed=pose_seed))
+                image = rendered
                 if caching and (self.board, self.occluder) == scene:
-                    image.setflags(write=False)  # shared by every frame of this scene
+                    rendered.setflags(write=False)  # shared by every frame of this scene
                     if len(cache) >= _SCENE_CACHE:
                         del cache[next(iter(cache))]
-                    cache[scene] = image
+                    cache[scene] = rendered
             self._arm_seq += 1
             self.ctx.emit(Frame, camera="arm", seq=self._arm_seq, width=c.arm_width,
                           height=c.arm_height, image=image)
@@ -558,7 +585,7 @@ class _FastStream:
                               + np.concatenate(self.noise), 3)
             fields = {"values": tuple(values.tolist())}
         elif self.name == "acc":
-            xyz = np.round(np.concatenate(self.noise) + [0.0, 0.0, 1.0], 4).T.tolist()
+            xyz = np.round(np.concatenate(self.noise) + [0.0, 0.0, 1.0], 4).T.tolist()  # noqa: RUF005 - numpy addition
             fields = {"x_g": tuple(xyz[0]), "y_g": tuple(xyz[1]), "z_g": tuple(xyz[2])}
         else:
             fields = {"values_c": tuple(np.round(33.0 + 0.3 * np.sin(dev_t / 600), 3).tolist())}

@@ -13,7 +13,7 @@ from __future__ import annotations
 import re
 from collections.abc import Iterator
 
-from emobot.checkers.game import DrawRules, Game
+from emobot.checkers.game import DrawRules, Game, Result
 from emobot.checkers.position import (
     START_FEN,
     NotationError,
@@ -32,7 +32,7 @@ __all__ = [
 # --------------------------------------------------------------------------- PDN
 
 _TAG = re.compile(r'\[\s*(\w+)\s+"((?:[^"\\]|\\.)*)"\s*\]')
-_RESULTS = {
+_RESULTS: dict[str, Result | None] = {
     "1-0": "black",
     "2-0": "black",
     "0-1": "white",
@@ -117,9 +117,9 @@ def parse_pdn(text: str, rules: DrawRules | None = None) -> Game:
             game.play(token)
         except NotationError as err:
             raise NotationError(f"PDN: ply {game.ply + 1}: {err}") from None
-    if declared is not None and game.result is None and _RESULTS[declared] is not None:
+    if declared is not None and game.result is None and (result := _RESULTS[declared]) is not None:
         # A result decided over the board (resignation, adjudication) rather than by the rules.
-        game.declare(_RESULTS[declared], reason="declared")  # type: ignore[arg-type]
+        game.declare(result, reason="declared")
     return game
 
 

@@ -35,7 +35,7 @@ SECTION = "interpreters.board_state"
 CAL_TABLE = f"{SECTION}.calibration"
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("board", help="board markers, reading and colour calibration",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     bsub = p.add_subparsers(dest="board_command", metavar="ACTION")
@@ -120,8 +120,10 @@ def _markers(args: argparse.Namespace) -> int:
     if not out.parent.exists():
         raise UserInputError(f"{out.parent}: directory does not exist")
 
+    dpi: int = args.dpi
+
     def mm(v: float) -> int:
-        return round(v / 25.4 * args.dpi)
+        return round(v / 25.4 * dpi)
 
     sheet = np.full((mm(297), mm(210)), 255, np.uint8)
     dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, cfg.marker_dictionary))

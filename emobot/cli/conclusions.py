@@ -1,4 +1,4 @@
-"""``emobot conclusions -o OUT``: which of the paper's conclusions hold across seeds and datasets."""
+"""``emobot conclusions -o OUT``: which of the paper's conclusions hold across seeds, datasets."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from emobot.cli._common import output_dir, positive_int, study_dir
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "conclusions",
         help="do the paper's conclusions (CQL closest, NFQ diverging, DDQN/BCQ robust) hold "
@@ -24,11 +24,15 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument("--sim-config", action="append", metavar="FILE",
                    help="a simulator configuration (user-model setting); repeatable "
                    "(default: config.toml)")
-    p.add_argument("--subjects", type=positive_int, default=5, help="subjects per dataset (default 5)")
+    p.add_argument(
+        "--subjects", type=positive_int, default=5, help="subjects per dataset (default 5)"
+    )
     p.add_argument("--algos", default="NFQ,DDQN,BCQ,CQL",
                    help="algorithms of each study (default NFQ,DDQN,BCQ,CQL: the conclusions' own)")
     p.add_argument("--grid", metavar="FILE", help="JSON grid (default: the paper's 48 points)")
-    p.add_argument("--steps", type=positive_int, default=10_000, help="gradient steps (default 10000)")
+    p.add_argument(
+        "--steps", type=positive_int, default=10_000, help="gradient steps (default 10000)"
+    )
     p.add_argument("--eval-every", type=positive_int, default=200, help="evaluation interval")
     p.add_argument("--seeds", type=positive_int, default=1, metavar="K",
                    help="seed repetitions of every member (each is one unit)")
@@ -55,10 +59,11 @@ def _run(args: argparse.Namespace) -> int:
             raise UserInputError("--sim-seeds: no seed given")
         configs: list[Path | None] = [None]
         if args.sim_config:
-            configs = [Path(c) for c in args.sim_config]
-            for c in configs:
+            paths = [Path(c) for c in args.sim_config]
+            for c in paths:
                 if not c.is_file():
                     raise UserInputError(f"--sim-config {c}: no such file")
+            configs = [*paths]
         algos = [study.resolve_algo(a.strip()) for a in args.algos.split(",")]
         grid = study.load_grid(args.grid) if args.grid else study.paper_grid()
         out.mkdir(exist_ok=True)

@@ -7,7 +7,7 @@ import argparse
 from emobot.cli._common import output_file, study_dir
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("policy", help="export learned policies")
     psub = p.add_subparsers(dest="policy_command", metavar="ACTION", required=True)
     e = psub.add_parser(
@@ -48,6 +48,7 @@ def _export(args: argparse.Namespace) -> int:
         else ""
     )
     print(
-        f"{path}: {sidecar['run_id']} seed {sidecar['seed']}, {sidecar['n_steps']} steps{v}; sidecar {path}.json"
+        f"{path}: {sidecar['run_id']} seed {sidecar['seed']}, {sidecar['n_steps']} steps{v}; "
+        f"sidecar {path}.json"
     )
     return 0

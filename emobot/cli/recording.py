@@ -8,7 +8,7 @@ from pathlib import Path
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser("recording", help="convert recordings to other formats")
     rsub = p.add_subparsers(dest="recording_command", metavar="ACTION", required=True)
     e = rsub.add_parser(
@@ -36,7 +36,9 @@ def _export(args: argparse.Namespace) -> int:
         raise UserInputError(f"{out.parent}: no such directory")
     for path in map(Path, args.inputs):
         if path.is_dir():
-            raise UserInputError(f"{path}: is a directory (name the recordings, e.g. {path}/*.jsonl)")
+            raise UserInputError(
+                f"{path}: is a directory (name the recordings, e.g. {path}/*.jsonl)"
+            )
     written, counts = export_recordings(args.inputs, out)
     summary = ", ".join(f"{name} {n}" for name, n in counts.items())
     print(f"{written}: {len(counts)} streams ({summary})")

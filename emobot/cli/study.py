@@ -9,7 +9,7 @@ from emobot.cli._common import input_files, output_dir, positive_float, positive
 from emobot.errors import UserInputError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "study",
         help="run (or resume) the offline-RL study: algorithms × grid × folds",
@@ -43,13 +43,19 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p.add_argument(
         "--steps", type=positive_int, default=10_000, help="gradient steps per run (default 10000)"
     )
-    p.add_argument("--eval-every", type=positive_int, default=200, help="evaluation interval (default 200)")
+    p.add_argument(
+        "--eval-every", type=positive_int, default=200, help="evaluation interval (default 200)"
+    )
     p.add_argument("--gamma", type=positive_float, default=0.99, help="discount (default 0.99)")
-    p.add_argument("--folds", type=positive_int, default=3, help="StratifiedGroupKFold splits (default 3)")
+    p.add_argument(
+        "--folds", type=positive_int, default=3, help="StratifiedGroupKFold splits (default 3)"
+    )
     p.add_argument(
         "--seed", type=int, default=0, help="study seed: folds and per-run seeds (default 0)"
     )
-    p.add_argument("--workers", type=positive_int, default=1, help="worker processes, one torch thread each")
+    p.add_argument(
+        "--workers", type=positive_int, default=1, help="worker processes, one torch thread each"
+    )
     p.add_argument(
         "--seeds",
         type=int,
@@ -139,6 +145,7 @@ def _run(args: argparse.Namespace) -> int:
         address=args.address,
     )
     print(
-        f"{args.output}: {len(plan.members)} runs ({len(plan.done)} already done, {len(plan.todo)} run now)"
+        f"{args.output}: {len(plan.members)} runs ({len(plan.done)} already done, "
+        f"{len(plan.todo)} run now)"
     )
     return 0

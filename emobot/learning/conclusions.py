@@ -76,7 +76,9 @@ def evaluate_unit(per_algo: dict[str, dict[str, float]]) -> dict[str, dict[str, 
     by_std = sorted(names, key=lambda a: per_algo[a]["std"])
     multi = all(per_algo[a]["n_configs"] > 1 for a in names)
 
-    def result(needed: Sequence[str], holds: Callable[[], bool], numbers: dict[str, Any]) -> dict[str, Any]:
+    def result(
+        needed: Sequence[str], holds: Callable[[], bool], numbers: dict[str, Any]
+    ) -> dict[str, Any]:
         if not set(needed) <= set(names) or len(names) < len(needed) + 1:
             return {"holds": None, "why": f"needs {', '.join(needed)} and another algorithm"}
         return {"holds": bool(holds()), **numbers}
@@ -153,9 +155,11 @@ def write_conclusions(result: dict[str, Any], out_dir: str | Path) -> list[Path]
           "dataset × a seed repetition of the study):", "",
           "| Conclusion | Holds in |", "|:---|---:|"]
     for s in result["summary"]:
-        md.append(f"| {_cell(s['text'])} | {s['holds']} of {s['tested']}"
-                  + (f" ({s['units'] - s['tested']} not testable)" if s["tested"] < s["units"] else "")
-                  + " |")
+        md.append(
+            f"| {_cell(s['text'])} | {s['holds']} of {s['tested']}"
+            + (f" ({s['units'] - s['tested']} not testable)" if s["tested"] < s["units"] else "")
+            + " |"
+        )
     md += ["", "Per unit (algorithms ranked by the figure the conclusion uses):", ""]
     for u in result["units"]:
         md.append(f"- `{u['study']}` seed {u['seed_index']}:")

@@ -25,6 +25,7 @@ import json
 import subprocess
 import sys
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,7 +59,9 @@ class TruthEstimate:
                 "n_games": self.n_games, "returns": list(self.returns)}
 
 
-def bootstrap_mean(x: np.ndarray, *, n_boot: int = 1000, level: float = 0.95, seed: int = 0) -> tuple[float, float, float]:
+def bootstrap_mean(
+    x: np.ndarray, *, n_boot: int = 1000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
     rng = np.random.default_rng(seed)
     means = np.array([x[rng.integers(0, len(x), len(x))].mean() for _ in range(n_boot)])
     lo, hi = (1 - level) / 2 * 100, (1 + level) / 2 * 100
@@ -77,8 +80,26 @@ def simulate_policy(
     import os
 
     out = workdir / f"truth-{model.stem}-seed{seed}"
-    cmd = [sys.executable, "-m", "emobot.cli", "--log-level", "warning", "run", "--policy", "onnx", "--policy-model", str(model),
-           "--subjects", str(subjects), "--seed", str(seed), "--out", str(out), "--overwrite", "-q"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "emobot.cli",
+        "--log-level",
+        "warning",
+        "run",
+        "--policy",
+        "onnx",
+        "--policy-model",
+        str(model),
+        "--subjects",
+        str(subjects),
+        "--seed",
+        str(seed),
+        "--out",
+        str(out),
+        "--overwrite",
+        "-q",
+    ]
     if config is not None:
         cmd[6:6] = ["--config", str(config)]
     env = {**os.environ, "EMOBOT__STATE__ENCODING": encoding}
@@ -200,7 +221,7 @@ def evaluate_study(
     return summary
 
 
-_CRITERIA = {
+_CRITERIA: dict[str, Callable[[dict[str, Any]], float]] = {
     "v_hat": lambda r: r["v_hat"],
     "fqe": lambda r: r["fqe"]["value"],
     "pdwis": lambda r: r["pdwis"]["value"],
@@ -232,7 +253,9 @@ def _ci(e: dict[str, float]) -> str:
 
 def table4_rows(summary: dict[str, Any]) -> list[dict[str, str]]:
     """Table IV as text cells (one row per algorithm)."""
-    best = max((r["true_value"]["value"] for r in summary["rows"] if "true_value" in r), default=None)
+    best = max(
+        (r["true_value"]["value"] for r in summary["rows"] if "true_value" in r), default=None
+    )
     out = []
     for r in summary["rows"]:
         row = {
@@ -260,7 +283,8 @@ def write_table4(summary: dict[str, Any], out_dir: str | Path) -> list[Path]:
     caption = (
         "Table IV — the chosen greedy policy of each algorithm: the paper's V̂(s0), off-policy "
         "estimates on the held-out games (95% bootstrap CIs; ESS of the importance weights / "
-        "games)" + (", and its true value in the simulator" if summary.get("truth_subjects") else "")
+        "games)"
+        + (", and its true value in the simulator" if summary.get("truth_subjects") else "")
         + "."
     )
     md = [caption, "", "| " + " | ".join(cols) + " |", "|" + "|".join(":---" for _ in cols) + "|"]
@@ -308,7 +332,12 @@ def _figure(summary: dict[str, Any], out: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(6.0, 4.5), constrained_layout=True)
     truth = np.array([r["true_value"]["value"] for r in rows])
-    markers = {"v_hat": ("o", "V̂(s0)"), "fqe": ("s", "FQE"), "pdwis": ("^", "PDWIS"), "wdr": ("D", "WDR")}
+    markers = {
+        "v_hat": ("o", "V̂(s0)"),
+        "fqe": ("s", "FQE"),
+        "pdwis": ("^", "PDWIS"),
+        "wdr": ("D", "WDR"),
+    }
     for key, (m, label) in markers.items():
         if key == "v_hat":
             y = np.array([r["v_hat"] for r in rows])
@@ -319,7 +348,9 @@ def _figure(summary: dict[str, Any], out: Path) -> list[Path]:
                             [r[key]["ci_high"] - r[key]["value"] for r in rows]])
             ax.errorbar(truth, y, yerr=err, fmt=m, label=label, capsize=3, zorder=3)
     for r, t in zip(rows, truth, strict=True):
-        ax.annotate(r["algorithm"], (t, r["v_hat"]), textcoords="offset points", xytext=(4, 4), fontsize=8)
+        ax.annotate(
+            r["algorithm"], (t, r["v_hat"]), textcoords="offset points", xytext=(4, 4), fontsize=8
+        )
     lo = min(ax.get_xlim()[0], ax.get_ylim()[0])
     hi = max(ax.get_xlim()[1], ax.get_ylim()[1])
     ax.plot([lo, hi], [lo, hi], color="grey", lw=0.8, ls="--", label="estimate = truth")
@@ -349,7 +380,9 @@ def recordings_in(out_dir: Path) -> list[Path]:
 ONEHOT_EPS = 0.01
 
 
-def belief_tracking(paths: list[Path], *, n_boot: int = 500, seed: int = 0) -> dict[str, Any] | None:
+def belief_tracking(
+    paths: list[Path], *, n_boot: int = 500, seed: int = 0
+) -> dict[str, Any] | None:
     """How well the affect filter tracks the simulator's latent affect, against the one-hot label.
 
     At every decision point of the recordings (``StepStarted`` joined with the simulator's
@@ -370,23 +403,33 @@ def belief_tracking(paths: list[Path], *, n_boot: int = 500, seed: int = 0) -> d
             for line in f:  # bytes; only the two kinds are parsed (recordings are mostly sensors)
                 if b'"kind":"step_started"' in line or b'"kind":"sim_latent_affect"' in line:
                     ev = from_json(line)
-                    key = (ev.subject, ev.game_id, ev.step)  # type: ignore[attr-defined]
                     if isinstance(ev, StepStarted) and ev.belief is not None:
-                        steps[key] = ev
+                        steps[(ev.subject, ev.game_id, ev.step)] = ev
                     elif isinstance(ev, SimLatentAffect):
-                        truth[key] = ev
+                        truth[(ev.subject, ev.game_id, ev.step)] = ev
     keys = sorted(steps.keys() & truth.keys())
     if not keys:
         return None
     from emobot import belief
 
     emo = {e: i for i, e in enumerate(belief.EMOTIONS)}
-    cols: dict[str, list[float]] = {k: [] for k in (
-        "belief_emotion_acc", "label_emotion_acc", "belief_emotion_logloss", "label_emotion_logloss",
-        "belief_arousal_acc", "label_arousal_acc", "belief_arousal_logloss", "label_arousal_logloss")}
+    cols: dict[str, list[float]] = {
+        k: []
+        for k in (
+            "belief_emotion_acc",
+            "label_emotion_acc",
+            "belief_emotion_logloss",
+            "label_emotion_logloss",
+            "belief_arousal_acc",
+            "label_arousal_acc",
+            "belief_arousal_logloss",
+            "label_arousal_logloss",
+        )
+    }
     for k in keys:
         st, gt = steps[k], truth[k]
-        pe, pa = belief.marginals(st.belief)  # type: ignore[arg-type]
+        assert st.belief is not None  # only steps with a belief were kept
+        pe, pa = belief.marginals(st.belief)
         e_true = emo[gt.emotion]
         cols["belief_emotion_acc"].append(float(int(np.argmax(pe)) == e_true))
         cols["label_emotion_acc"].append(float(emo[st.fe] == e_true))
@@ -416,16 +459,20 @@ def tracking_markdown(t: dict[str, Any]) -> list[str]:
         "decision points of the ground-truth runs; 95% bootstrap CIs; the one-hot label's "
         f"log-loss with ε = {t['onehot_eps']}):",
         "",
-        "| Latent | Belief accuracy | One-hot label accuracy | Belief log-loss | One-hot label log-loss |",
+        "| Latent | Belief accuracy | One-hot label accuracy | Belief log-loss "
+        "| One-hot label log-loss |",
         "|:---|---:|---:|---:|---:|",
-        f"| emotion (angry/happy/neutral) | {c(t['belief_emotion_acc'])} | {c(t['label_emotion_acc'])} "
+        f"| emotion (angry/happy/neutral) | {c(t['belief_emotion_acc'])} | "
+        f"{c(t['label_emotion_acc'])} "
         f"| {c(t['belief_emotion_logloss'])} | {c(t['label_emotion_logloss'])} |",
         f"| arousal (a ≥ 0.5) | {c(t['belief_arousal_acc'])} | {c(t['label_arousal_acc'])} "
         f"| {c(t['belief_arousal_logloss'])} | {c(t['label_arousal_logloss'])} |",
     ]
 
 
-def bootstrap_diff(a: np.ndarray, b: np.ndarray, *, n_boot: int = 1000, seed: int = 0) -> tuple[float, float, float]:
+def bootstrap_diff(
+    a: np.ndarray, b: np.ndarray, *, n_boot: int = 1000, seed: int = 0
+) -> tuple[float, float, float]:
     """``mean(b) − mean(a)`` with a 95% percentile CI, the two samples resampled independently."""
     rng = np.random.default_rng(seed)
     d = np.array([
@@ -435,7 +482,9 @@ def bootstrap_diff(a: np.ndarray, b: np.ndarray, *, n_boot: int = 1000, seed: in
     return float(b.mean() - a.mean()), float(np.percentile(d, 2.5)), float(np.percentile(d, 97.5))
 
 
-def compare_encodings(onehot: dict[str, Any], belief_: dict[str, Any], *, seed: int = 0) -> dict[str, Any]:
+def compare_encodings(
+    onehot: dict[str, Any], belief_: dict[str, Any], *, seed: int = 0
+) -> dict[str, Any]:
     """Does the belief encoding help? Per algorithm: the true values of the one-hot and the belief
     study's chosen policy and their difference (belief − one-hot) with a bootstrap CI over games.
 
@@ -477,12 +526,18 @@ def write_encoding_comparison(cmp: dict[str, Any], out_dir: str | Path) -> list[
     """``encodings.md`` and ``encodings.json``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    md = ["Belief encoding against the one-hot encoding — the true value in the simulator of each "
-          "algorithm's chosen policy (discounted return; 95% bootstrap CIs over games):", "",
-          "| Algorithm | One-hot | Belief | Belief − one-hot | Verdict |", "|:---|---:|---:|---:|:---|"]
+    md = [
+        "Belief encoding against the one-hot encoding — the true value in the simulator of each "
+        "algorithm's chosen policy (discounted return; 95% bootstrap CIs over games):",
+        "",
+        "| Algorithm | One-hot | Belief | Belief − one-hot | Verdict |",
+        "|:---|---:|---:|---:|:---|",
+    ]
     for r in cmp["rows"]:
-        md.append(f"| {r['algorithm']} | {_ci(r['onehot'])} | {_ci(r['belief'])} | {_ci(r['diff'])} "
-                  f"| {r['verdict']} |")
+        md.append(
+            f"| {r['algorithm']} | {_ci(r['onehot'])} | {_ci(r['belief'])} | {_ci(r['diff'])} "
+            f"| {r['verdict']} |"
+        )
     if cmp.get("belief_tracking"):
         md += ["", *tracking_markdown(cmp["belief_tracking"])]
     paths = [out / "encodings.md", out / "encodings.json"]

@@ -74,7 +74,7 @@ class LoggedEpisodes:
 
     def take(self, idx: np.ndarray) -> LoggedEpisodes:
         return LoggedEpisodes(
-            *(getattr(self, f)[idx] for f in _FIELDS),
+            **{f: getattr(self, f)[idx] for f in _FIELDS},
             target=None if self.target is None else self.target[idx],
         )
 
@@ -82,8 +82,10 @@ class LoggedEpisodes:
         """These episodes with per-step target probabilities ([n, T, 9], rows sum to 1)."""
         t = np.asarray(target, dtype=np.float64)
         if t.shape != (*self.states.shape, N_ACTIONS):
-            raise ValueError(f"target must have shape {(*self.states.shape, N_ACTIONS)}, got {t.shape}")
-        return LoggedEpisodes(*(getattr(self, f) for f in _FIELDS), target=t)
+            raise ValueError(
+                f"target must have shape {(*self.states.shape, N_ACTIONS)}, got {t.shape}"
+            )
+        return LoggedEpisodes(**{f: getattr(self, f) for f in _FIELDS}, target=t)
 
     def state_average(self) -> np.ndarray:
         """``π̄(a|s)``: the per-step target averaged over each state's logged steps (18×9;
@@ -94,10 +96,13 @@ class LoggedEpisodes:
         pi = np.zeros((N_STATES, N_ACTIONS))
         np.add.at(pi, self.states[m], self.target[m])
         n = pi.sum(axis=1, keepdims=True)
-        return np.divide(pi, n, out=np.full_like(pi, 1.0 / N_ACTIONS), where=n > 0)
+        average: np.ndarray = np.divide(pi, n, out=np.full_like(pi, 1.0 / N_ACTIONS), where=n > 0)
+        return average
 
     @classmethod
-    def from_lists(cls, episodes: Sequence[Sequence[tuple[int, int, float, int, bool, float]]]) -> LoggedEpisodes:
+    def from_lists(
+        cls, episodes: Sequence[Sequence[tuple[int, int, float, int, bool, float]]]
+    ) -> LoggedEpisodes:
         """From ``[(s, a, r, s', terminal, μ(a|s)), ...]`` per episode."""
         if not episodes or any(len(e) == 0 for e in episodes):
             raise ValueError("OPE needs at least one non-empty episode")
@@ -106,7 +111,9 @@ class LoggedEpisodes:
         for i, ep in enumerate(episodes):
             for k, (s, a, r, s2, term, mu) in enumerate(ep):
                 if not 0 < mu <= 1:
-                    raise ValueError(f"episode {i} step {k}: behaviour probability {mu} not in (0, 1]")
+                    raise ValueError(
+                        f"episode {i} step {k}: behaviour probability {mu} not in (0, 1]"
+                    )
                 arr["states"][i, k], arr["actions"][i, k], arr["rewards"][i, k] = s, a, r
                 arr["next_states"][i, k], arr["terminals"][i, k] = s2, float(term)
                 arr["behaviour"][i, k], arr["mask"][i, k] = mu, 1.0
@@ -121,7 +128,9 @@ def greedy_matrix(actions: Sequence[int]) -> np.ndarray:
     """The 18×9 one-hot matrix of a deterministic policy ``state -> action``."""
     a = np.asarray(actions, dtype=np.int64)
     if a.shape != (N_STATES,) or a.min() < 0 or a.max() >= N_ACTIONS:
-        raise ValueError(f"a greedy policy names one action in 0..{N_ACTIONS - 1} for each of {N_STATES} states")
+        raise ValueError(
+            f"a greedy policy names one action in 0..{N_ACTIONS - 1} for each of {N_STATES} states"
+        )
     pi = np.zeros((N_STATES, N_ACTIONS))
     pi[np.arange(N_STATES), a] = 1.0
     return pi
@@ -139,7 +148,9 @@ def importance_weights(ep: LoggedEpisodes, pi: np.ndarray) -> np.ndarray:
     return np.cumprod(ratio, axis=1)
 
 
-def fqe(ep: LoggedEpisodes, pi: np.ndarray, gamma: float, *, iters: int = 1000, tol: float = 1e-10) -> np.ndarray:
+def fqe(
+    ep: LoggedEpisodes, pi: np.ndarray, gamma: float, *, iters: int = 1000, tol: float = 1e-10
+) -> np.ndarray:
     """Tabular fitted Q evaluation: the 18×9 Q-table of ``pi`` on the logged transitions."""
     m = ep.mask > 0
     sa = ep.states[m] * N_ACTIONS + ep.actions[m]
@@ -161,9 +172,12 @@ def fqe(ep: LoggedEpisodes, pi: np.ndarray, gamma: float, *, iters: int = 1000, 
 
 def _v_steps(ep: LoggedEpisodes, pi: np.ndarray, q: np.ndarray) -> np.ndarray:
     """``V̂_t = Σ_a π(a | step t) Q̂(s_t, a)`` [n, T]."""
+    v: np.ndarray
     if ep.target is None:
-        return (pi * q).sum(axis=1)[ep.states]
-    return (ep.target * q[ep.states]).sum(axis=2)
+        v = (pi * q).sum(axis=1)[ep.states]
+    else:
+        v = (ep.target * q[ep.states]).sum(axis=2)
+    return v
 
 
 def fqe_value(ep: LoggedEpisodes, pi: np.ndarray, gamma: float) -> float:
@@ -246,13 +260,17 @@ def evaluate(
     boots = np.array([point(ep.take(rng.integers(0, ep.n, ep.n))) for _ in range(n_boot)])
     lo, hi = (1 - level) / 2 * 100, (1 + level) / 2 * 100
     est = [
-        Estimate(values[k], float(np.percentile(boots[:, k], lo)), float(np.percentile(boots[:, k], hi)))
+        Estimate(
+            values[k], float(np.percentile(boots[:, k], lo)), float(np.percentile(boots[:, k], hi))
+        )
         for k in range(3)
     ]
     return OpeResult(est[0], est[1], est[2], ess(ep, pi), ep.n)
 
 
-def step_targets(ds: TransitionsDataset, ep_rows: Sequence[Sequence[int]], actions: np.ndarray) -> np.ndarray:
+def step_targets(
+    ds: TransitionsDataset, ep_rows: Sequence[Sequence[int]], actions: np.ndarray
+) -> np.ndarray:
     """Per-step one-hot targets [n, T, 9] of a deterministic policy that chose ``actions[i]``
     at dataset row i, for the episodes' rows ``ep_rows`` (as :func:`episode_rows` gives)."""
     n, t = len(ep_rows), max(len(r) for r in ep_rows)
@@ -265,7 +283,9 @@ def step_targets(ds: TransitionsDataset, ep_rows: Sequence[Sequence[int]], actio
     return out
 
 
-def episodes_from_dataset(ds: TransitionsDataset, *, exclude_flags: Sequence[str] = ()) -> LoggedEpisodes:
+def episodes_from_dataset(
+    ds: TransitionsDataset, *, exclude_flags: Sequence[str] = ()
+) -> LoggedEpisodes:
     """:class:`LoggedEpisodes` of a transitions dataset, one per game.
 
     A step flagged with any of ``exclude_flags`` (e.g. ``operator_override``) ends its episode

@@ -30,9 +30,9 @@ import io
 import json
 import math
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -41,6 +41,7 @@ from emobot import spaces
 from emobot.errors import UserInputError
 from emobot.learning import dataset as dsmod
 from emobot.learning.engines import ALGOS, SHORT_NAMES
+from emobot.learning.records import RunRecord
 from emobot.learning.study import ResultsStore
 
 
@@ -54,7 +55,7 @@ class ConfigScore:
     v_hat: float
     truth: float
     error: float
-    runs: list[dict[str, Any]]
+    runs: list[RunRecord]
     #: per seed repetition with every fold finished: seed index -> folds-averaged V̂
     seed_v_hat: dict[int, float] = field(default_factory=dict)
 
@@ -63,9 +64,11 @@ class ConfigScore:
         return [abs(v - self.truth) for v in self.seed_v_hat.values()]
 
 
-def config_scores(runs: list[dict[str, Any]], n_folds: int) -> tuple[list[ConfigScore], list[str]]:
+def config_scores(
+    runs: Sequence[RunRecord], n_folds: int
+) -> tuple[list[ConfigScore], list[str]]:
     """Fold-averaged scores of every complete configuration, and the ids of diverged runs."""
-    groups: dict[tuple[str, str], dict[int, list[dict[str, Any]]]] = defaultdict(
+    groups: dict[tuple[str, str], dict[int, list[RunRecord]]] = defaultdict(
         lambda: defaultdict(list)
     )
     for r in runs:
@@ -82,7 +85,7 @@ def config_scores(runs: list[dict[str, Any]], n_folds: int) -> tuple[list[Config
             all_runs += sorted(rs, key=lambda r: r["fold"])
             if not good:
                 continue
-            seed_v[j] = float(np.mean([r["best"]["v_hat"] for r in good]))
+            seed_v[j] = float(np.mean([b["v_hat"] for r in good if (b := r["best"]) is not None]))
             truths.append(float(np.mean([r["ground_truth"] for r in good])))
         if not seed_v:
             continue
@@ -356,7 +359,8 @@ def _figures(
         best = best_config(scores, algo)
         key = best.runs[0]["primary_loss"]
         curves = [
-            np.array([np.nan if v is None else v for v in r["losses"].get(key, [])], dtype=float)
+            np.array([np.nan if v is None else v for v in r["losses"].get(key or "", [])],
+                     dtype=np.float64)
             for r in best.runs
         ]
         length = min(len(c) for c in curves)
@@ -394,7 +398,9 @@ def _save(fig: Any, path: Path) -> list[Path]:
     for ext in FIGURE_FORMATS:
         p = path.with_suffix("." + ext)
         # fixed metadata: the same figure gives the same bytes
-        meta = {"png": {"Software": None}, "pdf": {"CreationDate": None}, "svg": {"Date": None}}[ext]
+        meta = {"png": {"Software": None}, "pdf": {"CreationDate": None}, "svg": {"Date": None}}[
+            ext
+        ]
         fig.savefig(p, dpi=150, metadata=meta)
         paths.append(p)
     plt.close(fig)
@@ -422,7 +428,8 @@ def write_report(study_dir: str | Path, out_dir: str | Path | None = None) -> di
     scores, diverged = config_scores(runs, n_folds)
     if not scores:
         raise UserInputError(
-            f"{store.root}: no configuration has all {n_folds} folds finished yet ({len(runs)} runs)"
+            f"{store.root}: no configuration has all {n_folds} folds finished yet ({len(runs)} "
+            "runs)"
         )
     out = Path(out_dir) if out_dir is not None else store.root / "report"
     out.mkdir(parents=True, exist_ok=True)

@@ -65,7 +65,11 @@ def synthetic_dataset(
                 )
                 n_scr = int(rng.poisson(scr_rate))
                 next_state = spaces.state_index(gs, fe, n_scr >= 1)
-                nb = tuple(float(x) for x in filt.step({fe: 1}, n_scr, 30.0)) if with_belief else None
+                nb = (
+                    tuple(float(x) for x in filt.step({fe: 1}, n_scr, 30.0))
+                    if with_belief
+                    else None
+                )
                 out.append(
                     Transition(
                         t_ns=0,

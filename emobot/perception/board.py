@@ -475,7 +475,8 @@ def _region_offsets(kind: str) -> np.ndarray:
 
 def _cell_index(cells: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     base = cells[:, 0] * TOP_PX * 8 * TOP_PX + cells[:, 1] * TOP_PX
-    return base[:, None] + offsets[None, :]
+    index: np.ndarray = base[:, None] + offsets[None, :]
+    return index
 
 
 _IDX_INNER = _cell_index(SQUARE_CELLS, _region_offsets("inner"))
@@ -679,7 +680,8 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
 def _cell_pixels(kind: str) -> np.ndarray:
     """Flat pixel indices of a sampling region within one TOP_PX x TOP_PX cell."""
     offsets = _region_offsets(kind)
-    return (offsets // (8 * TOP_PX)) * TOP_PX + offsets % (8 * TOP_PX)
+    pixels: np.ndarray = (offsets // (8 * TOP_PX)) * TOP_PX + offsets % (8 * TOP_PX)
+    return pixels
 
 
 _DARK_CELL = SQUARE_CELLS[:, 0] * 8 + SQUARE_CELLS[:, 1]
@@ -708,9 +710,10 @@ def _median_last(x: np.ndarray) -> np.ndarray:
     about ten times faster here than the partition ``np.median`` uses."""
     n = x.shape[-1]
     srt = np.sort(x, axis=-1)
-    if n % 2:
-        return srt[..., n // 2]
-    return 0.5 * (srt[..., n // 2 - 1] + srt[..., n // 2])
+    median: np.ndarray = (
+        srt[..., n // 2] if n % 2 else 0.5 * (srt[..., n // 2 - 1] + srt[..., n // 2])
+    )
+    return median
 
 
 def _cells(top: np.ndarray) -> np.ndarray:
@@ -973,7 +976,7 @@ class BoardReader:
                 if ids is None:
                     continue
                 seen: dict[int, list[np.ndarray]] = {}
-                for marker_id, quad in zip(ids.ravel().tolist(), corners, strict=True):
+                for marker_id, quad in zip((int(i) for i in ids.ravel()), corners, strict=True):
                     if marker_id in self._marker_corners:
                         seen.setdefault(marker_id, []).append(quad.reshape(4, 2))
                 # An id seen twice is ambiguous (a stray printed sheet in view): use neither.
@@ -1294,8 +1297,7 @@ class BoardReader:
         if not mono:
             # Keep the king mark's ratio to the light squares under the new lighting.
             old_light = np.array(old.light_square)
-            king = tuple(float(np.clip(x, 0, 255)) for x in
-                         np.array(king) / old_light * light_mean)
+            king = _rgb(np.clip(np.array(king) / old_light * light_mean, 0, 255))
         # The men's looks (centre, rim, skirt), as colours at this photo's light level.
         dark_ratio = means["dark_square"].astype(np.float32)
         feats = _features(top, look=True)
@@ -1319,8 +1321,11 @@ class BoardReader:
         marker_corners = old.marker_corners
         if how == "aruco" and self._last_refined and self._last_quads:
             marker_corners = self.measure_markers(homography, self._last_quads)
-        return Calibration(light_square=tuple(float(x) for x in light_mean), king_mark=king,
-                           marker_corners=marker_corners, **man_looks, **kept, **colours)
+        # Validated by the model at run time: the keys are the model's fields named above.
+        looks_and_colours: dict[str, Any] = {**man_looks, **kept, **colours}
+        return Calibration(light_square=_rgb(light_mean), king_mark=king,
+                           marker_corners=marker_corners, **looks_and_colours)
+
 
     def measure_markers(self, homography: np.ndarray,
                         quads: dict[int, np.ndarray]) -> tuple[tuple[float, ...], ...]:
@@ -1424,7 +1429,8 @@ def _local_brightness(corner: np.ndarray, dark: np.ndarray) -> np.ndarray:
     """Per square light level of the bare board at its corners, relative to ``dark`` (the dark
     square's ratio colour): a shadow or a lamp's hot spot, after the light-square fit."""
     s = (corner @ dark) / float(dark @ dark)
-    return np.clip(s, 0.05, None)
+    level: np.ndarray = np.clip(s, 0.05, None)
+    return level
 
 
 def _contrast_channel(cal: Calibration) -> int:
@@ -1457,3 +1463,9 @@ def _edge_score(homography: np.ndarray, edge: Edge) -> float:
     p = cv2.perspectiveTransform(np.array([[[4.0, 0.5], [4.0, 7.5]]]), homography)[0]
     d = p[0] - p[1]  # from White's home row towards Black's
     return float({"top": -d[1], "bottom": d[1], "left": -d[0], "right": d[0]}[edge])
+
+
+def _rgb(values: np.ndarray) -> tuple[float, float, float]:
+    """Three channel values as floats."""
+    r, g, b = (float(x) for x in values)
+    return r, g, b

@@ -22,7 +22,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, cast
 
 import structlog
 from pydantic import ValidationError
@@ -30,6 +30,7 @@ from pydantic import ValidationError
 from emobot import wirejson
 from emobot.errors import RecordingError
 from emobot.events import RETIRED_KINDS, Event, from_json
+from emobot.recording.header import RecordingHeader
 from emobot.recording.io import open_read
 from emobot.recording.writer import SCHEMA, SCHEMA_VERSION
 
@@ -73,11 +74,13 @@ def _read_line(f: IO[bytes], limit: int, *, skip: bool = True) -> tuple[bytes, b
     when ``skip`` (an endless stream without newlines is only ever read ``limit`` bytes into
     when not)."""
     raw = f.readline(limit + 1)  # plain files and the gzip reader alike: bounded
-    if len(raw) <= limit or raw.endswith(b"\n") and len(raw) == limit + 1:
+    if len(raw) <= limit or (raw.endswith(b"\n") and len(raw) == limit + 1):
         return raw, False
     if raw.endswith(b"\n"):
         return b"", True
-    while skip and raw and not raw.endswith(b"\n"):  # discard the rest of it, a bounded chunk at a time
+    while (
+        skip and raw and not raw.endswith(b"\n")
+    ):  # discard the rest of it, a bounded chunk at a time
         raw = f.readline(1 << 20)
     return b"", True
 
@@ -87,7 +90,7 @@ class Recording:
     """An opened recording: its header, and its events through iteration."""
 
     path: Path
-    header: dict[str, Any]
+    header: RecordingHeader
     problems: list[LineProblem] = field(default_factory=list)
     #: events read by the last complete pass
     lines_read: int = 0
@@ -134,10 +137,18 @@ class Recording:
                         what = (f"{tag} is a one-sample event of an older emobot; this version "
                                 f"reads {RETIRED_KINDS[tag]} packets (re-record the session)")
                     elif first["type"].startswith("json_") or first["type"] == "recursion_loop":
-                        what = "torn last line (incomplete write)" if torn else f"not JSON: {first['msg']}"
+                        what = (
+                            "torn last line (incomplete write)"
+                            if torn
+                            else f"not JSON: {first['msg']}"
+                        )
                     else:
                         loc = ".".join(str(p) for p in first["loc"])
-                        what = "torn last line (incomplete write)" if torn else f"corrupt event: {loc}: {first['msg']}"
+                        what = (
+                            "torn last line (incomplete write)"
+                            if torn
+                            else f"corrupt event: {loc}: {first['msg']}"
+                        )
                     self._problem(lineno, what)
                     continue
                 except ValueError as err:  # not JSON at all
@@ -148,7 +159,8 @@ class Recording:
                     self._problem(
                         lineno,
                         f"{event.kind} t_ns={t} is outside the session "
-                        f"(header mono_anchor_ns={anchor}, at most {self.span_ns // 10**9} s later)",
+                        f"(header mono_anchor_ns={anchor}, at most {self.span_ns // 10**9} s "
+                        "later)",
                     )
                     continue
                 stream = (event.kind, event.source)
@@ -204,7 +216,9 @@ def read_recording(path: str | Path, *, max_span_s: float | None = None) -> Reco
     except OSError as err:
         raise RecordingError(f"{p}: cannot read: {err.strerror or err}") from None
     if too_long:
-        raise RecordingError(f"{p}:1: not an emobot recording (first line over {MAX_HEADER_BYTES} bytes)")
+        raise RecordingError(
+            f"{p}:1: not an emobot recording (first line over {MAX_HEADER_BYTES} bytes)"
+        )
     try:
         header = wirejson.loads(first, max_bytes=MAX_HEADER_BYTES, max_depth=64,
                                 allow_nonfinite=True, what="header")
@@ -215,15 +229,20 @@ def read_recording(path: str | Path, *, max_span_s: float | None = None) -> Reco
     version = header.get("schema_version")
     if version != SCHEMA_VERSION or isinstance(version, bool):
         raise RecordingError(
-            f"{p}:1: recording schema version {version!r}, this emobot reads version {SCHEMA_VERSION}"
+            f"{p}:1: recording schema version {version!r}, this emobot reads version "
+            f"{SCHEMA_VERSION}"
         )
     for key, typ in _HEADER_TYPES.items():
         value = header.get(key)
         if value is None:
             continue
         if not isinstance(value, typ) or (typ is int and isinstance(value, bool)):
-            name = {dict: "a table", str: "a string", int: "an integer"}.get(typ, str(typ))  # type: ignore[call-overload]
+            names: dict[type | tuple[type, ...], str] = {
+                dict: "a table", str: "a string", int: "an integer"}
+            name = names.get(typ, str(typ))
             raise RecordingError(
-                f"{p}:1: header field {key!r} must be {name}, got {type(value).__name__} {value!r:.60}"
+                f"{p}:1: header field {key!r} must be {name}, got {type(value).__name__} "
+                f"{value!r:.60}"
             )
-    return Recording(path=p, header=header, max_span_s=max_span_s)
+    # the fields read above are checked; the rest is kept as the file has it
+    return Recording(path=p, header=cast(RecordingHeader, header), max_span_s=max_span_s)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Any
+from typing import Any, Unpack
 
 import structlog
 
@@ -27,6 +27,7 @@ from emobot.bus import Bus, Subscription
 from emobot.clock import Clock
 from emobot.events import Event, SessionControl, SessionEnded, SessionStarted, Transition
 from emobot.recording import io as recio
+from emobot.recording.header import RecordingHeader
 from emobot.recording.transitions import TransitionsCsv
 from emobot.recording.writer import RecordingWriter
 
@@ -44,7 +45,7 @@ class Recorder:
     def __init__(self, bus: Bus, clock: Clock, directory: Path, *, config_digest: str,
                  config: dict[str, Any], seed: int, raw_frames: bool = False,
                  transitions_csv: bool = True, exclude_kinds: tuple[str, ...] = (),
-                 header_extra: dict[str, Any] | None = None, compress: str = "none") -> None:
+                 header_extra: RecordingHeader | None = None, compress: str = "none") -> None:
         self.directory = Path(directory)
         self.clock = clock
         self.config_digest = config_digest
@@ -53,10 +54,12 @@ class Recorder:
         self.raw_frames = raw_frames
         self.exclude = frozenset(exclude_kinds)
         self.want_csv = transitions_csv
-        self.header_extra = dict(header_extra or {})
+        self.header_extra: RecordingHeader = (
+            header_extra.copy() if header_extra is not None else {})
         self.suffix = recio.suffix(compress)
-        self.subscription: Subscription = bus.subscribe(Event, maxsize=1_000_000, overflow="never",
-                                                        name="recorder")
+        self.subscription: Subscription[Event] = bus.subscribe(
+            Event, maxsize=1_000_000, overflow="never", name="recorder"
+        )
         self._session: RecordingWriter | None = None
         self._daemon: RecordingWriter | None = None
         self._csv: TransitionsCsv | None = None
@@ -66,7 +69,7 @@ class Recorder:
         self._closed = False
         self.events_written = 0
 
-    def _header(self, **extra: Any) -> dict[str, Any]:
+    def _header(self, **extra: Unpack[RecordingHeader]) -> RecordingHeader:
         return {
             "software_version": __version__,
             "config_digest": self.config_digest,
@@ -79,7 +82,7 @@ class Recorder:
             **extra,
         }
 
-    def _open(self, name: str, **extra: Any) -> RecordingWriter:
+    def _open(self, name: str, **extra: Unpack[RecordingHeader]) -> RecordingWriter:
         stem = name.removesuffix(".jsonl")
         path = self.directory / (stem + self.suffix)
         n = 1
@@ -92,7 +95,11 @@ class Recorder:
         return writer
 
     def write(self, event: Event) -> None:
-        if isinstance(event, SessionControl) and event.action == "set_subject" and self._session is None:
+        if (
+            isinstance(event, SessionControl)
+            and event.action == "set_subject"
+            and self._session is None
+        ):
             # The command that starts a session belongs to that session's file (replay needs
             # it); hold it until the session starts.
             self._pending.append(event)
@@ -140,7 +147,9 @@ class Recorder:
     def _close_session(self) -> None:
         if self._session is not None:
             self._session.close()
-            _LOGGER.info("recording.closed", file=str(self._session.path), lines=self._session.lines)
+            _LOGGER.info(
+                "recording.closed", file=str(self._session.path), lines=self._session.lines
+            )
             self._session = None
             self._session_started = None
 
@@ -161,7 +170,7 @@ class Recorder:
                 raise
 
     def close(self, reason: str = "shutdown") -> None:
-        """Write what is queued, end a session left open (``reason``), flush and fsync (idempotent)."""
+        """Write what is queued, end a session left open (``reason``), flush, fsync (idempotent)."""
         if self._closed:
             return
         self._closed = True
@@ -175,9 +184,17 @@ class Recorder:
         self._pending = []
         started = self._session_started
         if self._session is not None and started is not None:
-            self._write_to(self._session, SessionEnded(
-                t_ns=self.clock.now_ns(), source="emobot.recording", event_id="emobot.recording#end",
-                subject=started.subject, session_id=started.session_id, reason=reason))
+            self._write_to(
+                self._session,
+                SessionEnded(
+                    t_ns=self.clock.now_ns(),
+                    source="emobot.recording",
+                    event_id="emobot.recording#end",
+                    subject=started.subject,
+                    session_id=started.session_id,
+                    reason=reason,
+                ),
+            )
             _LOGGER.info("recording.session_cut", file=str(self._session.path), reason=reason)
         self._close_session()
         if self._daemon is not None:

@@ -22,6 +22,7 @@ from pydantic import Field
 from emobot.errors import UserInputError
 from emobot.events import Event
 from emobot.plugin import Component, PluginConfig
+from emobot.recording.header import RecordingHeader
 from emobot.recording.reader import read_recording
 
 
@@ -33,7 +34,7 @@ class ReplayConfig(PluginConfig):
     exclude_kinds: tuple[str, ...] = ()
 
 
-class ReplayDriver(Component):
+class ReplayDriver(Component[ReplayConfig]):
     """Publish the recorded events of ``path`` in order, keeping their ids and timestamps."""
 
     Config: ClassVar[type[PluginConfig]] = ReplayConfig
@@ -42,7 +43,7 @@ class ReplayDriver(Component):
     hardware = False
 
     async def run(self) -> None:
-        cfg: ReplayConfig = self.config  # type: ignore[assignment]
+        cfg = self.config
         recording = read_recording(cfg.path)
         want = frozenset(cfg.kinds)
         skip = frozenset(cfg.exclude_kinds)
@@ -87,7 +88,9 @@ class ReplayDriver(Component):
             elif cfg.speed == 0:
                 delay_ns = 0
             else:
-                delay_ns = round((event.t_ns - first_t) / cfg.speed) - (clock.now_ns() - start_clock)
+                delay_ns = round((event.t_ns - first_t) / cfg.speed) - (
+                    clock.now_ns() - start_clock
+                )
             if delay_ns > 0:
                 await clock.sleep(delay_ns / 1e9)
             # The handlers catch up with what was recorded before this event, no further.
@@ -115,7 +118,9 @@ def model_dir() -> Path:
     return _model_dir()
 
 
-def resolve_models(header: dict[str, Any], recording: str | os.PathLike[str]) -> dict[str, str]:
+def resolve_models(
+    header: RecordingHeader, recording: str | os.PathLike[str]
+) -> dict[str, str]:
     """Find every model file the recording's header names, by sha256; ``{config key: path}``.
 
     Looked for, in order: next to the recording (same file name), in the model directory
@@ -128,13 +133,20 @@ def resolve_models(header: dict[str, Any], recording: str | os.PathLike[str]) ->
     """
     models = header.get("models") or []
     if not isinstance(models, list):
-        raise UserInputError(f"{recording}: header 'models' must be a list, got {type(models).__name__}")
+        raise UserInputError(
+            f"{recording}: header 'models' must be a list, got {type(models).__name__}"
+        )
     here = Path(recording).resolve().parent
     out: dict[str, str] = {}
     problems: list[str] = []
     for i, m in enumerate(models):
-        if not (isinstance(m, dict) and all(isinstance(m.get(k), str) for k in ("key", "path", "sha256"))):
-            raise UserInputError(f"{recording}: header models[{i}] needs string key, path and sha256")
+        if not (
+            isinstance(m, dict)
+            and all(isinstance(m.get(k), str) for k in ("key", "path", "sha256"))
+        ):
+            raise UserInputError(
+                f"{recording}: header models[{i}] needs string key, path and sha256"
+            )
         name = Path(m["path"]).name
         candidates = [here / name, model_dir() / name]
         if isinstance(m.get("resolved"), str):

@@ -67,7 +67,8 @@ def _xml(root: str, items: dict[str, Any], desc: ET.Element | None = None) -> by
         ET.SubElement(el, key).text = str(value)
     if desc is not None:
         el.append(desc)
-    return b'<?xml version="1.0"?>' + ET.tostring(el, encoding="utf-8", xml_declaration=False)
+    text: bytes = ET.tostring(el, encoding="utf-8", xml_declaration=False)
+    return b'<?xml version="1.0"?>' + text
 
 
 @dataclass
@@ -135,7 +136,8 @@ class XdfStream:
             off = ET.SubElement(offsets, "offset")
             ET.SubElement(off, "time").text = repr(t)
             ET.SubElement(off, "value").text = "0.0"
-        body = b'<?xml version="1.0"?>' + ET.tostring(el, encoding="utf-8")
+        text: bytes = ET.tostring(el, encoding="utf-8")
+        body = b'<?xml version="1.0"?>' + text
         return struct.pack("<I", self.stream_id) + body
 
 
@@ -218,7 +220,9 @@ def read_marker_events(path: str | Path) -> list[Event]:
         if name != lsl.MARKER_STREAM:
             continue
         found = True
-        for i, (sample, ts) in enumerate(zip(stream["time_series"], stream["time_stamps"], strict=False)):
+        for i, (sample, ts) in enumerate(
+            zip(stream["time_series"], stream["time_stamps"], strict=False)
+        ):
             event = lsl.decode_marker(sample[0]) if sample else None
             if event is not None:
                 events.append((float(ts), i, event))

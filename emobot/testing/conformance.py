@@ -32,14 +32,14 @@ class ConformanceError(AssertionError):
 
 
 async def check_component(
-    cls: type[Component],
+    cls: type[Component[Any]],
     raw_config: dict[str, Any] | None = None,
     *,
     feed: Sequence[Event | Callable[[Context], Event]] = (),
     run_for_s: float = 0.05,
     stop_timeout_s: float | None = None,
     ctx: Context | None = None,
-    factory: Callable[[Any, Context], Component] | None = None,
+    factory: Callable[[Any, Context], Component[Any]] | None = None,
 ) -> EventProbe:
     """Run the conformance checks on ``cls`` (see the module docstring)."""
     if stop_timeout_s is None:
@@ -51,7 +51,9 @@ async def check_component(
     dumped = config.model_dump(mode="json")
     again = cls.Config.model_validate(json.loads(json.dumps(dumped)))
     if again != config:
-        raise ConformanceError(f"{cls.__name__}.Config does not round-trip: {config!r} != {again!r}")
+        raise ConformanceError(
+            f"{cls.__name__}.Config does not round-trip: {config!r} != {again!r}"
+        )
 
     ctx = ctx or make_context(cls.__name__.lower(), bus=Bus())
     probe = EventProbe(ctx.bus)
@@ -76,7 +78,9 @@ async def check_component(
         async with asyncio.timeout(stop_timeout_s):
             await asyncio.gather(run_task, return_exceptions=True)
     except TimeoutError:
-        raise ConformanceError(f"{cls.__name__}.run() ignored cancellation for {stop_timeout_s}s") from None
+        raise ConformanceError(
+            f"{cls.__name__}.run() ignored cancellation for {stop_timeout_s}s"
+        ) from None
     if not run_task.cancelled() and not run_task.done():
         raise ConformanceError(f"{cls.__name__}.run() still running after cancel")
     try:

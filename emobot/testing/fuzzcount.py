@@ -69,9 +69,16 @@ def shortfalls() -> dict[str, int]:
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     out = os.environ.get("EMOBOT_FUZZ_COUNTS")
     if out and fuzz.COUNTS:
-        Path(out).write_text(json.dumps({
-            "budget": fuzz.CI_CASES, "cases": dict(sorted(fuzz.COUNTS.items())),
-            "complete": sorted(n for n, ids in _ITEMS.items() if ids and _PASSED[n] == ids)}) + "\n")
+        Path(out).write_text(
+            json.dumps(
+                {
+                    "budget": fuzz.CI_CASES,
+                    "cases": dict(sorted(fuzz.COUNTS.items())),
+                    "complete": sorted(n for n, ids in _ITEMS.items() if ids and _PASSED[n] == ids),
+                }
+            )
+            + "\n"
+        )
     if shortfalls() and session.exitstatus == 0:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 

@@ -33,11 +33,15 @@ class EdaArousalConfig(PluginConfig, ScrParams):
     """``[interpreters.eda_arousal]``: the SCR method's constants plus the windowing."""
 
     window_s: float = Field(default=10.0, gt=0, le=3600, description="length of one arousal window")
-    min_peaks: int = Field(default=1, ge=1, le=1000, description="SCRs per window that mean 'present'")
+    min_peaks: int = Field(
+        default=1, ge=1, le=1000, description="SCRs per window that mean 'present'"
+    )
     stale_timeout_s: float = Field(
         default=5.0, gt=0, le=3600, description="no sample for this long (clock time): stream stale"
     )
-    poll_interval_s: float = Field(default=1.0, gt=0, le=3600, description="how often staleness is checked")
+    poll_interval_s: float = Field(
+        default=1.0, gt=0, le=3600, description="how often staleness is checked"
+    )
     restart_after_s: float = Field(
         default=3600.0, gt=0, le=7 * 86400,
         description="silence after which the stream restarts (no windows are closed across it)",
@@ -56,7 +60,7 @@ class EdaArousalConfig(PluginConfig, ScrParams):
         return ScrParams.model_validate(self.model_dump(include=set(ScrParams.model_fields)))
 
 
-class EdaArousal(Component):
+class EdaArousal(Component[EdaArousalConfig]):
     """Counts SCRs in the EDA stream and reports arousal per window."""
 
     Config: ClassVar[type[PluginConfig]] = EdaArousalConfig
@@ -65,7 +69,7 @@ class EdaArousal(Component):
     # A sensor stream: losing the oldest samples under overload beats blocking the bus.
     overflow = "drop_oldest"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: EdaArousalConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         if not isinstance(config, EdaArousalConfig):
             raise TypeError(f"EdaArousal needs an EdaArousalConfig, got {type(config).__name__}")
@@ -78,7 +82,9 @@ class EdaArousal(Component):
 
     def _new_counter(self) -> ScrCounter:
         cfg = self.cfg
-        return ScrCounter(cfg.scr_params(), window_s=cfg.window_s, stale_timeout_s=cfg.stale_timeout_s)
+        return ScrCounter(
+            cfg.scr_params(), window_s=cfg.window_s, stale_timeout_s=cfg.stale_timeout_s
+        )
 
     async def run(self) -> None:
         """Check for a stale stream every ``poll_interval_s`` of clock time."""

@@ -105,7 +105,7 @@ class FacialEmotionConfig(PluginConfig):
         return value
 
 
-class FacialEmotion(Component):
+class FacialEmotion(Component[FacialEmotionConfig]):
     """Head-camera frames in, one ``FaceEmotion`` per interpreted frame out."""
 
     Config: ClassVar[type[PluginConfig]] = FacialEmotionConfig
@@ -135,7 +135,7 @@ class FacialEmotion(Component):
         probe = functools.partial(check_onnx_model, path, fix)
         return [doctor.check("face model", str(path), probe, device=False)]
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: FacialEmotionConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, FacialEmotionConfig)
         self.cfg: FacialEmotionConfig = config
@@ -149,7 +149,9 @@ class FacialEmotion(Component):
         # (tests/plugins/test_facial_emotion.py), without choice's per-call checks of p.
         self._confusion_cdf = [_cdf(row) for row in self._confusion]
         # the Dirichlet's concentrations around each reported label (read-only, shared)
-        self._alphas = [np.where(np.arange(3) == k, config.sim_concentration, 1.0) for k in range(3)]
+        self._alphas = [
+            np.where(np.arange(3) == k, config.sim_concentration, 1.0) for k in range(3)
+        ]
         for alpha in self._alphas:
             alpha.setflags(write=False)
         self._pipeline: FacePipeline | None = None

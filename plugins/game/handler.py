@@ -21,8 +21,9 @@ and the current level, and talks to the rest of the system only through events:
   no ``GameStatus``; the next one carries it). Then, if it is the robot's
   turn, the move at the current level is chosen within its budget (off the loop through
   ``ctx.clock.run_blocking``) and sent as ``ArmMove``. On a virtual clock only the node
-  budget bounds the search (a wall-time limit would make simulations irreproducible). A move still pending from a failed
-  arm run is sent again unchanged (the position has not changed, so neither has the move).
+  budget bounds the search (a wall-time limit would make simulations irreproducible). A move
+  still pending from a failed arm run is sent again unchanged (the position has not changed,
+  so neither has the move).
 * ``ArmStatus`` for the whole plan (``step_index == -1``) of the pending move: ``ok`` with
   ``phase == "done"`` applies the move and emits ``GameStatus``; ``ok=False`` emits
   ``Fault(code="arm_failed")`` and keeps the move pending. With ``confirm_arm_moves = false``
@@ -134,7 +135,7 @@ def arm_plan(position: Position, move: Move, crown_mode: str = "robot") -> tuple
     return tuple(steps)
 
 
-class GameControl(Component):
+class GameControl(Component[GameControlConfig]):
     """The game-control handler (see the module docstring)."""
 
     Config: ClassVar[type[PluginConfig]] = GameControlConfig
@@ -149,7 +150,7 @@ class GameControl(Component):
     emits: ClassVar[tuple[type[Event], ...]] = (GameStatus, BoardVerdict, UserMoved, ArmMove, Fault)
     overflow = "never"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: GameControlConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, GameControlConfig)
         self.cfg: GameControlConfig = config
@@ -181,9 +182,9 @@ class GameControl(Component):
     def _active(self) -> bool:
         return self.game is not None and not self.game.over and self.aborted is None
 
-    def _side_score(self, color: str) -> tuple[int, float]:
+    def _side_score(self, color: Literal["black", "white"]) -> tuple[int, float]:
         assert self.game is not None
-        men, kings = self.game.position.count(color)  # type: ignore[arg-type]
+        men, kings = self.game.position.count(color)
         return men + kings, men + self.cfg.king_weight * kings
 
     def _status(self, cause: Event) -> GameStatus:

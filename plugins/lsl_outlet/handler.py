@@ -62,14 +62,16 @@ class LslConfig(PluginConfig):
         default="emobot",
         min_length=1,
         max_length=200,
-        description="prefix of every outlet's source_id: lets LabRecorder re-find a restarted daemon",
+        description=(
+            "prefix of every outlet's source_id: lets LabRecorder re-find a restarted daemon"
+        ),
     )
     max_buffered_s: int = Field(
         default=360, gt=0, le=3600, description="seconds liblsl keeps for a slow consumer"
     )
 
 
-class LslOutlets(Component):
+class LslOutlets(Component[LslConfig]):
     """Pushes emobot's streams and markers to LSL outlets."""
 
     Config: ClassVar[type[PluginConfig]] = LslConfig
@@ -84,7 +86,7 @@ class LslOutlets(Component):
     # Sensor packets dominate this queue; under overload an old packet is the thing to lose.
     overflow = "drop_oldest"
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: LslConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
         assert isinstance(config, LslConfig)
         self.cfg = config

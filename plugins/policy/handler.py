@@ -25,7 +25,7 @@ from __future__ import annotations
 import asyncio
 import functools
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -44,7 +44,7 @@ from emobot.events import (
     ShowFace,
     StepStarted,
 )
-from emobot.plugin import Component, Context, PluginConfig, load
+from emobot.plugin import Component, Context, PluginConfig, Policy, load
 
 DEFAULT_MESSAGES = {
     "happy": "Good game! Your move.",
@@ -86,12 +86,17 @@ class PolicyHandlerConfig(PluginConfig):
         return opts
 
 
-class PolicyHandler(Component):
+class PolicyHandler(Component[PolicyHandlerConfig]):
     """Turns decision points into the robot's face and difficulty commands."""
 
     Config: ClassVar[type[PluginConfig]] = PolicyHandlerConfig
     consumes: ClassVar[tuple[type[Event], ...]] = (StepStarted,)
-    emits: ClassVar[tuple[type[Event], ...]] = (RobotAction, ActionProposed, ShowFace, SetDifficulty)
+    emits: ClassVar[tuple[type[Event], ...]] = (
+        RobotAction,
+        ActionProposed,
+        ShowFace,
+        SetDifficulty,
+    )
 
     @classmethod
     def doctor_checks(cls, doctor: DoctorContext) -> Sequence[Check]:
@@ -105,12 +110,12 @@ class PolicyHandler(Component):
         probe = functools.partial(check, path, fix)
         return [doctor.check("policy model", str(path), probe, device=False)]
 
-    def __init__(self, config: PluginConfig, ctx: Context) -> None:
+    def __init__(self, config: PolicyHandlerConfig, ctx: Context) -> None:
         super().__init__(config, ctx)
-        cfg: PolicyHandlerConfig = config  # type: ignore[assignment]
+        cfg = config
         self.cfg = cfg
         cls = load("emobot.policies", cfg.policy)
-        self.policy = cls(cls.Config.model_validate(cfg.policy_options(cls)), seed=ctx.seed)
+        self.policy: Policy = cls(cls.Config.model_validate(cfg.policy_options(cls)), seed=ctx.seed)
         #: ``state.encoding``: what a learned policy observes (see emobot.belief)
         self.encoding: str = ctx.run_info.get("state_encoding", "onehot")
         trained = getattr(self.policy, "encoding", None)
@@ -119,7 +124,7 @@ class PolicyHandler(Component):
                 f"policy {cfg.policy} ({cfg.model}) was trained on the {trained} encoding but "
                 f"state.encoding is {self.encoding}: set [state] encoding = \"{trained}\""
             )
-        self._act_obs = (
+        self._act_obs: Callable[[Any], tuple[int, float]] | None = (
             getattr(self.policy, "act_observation", None) if self.encoding == "belief" else None
         )
         self.messages = {**DEFAULT_MESSAGES, **cfg.messages}
@@ -141,7 +146,9 @@ class PolicyHandler(Component):
                 if fut is not None and not fut.done():
                     fut.set_result(event)
 
-    async def _ask_operator(self, step: StepStarted, action: int, prob: float) -> OperatorDecision | None:
+    async def _ask_operator(
+        self, step: StepStarted, action: int, prob: float
+    ) -> OperatorDecision | None:
         loop = asyncio.get_running_loop()
         key = (step.subject, step.game_id, step.step)
         fut: asyncio.Future[OperatorDecision | None] = loop.create_future()
@@ -184,10 +191,18 @@ class PolicyHandler(Component):
             decision = await self._ask_operator(event, action, prob)
             if decision is not None and decision.decision == "accept":
                 chooser = "operator_accept"
-            elif decision is not None and decision.decision == "override" and decision.action is not None:
+            elif (
+                decision is not None
+                and decision.decision == "override"
+                and decision.action is not None
+            ):
                 action, prob, chooser = decision.action, 1.0, "operator_override"
             elif decision is not None and decision.decision == "veto":
-                action, prob, chooser = spaces.action_index("neutral", "constant"), 1.0, "operator_veto"
+                action, prob, chooser = (
+                    spaces.action_index("neutral", "constant"),
+                    1.0,
+                    "operator_veto",
+                )
         fd, da = spaces.action_components(action)
         act = self.ctx.emit(RobotAction, subject=event.subject, game_id=event.game_id,
                             step=event.step, state=event.state, action=action, fd=fd, da=da,

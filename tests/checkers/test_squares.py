@@ -18,7 +18,7 @@ def test_square_cells_are_the_dark_cells_and_invert() -> None:
     assert cells[0] == (0, 1) and cells[3] == (0, 7) and cells[4] == (1, 0) and cells[31] == (7, 6)
     assert all(squares.cell_square(r, c) == s for s, (r, c) in enumerate(cells, 1))
     assert squares.cell_square(0, 0) is None and squares.cell_square(8, 1) is None
-    with pytest.raises(ValueError, match="1..32"):
+    with pytest.raises(ValueError, match=r"1\.\.32"):
         squares.square_cell(0)
 
 

@@ -27,7 +27,9 @@ async def test_typed_subscription_gets_only_its_types_and_subclasses():
     everything = bus.subscribe(Event)
     bus.publish(eda(1))
     bus.publish(face(2))
-    bus.publish(TempSamples(t_ns=3, t0_ns=3, rate_hz=4.0, source="x", event_id="x#3", values_c=(33.0,)))
+    bus.publish(
+        TempSamples(t_ns=3, t0_ns=3, rate_hz=4.0, source="x", event_id="x#3", values_c=(33.0,))
+    )
     assert [e.kind for e in [only_eda.get_nowait()]] == ["eda_samples"]
     assert only_eda.get_nowait() is None
     assert [several.get_nowait().kind, several.get_nowait().kind] == ["eda_samples", "show_face"]

@@ -71,8 +71,10 @@ def test_a_new_driver_is_covered_without_editing_any_list(tree: Path) -> None:
     (new / "__init__.py").write_text("")
     (new / "driver.py").write_text("def helper():\n    from drivers.e4 import guard\n")
     text = (tree / "pyproject.toml").read_text()
-    text = text.replace('[project.entry-points."emobot.drivers"]\n',
-                        '[project.entry-points."emobot.drivers"]\ngauge = "drivers.gauge.driver:G"\n')
+    text = text.replace(
+        '[project.entry-points."emobot.drivers"]\n',
+        '[project.entry-points."emobot.drivers"]\ngauge = "drivers.gauge.driver:G"\n',
+    )
     (tree / "pyproject.toml").write_text(text)
     proc = check(tree)
     assert proc.returncode == 1
@@ -104,9 +106,14 @@ def test_a_core_module_in_no_layer_is_a_usage_error(tree: Path) -> None:
 
 
 def test_ci_runs_the_contracts_and_stops_on_a_broken_one() -> None:
-    """.ci/run calls the script under ``set -e`` before the tests, so a broken contract fails CI."""
+    """.ci/run calls the static gate (.ci/lint, which runs the script and fails on a broken
+    contract) under ``set -e`` before the tests, so a broken contract fails CI."""
     text = (REPO / ".ci" / "run").read_text()
     assert "set -euo pipefail" in text
     run = next(line for line in text.splitlines()
-               if "import_contracts.py" in line and not line.startswith("#"))
-    assert run.index("import_contracts.py") < run.index("pytest") and "&&" in run
+               if ".ci/lint" in line and not line.startswith("#"))
+    assert run.index(".ci/lint") < run.index("pytest") and "&&" in run
+    gate = (REPO / ".ci" / "lint").read_text()
+    check = next(line for line in gate.splitlines()
+                 if "import_contracts.py" in line and not line.startswith("#"))
+    assert "failed+=" in check and "exit 1" in gate

@@ -1,4 +1,4 @@
-"""The recordings' file layer: plain and gzip JSONL, read back line by line, also after a SIGKILL."""
+"""The recordings' file layer: plain and gzip JSONL, read back line by line, even after SIGKILL."""
 
 from __future__ import annotations
 
@@ -47,7 +47,10 @@ def test_never_clobbers(tmp_path: Path) -> None:
 
 def test_recording_writer_and_reader_on_gzip(tmp_path: Path) -> None:
     path = tmp_path / "S01.jsonl.gz"
-    events = [Fault(event_id=f"e{i}", t_ns=i, source="test", code="x", message=f"fault {i}") for i in range(50)]
+    events = [
+        Fault(event_id=f"e{i}", t_ns=i, source="test", code="x", message=f"fault {i}")
+        for i in range(50)
+    ]
     with RecordingWriter(path, {"subject": "S01"}) as w:
         for e in events:
             w.write(e)
@@ -167,7 +170,10 @@ def test_gzip_lines_are_bounded_like_plain_ones(tmp_path: Path, monkeypatch) -> 
     finally:
         tracemalloc.stop()
     assert [e.event_id for e in events] == ["e#0", "e#1"]
-    assert [(p.line, "longer than 1048576" in p.message) for p in rec.problems] == [(3, True), (5, True)]
+    assert [(p.line, "longer than 1048576" in p.message) for p in rec.problems] == [
+        (3, True),
+        (5, True),
+    ]
     assert peak < 8 << 20, f"peak {peak / 2**20:.1f} MiB while reading a 64 MiB line"
 
 
@@ -180,7 +186,14 @@ def test_gzip_line_reader_limit_follows_readline() -> None:
         path = Path(d) / "r.gz"
         path.write_bytes(gzip.compress(b"abcdef\nxy\n" + b"z" * 10))
         with GzipLineReader(path, chunk=3) as r:
-            got = [r.readline(4), r.readline(4), r.readline(), r.readline(-1), r.readline(), r.readline()]
+            got = [
+                r.readline(4),
+                r.readline(4),
+                r.readline(),
+                r.readline(-1),
+                r.readline(),
+                r.readline(),
+            ]
     plain = io.BytesIO(b"abcdef\nxy\n" + b"z" * 10)
     want = [plain.readline(4), plain.readline(4), plain.readline(), plain.readline(-1),
             plain.readline(), plain.readline()]

@@ -92,11 +92,21 @@ def test_overlong_line_is_skipped_without_reading_it_whole(tmp_path: Path, monke
     append(p, b"x" * 5000 + b"\n", to_json(eda(1)).encode() + b"\n", b"y" * 3000)
     rec = read_recording(p)
     assert [e.event_id for e in rec] == ["e#0", "e#1"]
-    assert [(q.line, "longer than 1000" in q.message) for q in rec.problems] == [(3, True), (5, True)]
+    assert [(q.line, "longer than 1000" in q.message) for q in rec.problems] == [
+        (3, True),
+        (5, True),
+    ]
 
 
-@pytest.mark.parametrize(("old", "new"), [("eda_sample", "eda_samples"), ("bvp_sample", "bvp_samples"),
-                                          ("acc_sample", "acc_samples"), ("temp_sample", "temp_samples")])
+@pytest.mark.parametrize(
+    ("old", "new"),
+    [
+        ("eda_sample", "eda_samples"),
+        ("bvp_sample", "bvp_samples"),
+        ("acc_sample", "acc_samples"),
+        ("temp_sample", "temp_samples"),
+    ],
+)
 def test_a_one_sample_line_of_an_older_version_is_named(tmp_path: Path, old: str, new: str) -> None:
     """Recordings made before the packet events: each old line is one clear problem."""
     p = write(tmp_path / "r.jsonl", [eda(0)])

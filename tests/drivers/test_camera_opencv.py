@@ -149,7 +149,9 @@ async def test_slow_loop_gets_the_newest_frames_not_a_backlog(tmp_path: Path) ->
         deadline = time.monotonic() + 10
         while driver.stats["captured"] < 60 and time.monotonic() < deadline:
             time.sleep(0.002)
-        assert driver.stats["captured"] == 60, "the capture thread stalled while the loop was blocked"
+        assert driver.stats["captured"] == 60, (
+            "the capture thread stalled while the loop was blocked"
+        )
         await asyncio.wait_for(task, 10)
     assert driver.stats["dropped"] > 0
     seqs = [f.seq for f in probe.of(Frame)]

@@ -286,7 +286,8 @@ async def test_notifications_from_another_thread_and_overflow_drop_oldest(
 
         thread = threading.Thread(target=flood)
         thread.start()
-        thread.join()  # every _put is now on the loop's ready queue, ahead of the consumer's wake-up
+        # every _put is now on the loop's ready queue, ahead of the consumer's wake-up
+        thread.join()
         last = await probe.wait_for(
             EdaSamples, where=lambda e: abs(e.values_us[0] - 1.99) < 1e-4, timeout_s=5
         )

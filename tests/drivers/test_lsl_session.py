@@ -9,6 +9,7 @@ while thread work is pending.
 
 from __future__ import annotations
 
+import itertools
 import signal
 import subprocess
 import sys
@@ -118,7 +119,7 @@ def test_lsl_eda_feeds_the_scr_counter_and_the_decisions(tmp_path: Path) -> None
     # every pushed response inside the streamed span is counted once (± the ends)
     expected = span_s / SCR_EVERY_S
     assert expected - 2 <= len(peaks) <= expected + 1, (len(peaks), span_s)
-    gaps = [(b.peak_t_ns - a.peak_t_ns) / 1e9 for a, b in zip(peaks, peaks[1:], strict=False)]
+    gaps = [(b.peak_t_ns - a.peak_t_ns) / 1e9 for a, b in itertools.pairwise(peaks)]
     assert gaps and all(abs(g - SCR_EVERY_S) < 0.6 for g in gaps), gaps
     # the responses sit where the outlet put them: each detected onset, mapped back from
     # emobot's clock to the LSL clock, lies at a pushed onset

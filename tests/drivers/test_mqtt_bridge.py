@@ -199,7 +199,7 @@ async def test_acl_is_enforced(broker: Mosquitto, tmp_path: Path) -> None:
         "password": None,
         "password_file": str(secret),
     }
-    async with running_bridge(cfg) as (bridge, probe, _):
+    async with running_bridge(cfg) as (_bridge, probe, _):
         await subscribed(probe)
         async with aiomqtt.Client(
             "127.0.0.1", broker.port, username="viewer", password="viewer-pw"
@@ -279,7 +279,9 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
     checker = asyncio.create_task(check())
     try:
         async with running_bridge(bridge_config(broker)) as (bridge, probe, ctx):
-            await until(lambda: bridge.connected and subscribed.is_set(), what="bridge and checker up")
+            await until(
+                lambda: bridge.connected and subscribed.is_set(), what="bridge and checker up"
+            )
             for step in range(300):
                 sent.append(transition(ctx, step).event_id)
                 if step == 100:

@@ -11,14 +11,14 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.ros import protocol as P
 from drivers.camera.ros import RosCameraConfig, RosImageCamera
+from drivers.ros import protocol as P
 from emobot.bus import Bus
 from emobot.events import DriverStatus, Frame
 from emobot.testing import EventProbe, make_context
+from emobot.testing import until as _until
 from emobot.testing.conformance import check_component
 from emobot.testing.fake_rosbridge import FakeRosbridge
-from emobot.testing import until as _until
 
 pytestmark = pytest.mark.timeout(30)
 TOPIC = "/cameras/head_camera/image"

@@ -134,7 +134,7 @@ def config_case_from(data: bytes) -> tuple[str, dict[str, str]]:
 
 
 @functools.cache
-def _plugin(group: str, name: str):  # noqa: ANN202
+def _plugin(group: str, name: str):
     return load_plugin(group, name)  # type: ignore[arg-type]
 
 
@@ -198,7 +198,7 @@ def argv_from(data: bytes) -> list[str]:
 
 
 @functools.cache
-def _parser():  # noqa: ANN202
+def _parser():
     return build_parser()
 
 

@@ -104,7 +104,9 @@ def belief_study(belief_csv: Path, tmp_path_factory: pytest.TempPathFactory) -> 
     return out
 
 
-def test_belief_study_trains_and_exports(belief_study: Path, belief_csv: Path, tmp_path: Path) -> None:
+def test_belief_study_trains_and_exports(
+    belief_study: Path, belief_csv: Path, tmp_path: Path
+) -> None:
     """The study records its encoding; the exported network takes the belief observation and
     reproduces the study's V̂(s0) on the belief observations of the test games."""
     manifest = json.loads((belief_study / "manifest.json").read_text())
@@ -130,16 +132,38 @@ def _short_config(tmp_path: Path, encoding: str) -> Path:
     return path
 
 
-def test_belief_policy_acts_on_the_sessions_belief(belief_study: Path, tmp_path: Path, capsys) -> None:
+def test_belief_policy_acts_on_the_sessions_belief(
+    belief_study: Path, tmp_path: Path, capsys
+) -> None:
     """In a simulated session with ``[state] encoding = "belief"`` every action is the network's
     on that step's belief observation; the simulator records its latent affect beside it; a
     one-hot config refuses the belief model."""
     model = tmp_path / "dqn.onnx"
     assert main(["policy", "export", str(belief_study), "--algo", "DQN", "-o", str(model)]) == 0
     out = tmp_path / "run"
-    assert main(["--log-level", "warning", "run", "--config", str(_short_config(tmp_path, "belief")),
-                 "--policy", "onnx", "--policy-model", str(model), "--subjects", "1", "--seed", "4",
-                 "--out", str(out), "-q"]) == 0
+    assert (
+        main(
+            [
+                "--log-level",
+                "warning",
+                "run",
+                "--config",
+                str(_short_config(tmp_path, "belief")),
+                "--policy",
+                "onnx",
+                "--policy-model",
+                str(model),
+                "--subjects",
+                "1",
+                "--seed",
+                "4",
+                "--out",
+                str(out),
+                "-q",
+            ]
+        )
+        == 0
+    )
     sess = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
     steps, actions, latent = {}, {}, {}
     rec = evaluation.recordings_in(out)

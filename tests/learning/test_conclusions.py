@@ -24,7 +24,9 @@ def test_each_conclusion_on_known_numbers() -> None:
     paper_like = _algos(NFQ=(30.0, 51.5), DDQN=(0.5, 0.10), BCQ=(0.6, 0.14), CQL=(0.2, 0.3),
                         DQN=(1.0, 0.9))
     c = conclusions.evaluate_unit(paper_like)
-    assert c["cql_closest"]["holds"] and c["nfq_diverges"]["holds"] and c["ddqn_bcq_robust"]["holds"]
+    assert (
+        c["cql_closest"]["holds"] and c["nfq_diverges"]["holds"] and c["ddqn_bcq_robust"]["holds"]
+    )
     flipped = _algos(NFQ=(0.1, 0.05), DDQN=(0.5, 0.5), BCQ=(0.6, 0.14), CQL=(0.2, 9.0))
     c = conclusions.evaluate_unit(flipped)
     assert c["cql_closest"]["holds"] is False and c["cql_closest"]["closest"] == "NFQ"

@@ -202,7 +202,11 @@ def test_sim_seed_words_as_an_array_give_the_lists_generator():
     (and a seed of 2**32 or more stays a list, which SeedSequence splits into words)."""
     from plugins.facial_emotion.handler import _entropy
 
-    for words in ([7, 0xFACE, 123456789, 0], [0, 0xFACE, 2**32 - 1, 99999], [2**40 + 3, 0xFACE, 5, 6]):
+    for words in (
+        [7, 0xFACE, 123456789, 0],
+        [0, 0xFACE, 2**32 - 1, 99999],
+        [2**40 + 3, 0xFACE, 5, 6],
+    ):
         ent = _entropy(words)
         assert isinstance(ent, list) == (max(words) >= 2**32)
         want = np.random.default_rng(words)

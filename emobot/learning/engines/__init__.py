@@ -117,7 +117,8 @@ class Schedule:
     def __post_init__(self) -> None:
         if self.n_steps < 1 or self.eval_every < 1 or self.n_steps % self.eval_every:
             raise UserInputError(
-                f"--steps ({self.n_steps}) must be a positive multiple of --eval-every ({self.eval_every})"
+                f"--steps ({self.n_steps}) must be a positive multiple of --eval-every "
+                f"({self.eval_every})"
             )
 
     @property
@@ -228,4 +229,5 @@ def get_engine(name: str) -> Engine:
     factory = getattr(module, "engine", None)
     if factory is None:
         raise UserInputError(f"--engine {name}: {module_name} defines no engine()")
-    return factory()  # type: ignore[no-any-return]
+    engine: Engine = factory()
+    return engine

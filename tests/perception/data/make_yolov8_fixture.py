@@ -43,7 +43,7 @@ CLASSES = {0: "b", 1: "B", 2: "w", 3: "W"}
 def main() -> int:
     import torch
 
-    lib = torch.library.Library("torchvision", "DEF")  # noqa: F841 (kept alive for the import)
+    lib = torch.library.Library("torchvision", "DEF")
     lib.define("nms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
     lib.define("qnms(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
 
