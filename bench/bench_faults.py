@@ -19,8 +19,8 @@ On the shared 2-core machine the timings are noisy.
 from __future__ import annotations
 
 import argparse
-import atexit
 import asyncio
+import atexit
 import contextlib
 import importlib
 import io

@@ -127,7 +127,9 @@ def _evaluation_cost(truth_subjects: int, project_subjects: int, n_policies: int
     import importlib.util
     from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location("bench_ope", Path(__file__).with_name("bench_ope.py"))
+    spec = importlib.util.spec_from_file_location(
+        "bench_ope", Path(__file__).with_name("bench_ope.py")
+    )
     assert spec is not None and spec.loader is not None
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

@@ -44,9 +44,9 @@ import numpy as np
 from drivers.baxter.driver import BaxterConfig, BaxterDriver
 from drivers.ros import protocol
 from emobot.bus import Bus
+from emobot.checkers import Position
 from emobot.clock import RealClock
 from emobot.display import render_face
-from emobot.checkers import Position
 from emobot.events import (
     ArmMove,
     ArmStatus,

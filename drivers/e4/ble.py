@@ -405,7 +405,10 @@ class BleLink:
                 await asyncio.wait_for(client.disconnect(), 5.0)
 
     async def _request_mtu(self, client: BleakClient) -> None:
-        """Ask for ``cfg.mtu`` where the backend can; note what was negotiated (:func:`mtu_plan`)."""
+        """Ask for ``cfg.mtu`` where the backend can; note what was negotiated.
+
+        See :func:`mtu_plan`.
+        """
         # BleakClient keeps its backend in ``_backend``.
         backend = getattr(client, "_backend", None)
         plan = mtu_plan(backend)

@@ -167,7 +167,9 @@ class MqttConfig(PluginConfig):
         if self.reconnect_max_s < self.reconnect_initial_s:
             raise ValueError("reconnect_max_s must be >= reconnect_initial_s")
         if self.max_packet_bytes < self.max_command_bytes + 512:
-            raise ValueError("max_packet_bytes must exceed max_command_bytes by 512 (topic, header)")
+            raise ValueError(
+                "max_packet_bytes must exceed max_command_bytes by 512 (topic, header)"
+            )
         return self
 
     @property
@@ -213,7 +215,7 @@ def make_client(cfg: MqttConfig, *, will: aiomqtt.Will | None = None) -> aiomqtt
     # is the source of truth for what still has to go out, and commands queued by the broker
     # while the robot was away must not run late.
     if cfg.protocol == "5":
-        connect = Properties(PacketTypes.CONNECT)
+        connect = Properties(PacketTypes.CONNECT)  # type: ignore[no-untyped-call]  # paho: unannotated
         connect.MaximumPacketSize = cfg.max_packet_bytes
         session: dict[str, Any] = {"protocol": aiomqtt.ProtocolVersion.V5, "clean_start": True,
                                    "properties": connect}

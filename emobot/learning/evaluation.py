@@ -513,9 +513,15 @@ def compare_encodings(
         else:
             verdict = ("belief better" if lo > 0 else "one-hot better" if hi < 0
                        else "no significant difference")
-        rows.append({"algorithm": r["algorithm"], "onehot": r["true_value"],
-                     "belief": other["true_value"], "diff": {"value": d, "ci_low": lo, "ci_high": hi},
-                     "verdict": verdict})
+        rows.append(
+            {
+                "algorithm": r["algorithm"],
+                "onehot": r["true_value"],
+                "belief": other["true_value"],
+                "diff": {"value": d, "ci_low": lo, "ci_high": hi},
+                "verdict": verdict,
+            }
+        )
     out: dict[str, Any] = {"rows": rows}
     if "belief_tracking" in belief_:
         out["belief_tracking"] = belief_["belief_tracking"]

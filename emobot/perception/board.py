@@ -892,7 +892,8 @@ def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndar
     is_black = best == 1
     side = np.where(is_black, "b", "w")
     # Man or king, with the centre taken both against the square's local brightness and
-    # against the light field alone, each square keeping the reading it is surer of. The local brightness comes from the square's corners, and a blur spreads
+    # against the light field alone, each square keeping the reading it is surer of. The local
+    # brightness comes from the square's corners, and a blur spreads
     # a bright piece (or the light squares) into them: a white man under a blur looks a
     # tenth too bright there, and divided by that, nothing like a white man. Either scale is
     # a plausible light; neither makes one piece look like another (a man and a king differ

@@ -20,6 +20,7 @@ inputs, so an area exposes one to have its counts in the bench's JSON line.
 
 from __future__ import annotations
 
+import builtins
 import math
 from collections import Counter
 from collections.abc import Iterable, Iterator
@@ -120,12 +121,12 @@ class Decoder:
         self.data = data
         self.i = 0
 
-    def byte(self) -> int:
+    def byte(self) -> builtins.int:
         b = self.data[self.i] if self.i < len(self.data) else 0
         self.i += 1
         return b
 
-    def int(self, lo: int, hi: int) -> int:
+    def int(self, lo: builtins.int, hi: builtins.int) -> builtins.int:
         """An integer in ``[lo, hi]`` (from as many bytes as the range needs)."""
         span = hi - lo + 1
         value, n = 0, 0
@@ -137,26 +138,32 @@ class Decoder:
     def pick(self, seq: Any) -> Any:
         return seq[self.byte() % len(seq)]
 
-    def raw(self, max_size: int) -> bytes:
+    def raw(self, max_size: builtins.int) -> bytes:
         n = self.int(0, max_size)
         out = self.data[self.i : self.i + n]
         self.i += n
         return out
 
-    def text(self, max_size: int) -> str:
-        """Text of up to ``max_size`` bytes, undecodable bytes as U+FFFD (any code point can occur)."""
+    def text(self, max_size: builtins.int) -> str:
+        """Text of up to ``max_size`` bytes, undecodable bytes as U+FFFD.
+
+        Any code point can occur.
+        """
         return self.raw(max_size).decode("utf-8", "replace")
 
-    def float(self) -> float:
+    def float(self) -> builtins.float:
         import struct
 
         tag = self.byte() % 4
         if tag == 0:
-            return self.pick([math.inf, -math.inf, math.nan, 1e308, -0.0, 5e-324, 1e-320, 2.0**63])
+            special: builtins.float = self.pick(
+                [math.inf, -math.inf, math.nan, 1e308, -0.0, 5e-324, 1e-320, 2.0**63])
+            return special
         if tag == 1:
             return float(self.int(-(2**31), 2**31))
         raw = bytes(self.byte() for _ in range(8))
-        return struct.unpack("<d", raw)[0]  # type: ignore[no-any-return]
+        value: builtins.float = struct.unpack("<d", raw)[0]
+        return value
 
-    def list(self, max_size: int, item: Any) -> list[Any]:
+    def list(self, max_size: builtins.int, item: Any) -> list[Any]:
         return [item(self) for _ in range(self.int(0, max_size))]

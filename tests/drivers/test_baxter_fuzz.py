@@ -22,7 +22,6 @@ import math
 from typing import Any
 
 from hypothesis import given
-from hypothesis import strategies as st
 
 from drivers.baxter import protocol as B
 from drivers.ros import protocol as P
@@ -91,7 +90,8 @@ _CLIENT._log = _Quiet()  # type: ignore[assignment]
 _CLIENT._subs["s"] = _Subscription("s", "/t", P.IMAGE, P.image_from_msg, 0, 0)
 
 
-# Batched (``fuzz.inputs``: forty byte strings per hypothesis example; ``fuzz.batch``: ten) and counted per target
+# Batched (``fuzz.inputs``: forty byte strings per hypothesis example; ``fuzz.batch``: ten)
+# and counted per target
 # (``fuzz.target`` / ``fuzz.each``): each target gets its 10,000 cases over these tests.
 
 

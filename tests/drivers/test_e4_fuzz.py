@@ -44,7 +44,8 @@ def lines_from(data: bytes) -> list[str]:
     return [" ".join(d.list(7, _word)) for _ in range(d.int(0, 12))]
 
 
-# Batched (``fuzz.inputs``: forty byte strings per hypothesis example; ``fuzz.batch``: ten) and counted per target
+# Batched (``fuzz.inputs``: forty byte strings per hypothesis example; ``fuzz.batch``: ten)
+# and counted per target
 # (``fuzz.target`` / ``fuzz.each``): each target gets its 10,000 cases over these tests.
 
 

@@ -424,7 +424,9 @@ async def test_hostile_command_payloads_cost_nothing(broker: Mosquitto) -> None:
 
 
 @pytest.mark.parametrize("protocol", ["5", "3.1.1"])
-async def test_an_oversized_packet_never_reaches_the_bridge(broker: Mosquitto, protocol: str) -> None:
+async def test_an_oversized_packet_never_reaches_the_bridge(
+    broker: Mosquitto, protocol: str
+) -> None:
     """MQTT 5: the bridge declares Maximum Packet Size (8 KiB here) and mosquitto drops a 4 MiB
     command for it instead of sending it. A 5 KB command (under the packet size, over
     ``max_command_bytes``) is one Fault; the next valid command still arrives. Under 3.1.1

@@ -116,7 +116,10 @@ def _event_line(d: fuzz.Decoder) -> bytes:
 
 
 def file_from(data: bytes) -> tuple[bytes, list[bytes]]:
-    """(header line, event lines): a mutated real header (or junk), then real, mutated or junk lines."""
+    """(header line, event lines).
+
+    A mutated real header (or junk), then real, mutated or junk lines.
+    """
     d = fuzz.Decoder(data)
     header = _header(d.int(-3, 30), _value(d)) if d.byte() % 4 else d.raw(60)
     return header, d.list(6, _event_line)

@@ -246,7 +246,9 @@ def test_compare_encodings_verdicts() -> None:
     assert again["diff"] == row["diff"]
     (worse,) = evaluation.compare_encodings(summary("onehot", high), summary("belief", low))["rows"]
     assert worse["verdict"] == "one-hot better"
-    (same,) = evaluation.compare_encodings(summary("onehot", low), summary("belief", low[::-1]))["rows"]
+    (same,) = evaluation.compare_encodings(summary("onehot", low), summary("belief", low[::-1]))[
+        "rows"
+    ]
     assert same["verdict"] == "no significant difference"
     (one,) = evaluation.compare_encodings(summary("onehot", low), summary("belief", [0.9]))["rows"]
     assert one["verdict"] == "too few games for a CI"
