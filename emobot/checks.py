@@ -126,7 +126,7 @@ def _settle(fut: asyncio.Future[T], result: T | None, err: BaseException | None)
     if err is not None:
         fut.set_exception(err)
     else:
-        fut.set_result(result)  # type: ignore[arg-type]
+        fut.set_result(result)  # type: ignore[arg-type]  # without an error, result is a T
 
 
 def describe_error(err: BaseException) -> str:

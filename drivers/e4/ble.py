@@ -414,7 +414,8 @@ class BleLink:
         plan = mtu_plan(backend)
         if plan.request:
             with contextlib.suppress(BleakError, OSError, TimeoutError, NotImplementedError):
-                await asyncio.wait_for(backend.request_mtu(self.cfg.mtu), 5.0)  # type: ignore[union-attr]
+                request = backend.request_mtu  # type: ignore[union-attr]  # plan: it has one
+                await asyncio.wait_for(request(self.cfg.mtu), 5.0)
         self.mtu = None
         if plan.read:
             with contextlib.suppress(Exception):
