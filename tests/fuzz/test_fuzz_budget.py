@@ -56,6 +56,21 @@ def test_a_target_under_its_budget_fails_the_run_and_counts_are_printed(tmp_path
     assert written["budget"] == fuzz.CI_CASES
 
 
+def test_under_xdist_the_workers_counts_reach_the_controller(tmp_path: Path) -> None:
+    """``-n 2`` (the stress runs): cases are counted in the workers, judged in the controller."""
+    proc = _pytest(tmp_path, "-n", "2")
+    out = proc.stdout
+    assert proc.returncode == 1, out
+    assert "2 passed" in out
+    assert f"fen: {fuzz.CI_CASES + 200:,}" in " ".join(out.split())
+    assert "not every test of this target ran" not in out
+    assert "FUZZ BUDGET: pdn got 40 cases, under 10,000" in out
+    import json
+
+    assert json.loads((tmp_path / "counts.json").read_text())["cases"] == {
+        "fen": fuzz.CI_CASES + 200, "pdn": 40}
+
+
 def test_a_partial_run_is_not_held_to_the_budget(tmp_path: Path) -> None:
     proc = _pytest(tmp_path, "-k", "full_budget")
     assert proc.returncode == 0, proc.stdout
