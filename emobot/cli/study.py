@@ -111,6 +111,12 @@ def _engine(args: argparse.Namespace) -> Any:
 
 
 def _run(args: argparse.Namespace) -> int:
+    if args.workers > 1 and args.executor == "pool":
+        # the workers' fork server imports torch while this process does the rest (issue 15)
+        from emobot.learning import study_pool
+
+        engine = args.engine or ("d3rlpy" if args.encoding == "belief" else "batched")
+        study_pool.start_early(engine)
     from emobot.learning import dataset, study
     from emobot.learning.engines import ALGOS, Schedule
 

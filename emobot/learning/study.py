@@ -45,7 +45,7 @@ import os
 import queue
 import time
 import warnings
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -602,6 +602,13 @@ def run_study(
     )
     with contextlib.ExitStack() as stack:
         pool: _Pool | _RayPool | None = None
+        folds_job: Future[list[Fold]] | None = None
+        if todo and executor == "pool" and workers > 1:
+            # scikit-learn (with scipy and pandas) in a process of its own, beside the workers'
+            # fork server importing torch: the parent itself imports neither
+            folds_job = stack.enter_context(_elsewhere()).submit(
+                make_folds, data, n_folds, seed, schedule.gamma
+            )
         if todo and executor == "ray":
             if bar is not None:
                 stack.callback(bar.close)
@@ -611,7 +618,11 @@ def run_study(
                 stack.callback(bar.close)
             pool = stack.enter_context(_Pool(engine, workers))
         # the folds (scikit-learn) while the workers import torch
-        folds = make_folds(data, n_folds, seed, schedule.gamma)
+        folds = (
+            folds_job.result()
+            if folds_job is not None
+            else make_folds(data, n_folds, seed, schedule.gamma)
+        )
         _write_manifest(store, data, protocol, folds, algos, grid, old, eng.name, seeds)
         if not todo:
             return plan
@@ -650,6 +661,16 @@ def run_study(
         train_s=round(time.perf_counter() - t0, 1),
     )
     return plan
+
+
+@contextlib.contextmanager
+def _elsewhere() -> Iterator[ProcessPoolExecutor]:
+    """A one-process executor (a fresh interpreter), shut down on exit."""
+    ex = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    try:
+        yield ex
+    finally:
+        ex.shutdown(wait=True, cancel_futures=True)
 
 
 def _split_todo(
@@ -748,18 +769,28 @@ def _run_here(
 
 
 class _Pool:
-    """The worker processes, started before the folds are made (they import torch meanwhile).
+    """The worker processes, started while the parent makes the folds.
 
-    Each worker gets the progress channel at start-up; a unit's steps and results come back
-    through it as they happen, and its future returns how many results it sent.
+    Workers are forks of the study's fork server (:mod:`emobot.learning.study_pool`), which
+    imports torch and the engine once; the executor is built and its workers started in a
+    background thread, because starting a worker waits until the server has done its imports,
+    and the parent has its own work meanwhile (:meth:`run` waits for the thread). Each worker
+    gets the progress channel at start-up; a unit's steps and results come back through it as
+    they happen, and its future returns how many results it sent.
     """
 
     #: Seconds to wait for a finished unit's results still in the channel.
     DRAIN_TIMEOUT_S = 60.0
 
     def __init__(self, engine: str | Engine, workers: int) -> None:
-        # spawn, not fork: torch's thread pools do not survive a fork of a process that used them
-        ctx = multiprocessing.get_context("spawn")
+        import threading
+
+        from emobot.learning import study_pool
+
+        study_pool.start_early(engine if isinstance(engine, str) else engine.name)
+        # not fork: torch's thread pools do not survive a fork of a process that used them
+        # (the fork server never runs torch code; spawn where there is no fork server)
+        ctx = study_pool.context()
         self.channel = ctx.Queue()
         self.workers = workers
         self.pool = ProcessPoolExecutor(
@@ -769,13 +800,22 @@ class _Pool:
             initargs=(self.channel, engine),
         )
         self.engine = engine
-        for _ in range(workers):
-            self.pool.submit(_warm)
+        self._start_error: BaseException | None = None
+        self._starter = threading.Thread(target=self._start, name="study-pool-start", daemon=True)
+        self._starter.start()
+
+    def _start(self) -> None:
+        try:
+            for _ in range(self.workers):
+                self.pool.submit(_warm)
+        except BaseException as err:  # re-raised in the parent's thread by run()
+            self._start_error = err
 
     def __enter__(self) -> _Pool:
         return self
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        self._starter.join()
         if exc_type is None:
             self.pool.shutdown(wait=True)
             return
@@ -795,6 +835,9 @@ class _Pool:
         bar: _Progress,
         store_results: Callable[[list[MemberResult]], None],
     ) -> None:
+        self._starter.join()
+        if self._start_error is not None:
+            raise self._start_error
         received: dict[int, int] = {}
 
         def handle(msg: tuple[int, str, Any]) -> None:

@@ -188,6 +188,33 @@ class BatchedEngine:
             stacks += [big[:half], big[half:]]
         return [[m for st in unit for m in st] for unit in balance(stacks, workers)]
 
+    def stacks(self, members: Sequence[Member]) -> list[list[int]]:
+        """Indices into ``members`` of each stack, the most expensive first (nothing built).
+
+        Raises:
+            UserInputError: an unknown algorithm.
+        """
+        keyed: dict[tuple[Any, ...], list[int]] = {}
+        for i, m in enumerate(members):
+            if m.algo not in ALGOS:
+                raise UserInputError(f"unknown algorithm {m.algo!r} (one of {', '.join(ALGOS)})")
+            kind = _FUSED if self.fuse and m.algo in _FUSABLE else m.algo
+            keyed.setdefault((kind, *_group_key(m, self.grouping)), []).append(i)
+        return sorted(keyed.values(), key=lambda idx: -_cost([members[i] for i in idx]))
+
+    def build(
+        self,
+        members: Sequence[Member],
+        data: Mapping[int, MemberData] | Sequence[MemberData],
+        gamma: float,
+    ) -> Group:
+        """One stack of ``members`` (one of :meth:`stacks`; ``data`` as for :meth:`groups`)."""
+        from emobot.learning.batched.trainer import Group
+
+        per_member = list(data) if isinstance(data, Sequence) else [data[m.fold] for m in members]
+        self._require_device()
+        return Group(members, per_member, gamma, self.match_d3rlpy, self.device)
+
     def groups(
         self,
         members: Sequence[Member],
@@ -195,24 +222,10 @@ class BatchedEngine:
         gamma: float,
     ) -> list[Group]:
         """Build the stacks of ``members`` (``data`` per fold index, or one per member)."""
-        from emobot.learning.batched.trainer import Group
         per_member = list(data) if isinstance(data, Sequence) else [data[m.fold] for m in members]
-        keyed: dict[tuple[Any, ...], list[int]] = {}
-        for i, m in enumerate(members):
-            if m.algo not in ALGOS:
-                raise UserInputError(f"unknown algorithm {m.algo!r} (one of {', '.join(ALGOS)})")
-            kind = _FUSED if self.fuse and m.algo in _FUSABLE else m.algo
-            keyed.setdefault((kind, *_group_key(m, self.grouping)), []).append(i)
-        self._require_device()
         return [
-            Group(
-                [members[i] for i in idx],
-                [per_member[i] for i in idx],
-                gamma,
-                self.match_d3rlpy,
-                self.device,
-            )
-            for idx in keyed.values()
+            self.build([members[i] for i in idx], [per_member[i] for i in idx], gamma)
+            for idx in self.stacks(members)
         ]
 
     def _require_device(self) -> None:
@@ -244,9 +257,9 @@ class BatchedEngine:
         from emobot.learning.batched.trainer import data_by_fold, run_group
         data = data_by_fold(folds)
         results: dict[str, MemberResult] = {}
-        groups = self.groups(members, data, schedule.gamma)
-        groups.sort(key=lambda g: -_cost(g.members))
-        for g in groups:
+        # each stack built just before it trains: the first one starts as soon as it can
+        for idx in self.stacks(members):
+            g = self.build([members[i] for i in idx], data, schedule.gamma)
             t0 = time.perf_counter()
             res = run_group(g, schedule.n_steps, schedule.eval_every, progress)
             wall = time.perf_counter() - t0

@@ -201,8 +201,12 @@ class Group:
         # Adam kernel (same formula in one pass, rounding may differ by an ulp)
         self.fused_adam = not match_d3rlpy
         # initial values come from CPU generators (and d3rlpy's CPU modules); every tensor of
-        # training lives on the stack's device
-        with torch.device(self.device):
+        # training lives on the stack's device (as torch's default device only off the CPU:
+        # the context is a TorchFunctionMode, which slows every op it covers)
+        on_device = (
+            contextlib.nullcontext() if self.device.type == "cpu" else torch.device(self.device)
+        )
+        with on_device:
             self.gamma32 = torch.tensor(self._gamma, dtype=torch.float32)
             ar = np.arange(self.bmax)
             self.mask = torch.as_tensor((ar[None, :] < self.bsz[:, None]).astype(np.float32))
@@ -542,6 +546,23 @@ def cpu_settings() -> Iterator[None]:
 PROGRESS_EVERY = 25
 
 
+#: Steps of a stack's first minibatch draw: drawing a whole evaluation interval for a large
+#: stack takes a noticeable fraction of a second, and the first step should come at once.
+FIRST_DRAW = 4
+
+
+def _batches(g: Group, n_steps: int) -> Iterator[Batch]:
+    """The next ``n_steps`` minibatches; the stack's very first few drawn on their own.
+
+    Every member's indices come from its own RandomState in order, and ``randint`` draws in
+    pieces continue the stream exactly as one draw would, so the split changes no number.
+    """
+    if g.step_count == 0 and n_steps > FIRST_DRAW:
+        yield from g.draw(FIRST_DRAW)
+        n_steps -= FIRST_DRAW
+    yield from g.draw(n_steps)
+
+
 def run_group(
     g: Group, n_steps: int, eval_every: int, progress: Callable[[int], None] | None = None
 ) -> GroupResult:
@@ -561,7 +582,7 @@ def run_group(
         for start in range(0, n_steps, eval_every):
             logs: dict[str, list[torch.Tensor]] = {k: [] for k in names}
             pending = 0
-            for b in g.draw(eval_every):
+            for b in _batches(g, eval_every):
                 out = g.step(b)
                 for k in names:
                     logs[k].append(out[k])
