@@ -2,10 +2,11 @@
 
 1. ``study_batched``: ``emobot study DATA -o DIR --workers 2`` (864 runs: 6 algorithms x 48
    grid points x 3 folds, 10,000 steps) as a subprocess, its wall time and the CPU time of it
-   and its workers (``resource.getrusage(RUSAGE_CHILDREN)``), and its start-up (call to first
-   training step, from the study's ``study.done`` log line). ``--steps N`` runs shortened
-   studies instead (N and 200 steps) and extrapolates linearly to 10,000 (the intercept is
-   the fixed cost).
+   and its workers (``resource.getrusage(RUSAGE_CHILDREN)``), and its start-up: from the
+   command's start to the first training step (``startup_from_exec_s``, the progress bar
+   moving) and from ``run_study``'s call (``startup_s``), from the ``study.done`` log line.
+   ``--steps N`` runs shortened studies instead (N and 200 steps) and extrapolates linearly
+   to 10,000 (the intercept is the fixed cost).
 2. ``d3rlpy``: the reference engine in this process on a slice (``--d3rlpy-configs`` grid
    points x 3 folds x 6 algorithms, ``--d3rlpy-steps`` steps, fixed cost per run from a
    200-step run per algorithm), scaled to the 864 runs on the same number of workers; wall and
@@ -54,6 +55,7 @@ def _study(data: Path, steps: int, workers: int) -> dict[str, Any]:
         ]  # fmt: skip
         c0 = _children_cpu()
         t0 = time.perf_counter()
+        t_exec = time.time()
         proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
         wall = time.perf_counter() - t0
         cpu = _children_cpu() - c0
@@ -70,6 +72,11 @@ def _study(data: Path, steps: int, workers: int) -> dict[str, Any]:
         "wall_s": round(wall, 1),
         "cpu_s": round(cpu, 1),
         "startup_s": done.get("startup_s"),
+        # from starting the command to the first training step (the progress bar moving):
+        # interpreter start-up, imports, dataset, folds, workers and the first stack included
+        "startup_from_exec_s": None
+        if done.get("first_step_at") is None
+        else round(done["first_step_at"] - t_exec, 2),
         "train_s": done.get("train_s"),
     }
 
@@ -197,6 +204,7 @@ def main() -> None:
                 "wall_s": extra("wall_s"),
                 "cpu_s": extra("cpu_s"),
                 "startup_s": long["startup_s"],
+                "startup_from_exec_s": long["startup_from_exec_s"],
                 "runs": long["runs"],
                 "measured": [short, long],
                 "how": f"scaled: 864-run studies of {EVAL_EVERY} and {args.steps} steps timed, "

@@ -477,10 +477,13 @@ class _Progress:
         self._by_unit: dict[int, int] = {}
         self.t0 = t0
         self.first_step_s: float | None = None
+        #: wall-clock time (time.time()) of the first step, to measure start-up from outside
+        self.first_step_at: float | None = None
 
     def steps(self, uid: int, n: int) -> None:
         if self.first_step_s is None:
             self.first_step_s = time.perf_counter() - self.t0
+            self.first_step_at = time.time()
             self._postfix()
         self._by_unit[uid] = self._by_unit.get(uid, 0) + n
         self.bar.update(n)
@@ -658,6 +661,7 @@ def run_study(
         runs=len(todo),
         wall_s=round(plan.wall_s, 1),
         startup_s=None if plan.startup_s is None else round(plan.startup_s, 2),
+        first_step_at=bar.first_step_at,
         train_s=round(time.perf_counter() - t0, 1),
     )
     return plan

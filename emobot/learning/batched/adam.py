@@ -24,6 +24,10 @@ import torch
 from torch.optim.adam import adam
 
 BETA1, BETA2, EPS = 0.9, 0.999, 1e-8
+#: Fused path: one call per learning rate when the parameters are at least this many elements
+#: per view (the break-even of ~9 us per view against ~1 ns per element, measured on the
+#: study's stacks), else one lr = 1 call and a per-element rate (see ``_init_fused``).
+PER_RATE_MIN_ELEMENTS_PER_VIEW = 8192
 
 
 #: Smallest normal float32. ``sqrt`` of v is taken of max(v, FLT_MIN): sqrt(0) is ~20x slower
@@ -43,9 +47,9 @@ class StackedAdam:
             consecutive elements); None when ``params`` is (rows, ...) shaped.
         real: bool mask of the real parameters (False = padding, see the module docstring).
         fused: use torch's fused Adam kernel (``torch.optim.adam.adam(fused=True)``, the
-            functional form of ``Adam(fused=True)``: the same formula in one pass, the
-            per-row learning rate applied after it, so rounding may differ by an ulp from the
-            single-tensor sequence).
+            functional form of ``Adam(fused=True)``: the same formula in one pass, per
+            distinct learning rate or with lr = 1 and a per-element rate, whichever costs less
+            for this buffer; rounding may differ by an ulp from the single-tensor sequence).
     """
 
     def __init__(
@@ -78,38 +82,81 @@ class StackedAdam:
 
     def _init_fused(self, segments: list[tuple[int, int, int, int]], flat: bool) -> None:
         # torch's fused Adam (public functional form ``torch.optim.adam.adam(fused=True)``)
-        # takes one scalar lr per call, and a call costs per tensor passed (a step counter each).
-        # So it runs once over the whole buffer with lr = 1 on a scratch "parameter" that is
-        # zeroed first: afterwards it holds the Adam direction -(m / bc1) / denom, and one
-        # addcmul with a per-element learning rate applies it. Padding has m = 0: direction 0.
-        lr_elem = torch.empty_like(self.params)
-        blocks = lr_elem if flat else lr_elem.view(-1)
-        lr32 = torch.as_tensor(self.lr.astype(np.float32), device=self.params.device)
+        # takes one scalar lr per call and a list of tensors, each with its own step counter.
+        # Two ways to give every row its own rate, chosen by what they cost (measured on the
+        # study's stacks, one thread): one call per distinct rate over that rate's runs of
+        # rows, as views of the flat buffers (~9 us per view, mostly its step counter); or
+        # one call over the whole buffer with lr = 1 on a zeroed scratch "parameter", which
+        # then holds the direction -(m / bc1) / denom, and one addcmul with a per-element rate
+        # (~1 ns per element for the two extra passes). Padding has m = 0: direction 0.
+        def flat_of(t: torch.Tensor) -> torch.Tensor:
+            return t if flat else t.view(-1)
+
+        self._flat_of = flat_of
+        lr = self.lr
+        spans: dict[float, list[tuple[int, int]]] = {}
         for a, b, r0, r1 in segments:
-            blocks[a:b].view(r1 - r0, -1).copy_(lr32[r0:r1].unsqueeze(1))
-        self._lr_elem = lr_elem
-        self._dir = torch.zeros_like(self.params)
-        self._step_t = torch.zeros((), dtype=torch.float32, device=self.params.device)
+            per_row = (b - a) // (r1 - r0)
+            start = r0
+            for r in range(r0 + 1, r1 + 1):
+                if r == r1 or lr[r] != lr[start]:  # a run of rows [start, r) of one rate
+                    span = (a + (start - r0) * per_row, a + (r - r0) * per_row)
+                    spans.setdefault(float(lr[start]), []).append(span)
+                    start = r
+        n_views = sum(len(sp) for sp in spans.values())
+        self.per_rate = self.params.numel() >= PER_RATE_MIN_ELEMENTS_PER_VIEW * n_views
+        device = self.params.device
+        if not self.per_rate:
+            lr_elem = torch.empty_like(self.params)
+            blocks = flat_of(lr_elem)
+            lr32 = torch.as_tensor(self.lr.astype(np.float32), device=device)
+            for a, b, r0, r1 in segments:
+                blocks[a:b].view(r1 - r0, -1).copy_(lr32[r0:r1].unsqueeze(1))
+            self._lr_elem = lr_elem
+            self._dir = torch.zeros_like(self.params)
+            spans = {1.0: [(0, flat_of(self.params).numel())]}
+        self._spans = spans
+        target = self.params if self.per_rate else self._dir
+        p, m, v = flat_of(target), flat_of(self.m), flat_of(self.v)
+        self._groups = [
+            (
+                rate,
+                [p[lo:hi] for lo, hi in sp],
+                [m[lo:hi] for lo, hi in sp],
+                [v[lo:hi] for lo, hi in sp],
+                [torch.zeros((), dtype=torch.float32, device=device) for _ in sp],
+            )
+            for rate, sp in spans.items()
+        ]
+        self._grad_views: tuple[torch.Tensor, list[list[torch.Tensor]]] | None = None
 
     def _step_fused(self, grad: torch.Tensor) -> None:
-        self._dir.zero_()
-        adam(
-            [self._dir],
-            [grad],
-            [self.m],
-            [self.v],
-            [],
-            [self._step_t],
-            fused=True,
-            lr=1.0,
-            beta1=BETA1,
-            beta2=BETA2,
-            weight_decay=0.0,
-            eps=EPS,
-            amsgrad=False,
-            maximize=False,
-        )
-        self.params.addcmul_(self._dir, self._lr_elem)
+        cached = self._grad_views
+        if cached is None or cached[0] is not grad:
+            g = self._flat_of(grad)
+            cached = (grad, [[g[lo:hi] for lo, hi in sp] for sp in self._spans.values()])
+            self._grad_views = cached
+        if not self.per_rate:
+            self._dir.zero_()
+        for (rate, ps, ms, vs, steps), gs in zip(self._groups, cached[1], strict=True):
+            adam(
+                ps,
+                gs,
+                ms,
+                vs,
+                [],
+                steps,
+                fused=True,
+                lr=rate,
+                beta1=BETA1,
+                beta2=BETA2,
+                weight_decay=0.0,
+                eps=EPS,
+                amsgrad=False,
+                maximize=False,
+            )
+        if not self.per_rate:
+            self.params.addcmul_(self._dir, self._lr_elem)
 
     def step(self, grad: torch.Tensor) -> None:
         if self.fused:

@@ -292,7 +292,11 @@ class _QFamily:
 
     @staticmethod
     def _bcq_action(q: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
-        lp = logits - torch.logsumexp(logits, 1, keepdim=True)
+        return _QFamily._bcq_greedy(q, logits - torch.logsumexp(logits, 1, keepdim=True))
+
+    @staticmethod
+    def _bcq_greedy(q: torch.Tensor, lp: torch.Tensor) -> torch.Tensor:
+        """BCQ's greedy action from Q and the imitator's normalised log-probabilities."""
         allowed = (lp - lp.amax(1, keepdim=True)) > math.log(BCQ_ACTION_FLEXIBILITY)
         norm = q - q.amin(1, keepdim=True) + 1e-5
         return _argmax_a(norm * allowed)
@@ -337,7 +341,11 @@ class _QFamily:
         elif self.algo == "DQN":
             tv_s = self.t_max
         else:
-            a_star = self._bcq_action(q_tab, c.extra) if self.bcq else _argmax_a(q_tab)
+            if self.bcq:  # the imitator's log-probabilities serve its loss below too
+                lp = c.extra - torch.logsumexp(c.extra, 1, keepdim=True)
+                a_star = self._bcq_greedy(q_tab, lp)
+            else:
+                a_star = _argmax_a(q_tab)
             tv_s = self.t_table.gather(1, a_star).squeeze(1)
         y = b.r + g.gamma32 * tv_s.gather(1, b.sn) * b.nt
         q = q_tab.reshape(m, -1).gather(1, b.i_sa)
@@ -351,8 +359,6 @@ class _QFamily:
         else:
             d_q = _scatter(m, b.i_sa, gq)
             if self.bcq:
-                logits = c.extra
-                lp = logits - torch.logsumexp(logits, 1, keepdim=True)
                 p = torch.exp(lp)
                 nll = -(lp.reshape(m, -1).gather(1, b.i_sa) * g.w).sum(1)
                 pen = (BCQ_BETA / NA) * (b.cnt * (lp * lp)).sum((1, 2))
