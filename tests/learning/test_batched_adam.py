@@ -28,9 +28,12 @@ def test_fused_rows_follow_torch_adam_and_padding_stays_zero(
     real = torch.ones(rows * per, dtype=torch.bool)
     real.view(rows, per)[:, -2:] = False  # the last two elements of every row: padding
     p = torch.randn(rows * per, generator=gen) * real
-    # two blocks, as a stack's W and b blocks: rows split 0..7 and 0..7 over [0, 28) and [28, 42)
-    flat = torch.cat([p.view(rows, per)[:, :4].reshape(-1), p.view(rows, per)[:, 4:].reshape(-1)])
-    mask = torch.cat([real.view(rows, per)[:, :4].reshape(-1), real.view(rows, per)[:, 4:].reshape(-1)])
+    # two blocks, as a stack's W and b blocks: every row has 4 elements in [0, 28), 2 in [28, 42)
+    def blocks(t: torch.Tensor) -> torch.Tensor:
+        t2 = t.view(rows, per)
+        return torch.cat([t2[:, :4].reshape(-1), t2[:, 4:].reshape(-1)])
+
+    flat, mask = blocks(p), blocks(real)
     segments = [(0, rows * 4, 0, rows), (rows * 4, rows * per, 0, rows)]
     opt = StackedAdam(flat, lr, segments, mask, fused=True)
     assert opt.per_rate is per_rate
@@ -39,7 +42,7 @@ def test_fused_rows_follow_torch_adam_and_padding_stays_zero(
     ref_opts = [torch.optim.Adam([refs[i]], lr=float(lr[i]), fused=True) for i in range(rows)]
     for _ in range(40):
         g = torch.randn(rows, per, generator=gen) * real.view(rows, per)
-        opt.step(torch.cat([g[:, :4].reshape(-1), g[:, 4:].reshape(-1)]))
+        opt.step(blocks(g))
         for i in range(rows):
             refs[i].grad = g[i].clone()
             ref_opts[i].step()
