@@ -2,7 +2,8 @@
 
 1. ``study_batched``: ``emobot study DATA -o DIR --workers 2`` (864 runs: 6 algorithms x 48
    grid points x 3 folds, 10,000 steps) as a subprocess, its wall time and the CPU time of it
-   and its workers (``resource.getrusage(RUSAGE_CHILDREN)``), and its start-up: from the
+   and its workers (``resource.getrusage(RUSAGE_CHILDREN)`` plus the workers' own, which the
+   study logs as ``workers_cpu_s``: they are forks of its fork server), and its start-up: from the
    command's start to the first training step (``startup_from_exec_s``, the progress bar
    moving) and from ``run_study``'s call (``startup_s``), from the ``study.done`` log line.
    ``--steps N`` runs shortened studies instead (N and 200 steps) and extrapolates linearly
@@ -66,11 +67,14 @@ def _study(data: Path, steps: int, workers: int) -> dict[str, Any]:
     for line in proc.stderr.splitlines():
         if '"study.done"' in line:
             done = json.loads(line)
+    # the workers are forks of the study's fork server, not children it waits for: their CPU
+    # time comes from the study itself (the fork server's one-off imports are not counted)
+    workers_cpu = done.get("workers_cpu_s") or 0.0
     return {
         "steps": steps,
         "runs": runs,
         "wall_s": round(wall, 1),
-        "cpu_s": round(cpu, 1),
+        "cpu_s": round(cpu + workers_cpu, 1),
         "startup_s": done.get("startup_s"),
         # from starting the command to the first training step (the progress bar moving):
         # interpreter start-up, imports, dataset, folds, workers and the first stack included

@@ -364,6 +364,8 @@ class StudyPlan:
     #: seconds from the call to the first training step reported (start-up), and to the end
     startup_s: float | None = None
     wall_s: float | None = None
+    #: CPU seconds of the pool's workers (None without a local pool)
+    workers_cpu_s: float | None = None
 
 
 def repeat_seed(base_seed: int, index: int) -> int:
@@ -429,10 +431,12 @@ def _work(
     unit: list[Member],
     folds: dict[int, FoldData],
     schedule: Schedule,
-) -> int:
+) -> tuple[int, int, float]:
     """Train one unit in a worker; steps and results go back through the channel.
 
-    Returns the number of results sent (the parent waits for that many).
+    Returns the number of results sent (the parent waits for that many), the worker's pid and
+    its CPU seconds so far: workers are children of the fork server, so their CPU time is not
+    in the parent's ``RUSAGE_CHILDREN``, and the parent adds it up itself.
     """
     eng = get_engine(engine_name) if isinstance(engine_name, str) else engine_name
     ch = _CHANNEL
@@ -449,7 +453,10 @@ def _work(
     rest = [r for r in results if r.member.run_id not in sent]
     if rest:
         on_results(rest)
-    return len(sent)
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return len(sent), os.getpid(), ru.ru_utime + ru.ru_stime
 
 
 class _Progress:
@@ -654,6 +661,8 @@ def run_study(
         finally:
             bar.close()
     plan.startup_s = bar.first_step_s
+    if isinstance(pool, _Pool):
+        plan.workers_cpu_s = sum(pool.worker_cpu_s.values())
     plan.wall_s = time.perf_counter() - bar.t0
     _LOGGER.info(
         "study.done",
@@ -662,6 +671,7 @@ def run_study(
         wall_s=round(plan.wall_s, 1),
         startup_s=None if plan.startup_s is None else round(plan.startup_s, 2),
         first_step_at=bar.first_step_at,
+        workers_cpu_s=None if plan.workers_cpu_s is None else round(plan.workers_cpu_s, 1),
         train_s=round(time.perf_counter() - t0, 1),
     )
     return plan
@@ -804,6 +814,8 @@ class _Pool:
             initargs=(self.channel, engine),
         )
         self.engine = engine
+        #: CPU seconds of each worker (by pid) at the end of its last unit
+        self.worker_cpu_s: dict[int, float] = {}
         self._start_error: BaseException | None = None
         self._starter = threading.Thread(target=self._start, name="study-pool-start", daemon=True)
         self._starter.start()
@@ -859,7 +871,7 @@ class _Pool:
                 except queue.Empty:
                     return
 
-        futures: dict[Future[int], int] = {}
+        futures: dict[Future[tuple[int, int, float]], int] = {}
         sizes = {uid: len(u) for uid, u in enumerate(units)}
         queue_ = list(reversed(list(enumerate(units))))
         # keep at most 2 units per worker in flight so an interrupt loses little queued work
@@ -874,7 +886,8 @@ class _Pool:
             drain()
             for fut in finished:
                 uid = futures.pop(fut)
-                n_sent = fut.result()
+                n_sent, pid, cpu_s = fut.result()
+                self.worker_cpu_s[pid] = max(cpu_s, self.worker_cpu_s.get(pid, 0.0))
                 deadline = time.monotonic() + self.DRAIN_TIMEOUT_S
                 while received.get(uid, 0) < n_sent:
                     left = deadline - time.monotonic()
