@@ -108,22 +108,55 @@ class BaxterConfig(PluginConfig):
     speed_ratio: float = Field(default=0.3, gt=0, le=1, description="fraction of max joint speed")
     board: BoardCalibration = BoardCalibration()
     workspace: WorkspaceBox = WorkspaceBox()
-    connect_timeout_s: float = Field(default=10.0, gt=0, le=600)
-    enable_timeout_s: float = Field(default=5.0, gt=0, le=600)
-    ik_timeout_s: float = Field(default=2.0, gt=0, le=60)
+    # Real-time deadlines (the real robot's defaults). Each bounds how long the driver waits for
+    # the robot or rosbridge before it reports a Fault; none of them scales with machine load.
+    connect_timeout_s: float = Field(
+        default=10.0, gt=0, le=600, description="wait for the rosbridge link at start"
+    )
+    enable_timeout_s: float = Field(
+        default=5.0, gt=0, le=600,
+        description="wait for the first /robot/state, and for reset/enable to show on it",
+    )
+    ik_timeout_s: float = Field(
+        default=2.0, gt=0, le=60, description="wait for one IK service answer"
+    )
     ik_retries: int = Field(default=1, ge=0, le=5)
-    motion_timeout_s: float = Field(default=10.0, gt=0, le=600, description="per waypoint")
+    motion_timeout_s: float = Field(
+        default=10.0, gt=0, le=600, description="wait for the arm to reach one waypoint"
+    )
     joint_tolerance_rad: float = Field(default=0.02, gt=0, le=0.5)
     command_rate_hz: float = Field(default=50.0, ge=10, le=500)
     state_stale_s: float = Field(
-        default=1.0, gt=0, le=60, description="older /robot/state is unknown"
+        default=1.0, gt=0, le=60,
+        description="a /robot/state older than this (the robot publishes at 100 Hz) is unknown: "
+        "a move then fails robot_state_unknown",
     )
-    gripper_timeout_s: float = Field(default=3.0, gt=0, le=60)
+    gripper_timeout_s: float = Field(
+        default=3.0, gt=0, le=60, description="wait for the gripper's state / calibration / grip"
+    )
     gripper_open_pct: float = Field(default=100.0, ge=0, le=100)
     gripper_closed_pct: float = Field(default=0.0, ge=0, le=100)
     gripper_tolerance_pct: float = Field(default=5.0, gt=0, le=50)
     resend_s: float = Field(default=0.5, gt=0, le=60, description="re-send an unconfirmed command")
-    reconnect_wait_s: float = Field(default=5.0, ge=0, le=3600)
+    reconnect_wait_s: float = Field(
+        default=5.0, ge=0, le=3600,
+        description="a move waits this long for a dropped rosbridge link to come back",
+    )
+    face_barrier_s: float = Field(
+        default=2.0, gt=0, le=600,
+        description="wait for the server to confirm it has taken a face in (at least; a large "
+        "face waits 4x its expected busy time)",
+    )
+    safe_stop_connect_s: float = Field(
+        default=2.0, gt=0, le=600,
+        description="safe stop after the link is gone: wait this long (at most "
+        "connect_timeout_s) for a short-lived link",
+    )
+    safe_stop_face_s: float = Field(
+        default=1.0, gt=0, le=600,
+        description="safe stop: keep the link open this long for the server to take the "
+        "neutral face in",
+    )
     reenable_after_estop: bool = False
     backoff_initial_s: float = Field(default=0.5, gt=0, le=600)
     backoff_max_s: float = Field(default=10.0, gt=0, le=3600)
@@ -359,7 +392,7 @@ class BaxterDriver(Component[BaxterConfig]):
         rate = cfg.server_binary_s_per_mb if cfg.face_binary else cfg.server_text_s_per_mb
         expected = chars / 1e6 * rate
         started = self.ctx.clock.now_s()
-        timeout = max(2.0, 4 * expected) if limit_s is None else limit_s
+        timeout = max(cfg.face_barrier_s, 4 * expected) if limit_s is None else limit_s
         try:
             await self.client.call_service(
                 self.ik_service, protocol.ik_request([]), timeout_s=timeout
@@ -798,13 +831,15 @@ class BaxterDriver(Component[BaxterConfig]):
             # run() may already be gone: open a short-lived link just to make the robot safe.
             link = self.ctx.spawn(self.client.run(), "safe-stop")
             await self._ensure_topics()
-            await self.client.wait_connected(min(2.0, self.cfg.connect_timeout_s))
+            await self.client.wait_connected(
+                min(self.cfg.safe_stop_connect_s, self.cfg.connect_timeout_s)
+            )
         try:
             await self._abort("safe stop")
             await self._hold()
             # bounded: a stopping daemon has a deadline, but the link must stay open until the
             # server has the face (it drops unhandled frames of a closed connection)
-            await self._show_face(None, "neutral", "", barrier_s=1.0)
+            await self._show_face(None, "neutral", "", barrier_s=self.cfg.safe_stop_face_s)
         finally:
             if link is not None:
                 link.cancel()

@@ -2,7 +2,8 @@
 
 * :class:`EventProbe` — records every event of some types published on a bus.
 * :func:`make_context` — a :class:`~emobot.plugin.Context` on a fresh bus and a virtual clock.
-* :func:`until` — a bounded wait for a condition; :meth:`EventProbe.wait_for` for events.
+* :func:`until` — a bounded wait for a condition; :meth:`EventProbe.wait_for` for events; both
+  wait up to :data:`WAIT_S` (generous: they return as soon as the condition holds).
 * :func:`pytest_asyncio_loop_factories` — import it in a ``conftest.py`` to run the async tests
   below it on the virtual clock (``@pytest.mark.real_clock`` opts a test out).
 * :class:`ScriptedDriver` — a driver that publishes a scripted list of events at given times.
@@ -13,6 +14,7 @@ modules and are imported directly.
 """
 
 from emobot.testing.probe import (
+    WAIT_S,
     EventProbe,
     ScriptedDriver,
     make_context,
@@ -22,5 +24,6 @@ from emobot.testing.probe import (
     virtual_loop,
 )
 
-__all__ = ["EventProbe", "ScriptedDriver", "make_context", "pytest_asyncio_loop_factories",
+__all__ = ["WAIT_S", "EventProbe", "ScriptedDriver", "make_context",
+           "pytest_asyncio_loop_factories",
            "run_virtual", "until", "virtual_loop"]

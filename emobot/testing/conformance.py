@@ -7,8 +7,14 @@ starts it on a bus, feeds it events, cancels it, and checks that
 * ``run()`` starts and stops promptly on cancellation (no swallowed ``CancelledError``);
 * ``handle()`` accepts every fed event of its ``consumes`` types without raising;
 * it publishes only kinds it declared in ``emits``;
-* ``safe_stop()`` completes within the timeout (by default the runtime's own shutdown deadline,
-  ``[runtime] shutdown_timeout_s``: an actuator may have to reconnect to make its robot safe).
+* ``safe_stop()`` completes: it is bounded by the component's own configured deadlines (an
+  actuator may have to reconnect to make its robot safe), so the check waits
+  :data:`~emobot.testing.WAIT_S` by default, a hang guard that a saturated machine does not
+  trip; pass ``stop_timeout_s`` to check a tighter bound.
+
+``until(probe)`` (optional) is what the test will assert about the running component (say, a
+first frame): the check waits for it, bounded by ``WAIT_S``, instead of hoping that ``run_for_s``
+was long enough.
 
 It returns the :class:`~emobot.testing.EventProbe` so a test can assert more.
 """
@@ -21,10 +27,10 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from emobot.bus import Bus
-from emobot.config import RuntimeConfig
 from emobot.events import Event
 from emobot.plugin import Component, Context
-from emobot.testing.probe import EventProbe, make_context
+from emobot.testing.probe import WAIT_S, EventProbe, make_context
+from emobot.testing.probe import until as _until
 
 
 class ConformanceError(AssertionError):
@@ -40,10 +46,11 @@ async def check_component(
     stop_timeout_s: float | None = None,
     ctx: Context | None = None,
     factory: Callable[[Any, Context], Component[Any]] | None = None,
+    until: Callable[[EventProbe], object] | None = None,
 ) -> EventProbe:
     """Run the conformance checks on ``cls`` (see the module docstring)."""
     if stop_timeout_s is None:
-        stop_timeout_s = RuntimeConfig().shutdown_timeout_s
+        stop_timeout_s = WAIT_S
     for attr in ("Config", "consumes", "emits"):
         if not hasattr(cls, attr):
             raise ConformanceError(f"{cls.__name__} has no {attr}")
@@ -70,6 +77,10 @@ async def check_component(
             ctx.bus.publish(event)
         await asyncio.sleep(0)
     await asyncio.sleep(run_for_s)
+    if until is not None:
+        await _until(
+            lambda: until(probe) or run_task.done(), what=f"{cls.__name__}: the awaited events"
+        )
 
     if run_task.done() and run_task.exception() is not None:
         raise ConformanceError(f"{cls.__name__}.run() failed: {run_task.exception()!r}")

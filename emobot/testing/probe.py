@@ -14,6 +14,12 @@ from emobot.plugin import Component, Context, PluginConfig, RunInfo
 E = TypeVar("E", bound=Event)
 T = TypeVar("T")
 
+#: How long a test waits for something that should happen (wall seconds). Generous on purpose:
+#: a test waits on the event itself, so a quick machine never waits this long, and a saturated
+#: one (a CPU hog beside the suite) does not fail a test that would pass; the limit only bounds a
+#: hang. Tests that assert a deadline *fires* configure that deadline short instead.
+WAIT_S = 30.0
+
 
 class EventProbe:
     """Collects every event of ``types`` published on ``bus`` (synchronously, never drops).
@@ -47,7 +53,7 @@ class EventProbe:
     def close(self) -> None:
         self._tap.close()
 
-    async def wait_for(self, cls: type[E], n: int = 1, *, timeout_s: float = 5.0,
+    async def wait_for(self, cls: type[E], n: int = 1, *, timeout_s: float = WAIT_S,
                        where: Callable[[E], bool] | None = None) -> list[E]:
         """Wait until ``n`` events of ``cls`` (matching ``where``) were seen.
 
@@ -65,7 +71,7 @@ class EventProbe:
                 await self._changed.wait()
 
 
-async def until(predicate: Callable[[], Any], *, timeout_s: float = 5.0, what: str = "",
+async def until(predicate: Callable[[], Any], *, timeout_s: float = WAIT_S, what: str = "",
                 poll_s: float = 0.001) -> Any:
     """Wait until ``predicate()`` is truthy; returns its value.
 

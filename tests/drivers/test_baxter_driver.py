@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import itertools
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -28,10 +27,11 @@ from emobot.events import (
     ShownFace,
 )
 from emobot.plugin import Context
+from emobot.testing import WAIT_S
 from emobot.testing import until as _until
 from emobot.testing.fake_rosbridge import FakeRosbridge, SimulatedBaxter
 
-pytestmark = pytest.mark.timeout(30)
+pytestmark = pytest.mark.timeout(120)
 
 
 class Probe:
@@ -45,7 +45,7 @@ class Probe:
         while (e := self.sub.get_nowait()) is not None:
             self.events.append(e)
 
-    async def wait(self, pred: Callable[[Event], bool], timeout_s: float = 15.0) -> Event:
+    async def wait(self, pred: Callable[[Event], bool], timeout_s: float = WAIT_S) -> Event:
         seen = 0
 
         def found() -> Event | None:
@@ -109,14 +109,17 @@ async def running(
 ) -> AsyncIterator[tuple[BaxterDriver, Probe]]:
     bus = Bus()
     ctx = Context(bus=bus, clock=RealClock(), name="baxter", source="drivers.baxter")
+    # Every real-time deadline generous (the driver waits on the robot's answer, so a quick
+    # machine never waits this long); a test of a deadline firing overrides that one, short.
+    deadlines = (
+        "connect_timeout_s", "enable_timeout_s", "ik_timeout_s", "motion_timeout_s",
+        "state_stale_s", "gripper_timeout_s", "reconnect_wait_s", "face_barrier_s",
+        "safe_stop_connect_s", "safe_stop_face_s",
+    )
     raw: dict[str, Any] = {
         "url": fake.url,
         "speed_ratio": 1.0,
-        "motion_timeout_s": 2.0,
-        "ik_timeout_s": 0.3,
-        "enable_timeout_s": 1.5,
-        "gripper_timeout_s": 1.5,
-        "reconnect_wait_s": 2.0,
+        **dict.fromkeys(deadlines, WAIT_S),
         "backoff_initial_s": 0.05,
         "backoff_max_s": 0.2,
         "resend_s": 0.2,
@@ -151,7 +154,7 @@ async def test_full_move_enables_shows_face_solves_moves_grips_and_bins(
         await probe.wait(lambda e: isinstance(e, ShownFace) and e.face == "happy")
         move = capture_move()
         await driver.handle(move)
-        done = await probe.wait(is_done(move), timeout_s=15)
+        done = await probe.wait(is_done(move))
         assert done.ok, [e for e in probe.of(Fault)]
     statuses = [(e.step_index, e.phase) for e in probe.of(ArmStatus) if e.ok]
     assert (0, "grip") in statuses and (1, "release") in statuses and (3, "bin") in statuses
@@ -182,7 +185,7 @@ async def test_face_is_published_only_on_change(fake: FakeRosbridge) -> None:
     assert len(fake.client_frames("publish", "/robot/xdisplay")) == 2
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = WAIT_S) -> None:
     await _until(cond, timeout_s=timeout_s)
 
 
@@ -190,13 +193,13 @@ async def barrier(driver: BaxterDriver) -> None:
     """Every frame the driver sent before this call has been handled by the fake: the fake
     handles one frame at a time, in order, and answers this (unknown) service after them."""
     with contextlib.suppress(ServiceFailed):
-        await driver.client.call_service("/emobot_test/barrier", timeout_s=5.0)
+        await driver.client.call_service("/emobot_test/barrier", timeout_s=WAIT_S)
 
 
 async def robot_ticks(robot: SimulatedBaxter, n: int) -> None:
     """Let the simulated robot take ``n`` more steps (an observation window in robot time)."""
     start = robot.ticks
-    await _until(lambda: robot.ticks >= start + n, timeout_s=10.0, what=f"{n} robot ticks")
+    await _until(lambda: robot.ticks >= start + n, what=f"{n} robot ticks")
 
 
 def marker_joints(robot: SimulatedBaxter, head_pan: float) -> dict[str, Any]:
@@ -257,7 +260,7 @@ async def test_reenable_after_estop_resets_and_enables_before_the_next_move(
         await until(lambda: driver.state is not None and not driver.state.estop_pressed)
         move = simple_move()
         await driver.handle(move)
-        done = await probe.wait(is_done(move), timeout_s=10)
+        done = await probe.wait(is_done(move))
         assert done.ok, probe.of(Fault)
         assert robot.enabled and not robot.stopped
         assert fake.client_frames("publish", "/robot/set_super_reset")
@@ -310,7 +313,7 @@ async def test_target_outside_workspace_is_refused_before_ik(fake: FakeRosbridge
 async def test_ik_never_answering_times_out_after_retries(fake: FakeRosbridge) -> None:
     """A service call that is never answered: retried, then Fault ik_timeout, no hang."""
     fake.never_answer.add("*")
-    async with running(fake, ik_retries=1) as (driver, probe):
+    async with running(fake, ik_retries=1, ik_timeout_s=0.3) as (driver, probe):
         await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
         move = simple_move()
         await driver.handle(move)
@@ -320,15 +323,18 @@ async def test_ik_never_answering_times_out_after_retries(fake: FakeRosbridge) -
 
 
 async def test_ik_retry_succeeds_when_the_second_call_is_answered(fake: FakeRosbridge) -> None:
-    """First IK call delayed past the timeout, second answered: the move succeeds."""
-    fake.service_delay_s["*"] = 1.0
-    async with running(fake, ik_retries=1) as (driver, probe):
+    """First IK call held back past the timeout, second answered: the move succeeds.
+
+    The timeout fires for the first call (held a minute); the second, answered at once, has the
+    same 5 s to arrive, generous for a loopback round trip even on a saturated machine."""
+    fake.service_delay_s["*"] = 60.0
+    async with running(fake, ik_retries=1, ik_timeout_s=5.0) as (driver, probe):
         await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
         move = simple_move()
         await driver.handle(move)
         await until(lambda: fake.calls_delayed == 1)  # the first call is being held back
         fake.service_delay_s.clear()
-        done = await probe.wait(is_done(move), timeout_s=10)
+        done = await probe.wait(is_done(move))
     assert done.ok, probe.of(Fault)
     assert len(fake.client_frames("call_service")) == 2
 
@@ -342,7 +348,7 @@ async def test_socket_drop_mid_move_reconnects_restores_and_finishes(fake: FakeR
         await driver.handle(move)
         await probe.wait(lambda e: isinstance(e, ArmStatus) and e.phase == "approach")
         assert fake.drop_connections() == 1
-        done = await probe.wait(is_done(move), timeout_s=10)
+        done = await probe.wait(is_done(move))
         assert done.ok, probe.of(Fault)
         assert fake.connections == 2
         second = fake.live_connections[0]
@@ -372,7 +378,7 @@ async def test_gripper_miss_fails_the_pick(fake: FakeRosbridge) -> None:
         await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
         move = simple_move()
         await driver.handle(move)
-        done = await probe.wait(is_done(move), timeout_s=10)
+        done = await probe.wait(is_done(move))
     assert not done.ok and faults(probe, "grip_missed")
     failed = [e for e in probe.of(ArmStatus) if not e.ok and e.step_index == 0]
     assert failed and failed[0].phase == "grip"
@@ -397,7 +403,7 @@ async def test_abort_cancels_the_running_move_and_reports_queued_ones(fake: Fake
         # the driver still works afterwards
         third = simple_move()
         await driver.handle(third)
-        assert (await probe.wait(is_done(third), timeout_s=15)).ok
+        assert (await probe.wait(is_done(third))).ok
 
 
 async def test_safe_stop_holds_and_shows_neutral_even_after_run_ended(fake: FakeRosbridge) -> None:
@@ -406,7 +412,7 @@ async def test_safe_stop_holds_and_shows_neutral_even_after_run_ended(fake: Fake
         await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
         await driver.handle(cmd(ShowFace, face="angry", message="grr"))
         await probe.wait(lambda e: isinstance(e, ShownFace))
-    async with asyncio.timeout(3):
+    async with asyncio.timeout(WAIT_S):  # bounded by its own (here generous) deadlines
         await driver.safe_stop()
     neutral = render_face("neutral", "")
     await until(lambda: np.array_equal(fake.robot.display_images[-1][1], neutral))
@@ -426,7 +432,7 @@ async def test_unreachable_server_degrades_and_fails_moves_without_hanging(
         await driver.handle(cmd(ShowFace, face="happy", message=""))
         await probe.wait(lambda e: isinstance(e, Fault) and e.code == "display_deferred")
         fake.refuse = False  # once the server is back, the deferred face reaches the display
-        await until(lambda: bool(fake.robot.display_images), 5.0)
+        await until(lambda: bool(fake.robot.display_images))
 
 
 async def test_conformance(fake: FakeRosbridge) -> None:
@@ -439,7 +445,7 @@ async def test_conformance(fake: FakeRosbridge) -> None:
         BaxterDriver,
         {"url": fake.url, "board": {"yaw_deg": -90.0}},
         ctx=ctx,
-        run_for_s=0.5,
+        until=lambda p: p.of(ShownFace),
         feed=[
             cmd(ShowFace, face="happy", message="hello"),
             simple_move(),
@@ -475,7 +481,7 @@ async def test_faces_wait_for_moves_and_the_decision_face_shows_before_the_arm_m
         await probe.wait(lambda e: isinstance(e, ArmStatus) and e.phase == "approach")
         late = cmd(ShowFace, face="angry", message="mid-move")
         await driver.handle(late)
-        done = await probe.wait(is_done(move), timeout_s=15)
+        done = await probe.wait(is_done(move))
         assert done.ok, probe.of(Fault)
         shown = await probe.wait(
             lambda e: isinstance(e, ShownFace) and e.cause_id == late.event_id, timeout_s=5
@@ -486,8 +492,18 @@ async def test_faces_wait_for_moves_and_the_decision_face_shows_before_the_arm_m
     first, last = log[0][0], log[-1][0]
     assert robot.display_images[0][0] < first  # the decision's face came first
     assert robot.display_images[1][0] > last  # the mid-move face waited for the move
-    gaps = [b[0] - a[0] for a, b in itertools.pairwise(log) if a[1] == b[1]]
-    assert max(gaps) < 0.1
+    # nothing of a face reached the server while the joint commands streamed (in the server's
+    # own order of frames, not by wall-clock gaps, which a busy machine stretches)
+    sent = [f for _, f in fake.frames if f.get("op") in ("publish", "fragment")]
+    ops = [
+        "joint" if f.get("topic") == "/robot/limb/left/joint_command" else
+        "face" if f["op"] == "fragment" or f.get("topic") == "/robot/xdisplay" else ""
+        for f in sent
+    ]
+    first_joint, end_joint = ops.index("joint"), len(ops) - ops[::-1].index("joint")
+    assert ops.count("joint") == len(log)
+    assert "face" in ops[:first_joint] and "face" in ops[end_joint:]
+    assert "face" not in ops[first_joint:end_joint]
     # faces travel as fragments; none was sent while joint commands streamed
     assert all(s < 0.05 for _, s in fake.stalls)
 
@@ -513,5 +529,33 @@ async def test_hostile_robot_messages_are_refused_and_the_driver_keeps_going(
         fake.robot.stop_publishing = False
         move = simple_move()
         await driver.handle(move)
-        done = await probe.wait(is_done(move), timeout_s=10)
+        done = await probe.wait(is_done(move))
         assert done.ok, probe.of(Fault)
+
+
+async def test_a_silent_robot_state_fails_the_move_after_state_stale_s(fake: FakeRosbridge) -> None:
+    """/robot/state stops (the robot publishes it at 100 Hz): after ``state_stale_s`` the state
+    is unknown and a move fails robot_state_unknown before any motion."""
+    async with running(fake, state_stale_s=0.2) as (driver, probe):
+        await probe.wait(lambda e: isinstance(e, DriverStatus) and e.status == "running")
+        fake.robot.stop_publishing = True
+        fake.publish("/robot/joint_states", marker_joints(fake.robot, 0.4141))
+        await until(lambda: driver.joints.get("head_pan") == 0.4141)  # in-flight state landed
+        await robot_ticks(fake.robot, 20)  # 0.4 s of robot time with nothing published
+        commands = fake.robot.joint_commands
+        move = simple_move()
+        await driver.handle(move)
+        done = await probe.wait(is_done(move))
+    assert not done.ok and "robot_state_unknown" in done.detail
+    assert "for 0.2 s" in faults(probe, "robot_state_unknown")[0].message
+    assert fake.robot.joint_commands == commands
+
+
+def test_every_real_time_deadline_is_a_documented_config_field() -> None:
+    """The deadlines are config fields with the real robot's defaults, each described."""
+    fields = BaxterConfig.model_fields
+    for name in ("connect_timeout_s", "enable_timeout_s", "ik_timeout_s", "motion_timeout_s",
+                 "state_stale_s", "gripper_timeout_s", "reconnect_wait_s", "face_barrier_s",
+                 "safe_stop_connect_s", "safe_stop_face_s"):
+        assert fields[name].description, name
+    assert BaxterConfig().state_stale_s == 1.0 and BaxterConfig().safe_stop_face_s == 1.0

@@ -103,12 +103,12 @@ async def test_unplug_and_replug_a_looping_source(tmp_path: Path) -> None:
     path = write_video(tmp_path / "head.avi", n=5)
     hidden = tmp_path / "away.avi"
     async with running(name="head", source=str(path), loop=True, fps=100) as (driver, probe, _):
-        await probe.wait_for(Frame, 12, timeout_s=5)  # looped at least twice
+        await probe.wait_for(Frame, 12)  # looped at least twice
         os.rename(path, hidden)  # "unplugged"
-        await probe.wait_for(DriverStatus, 2, where=lambda e: e.status == "restarting", timeout_s=5)
+        await probe.wait_for(DriverStatus, 2, where=lambda e: e.status == "restarting")
         seen = len(probe.of(Frame))
         os.rename(hidden, path)  # "plugged back in"
-        await probe.wait_for(Frame, seen + 3, timeout_s=5)
+        await probe.wait_for(Frame, seen + 3)
     restarting = [e for e in probe.of(DriverStatus) if e.status == "restarting"]
     assert "no such file or device" in restarting[0].detail and str(path) in restarting[0].detail
     assert [e.attempt for e in restarting[:2]] == [1, 2]
@@ -144,7 +144,7 @@ async def test_slow_loop_gets_the_newest_frames_not_a_backlog(tmp_path: Path) ->
     """While the loop is blocked the capture keeps going; only the newest frames are kept."""
     path = write_video(tmp_path / "fast.avi", n=60)
     async with running(source=str(path), fps=500, queue_size=2) as (driver, probe, task):
-        await probe.wait_for(Frame, 1, timeout_s=5)
+        await probe.wait_for(Frame, 1)
         # The loop is busy (blocking on purpose) until the thread has captured the whole file.
         deadline = time.monotonic() + 10
         while driver.stats["captured"] < 60 and time.monotonic() < deadline:
@@ -162,7 +162,8 @@ async def test_slow_loop_gets_the_newest_frames_not_a_backlog(tmp_path: Path) ->
 async def test_conformance(video: Path) -> None:
     """Starts, emits only declared kinds, stops on cancel (joins its thread), config round-trips."""
     probe = await check_component(
-        CameraDriver, {"source": str(video), "loop": True, "fps": 60}, run_for_s=0.3
+        CameraDriver, {"source": str(video), "loop": True, "fps": 60},
+        until=lambda p: p.of(Frame),
     )
     assert probe.of(Frame)
 
@@ -189,5 +190,5 @@ async def test_real_camera_gives_frames() -> None:
     """A real camera (EMOBOT_CAMERA, default device 0) delivers frames at the requested size."""
     source = os.environ.get("EMOBOT_CAMERA", "0")
     async with running(source=source, width=640, height=480, max_attempts=3) as (_, probe, _):
-        frames = await probe.wait_for(Frame, 10, timeout_s=20)
+        frames = await probe.wait_for(Frame, 10)
     assert all((f.width, f.height) == (640, 480) for f in frames)

@@ -25,7 +25,7 @@ from drivers.e4.ble import E4BleConfig, E4BleDriver
 from emobot.cli import main
 from emobot.errors import DeviceUnavailable
 from emobot.events import AccSamples, BvpSamples, DriverStatus, EdaSamples, Fault, TempSamples
-from emobot.testing import EventProbe, make_context
+from emobot.testing import WAIT_S, EventProbe, make_context
 from emobot.testing.conformance import check_component
 from emobot.testing.fake_e4_ble import FakeBleAir, FakeE4Peripheral, eda_packet, temp_packet
 
@@ -89,9 +89,9 @@ async def test_scan_by_name_connect_start_and_stream(wristband: FakeE4Peripheral
     other = FakeE4Peripheral("00:07:80:00:00:99", name="SomeOtherBand")
     air = FakeBleAir([other, wristband])
     async with running(air) as (driver, probe, _):
-        await probe.wait_for(BvpSamples, 4, timeout_s=5)
-        await probe.wait_for(EdaSamples, 1, timeout_s=5)
-        await probe.wait_for(TempSamples, 1, timeout_s=5)
+        await probe.wait_for(BvpSamples, 4)
+        await probe.wait_for(EdaSamples, 1)
+        await probe.wait_for(TempSamples, 1)
         wall_s = driver.ctx.clock.wall_ns() / 1e9
     assert driver.address == wristband.address and other.connects == 0
     assert wristband.mtu_requests == [247] and driver.link.mtu == 247
@@ -122,9 +122,9 @@ async def test_lost_packets_leave_a_reported_gap(wristband: FakeE4Peripheral) ->
     """Three BVP notifications lost on the air: the next packet says so; times do not shift."""
     air = FakeBleAir([wristband])
     async with running(air, streams=["bvp"]) as (driver, probe, _):
-        await probe.wait_for(BvpSamples, 2, timeout_s=5)
+        await probe.wait_for(BvpSamples, 2)
         wristband.skip_packets("bvp", 3)
-        await probe.wait_for(BvpSamples, where=lambda e: e.gap_before > 0, timeout_s=5)
+        await probe.wait_for(BvpSamples, where=lambda e: e.gap_before > 0)
     bvp = probe.of(BvpSamples)
     gapped = next(e for e in bvp if e.gap_before)
     before = bvp[bvp.index(gapped) - 1]
@@ -142,11 +142,11 @@ async def test_reordered_packet_is_refused_and_reported(wristband: FakeE4Periphe
     """Two notifications swapped: the late one is refused (its slot was published as a gap)."""
     air = FakeBleAir([wristband])
     async with running(air, streams=["bvp"]) as (driver, probe, _):
-        await probe.wait_for(BvpSamples, 2, timeout_s=5)
+        await probe.wait_for(BvpSamples, 2)
         wristband.reorder_next("bvp")
-        await probe.wait_for(Fault, where=lambda f: f.code == "e4_reordered", timeout_s=5)
+        await probe.wait_for(Fault, where=lambda f: f.code == "e4_reordered")
         n = len(probe.of(BvpSamples))
-        await probe.wait_for(BvpSamples, n + 1, timeout_s=5)
+        await probe.wait_for(BvpSamples, n + 1)
     seqs = [e.seq for e in probe.of(BvpSamples)]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     assert driver.stats["late"] == 1 and driver.stats["gaps"] == 1
@@ -156,12 +156,12 @@ async def test_implausible_packets_are_refused_with_a_fault(wristband: FakeE4Per
     """Zero EDA (→ +inf µS), 60 °C skin: refused, logged raw, never an event; data flows on."""
     air = FakeBleAir([wristband])
     async with running(air, streams=["gsr", "tmp"]) as (driver, probe, _):
-        await probe.wait_for(EdaSamples, 1, timeout_s=5)
+        await probe.wait_for(EdaSamples, 1)
         wristband.inject("gsr", bytes(18) + bytes([0, 200]))
         wristband.inject("tmp", temp_packet([60.0] * 8, 999))
-        await probe.wait_for(Fault, 2, where=lambda f: f.code == "e4_implausible", timeout_s=5)
+        await probe.wait_for(Fault, 2, where=lambda f: f.code == "e4_implausible")
         n = len(probe.of(EdaSamples))
-        await probe.wait_for(EdaSamples, n + 1, timeout_s=5)
+        await probe.wait_for(EdaSamples, n + 1)
     messages = [f.message for f in probe.of(Fault) if f.code == "e4_implausible"]
     assert any("EDA sample 0 is inf" in m for m in messages)
     assert any("temperature sample 0 is 60" in m for m in messages)
@@ -176,10 +176,10 @@ async def test_undecodable_packets_are_counted_not_fatal(wristband: FakeE4Periph
     """A 3-byte notification fits no layout: counted and logged; streaming goes on."""
     air = FakeBleAir([wristband])
     async with running(air, streams=["bvp"]) as (driver, probe, _):
-        await probe.wait_for(BvpSamples, 1, timeout_s=5)
+        await probe.wait_for(BvpSamples, 1)
         wristband.inject("bvp", b"\x01\x02\x03")
         n = len(probe.of(BvpSamples))
-        await probe.wait_for(BvpSamples, n + 2, timeout_s=5)
+        await probe.wait_for(BvpSamples, n + 2)
     assert driver.stats["bad_input"] == 1
 
 
@@ -189,11 +189,11 @@ async def test_dropped_link_reconnects_with_backoff_and_restarts_streaming(
     """An unsolicited disconnect → restarting → rescan, reconnect, notifications and start again."""
     air = FakeBleAir([wristband])
     async with running(air, streams=["bvp"]) as (driver, probe, _):
-        await probe.wait_for(BvpSamples, 3, timeout_s=5)
+        await probe.wait_for(BvpSamples, 3)
         wristband.drop_link()
-        await probe.wait_for(DriverStatus, where=lambda e: e.status == "restarting", timeout_s=5)
+        await probe.wait_for(DriverStatus, where=lambda e: e.status == "restarting")
         n = len(probe.of(BvpSamples))
-        await probe.wait_for(BvpSamples, n + 3, timeout_s=5)
+        await probe.wait_for(BvpSamples, n + 3)
     assert wristband.connects == 2 and len(wristband.start_commands) == 2
     restarting = next(e for e in probe.of(DriverStatus) if e.status == "restarting")
     assert "BLE link to E4 00:07:80:E4:00:01 lost" in restarting.detail and restarting.attempt == 1
@@ -207,12 +207,12 @@ async def test_out_of_range_then_back(wristband: FakeE4Peripheral) -> None:
     """While the band is away every scan fails with a clear reason; when it returns, it streams."""
     air = FakeBleAir([wristband])
     async with running(air, address=wristband.address.lower(), streams=["bvp"]) as (_, probe, _):
-        await probe.wait_for(BvpSamples, 1, timeout_s=5)
+        await probe.wait_for(BvpSamples, 1)
         wristband.leave()
-        await probe.wait_for(DriverStatus, 2, where=lambda e: e.status == "restarting", timeout_s=5)
+        await probe.wait_for(DriverStatus, 2, where=lambda e: e.status == "restarting")
         wristband.come_back()
         n = len(probe.of(BvpSamples))
-        await probe.wait_for(BvpSamples, n + 1, timeout_s=5)
+        await probe.wait_for(BvpSamples, n + 1)
     details = [d for s, d in statuses(probe) if s == "restarting"]
     assert any(f"found no E4 at {wristband.address.lower()} within 0.3 s" in d for d in details)
     attempts = [e.attempt for e in probe.of(DriverStatus) if e.status == "restarting"]
@@ -225,7 +225,7 @@ async def test_refused_connections_are_retried(wristband: FakeE4Peripheral) -> N
     wristband.refuse_connects = 2
     air = FakeBleAir([wristband])
     async with running(air, streams=["bvp"]) as (_, probe, _):
-        await probe.wait_for(BvpSamples, 1, timeout_s=5)
+        await probe.wait_for(BvpSamples, 1)
     failures = [d for s, d in statuses(probe) if s == "restarting"]
     assert len(failures) == 2 and all(
         "setup failed" in d and "le-connection-abort" in d for d in failures
@@ -264,7 +264,7 @@ async def test_shutdown_sends_the_stop_command_then_disconnects(
     """Cancelling run() writes 0x0A to the command characteristic before disconnecting."""
     air = FakeBleAir([wristband])
     async with running(air, streams=["bvp"]) as (_, probe, _):
-        await probe.wait_for(BvpSamples, 1, timeout_s=5)
+        await probe.wait_for(BvpSamples, 1)
     assert wristband.stop_commands == 1 and wristband.writes[-1] == (b.COMMAND_CHAR_UUID, b"\x0a")
     assert wristband.client is None
 
@@ -276,7 +276,7 @@ async def test_notifications_from_another_thread_and_overflow_drop_oldest(
     air = FakeBleAir([wristband])
     cfg = {"streams": ["gsr"], "queue_size": 16, "send_start_command": False, "stale_after_s": 30}
     async with running(air, **cfg) as (driver, probe, _):
-        await probe.wait_for(DriverStatus, where=lambda e: e.status == "running", timeout_s=5)
+        await probe.wait_for(DriverStatus, where=lambda e: e.status == "running")
         callback = wristband._callbacks[b.GSR_CHAR_UUID]
         packets = [eda_packet([1.0 + i / 100] * 6, i + 1) for i in range(100)]
 
@@ -305,7 +305,7 @@ async def test_raw_capture_is_private_and_decodes_offline_with_either_layout(
     air = FakeBleAir([wristband])
     async with running(air, streams=["gsr", "bvp"], log_raw_packets=True,
                        capture_path=str(path)) as (_, probe, _):  # fmt: skip
-        await probe.wait_for(EdaSamples, 2, timeout_s=6)
+        await probe.wait_for(EdaSamples, 2)
         live_eda = flat(probe.of(EdaSamples), "values_us")
         live_bvp = flat(probe.of(BvpSamples))
     assert stat.S_IMODE(path.stat().st_mode) == 0o600
@@ -347,7 +347,8 @@ async def test_conformance(wristband: FakeE4Peripheral) -> None:
         )
 
     probe = await check_component(
-        E4BleDriver, {"scan_timeout_s": 1.0}, factory=factory, run_for_s=0.6
+        E4BleDriver, {"scan_timeout_s": WAIT_S}, factory=factory,
+        until=lambda p: p.of(BvpSamples),
     )
     assert probe.of(BvpSamples)
     assert wristband.client is None  # disconnected on cancel
@@ -395,14 +396,14 @@ async def test_capture_never_overwrites_and_a_failing_one_is_a_fault_not_a_crash
     async with running(air, streams=["bvp"], log_raw_packets=True, capture_path=str(taken)) as (
         driver, probe, _,
     ):  # fmt: skip
-        await probe.wait_for(BvpSamples, 1, timeout_s=5)
+        await probe.wait_for(BvpSamples, 1)
     assert taken.read_text() == "keep me\n"
     assert (tmp_path / "e4.capture-2.jsonl").stat().st_size > 0
     bad = "/proc/emobot-no-such-dir/e4.capture.jsonl"
     async with running(air, streams=["bvp"], log_raw_packets=True, capture_path=bad) as (
         driver, probe, _,
     ):  # fmt: skip
-        await probe.wait_for(BvpSamples, 2, timeout_s=5)
+        await probe.wait_for(BvpSamples, 2)
     fault = next(f for f in probe.of(Fault) if f.code == "e4_capture")
     assert bad in fault.message and driver.capture is None
 

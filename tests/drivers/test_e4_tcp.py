@@ -80,7 +80,7 @@ async def test_streams_every_subscribed_signal_with_device_time(server: FakeE4Se
     async with running(server.port) as (driver, probe, _):
         await wait_samples(probe, EdaSamples, 3)
         await wait_samples(probe, BvpSamples, 40)
-        await probe.wait_for(DriverStatus, where=lambda e: e.battery is not None, timeout_s=5)
+        await probe.wait_for(DriverStatus, where=lambda e: e.battery is not None)
     assert server.commands[:2] == ["device_list", "device_connect 9ff167"]
     assert server.commands[2:7] == [
         f"device_subscribe {s} ON" for s in ("gsr", "bvp", "acc", "tmp", "bat")
@@ -139,9 +139,9 @@ async def test_dropped_connection_reconnects_and_resubscribes(server: FakeE4Serv
     async with running(server.port, streams=["gsr", "bvp"]) as (driver, probe, _):
         await wait_samples(probe, BvpSamples, 10)
         server.drop_connections()
-        await probe.wait_for(DriverStatus, where=lambda e: e.status == "restarting", timeout_s=5)
+        await probe.wait_for(DriverStatus, where=lambda e: e.status == "restarting")
         n_before = len(probe.of(BvpSamples))
-        await probe.wait_for(BvpSamples, n_before + 3, timeout_s=5)
+        await probe.wait_for(BvpSamples, n_before + 3)
     assert server.connections == 2 and driver.stats["connects"] == 2
     assert server.commands.count("device_subscribe bvp ON") == 2
     restarting = next(e for e in probe.of(DriverStatus) if e.status == "restarting")
@@ -154,12 +154,12 @@ async def test_btle_loss_that_comes_back_keeps_the_tcp_session(server: FakeE4Ser
     async with running(server.port, streams=["gsr", "bvp"]) as (_, probe, _):
         await wait_samples(probe, BvpSamples, 5)
         server.lose_device(reestablish_after_s=0.3)
-        await probe.wait_for(DriverStatus, where=lambda e: e.status == "degraded", timeout_s=5)
+        await probe.wait_for(DriverStatus, where=lambda e: e.status == "degraded")
         await probe.wait_for(
             DriverStatus, where=lambda e: "re-established" in e.detail, timeout_s=5
         )
         n = len(probe.of(BvpSamples))
-        await probe.wait_for(BvpSamples, n + 2, timeout_s=5)
+        await probe.wait_for(BvpSamples, n + 2)
     degraded = next(e for e in probe.of(DriverStatus) if e.status == "degraded")
     assert "lost its BTLE link" in degraded.detail
     assert server.connections == 1
@@ -172,7 +172,7 @@ async def test_device_that_never_returns_is_given_up_with_a_clear_error(
 ) -> None:
     """Turned off and gone: reconnect attempts find no device, then failed + DeviceUnavailable."""
     async with running(server.port, btle_loss_timeout_s=0.3, max_attempts=3) as (_, probe, task):
-        await probe.wait_for(EdaSamples, 1, timeout_s=5)
+        await probe.wait_for(EdaSamples, 1)
         server.turn_off()
         with pytest.raises(DeviceUnavailable, match="gave up after 3 attempt"):
             await asyncio.wait_for(task, 10)
@@ -193,7 +193,7 @@ async def test_unknown_device_id_and_refused_subscription_name_the_problem(
             await asyncio.wait_for(task, 5)
     server.fail_next("device_subscribe", "simulated subscribe failure")
     async with running(server.port, streams=["gsr"]) as (_, probe, _):
-        await probe.wait_for(EdaSamples, 1, timeout_s=5)
+        await probe.wait_for(EdaSamples, 1)
     first = next(e for e in probe.of(DriverStatus) if e.status == "restarting")
     assert "device_subscribe gsr refused: simulated subscribe failure" in first.detail
 
@@ -211,7 +211,7 @@ async def test_no_server_listening_backs_off_then_fails(unused_tcp_port: int) ->
 async def test_silent_server_triggers_the_stale_watchdog(server: FakeE4Server) -> None:
     """Bound and subscribed but no data: after stale_after_s the driver reconnects."""
     async with running(server.port, streams=["gsr"], stale_after_s=0.4) as (_, probe, _):
-        await probe.wait_for(EdaSamples, 1, timeout_s=5)
+        await probe.wait_for(EdaSamples, 1)
         server.devices[0].streaming = False
         restarting = await probe.wait_for(
             DriverStatus, where=lambda e: e.status == "restarting", timeout_s=5
@@ -226,7 +226,7 @@ async def test_manual_btle_discovers_and_connects_first() -> None:
         FakeE4Server([device]) as srv,
         running(srv.port, manual_btle=True, btle_timeout_min=10, streams=["gsr"]) as (_, probe, _),
     ):
-        await probe.wait_for(EdaSamples, 1, timeout_s=5)
+        await probe.wait_for(EdaSamples, 1)
     assert srv.commands[:4] == [
         "device_discover_list",
         "device_connect_btle 740163 10",
@@ -238,7 +238,7 @@ async def test_manual_btle_discovers_and_connects_first() -> None:
 async def test_shutdown_unbinds_from_the_device(server: FakeE4Server) -> None:
     """Cancelling run() sends device_disconnect so the server frees the wristband."""
     async with running(server.port, streams=["gsr"]) as (_, probe, _):
-        await probe.wait_for(DriverStatus, where=lambda e: e.status == "running", timeout_s=5)
+        await probe.wait_for(DriverStatus, where=lambda e: e.status == "running")
     await until(lambda: server.commands[-1] == "device_disconnect", what="device_disconnect")
 
 
@@ -266,7 +266,10 @@ async def test_fake_answers_unknown_commands_and_pause(server: FakeE4Server) -> 
 
 async def test_conformance(server: FakeE4Server) -> None:
     """Starts, emits only declared kinds, stops on cancel, config round-trips."""
-    probe = await check_component(E4TcpDriver, {"port": server.port, "group_s": 0.1}, run_for_s=0.6)
+    probe = await check_component(
+        E4TcpDriver, {"port": server.port, "group_s": 0.1},
+        until=lambda p: p.of(EdaSamples) or p.of(BvpSamples),
+    )
     assert probe.of(EdaSamples) or probe.of(BvpSamples)
 
 
@@ -302,9 +305,9 @@ async def test_implausible_and_hostile_lines_never_reach_the_bus(server: FakeE4S
         ):
             server.send_raw(line)
         # one Fault per stream for a run of refusals (rate-limited), each refusal counted
-        await probe.wait_for(Fault, 2, where=lambda f: f.code == "e4_implausible", timeout_s=5)
+        await probe.wait_for(Fault, 2, where=lambda f: f.code == "e4_implausible")
         n = len(probe.of(EdaSamples))
-        await probe.wait_for(EdaSamples, n + 2, timeout_s=5)
+        await probe.wait_for(EdaSamples, n + 2)
     for e in probe.of(EdaSamples):
         assert all(math.isfinite(v) and 0.01 <= v <= 100 for v in e.values_us)
     assert all(20 <= v <= 45 for e in probe.of(TempSamples) for v in e.values_c)
@@ -316,13 +319,13 @@ async def test_implausible_and_hostile_lines_never_reach_the_bus(server: FakeE4S
 async def test_unsolicited_responses_are_not_queued(server: FakeE4Server) -> None:
     """5,000 unsolicited R lines: counted and dropped, memory flat; data keeps flowing."""
     async with running(server.port, streams=["bvp"]) as (driver, probe, _):
-        await probe.wait_for(DriverStatus, where=lambda e: e.status == "running", timeout_s=5)
+        await probe.wait_for(DriverStatus, where=lambda e: e.status == "running")
         for _ in range(5_000):
             server.send_raw("R device_subscribe acc OK")
         await until(lambda: driver.stats["unsolicited"] >= 5_000, timeout_s=30,  # shared machine
                     what="5,000 unsolicited lines counted")
         n = len(probe.of(BvpSamples))
-        await probe.wait_for(BvpSamples, n + 2, timeout_s=5)
+        await probe.wait_for(BvpSamples, n + 2)
         assert len(driver.link._responses) == 0
     assert driver.link._responses.maxlen == 32
 

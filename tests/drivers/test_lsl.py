@@ -71,7 +71,7 @@ async def test_outlets_are_read_back_with_values_and_times_within_1ms() -> None:
     read = {"emobot-E4-EDA", "emobot-E4-ACC", "emobot-SCR", lsl.MARKER_STREAM}
     outlets = [o for o in out._outlets.values() if o.get_info().name() in read]
     assert len(outlets) == 4
-    await _until(lambda: all(o.have_consumers() for o in outlets), timeout_s=10,
+    await _until(lambda: all(o.have_consumers() for o in outlets),
                  what="each outlet read here has its inlet")
     t0 = ctx.clock.now_ns()
     eda = ctx.make(EdaSamples, t0_ns=t0, rate_hz=4.0, values_us=(0.51, 0.52, 0.6, 0.58))
@@ -131,9 +131,9 @@ async def _run_inlet(cfg: LslInletConfig, outlet: pylsl.StreamOutlet, push, unti
             timeout_s=10,
         )
         # the driver's inlet is connected to our outlet (it keeps no history for a late inlet)
-        await _until(outlet.have_consumers, timeout_s=10, what="the driver's inlet connected")
+        await _until(outlet.have_consumers, what="the driver's inlet connected")
         push()
-        await _until(lambda: until(probe), timeout_s=10, what="the pushed samples arrived")
+        await _until(lambda: until(probe), what="the pushed samples arrived")
     finally:
         task.cancel()
         with pytest.raises(asyncio.CancelledError):

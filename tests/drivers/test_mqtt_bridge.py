@@ -112,7 +112,7 @@ async def subscriber(
 async def subscribed(probe: EventProbe) -> None:
     """Connected *and* subscribed to commands: the bridge says "running" only after the SUBACK
     (``bridge.connected`` turns true at the CONNACK, before it subscribes)."""
-    await probe.wait_for(DriverStatus, where=lambda e: e.status == "running", timeout_s=5)
+    await probe.wait_for(DriverStatus, where=lambda e: e.status == "running")
 
 
 def transition(ctx: Context, step: int) -> Transition:
@@ -297,7 +297,7 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
                 return [e for e in sent if e not in seen]
 
             with contextlib.suppress(TimeoutError):
-                await until(lambda: not missing(), timeout_s=5.0)
+                await until(lambda: not missing())
             assert not missing(), (missing(), bridge.stats, broker.log_text()[-3000:])
             assert bridge.connections >= 2
             assert bridge.stats["dropped_qos1"] == 0
@@ -464,8 +464,8 @@ async def test_conformance(broker: Mosquitto) -> None:
     probe = await check_component(
         MqttBridge,
         bridge_config(broker),
-        run_for_s=0.3,
         feed=[lambda c: c.make(EdaSamples, t0_ns=0, rate_hz=4.0, values_us=(1.0,))],
+        until=lambda p: any(s.status == "running" for s in p.of(DriverStatus)),
     )
     assert any(s.status == "running" for s in probe.of(DriverStatus))
 

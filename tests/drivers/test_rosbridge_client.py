@@ -323,7 +323,7 @@ async def test_run_survives_every_hostile_frame_and_reconnects_after_an_oversize
         )
         task = asyncio.create_task(client.run())
         await client.subscribe("/img", P.IMAGE, on_image)
-        await until(lambda: len(got) == 1 and client.connections == 2, timeout_s=5)
+        await until(lambda: len(got) == 1 and client.connections == 2)
         assert not task.done()
         assert client.bad_frames >= 2 * 9
         task.cancel()
