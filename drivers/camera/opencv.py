@@ -83,6 +83,11 @@ class CameraConfig(PluginConfig):
     backoff_max_s: float = Field(default=10.0, gt=0, le=3600)
     #: consecutive failed opens before reporting ``failed`` and raising (0 = retry forever)
     max_attempts: int = Field(default=0, ge=0, le=1000000)
+    stop_join_s: float = Field(
+        default=3.0, gt=0, le=600,
+        description="on stop, wait this long for the capture thread (a read blocked on a dead "
+        "device can take a while); then log it as stuck and go on",
+    )
 
     @field_validator("source", mode="before")
     @classmethod
@@ -175,7 +180,7 @@ class CameraDriver(Component[CameraConfig]):
         finally:
             self._stop.set()
             # A blocked read on a dead device can take a while; never block the loop on it.
-            await asyncio.to_thread(thread.join, 3.0)
+            await asyncio.to_thread(thread.join, self.cfg.stop_join_s)
             if thread.is_alive():
                 self.log.warning(
                     "driver.camera.thread_stuck", detail="capture thread still blocked in read()"

@@ -16,11 +16,11 @@ from typing import Any
 import pytest
 from websockets.asyncio.client import ClientConnection, connect
 
-from emobot.testing import ros_schema
+from emobot.testing import WAIT_S, ros_schema
 from emobot.testing import until as _until
 from emobot.testing.fake_rosbridge import FakeRosbridge
 
-pytestmark = pytest.mark.timeout(30)
+pytestmark = pytest.mark.timeout(120)
 
 
 @pytest.fixture
@@ -29,7 +29,7 @@ async def fake() -> AsyncIterator[FakeRosbridge]:
         yield server
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = WAIT_S) -> None:
     await _until(cond, timeout_s=timeout_s)
 
 

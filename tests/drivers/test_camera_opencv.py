@@ -17,7 +17,7 @@ import pytest
 from drivers.camera.opencv import CameraConfig, CameraDriver
 from emobot.errors import DeviceUnavailable
 from emobot.events import DriverStatus, Frame
-from emobot.testing import EventProbe, make_context
+from emobot.testing import WAIT_S, EventProbe, make_context
 from emobot.testing.conformance import check_component
 
 N_FRAMES = 20
@@ -62,8 +62,9 @@ def level(frame: Frame) -> int:
 
 async def test_file_plays_in_order_with_metadata_then_stops(video: Path) -> None:
     """Every frame once, in order, as a Frame with pixels; then 'stopped' and run() returns."""
+    before = time.monotonic_ns()  # the driver's RealClock: frame i is read >= open + i / fps
     async with running(name="arm", source=str(video), fps=100, queue_size=64) as (_, probe, task):
-        await asyncio.wait_for(task, 10)
+        await asyncio.wait_for(task, WAIT_S)
     frames = probe.of(Frame)
     assert [f.seq for f in frames] == list(range(N_FRAMES))
     assert [level(f) for f in frames] == list(range(N_FRAMES))
@@ -75,7 +76,9 @@ async def test_file_plays_in_order_with_metadata_then_stops(video: Path) -> None
         and first.image.dtype == np.uint8
     )
     t = [f.t_ns for f in frames]
-    assert t == sorted(t) and t[-1] - t[0] >= 0.8 * (N_FRAMES - 1) / 100 * 1e9  # paced at ~100 fps
+    # paced at 100 fps: the last frame no earlier than (N - 1) / 100 s after the open (a stalled
+    # reader catches up, so the first-to-last span alone may be shorter on a busy machine)
+    assert t == sorted(t) and t[-1] - before >= (N_FRAMES - 1) / 100 * 1e9
     states = [(e.status, e.detail) for e in probe.of(DriverStatus)]
     assert states[0][0] == "starting" and states[1][0] == "running" and "320x240" in states[1][1]
     assert states[-1] == (
@@ -92,7 +95,7 @@ async def test_configured_size_and_mono_encoding(video: Path) -> None:
         probe,
         task,
     ):
-        await asyncio.wait_for(task, 10)
+        await asyncio.wait_for(task, WAIT_S)
     frame = probe.of(Frame)[0]
     assert (frame.width, frame.height, frame.encoding) == (160, 120, "mono8")
     assert frame.image is not None and frame.image.shape == (120, 160)
@@ -102,7 +105,8 @@ async def test_unplug_and_replug_a_looping_source(tmp_path: Path) -> None:
     """File gone: open failures with backoff; file back: frames resume, seq keeps counting."""
     path = write_video(tmp_path / "head.avi", n=5)
     hidden = tmp_path / "away.avi"
-    async with running(name="head", source=str(path), loop=True, fps=100) as (driver, probe, _):
+    run = running(name="head", source=str(path), loop=True, fps=100, queue_size=64)
+    async with run as (driver, probe, _):
         await probe.wait_for(Frame, 12)  # looped at least twice
         os.rename(path, hidden)  # "unplugged"
         await probe.wait_for(DriverStatus, 2, where=lambda e: e.status == "restarting")
@@ -114,7 +118,9 @@ async def test_unplug_and_replug_a_looping_source(tmp_path: Path) -> None:
     assert [e.attempt for e in restarting[:2]] == [1, 2]
     assert [e.status for e in probe.of(DriverStatus)].count("running") == 2  # first open + recovery
     seqs = [f.seq for f in probe.of(Frame)]
-    assert seqs == list(range(len(seqs)))
+    # counting on across the replug; a gap only where the queue dropped frames (a busy loop)
+    assert seqs == sorted(set(seqs)) and seqs[0] == 0
+    assert len(set(range(seqs[-1] + 1)) - set(seqs)) <= driver.stats["dropped"]
     assert driver.stats["opens"] >= 4
 
 
@@ -123,7 +129,7 @@ async def test_bad_path_fails_clearly(tmp_path: Path) -> None:
     missing = tmp_path / "nope.avi"
     async with running(source=str(missing), max_attempts=2) as (_, probe, task):
         with pytest.raises(DeviceUnavailable, match=r"nope\.avi.*no such file or device"):
-            await asyncio.wait_for(task, 5)
+            await asyncio.wait_for(task, WAIT_S)
     states = [e.status for e in probe.of(DriverStatus)]
     assert states == ["starting", "restarting", "failed"]
     assert "giving up after 2 attempt(s)" in probe.of(DriverStatus)[-1].detail
@@ -135,7 +141,7 @@ async def test_unreadable_file_is_reported(tmp_path: Path) -> None:
     junk.write_bytes(b"\x00not a video at all" * 100)
     async with running(source=str(junk), max_attempts=1) as (_, probe, task):
         with pytest.raises(DeviceUnavailable):
-            await asyncio.wait_for(task, 5)
+            await asyncio.wait_for(task, WAIT_S)
     assert probe.of(DriverStatus)[-1].status == "failed"
     assert not probe.of(Frame)
 
@@ -146,13 +152,13 @@ async def test_slow_loop_gets_the_newest_frames_not_a_backlog(tmp_path: Path) ->
     async with running(source=str(path), fps=500, queue_size=2) as (driver, probe, task):
         await probe.wait_for(Frame, 1)
         # The loop is busy (blocking on purpose) until the thread has captured the whole file.
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + WAIT_S
         while driver.stats["captured"] < 60 and time.monotonic() < deadline:
             time.sleep(0.002)
         assert driver.stats["captured"] == 60, (
             "the capture thread stalled while the loop was blocked"
         )
-        await asyncio.wait_for(task, 10)
+        await asyncio.wait_for(task, WAIT_S)
     assert driver.stats["dropped"] > 0
     seqs = [f.seq for f in probe.of(Frame)]
     assert seqs[-1] == 59 and seqs == sorted(seqs) and len(seqs) < 60

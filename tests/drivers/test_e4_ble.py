@@ -237,7 +237,7 @@ async def test_gives_up_after_max_attempts_with_the_reason() -> None:
     air = FakeBleAir([])
     async with running(air, name="Empatica E4", max_attempts=2) as (_, probe, task):
         with pytest.raises(DeviceUnavailable, match="gave up after 2 attempt"):
-            await asyncio.wait_for(task, 5)
+            await asyncio.wait_for(task, WAIT_S)
     last = probe.of(DriverStatus)[-1]
     assert last.status == "failed" and "an E4 advertising as 'Empatica E4'" in last.detail
     assert air.scans == 2

@@ -14,7 +14,7 @@ import pytest
 from drivers.e4.tcp import E4TcpConfig, E4TcpDriver
 from emobot.errors import DeviceUnavailable
 from emobot.events import AccSamples, BvpSamples, DriverStatus, EdaSamples, Fault, TempSamples
-from emobot.testing import EventProbe, make_context, until
+from emobot.testing import WAIT_S, EventProbe, make_context, until
 from emobot.testing.conformance import check_component
 from emobot.testing.fake_e4_server import FakeE4Device, FakeE4Server
 
@@ -175,7 +175,7 @@ async def test_device_that_never_returns_is_given_up_with_a_clear_error(
         await probe.wait_for(EdaSamples, 1)
         server.turn_off()
         with pytest.raises(DeviceUnavailable, match="gave up after 3 attempt"):
-            await asyncio.wait_for(task, 10)
+            await asyncio.wait_for(task, WAIT_S)
     details = [(e.status, e.detail) for e in probe.of(DriverStatus)]
     assert any(s == "degraded" and "turned off via its button" in d for s, d in details)
     assert any(s == "restarting" and "did not come back" in d for s, d in details)
@@ -190,7 +190,7 @@ async def test_unknown_device_id_and_refused_subscription_name_the_problem(
         with pytest.raises(
             DeviceUnavailable, match=r"abc123 is not connected to the server \(it lists 9ff167"
         ):
-            await asyncio.wait_for(task, 5)
+            await asyncio.wait_for(task, WAIT_S)
     server.fail_next("device_subscribe", "simulated subscribe failure")
     async with running(server.port, streams=["gsr"]) as (_, probe, _):
         await probe.wait_for(EdaSamples, 1)
@@ -202,7 +202,7 @@ async def test_no_server_listening_backs_off_then_fails(unused_tcp_port: int) ->
     """Connection refused each time: growing backoff, then 'failed' naming host and port."""
     async with running(unused_tcp_port, max_attempts=3) as (_, probe, task):
         with pytest.raises(DeviceUnavailable, match=f"127.0.0.1:{unused_tcp_port}"):
-            await asyncio.wait_for(task, 5)
+            await asyncio.wait_for(task, WAIT_S)
     attempts = [e.attempt for e in probe.of(DriverStatus) if e.status == "restarting"]
     assert attempts == [1, 2]
     assert "cannot reach the E4 streaming server" in probe.of(DriverStatus)[-1].detail

@@ -28,7 +28,7 @@ from emobot.events import (
 )
 from emobot.plugin import Component, Context, register, unregister
 from emobot.runtime import App
-from emobot.testing import EventProbe, make_context, until
+from emobot.testing import WAIT_S, EventProbe, make_context, until
 from emobot.testing.conformance import check_component
 from emobot.testing.mosquitto import LinkProxy, Mosquitto, MqttUser, mosquitto_fixture
 
@@ -530,9 +530,9 @@ kinds = ["transition"]
         async with subscriber(broker) as got:
             app = App(loaded, RealClock())
             task = asyncio.create_task(app.run())
-            await asyncio.wait_for(_Burst.done.wait(), 5)
+            await asyncio.wait_for(_Burst.done.wait(), WAIT_S)
             app.request_stop("test")
-            assert await asyncio.wait_for(task, 10) == 0
+            assert await asyncio.wait_for(task, WAIT_S) == 0
             await until(lambda: len(payloads(got, f"{BASE}/transition")) >= 50)
             await until(lambda: payloads(got, f"{BASE}/status")[-1:] == [b"offline"])
         steps = sorted(from_json(p).step for p in payloads(got, f"{BASE}/transition"))  # type: ignore[attr-defined]

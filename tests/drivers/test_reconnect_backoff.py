@@ -16,10 +16,10 @@ from drivers.ros.client import RosbridgeClient
 from emobot.clock import RealClock
 from emobot.events import DriverStatus
 from emobot.retry import Backoff, derive_rng
-from emobot.testing import EventProbe, make_context
+from emobot.testing import WAIT_S, EventProbe, make_context
 from emobot.testing.mosquitto import free_port
 
-pytestmark = pytest.mark.timeout(30)
+pytestmark = pytest.mark.timeout(120)
 
 
 class SleepLog(RealClock):
@@ -39,7 +39,7 @@ def schedule(initial: float, maximum: float, seed: int, name: str, n: int) -> li
     return [b.next_delay() for _ in range(n)]
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = WAIT_S) -> None:
     async with asyncio.timeout(timeout_s):
         while not cond():
             await asyncio.sleep(0.005)

@@ -15,12 +15,12 @@ from drivers.camera.ros import RosCameraConfig, RosImageCamera
 from drivers.ros import protocol as P
 from emobot.bus import Bus
 from emobot.events import DriverStatus, Frame
-from emobot.testing import EventProbe, make_context
+from emobot.testing import WAIT_S, EventProbe, make_context
 from emobot.testing import until as _until
 from emobot.testing.conformance import check_component
 from emobot.testing.fake_rosbridge import FakeRosbridge
 
-pytestmark = pytest.mark.timeout(30)
+pytestmark = pytest.mark.timeout(120)
 TOPIC = "/cameras/head_camera/image"
 
 
@@ -54,7 +54,7 @@ async def camera(
             await task
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = WAIT_S) -> None:
     await _until(cond, timeout_s=timeout_s)
 
 

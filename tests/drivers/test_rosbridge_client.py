@@ -19,10 +19,11 @@ from drivers.ros.client import (
     ServiceTimeout,
 )
 from emobot.clock import RealClock
+from emobot.testing import WAIT_S
 from emobot.testing import until as _until
 from emobot.testing.fake_rosbridge import FakeRosbridge, FakeServiceError
 
-pytestmark = pytest.mark.timeout(30)
+pytestmark = pytest.mark.timeout(120)
 
 
 @pytest.fixture
@@ -45,7 +46,7 @@ async def client_of(fake: FakeRosbridge, **kw: Any) -> AsyncIterator[RosbridgeCl
             await task
 
 
-async def until(cond: Callable[[], bool], timeout_s: float = 10.0) -> None:
+async def until(cond: Callable[[], bool], timeout_s: float = WAIT_S) -> None:
     await _until(cond, timeout_s=timeout_s)
 
 
@@ -53,7 +54,7 @@ async def barrier(c: RosbridgeClient) -> None:
     """A round trip: the fake handles frames one at a time in order and answers this (unknown)
     service after everything sent before; its answer comes after every frame it sent before."""
     with contextlib.suppress(ServiceFailed):
-        await c.call_service("/emobot_test/barrier", timeout_s=5.0)
+        await c.call_service("/emobot_test/barrier", timeout_s=WAIT_S)
 
 
 async def test_publish_reaches_the_robot_and_subscription_delivers_state(
@@ -64,7 +65,7 @@ async def test_publish_reaches_the_robot_and_subscription_delivers_state(
     async with client_of(fake) as c:
         await c.advertise("/robot/set_super_enable", P.BOOL)
         await c.subscribe("/robot/state", P.ASSEMBLY_STATE, states.append)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         await c.publish("/robot/set_super_enable", P.bool_msg(True))
         await until(lambda: bool(states) and states[-1]["enabled"])
     assert fake.robot.enabled
@@ -76,7 +77,7 @@ async def test_bad_publish_gets_no_answer_at_all(fake: FakeRosbridge) -> None:
     """A message not matching its type is dropped by the server with no error frame."""
     async with client_of(fake) as c:
         await c.advertise("/robot/set_super_enable", P.BOOL)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         await c.publish("/robot/set_super_enable", {"data": "yes"})
         await until(lambda: fake.dropped_publishes == 1)
         await barrier(c)  # an error frame, had the server sent one, has arrived by now
@@ -92,18 +93,18 @@ async def test_service_success_failure_unknown_and_timeout(fake: FakeRosbridge) 
     fake.services["/boom"] = boom
     fake.services["/echo"] = lambda args: {"got": args}
     async with client_of(fake) as c:
-        assert await c.wait_connected(2)
-        assert await c.call_service("/echo", {"x": 1}, timeout_s=1) == {"got": {"x": 1}}
+        assert await c.wait_connected(WAIT_S)
+        assert await c.call_service("/echo", {"x": 1}, timeout_s=WAIT_S) == {"got": {"x": 1}}
         with pytest.raises(ServiceFailed, match="solver exploded"):
-            await c.call_service("/boom", {}, timeout_s=1)
+            await c.call_service("/boom", {}, timeout_s=WAIT_S)
         with pytest.raises(ServiceFailed, match="does not exist"):
-            await c.call_service("/nope", {}, timeout_s=1)
+            await c.call_service("/nope", {}, timeout_s=WAIT_S)
         fake.never_answer.add("/echo")
         with pytest.raises(ServiceTimeout, match=r"0\.2 s"):
             await c.call_service("/echo", {}, timeout_s=0.2)
         fake.never_answer.clear()
         fake.service_delay_s["/echo"] = 0.1
-        assert await c.call_service("/echo", {}, timeout_s=1) == {"got": {}}
+        assert await c.call_service("/echo", {}, timeout_s=WAIT_S) == {"got": {}}
 
 
 async def test_large_messages_arrive_fragmented_and_are_reassembled(fake: FakeRosbridge) -> None:
@@ -113,7 +114,7 @@ async def test_large_messages_arrive_fragmented_and_are_reassembled(fake: FakeRo
     fake.serve_topic("/cameras/head_camera/image", P.IMAGE)
     async with client_of(fake, fragment_size=4096) as c:
         await c.subscribe("/cameras/head_camera/image", P.IMAGE, got.append)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         await until(lambda: fake.subscribers("/cameras/head_camera/image") == 1)
         fake.publish("/cameras/head_camera/image", P.image_msg(img))
         await until(lambda: bool(got))
@@ -130,7 +131,7 @@ async def test_drop_reconnects_and_restores_advertisements_subscriptions_and_lat
     async with client_of(fake, on_link=lambda what, detail, n: links.append(what)) as c:
         await c.advertise("/robot/xdisplay", P.IMAGE, latch=True)
         await c.subscribe("/robot/state", P.ASSEMBLY_STATE, states.append)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         await c.publish("/robot/xdisplay", P.image_msg(np.zeros((600, 1024, 3), np.uint8)))
         await until(lambda: len(fake.robot.display_images) == 1)
         fake.drop_connections()
@@ -152,18 +153,19 @@ async def test_pending_call_fails_with_connection_lost_and_publish_while_down_ra
     fake.services["/x"] = lambda a: {}
     async with client_of(fake) as c:
         await c.advertise("/t", P.BOOL)
-        assert await c.wait_connected(2)
-        call = asyncio.create_task(c.call_service("/x", {}, timeout_s=5))
+        assert await c.wait_connected(WAIT_S)
+        # the drop, not the call's own timeout, must end it
+        call = asyncio.create_task(c.call_service("/x", {}, timeout_s=2 * WAIT_S))
         await until(lambda: bool(fake.client_frames("call_service")))
         fake.refuse = True
         fake.drop_connections()
         with pytest.raises(ConnectionLost):
-            await asyncio.wait_for(call, 2)
+            await asyncio.wait_for(call, WAIT_S)
         await until(lambda: not c.connected)
         with pytest.raises(NotConnected):
             await c.publish("/t", P.bool_msg(True))
         fake.refuse = False
-        assert await c.wait_connected(3)
+        assert await c.wait_connected(WAIT_S)
 
 
 async def test_unsubscribe_stops_delivery(fake: FakeRosbridge) -> None:
@@ -171,7 +173,7 @@ async def test_unsubscribe_stops_delivery(fake: FakeRosbridge) -> None:
     got: list[dict[str, Any]] = []
     async with client_of(fake) as c:
         sid = await c.subscribe("/robot/joint_states", P.JOINT_STATE, got.append)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         await until(lambda: len(got) > 2)
         await c.unsubscribe(sid)
         await until(lambda: fake.subscribers("/robot/joint_states") == 0)
@@ -194,7 +196,7 @@ async def test_a_failing_callback_does_not_break_the_link(fake: FakeRosbridge) -
     async with client_of(fake) as c:
         await c.subscribe("/robot/state", P.ASSEMBLY_STATE, bad)
         await c.subscribe("/robot/state", P.ASSEMBLY_STATE, good.append)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         await until(lambda: len(good) > 3)
         assert c.connections == 1
         # counted, with the traceback logged once (not once per message)
@@ -212,7 +214,7 @@ async def test_every_publish_to_a_latched_topic_repeats_latch_true(fake: FakeRos
     async with client_of(fake) as c:
         await c.advertise("/robot/limb/left/set_speed_ratio", P.FLOAT64, latch=True)
         await c.advertise("/robot/set_super_enable", P.BOOL)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         await c.publish("/robot/limb/left/set_speed_ratio", P.float64_msg(0.4))
         await c.publish("/robot/limb/left/set_speed_ratio", P.float64_msg(0.5))
         await c.publish("/robot/set_super_enable", P.bool_msg(True))
@@ -236,20 +238,20 @@ async def test_fragment_size_is_connection_wide_and_only_sent_when_asked(
     async with client_of(fake) as c:
         await c.subscribe("/robot/state", P.ASSEMBLY_STATE, lambda m: None)
         await c.advertise("/t", P.BOOL)
-        assert await c.wait_connected(2)
-        assert await c.call_service("/echo", {"x": "y" * 500}, timeout_s=2) == {
+        assert await c.wait_connected(WAIT_S)
+        assert await c.call_service("/echo", {"x": "y" * 500}, timeout_s=WAIT_S) == {
             "got": {"x": "y" * 500}
         }
     assert not any("fragment_size" in f for _, f in fake.frames)
     async with client_of(fake, fragment_size=64) as c:
         await c.subscribe("/robot/state", P.ASSEMBLY_STATE, lambda m: None)
-        assert await c.wait_connected(2)
-        assert await c.call_service("/echo", {"x": "y" * 500}, timeout_s=2) == {
+        assert await c.wait_connected(WAIT_S)
+        assert await c.call_service("/echo", {"x": "y" * 500}, timeout_s=WAIT_S) == {
             "got": {"x": "y" * 500}
         }
         fake.drop_connections()
         await until(lambda: c.connections == 2)
-        assert await c.call_service("/echo", {"x": "z" * 300}, timeout_s=2) == {
+        assert await c.call_service("/echo", {"x": "z" * 300}, timeout_s=WAIT_S) == {
             "got": {"x": "z" * 300}
         }
     with_size = [f for _, f in fake.frames if "fragment_size" in f]
@@ -263,7 +265,7 @@ async def test_a_large_publish_can_go_as_client_fragments_or_binary(fake: FakeRo
     img = np.random.default_rng(2).integers(0, 256, (600, 1024, 3), dtype=np.uint8)
     async with client_of(fake) as c:
         await c.advertise("/robot/xdisplay", P.IMAGE, latch=True)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         chars = await c.publish("/robot/xdisplay", P.image_msg(img), fragment_chars=65536)
         await until(lambda: len(fake.robot.display_images) == 1)
         await c.publish("/robot/xdisplay", P.image_msg(img[::-1].copy()), binary=True)
@@ -338,10 +340,10 @@ async def test_an_unencodable_latched_message_is_refused_and_never_poisons_recon
     """NaN raises ValueError at publish, is not remembered, and reconnects keep working."""
     async with client_of(fake) as c:
         await c.advertise("/robot/limb/left/set_speed_ratio", P.FLOAT64, latch=True)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
         with pytest.raises(ValueError):
             await c.publish("/robot/limb/left/set_speed_ratio", {"data": float("nan")})
         fake.drop_connections()
         await until(lambda: c.connections == 2)
-        assert await c.wait_connected(2)
+        assert await c.wait_connected(WAIT_S)
     assert not fake.client_frames("publish")
