@@ -124,6 +124,14 @@ class E4BleConfig(E4LinkConfig):
     adapter: str | None = None
     scan_timeout_s: float = Field(default=10.0, gt=0, le=600, allow_inf_nan=False)
     connect_timeout_s: float = Field(default=20.0, gt=0, le=600, allow_inf_nan=False)
+    stop_command_timeout_s: float = Field(
+        default=2.0, gt=0, le=600, allow_inf_nan=False,
+        description="on stop, wait this long for the band to acknowledge the stop command",
+    )
+    disconnect_timeout_s: float = Field(
+        default=5.0, gt=0, le=600, allow_inf_nan=False,
+        description="on stop, wait this long for the BLE disconnect",
+    )
     #: write the start-streaming command after enabling notifications
     send_start_command: bool = True
     #: write the stop command (0x0A) before disconnecting
@@ -400,9 +408,9 @@ class BleLink:
             if started and cfg.send_stop_command and client.is_connected:
                 stop = client.write_gatt_char(b.COMMAND_CHAR_UUID, b.stop_command(), response=True)
                 with contextlib.suppress(Exception):
-                    await asyncio.wait_for(stop, 2.0)
+                    await asyncio.wait_for(stop, cfg.stop_command_timeout_s)
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(client.disconnect(), 5.0)
+                await asyncio.wait_for(client.disconnect(), cfg.disconnect_timeout_s)
 
     async def _request_mtu(self, client: BleakClient) -> None:
         """Ask for ``cfg.mtu`` where the backend can; note what was negotiated.

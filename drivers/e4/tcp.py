@@ -72,6 +72,10 @@ class E4TcpConfig(E4LinkConfig):
     btle_timeout_min: int | None = Field(default=None, ge=0, le=254)
     connect_timeout_s: float = Field(default=5.0, gt=0, le=600, allow_inf_nan=False)
     response_timeout_s: float = Field(default=5.0, gt=0, le=600, allow_inf_nan=False)
+    close_timeout_s: float = Field(
+        default=1.0, gt=0, le=600, allow_inf_nan=False,
+        description="on stop or reconnect, wait this long for the socket to close",
+    )
     #: after "connection lost to device", wait this long for "re-established" before reconnecting
     btle_loss_timeout_s: float = Field(default=30.0, gt=0, le=3600, allow_inf_nan=False)
     backoff_initial_s: float = Field(default=0.5, gt=0, le=600, allow_inf_nan=False)
@@ -289,7 +293,7 @@ class TcpLink:
             self.lines.flush_all()
             writer.close()
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(writer.wait_closed(), 1.0)
+                await asyncio.wait_for(writer.wait_closed(), self.cfg.close_timeout_s)
 
     # ------------------------------------------------------------------ setup and watchdog
 

@@ -66,6 +66,10 @@ class LslInletConfig(PluginConfig):
     resolve_timeout_s: float = Field(default=5.0, gt=0, le=600, allow_inf_nan=False)
     pull_timeout_s: float = Field(default=0.2, gt=0, le=10, allow_inf_nan=False)
     time_correction_s: float = Field(default=5.0, gt=0, le=3600, allow_inf_nan=False)
+    time_correction_timeout_s: float = Field(
+        default=1.0, gt=0, le=600, allow_inf_nan=False,
+        description="wait this long for each periodic time-correction round trip",
+    )
     max_chunk: int = Field(default=1024, ge=1, le=4096)
 
     @model_validator(mode="after")
@@ -139,7 +143,9 @@ class LslInlet(Component[LslInletConfig]):
                 )
                 now = self.ctx.clock.now_ns()
                 if (now - corrected_at) / 1e9 >= cfg.time_correction_s:
-                    correction = await asyncio.to_thread(inlet.time_correction, 1.0)
+                    correction = await asyncio.to_thread(
+                        inlet.time_correction, cfg.time_correction_timeout_s
+                    )
                     corrected_at = now
                 if samples:
                     local = [ts + correction for ts in stamps]

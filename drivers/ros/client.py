@@ -130,6 +130,7 @@ class RosbridgeClient:
         clock: Clock,
         name: str = "rosbridge",
         open_timeout_s: float = 5.0,
+        close_timeout_s: float = 1.0,
         backoff_initial_s: float = 0.5,
         backoff_max_s: float = 10.0,
         ping_interval_s: float | None = 10.0,
@@ -159,6 +160,7 @@ class RosbridgeClient:
         self.clock = clock
         self.name = name
         self.open_timeout_s = open_timeout_s
+        self.close_timeout_s = close_timeout_s
         self.backoff_initial_s = backoff_initial_s
         self.backoff_max_s = backoff_max_s
         self.ping_interval_s = ping_interval_s
@@ -217,7 +219,7 @@ class RosbridgeClient:
                         open_timeout=self.open_timeout_s,
                         ping_interval=self.ping_interval_s,
                         ping_timeout=self.ping_interval_s,
-                        close_timeout=1.0,
+                        close_timeout=self.close_timeout_s,
                     ) as ws:
                         backoff.reset()
                         await self._serve(ws)

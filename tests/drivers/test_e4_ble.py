@@ -32,8 +32,8 @@ from emobot.testing.fake_e4_ble import FakeBleAir, FakeE4Peripheral, eda_packet,
 FAST = {
     "backoff_initial_s": 0.05,
     "backoff_max_s": 0.2,
-    "scan_timeout_s": 0.3,
-    "connect_timeout_s": 2.0,
+    "scan_timeout_s": WAIT_S,  # generous: the tests of a scan that fails set it short
+    "connect_timeout_s": WAIT_S,
 }
 
 
@@ -206,7 +206,8 @@ async def test_dropped_link_reconnects_with_backoff_and_restarts_streaming(
 async def test_out_of_range_then_back(wristband: FakeE4Peripheral) -> None:
     """While the band is away every scan fails with a clear reason; when it returns, it streams."""
     air = FakeBleAir([wristband])
-    async with running(air, address=wristband.address.lower(), streams=["bvp"]) as (_, probe, _):
+    cfg = {"address": wristband.address.lower(), "streams": ["bvp"], "scan_timeout_s": 0.3}
+    async with running(air, **cfg) as (_, probe, _):
         await probe.wait_for(BvpSamples, 1)
         wristband.leave()
         await probe.wait_for(DriverStatus, 2, where=lambda e: e.status == "restarting")
@@ -235,7 +236,9 @@ async def test_refused_connections_are_retried(wristband: FakeE4Peripheral) -> N
 async def test_gives_up_after_max_attempts_with_the_reason() -> None:
     """Nothing to find: 'failed' naming the target, and DeviceUnavailable for the runtime."""
     air = FakeBleAir([])
-    async with running(air, name="Empatica E4", max_attempts=2) as (_, probe, task):
+    async with running(air, name="Empatica E4", max_attempts=2, scan_timeout_s=0.3) as (
+        _, probe, task
+    ):
         with pytest.raises(DeviceUnavailable, match="gave up after 2 attempt"):
             await asyncio.wait_for(task, WAIT_S)
     last = probe.of(DriverStatus)[-1]

@@ -20,7 +20,7 @@ from emobot.testing.fake_e4_server import FakeE4Device, FakeE4Server
 
 START = 1_700_000_000.0
 FAST = {
-    "backoff_initial_s": 0.05, "backoff_max_s": 0.2, "response_timeout_s": 1.0, "group_s": 0.25,
+    "backoff_initial_s": 0.05, "backoff_max_s": 0.2, "response_timeout_s": WAIT_S, "group_s": 0.25,
 }  # fmt: skip
 
 

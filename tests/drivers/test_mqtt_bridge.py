@@ -44,8 +44,8 @@ broker = mosquitto_fixture(*USERS)
 FAST = {
     "reconnect_initial_s": 0.02,
     "reconnect_max_s": 0.2,
-    "connect_timeout_s": 2.0,
-    "ack_timeout_s": 2.0,
+    "connect_timeout_s": WAIT_S,  # generous: no test here waits for one to expire
+    "ack_timeout_s": WAIT_S,
     "fault_interval_s": 0.0,
 }
 
@@ -260,7 +260,7 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
             broker.port,
             username="viewer",
             password="viewer-pw",
-            timeout=2,
+            timeout=WAIT_S,
             identifier="checker",
             clean_session=False,
         )
@@ -290,7 +290,7 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
                     await asyncio.to_thread(broker.restart, 0.3)
                 elif step % 20 == 0:
                     await asyncio.sleep(0)
-            assert await bridge.wait_idle(10.0), bridge.stats
+            assert await bridge.wait_idle(WAIT_S), bridge.stats
 
             def missing() -> list[str]:
                 seen = {from_json(m.payload).event_id for m in got}  # type: ignore[arg-type]
@@ -442,8 +442,9 @@ async def test_an_oversized_packet_never_reaches_the_bridge(
             await op.publish(topic, b'{"action": "pause", "x": "' + b"a" * (4 << 20) + b'"}', qos=1)
             await op.publish(topic, b'{"action": "pause", "x": "' + b"a" * 5000 + b'"}', qos=1)
             await op.publish(topic, b'{"action": "resume"}', qos=1)
+        # one connection, QoS 1: the broker delivers in order, so once "resume" is in, both
+        # commands before it have been handled (refused or never sent)
         await until(lambda: bridge.commands_accepted >= 1)
-        await asyncio.sleep(0.1)
         assert [c.action for c in probe.of(SessionControl)] == ["resume"]
         faults = [f for f in probe.of(Fault) if f.component == "mqtt"]
         assert all("over max_command_bytes (4096)" in f.message for f in faults)
@@ -514,6 +515,7 @@ mode = "real"
 enabled = false
 [runtime]
 exit_when_drivers_done = false
+shutdown_timeout_s = {WAIT_S}
 [drivers.burst]
 plugin = "mqtt_test_burst"
 [mqtt]
@@ -523,6 +525,7 @@ station = "{STATION}"
 username = "bridge"
 password = "bridge-pw"
 kinds = ["transition"]
+flush_timeout_s = {WAIT_S}
 """,
         environ={},
     )
