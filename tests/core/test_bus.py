@@ -9,6 +9,7 @@ import structlog
 from emobot.bus import Bus, dispatch
 from emobot.errors import QueueFull
 from emobot.events import EdaSamples, Event, Fault, ShowFace, TempSamples
+from emobot.testing import WAIT_S
 
 
 def eda(i: int, source: str = "drivers.e4") -> EdaSamples:
@@ -91,7 +92,7 @@ async def test_async_iteration_wakes_on_publish_and_ends_on_close():
     bus.publish(eda(2))
     await asyncio.sleep(0)
     bus.close()
-    await asyncio.wait_for(task, 1)
+    await asyncio.wait_for(task, WAIT_S)
     assert got == [1, 2]
 
 

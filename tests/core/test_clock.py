@@ -4,6 +4,7 @@ import asyncio
 import time
 
 from emobot.clock import RealClock, new_event_loop, run
+from emobot.testing import WAIT_S
 
 
 def test_virtual_clock_skips_idle_time():
@@ -15,7 +16,7 @@ def test_virtual_clock_skips_idle_time():
     wall = time.perf_counter()
     elapsed = run(main, "virtual")
     assert elapsed == 3600 * 10**9
-    assert time.perf_counter() - wall < 1.0
+    assert time.perf_counter() - wall < WAIT_S  # an hour of clock time
 
 
 def test_virtual_clock_orders_concurrent_sleepers_deterministically():

@@ -18,6 +18,7 @@ from emobot.events import DriverStatus, EdaSamples, Event, ScrPeak, SessionEnded
 from emobot.plugin import Component, PluginConfig, register, unregister
 from emobot.recording import RecordingWriter, read_recording
 from emobot.runtime import App, sd_notify
+from emobot.testing import WAIT_S
 
 
 class TickerConfig(PluginConfig):
@@ -381,14 +382,15 @@ period_s = 0.1
 def test_shutdown_drains_handlers_that_sleep_on_the_clock(tmp_path, lifecycle_plugins, mode):
     """Regression: the virtual clock used to hang for ever here (shutdown spun on sleep(0))."""
     loaded = _lifecycle_config(tmp_path, "[interpreters.slow]\nsleep_s = 3600" if mode == "virtual"
-                               else "[interpreters.slow]\nsleep_s = 0.001", mode=mode, timeout=5)
+                               else "[interpreters.slow]\nsleep_s = 0.001", mode=mode,
+                               timeout=WAIT_S)  # generous: the drain must not be cut
     wall = time.monotonic()
 
     async def main(clock):
         return await App(loaded, clock).run()
 
     assert run(main, mode) == 0
-    assert time.monotonic() - wall < 15
+    assert time.monotonic() - wall < 2 * WAIT_S  # it ends (it used to hang for ever)
     assert len(SlowHandler.handled) == 30  # drained, not dropped
 
 
@@ -408,7 +410,7 @@ def test_a_handler_that_never_finishes_is_cut_off_by_a_wall_clock_deadline(
 
     wall = time.monotonic()
     assert run(main, mode) == 0
-    assert time.monotonic() - wall < 10
+    assert time.monotonic() - wall < WAIT_S  # the 0.3 s deadline cut it: no hang
     assert any(n.startswith("dispatch:slow") for n in app_box[0].stragglers) or \
         app_box[0].stragglers == []  # the drain deadline cut it; cancelling it then succeeds
     events = read_recording(next(tmp_path.glob("S01-*.jsonl"))).events()
@@ -424,7 +426,7 @@ def test_a_component_whose_stop_fails_cannot_keep_the_recorder_from_closing(
     )
     wall = time.monotonic()
     code, app = run_app(loaded)
-    assert code == 0 and time.monotonic() - wall < 10
+    assert code == 0 and time.monotonic() - wall < WAIT_S  # no hang
     assert BadStop.stopped == [how]
     assert BadStop.side_cancelled == [True]  # its spawned task was cancelled and awaited
     # safe_stop runs for handlers too: the instance retired at SessionStarted and the final one

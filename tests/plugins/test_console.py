@@ -20,7 +20,7 @@ from emobot.events import (
     SessionStarted,
     SetWizardMode,
 )
-from emobot.testing import EventProbe, make_context
+from emobot.testing import WAIT_S, EventProbe, make_context
 from plugins.console.handler import Console, ConsoleConfig
 
 TOKEN = "test-token-0123456789abcdef"
@@ -33,7 +33,7 @@ async def _start(**kw) -> tuple[Console, asyncio.Task, EventProbe, str]:
     ctx = make_context("console")
     console = Console(ConsoleConfig(port=0, token=TOKEN, **kw), ctx)
     task = asyncio.create_task(console.run())
-    url = await asyncio.wait_for(console.started(), 10)
+    url = await asyncio.wait_for(console.started(), WAIT_S)
     return console, task, EventProbe(ctx.bus), url.split("/?")[0]
 
 
@@ -43,7 +43,7 @@ async def _stop(task: asyncio.Task) -> None:
         await task
 
 
-async def _recv_until(ws, pred, timeout=5.0) -> list[dict]:
+async def _recv_until(ws, pred, timeout=WAIT_S) -> list[dict]:
     seen: list[dict] = []
     async with asyncio.timeout(timeout):
         while True:

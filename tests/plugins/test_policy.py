@@ -9,7 +9,7 @@ from emobot import spaces
 from emobot.errors import UserInputError
 from emobot.events import RobotAction, SetDifficulty, ShowFace, StepStarted
 from emobot.plugin import load
-from emobot.testing import EventProbe, make_context
+from emobot.testing import WAIT_S, EventProbe, make_context
 from emobot.testing.conformance import check_component
 from plugins.policy.handler import PolicyHandler, PolicyHandlerConfig
 
@@ -158,8 +158,10 @@ def test_onnx_policy_prefers_the_models_own_action_output(tmp_path):
     assert [p.act(s)[0] for s in range(18)] == chosen.tolist()
 
 
-def _wizard_run(decide):
-    """Run a wizard-mode decision on the virtual clock; ``decide(ctx, proposal)`` answers it."""
+def _wizard_run(decide, timeout_s=WAIT_S):
+    """Run a wizard-mode decision on the virtual clock; ``decide(ctx, proposal)`` answers it.
+
+    The wizard's deadline is generous unless a test asserts that it fires."""
     import asyncio
     import time
 
@@ -169,7 +171,7 @@ def _wizard_run(decide):
     async def main(clock):
         ctx = make_context("policy", clock=clock, seed=2)
         probe = EventProbe(ctx.bus)
-        h = PolicyHandler(PolicyHandlerConfig(wizard=True, wizard_timeout_s=0.5), ctx)
+        h = PolicyHandler(PolicyHandlerConfig(wizard=True, wizard_timeout_s=timeout_s), ctx)
         listener = asyncio.create_task(h.run())
         await asyncio.sleep(0)
         t_virtual, t_wall = clock.now_ns(), time.monotonic()
@@ -197,7 +199,7 @@ def test_wizard_override_and_veto_are_flagged_with_probability_one():
     proposal = probe.of(__import__("emobot.events", fromlist=["ActionProposed"]).ActionProposed)[0]
     act = probe.of(RobotAction)[0]
     assert act.action == (proposal.action + 1) % 9 and act.chooser == "operator_override"
-    assert act.behaviour_prob == 1.0 and wall < 0.5
+    assert act.behaviour_prob == 1.0 and wall < WAIT_S  # answered: the deadline did not run
     probe, _, _ = _wizard_run(lambda ctx, p: ctx.bus.publish(ctx.make(
         OperatorDecision, subject=p.subject, game_id=p.game_id, step=p.step, decision="veto")))
     act = probe.of(RobotAction)[0]
@@ -206,7 +208,7 @@ def test_wizard_override_and_veto_are_flagged_with_probability_one():
 
 def test_wizard_timeout_keeps_the_proposal_and_virtual_time_stands_still():
     """No answer in 0.5 wall seconds: the proposal stands; the simulated world did not run on."""
-    probe, virtual_ns, wall = _wizard_run(lambda ctx, p: None)
+    probe, virtual_ns, wall = _wizard_run(lambda ctx, p: None, timeout_s=0.5)
     act = probe.of(RobotAction)[0]
     assert act.chooser == "policy" and act.behaviour_prob == pytest.approx(1 / 9)
-    assert 0.45 <= wall < 5 and virtual_ns == 0
+    assert 0.45 <= wall < WAIT_S and virtual_ns == 0
