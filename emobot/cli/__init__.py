@@ -43,8 +43,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--log-format", choices=("auto", "console", "json"), default="auto",
                         help="log rendering (auto: console on a terminal, JSON otherwise)")
     parser.add_argument("--log-level", default=None,
-                        help="debug, info, warning, error (default: info; warning for `run`, "
-                        "whose -v gives info)")
+                        help="debug, info, warning, error (default: info; warning for `run` "
+                        "and `replay`, whose -v gives info)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
         if info.name.startswith("_"):

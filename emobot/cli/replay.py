@@ -45,7 +45,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--console", metavar="[HOST:]PORT",
                    help="show the replayed session on the operator console (use with --speed)")
-    p.set_defaults(func=_run)
+    p.add_argument("--verbose", "-v", action="store_true",
+                   help="info logs on stderr (default: warnings and errors only, as for `run`)")
+    p.set_defaults(func=_run, log_level_default="warning")
 
 
 def plan(

@@ -64,3 +64,16 @@ def test_replay_of_a_sample_from_the_far_future_does_not_hang(tmp_path):
     proc = emobot("--log-level", "error", "replay", str(f), "--check")
     assert proc.returncode == 1, proc.stderr
     assert f"{f}:11: eda_samples t_ns=1000000000000000000 is outside the session" in proc.stderr
+
+
+def test_replay_is_quiet_by_default_like_run_and_verbose_gives_info(tmp_path):
+    """Warnings and errors only by default; ``-v`` (or ``--log-level info``) shows the info logs."""
+    short = tmp_path / "short.jsonl"
+    short.write_text("\n".join(_sample_lines()[:300]) + "\n")  # S02's first decisions
+    quiet = emobot("--log-format", "json", "replay", str(short))
+    assert quiet.returncode == 0, quiet.stderr
+    assert quiet.stderr == "" and "decisions re-derived" in quiet.stdout
+    for loud in (emobot("--log-format", "json", "replay", "-v", str(short)),
+                 emobot("--log-format", "json", "--log-level", "info", "replay", str(short))):
+        assert loud.returncode == 0, loud.stderr
+        assert '"event": "runtime.started"' in loud.stderr and '"level": "info"' in loud.stderr
