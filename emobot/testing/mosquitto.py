@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import random
 import shutil
 import signal
 import socket
@@ -69,11 +70,30 @@ def find_program(name: str) -> str:
     raise MosquittoUnavailable(f"{name} not found: install it (apt-get install mosquitto)")
 
 
+#: Where :func:`free_port` picks from: below Linux's default ephemeral range (32768-60999), from
+#: which every port-0 server and every outgoing connection gets its port. A port picked here is
+#: therefore not taken by another socket of this or a parallel test worker (pytest-xdist) while
+#: a broker restarts on it, and two workers meet on one only by a 1 in 12,000 chance, which
+#: :meth:`Mosquitto.start` survives by picking again.
+PORT_RANGE = (20_000, 32_000)
+
+
 def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port nobody listens on right now (the kernel's pick)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        return int(sock.getsockname()[1])
+    """A TCP port nobody is bound to right now, from :data:`PORT_RANGE` (random)."""
+    pick = random.SystemRandom()
+    for _ in range(1000):
+        port = pick.randrange(*PORT_RANGE)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+            try:
+                sock.bind((host, port))
+            except OSError:
+                continue
+            return port
+    raise RuntimeError(f"no free port in {PORT_RANGE} on {host}")
+
+
+class _PortTaken(Exception):
+    """The broker could not bind its port (another process holds it)."""
 
 
 @dataclass
@@ -104,6 +124,7 @@ class Mosquitto:
     def __post_init__(self) -> None:
         self.workdir = Path(self.workdir)
         self.workdir.mkdir(parents=True, exist_ok=True)
+        self._picked_port = not self.port  # and never started: free to pick another
         if not self.port:
             self.port = free_port(self.host)
         self._binary = find_program("mosquitto")
@@ -182,14 +203,34 @@ class Mosquitto:
     def pid(self) -> int | None:
         return self._proc.pid if self._proc else None
 
-    def start(self, timeout_s: float = 5.0) -> None:
+    def start(self, timeout_s: float = 30.0) -> None:
         """Start the broker and wait until it accepts TCP connections.
+
+        ``timeout_s`` is generous: the wait ends as soon as the broker listens. On its first
+        start on a port picked by :func:`free_port` that someone took meanwhile, it picks another.
 
         Raises:
             RuntimeError: it exited or did not listen within ``timeout_s`` (log included).
         """
         if self.running:
             return
+        for _ in range(5):
+            try:
+                self._start(timeout_s)
+                self._picked_port = False  # a restart keeps this port
+                return
+            except _PortTaken:
+                if not self._picked_port:
+                    raise RuntimeError(
+                        f"mosquitto cannot listen on {self.host}:{self.port} (taken):\n"
+                        f"{self.log_text()}"
+                    ) from None
+                self.port = free_port(self.host)
+                self._write_files()
+        raise RuntimeError(f"mosquitto found no free port:\n{self.log_text()}")
+
+    def _start(self, timeout_s: float) -> None:
+        mark = len(self.log_text())
         self._log_file = open(self.log_path, "ab")  # noqa: SIM115 - kept open while it runs
         self._proc = subprocess.Popen(
             [self._binary, "-c", str(self.config_path)],
@@ -199,11 +240,15 @@ class Mosquitto:
         )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if self._proc.poll() is not None:
-                raise RuntimeError(
-                    f"mosquitto exited with {self._proc.returncode}:\n{self.log_text()}"
-                )
-            if self._listening():
+            if (rc := self._proc.poll()) is not None:
+                log = self.log_text()
+                self._end(signal.SIGKILL, 5.0)
+                if "Address already in use" in log[mark:]:
+                    raise _PortTaken
+                raise RuntimeError(f"mosquitto exited with {rc}:\n{log}")
+            # "running" once every listener is bound: a connect alone could reach another
+            # process that took the port
+            if " running" in self.log_text()[mark:] and self._listening():
                 return
             time.sleep(0.01)
         self.kill()
@@ -240,7 +285,7 @@ class Mosquitto:
             self._log_file.close()
             self._log_file = None
 
-    def restart(self, down_s: float = 0.0, timeout_s: float = 5.0) -> None:
+    def restart(self, down_s: float = 0.0, timeout_s: float = 30.0) -> None:
         """Stop, stay down ``down_s`` seconds, start again on the same port."""
         self.stop()
         if down_s > 0:
