@@ -45,7 +45,7 @@ async def roundtrip(ws: ClientConnection) -> list[dict[str, Any]]:
     await send(ws, {"op": "call_service", "id": bid, "service": "/emobot_test/barrier"})
     before: list[dict[str, Any]] = []
     while True:
-        frame = await recv_json(ws, timeout_s=5.0)
+        frame = await recv_json(ws)
         if frame.get("id") == bid and (
             frame["op"] == "service_response" or frame.get("num") == math.floor(frame["total"]) - 1
         ):
@@ -54,7 +54,7 @@ async def roundtrip(ws: ClientConnection) -> list[dict[str, Any]]:
             before.append(frame)
 
 
-async def recv_json(ws: ClientConnection, timeout_s: float = 2.0) -> dict[str, Any]:
+async def recv_json(ws: ClientConnection, timeout_s: float = WAIT_S) -> dict[str, Any]:
     async with asyncio.timeout(timeout_s):
         return json.loads(await ws.recv())  # type: ignore[no-any-return]
 
@@ -175,19 +175,28 @@ async def test_publish_on_an_existing_topic_never_advertised_is_delivered(
 
 
 async def test_latched_value_outlives_a_disconnect_by_unregister_timeout() -> None:
-    """A quick reconnect still finds the latched value; after the timeout it is gone."""
+    """A quick reconnect still finds the latched value; after the timeout it is gone.
+
+    "Quick" is a generous timeout (a busy machine may take a while to reconnect); the expiry
+    is checked on a second server with a short one."""
     topic = "/robot/limb/left/set_speed_ratio"
-    async with FakeRosbridge(unregister_timeout_s=0.4) as fake:
+
+    async def publish_latched_and_leave(fake: FakeRosbridge) -> None:
         async with connect(fake.url) as ws:
             await send(ws, {"op": "advertise", "topic": topic, "type": "std_msgs/Float64",
                             "latch": True})
             await send(ws, {"op": "publish", "topic": topic, "msg": {"data": 0.5},
                             "latch": True})
             await until(lambda: fake.latched(topic) == {"data": 0.5})
+
+    async with FakeRosbridge(unregister_timeout_s=WAIT_S) as fake:
+        await publish_latched_and_leave(fake)
         async with connect(fake.url) as ws:  # within the timeout
             await send(ws, {"op": "subscribe", "topic": topic})
             got = await recv_json(ws)
             assert got["msg"] == {"data": 0.5}
+    async with FakeRosbridge(unregister_timeout_s=0.2) as fake:
+        await publish_latched_and_leave(fake)
         await until(lambda: fake.latched(topic) is None)  # gone once unregister_timeout passed
         async with connect(fake.url) as ws:
             await send(ws, {"op": "subscribe", "topic": topic})

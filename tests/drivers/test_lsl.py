@@ -32,12 +32,12 @@ from emobot.events import (
     ScrPeak,
     Transition,
 )
-from emobot.testing import EventProbe, make_context
+from emobot.testing import WAIT_S, EventProbe, make_context
 from emobot.testing import until as _until
 from plugins.lsl_outlet.handler import LslConfig, LslOutlets
 
 
-def _inlet(name: str, timeout: float = 5.0) -> pylsl.StreamInlet:
+def _inlet(name: str, timeout: float = WAIT_S) -> pylsl.StreamInlet:
     found = pylsl.resolve_byprop("name", name, 1, timeout)
     assert found, f"no LSL stream named {name}"
     inlet = pylsl.StreamInlet(found[0])
@@ -45,7 +45,7 @@ def _inlet(name: str, timeout: float = 5.0) -> pylsl.StreamInlet:
     return inlet
 
 
-def _pull(inlet: pylsl.StreamInlet, n: int, timeout_s: float = 5.0) -> tuple[list, list]:
+def _pull(inlet: pylsl.StreamInlet, n: int, timeout_s: float = WAIT_S) -> tuple[list, list]:
     samples: list = []
     stamps: list = []
     deadline = pylsl.local_clock() + timeout_s
@@ -128,7 +128,6 @@ async def _run_inlet(cfg: LslInletConfig, outlet: pylsl.StreamOutlet, push, unti
         await probe.wait_for(
             __import__("emobot.events", fromlist=["DriverStatus"]).DriverStatus,
             where=lambda e: e.status == "running",
-            timeout_s=10,
         )
         # the driver's inlet is connected to our outlet (it keeps no history for a late inlet)
         await _until(outlet.have_consumers, what="the driver's inlet connected")
@@ -216,11 +215,14 @@ _PROBE = textwrap.dedent(
     import pylsl, time
     info = pylsl.StreamInfo("loopcheck", "EDA", 1, 4.0, "float32", "loopcheck-src")
     out = pylsl.StreamOutlet(info)
-    found = pylsl.resolve_byprop("name", "loopcheck", 1, 5.0)
-    inlet = pylsl.StreamInlet(found[0]); inlet.open_stream(5.0)
-    out.wait_for_consumers(5.0)
+    found = pylsl.resolve_byprop("name", "loopcheck", 1, 30.0)  # generous: each returns early
+    inlet = pylsl.StreamInlet(found[0]); inlet.open_stream(30.0)
+    out.wait_for_consumers(30.0)
     out.push_chunk([[1.0], [2.0]])
-    print(len(inlet.pull_chunk(timeout=2.0)[0]))
+    got, deadline = [], time.monotonic() + 30.0
+    while len(got) < 2 and time.monotonic() < deadline:
+        got += inlet.pull_chunk(timeout=1.0)[0]
+    print(len(got))
     pylsl.resolve_streams(wait_time=1.0)
     """
 )
