@@ -9,7 +9,7 @@ import structlog
 from emobot.bus import Bus, dispatch
 from emobot.errors import QueueFull
 from emobot.events import EdaSamples, Event, Fault, ShowFace, TempSamples
-from emobot.testing import WAIT_S
+from emobot.testing import WAIT_S, until
 
 
 def eda(i: int, source: str = "drivers.e4") -> EdaSamples:
@@ -110,10 +110,7 @@ async def test_publish_threadsafe_from_other_threads():
         t.start()
     for t in threads:
         t.join()
-    for _ in range(100):
-        await asyncio.sleep(0.001)
-        if len(sub) == 2000:
-            break
+    await until(lambda: len(sub) == 2000, what="every thread's events on the loop")
     got = [sub.get_nowait() for _ in range(2000)]
     for k in range(4):
         assert [e.t_ns for e in got if e.source == f"t{k}"] == list(range(500))
