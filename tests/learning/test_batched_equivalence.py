@@ -125,13 +125,13 @@ def _compare_with_d3rlpy(members: list[Member], folds: dict[int, study.FoldData]
     return group.algo
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(900)  # a hang guard, generous for a loaded machine
 @pytest.mark.parametrize("algo", ALGOS)
 def test_seed_for_seed_equals_d3rlpy(algo: str, folds: dict[int, study.FoldData]) -> None:
     assert _compare_with_d3rlpy(_members(algo), folds) == algo
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(900)
 def test_fused_q_family_stack_equals_d3rlpy(folds: dict[int, study.FoldData]) -> None:
     """NFQ, DQN, DoubleDQN and DiscreteCQL in one stack: each member still equals its d3rlpy run."""
     members = [m for algo in ("NFQ", "DQN", "DoubleDQN", "DiscreteCQL") for m in _members(algo)]

@@ -12,6 +12,10 @@ from pathlib import Path
 
 import pytest
 
+# Subprocess studies that take minutes on a loaded 2-core machine (the coordinator's runs beside
+# stress-ng): the hang guard is generous here; the tests wait on the work itself.
+pytestmark = pytest.mark.timeout(1800)
+
 REPO = Path(__file__).resolve().parents[2]
 GRID = [
     {"lr": 0.01, "batch_size": 8, "layers": 1, "units": 8, "activation": "relu"},

@@ -21,6 +21,10 @@ from emobot.cli import main
 from emobot.learning.engines import ALGOS, member_seed
 from emobot.learning.study import ResultsStore
 
+# Subprocess studies that take minutes on a loaded 2-core machine (the coordinator's runs beside
+# stress-ng): the hang guard is generous here; the tests wait on the work itself.
+pytestmark = pytest.mark.timeout(1800)
+
 GRID = [
     {"lr": 0.01, "batch_size": 8, "layers": 1, "units": 8, "activation": "relu"},
     {"lr": 0.001, "batch_size": 16, "layers": 2, "units": 16, "activation": "tanh"},
@@ -75,7 +79,7 @@ def study_run(synthetic_csv: Path, tmp_path_factory: pytest.TempPathFactory) -> 
             stderr=err,
         )
         try:
-            deadline = time.monotonic() + 240
+            deadline = time.monotonic() + 1200  # generous: ends at the 5th run
             while (len(_snapshot(out)) if out.exists() else 0) < 5:
                 assert proc.poll() is None, log.read_text()
                 assert time.monotonic() < deadline, "the study made no progress"

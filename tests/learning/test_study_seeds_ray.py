@@ -18,6 +18,10 @@ from emobot.learning.engines import HyperParams, Schedule, member_seed
 from emobot.learning.report import write_report
 from emobot.learning.study import ResultsStore, repeat_seed, resolve_algo, run_study
 
+# Subprocess studies that take minutes on a loaded 2-core machine (the coordinator's runs beside
+# stress-ng): the hang guard is generous here; the tests wait on the work itself.
+pytestmark = pytest.mark.timeout(1800)
+
 GRID = [{"lr": 0.01, "batch_size": 8, "layers": 1, "units": 8, "activation": "relu"}]
 ALGOS = "DQN,CQL"
 ALGO_NAMES = [resolve_algo(a) for a in ALGOS.split(",")]
@@ -304,7 +308,7 @@ def test_ray_address_joins_a_running_loopback_head(
     )
     out = tmp_path / "joined"
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 600  # generous: ends when it listens
         while time.monotonic() < deadline:
             assert head.poll() is None, head.stdout.read() if head.stdout else ""
             if f"127.0.0.1:{port}" in " ".join(_listening(_tree(head.pid))):
