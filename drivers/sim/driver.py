@@ -70,6 +70,9 @@ from emobot.plugin import Component, Context, PluginConfig
 START_PIECES = squares.START_PIECES
 #: rendered scenes kept per subject (a static scene's frames come one after another)
 _SCENE_CACHE = 4
+#: the scene's parts as seed words of its frame patterns
+_PIECE_CODE = {ch: i for i, ch in enumerate(".bBwW")}
+_OCCLUDER_CODE: dict[Occluder | None, int] = {None: 0, "hand": 1, "arm": 2}
 
 
 class SimConfig(PluginConfig):
@@ -125,6 +128,14 @@ class SimConfig(PluginConfig):
     #: rendering it again was most of the simulator's own cost. Idle frames are rendered
     #: afresh, so a frame the reader could not read is not frozen for good
     arm_cache_scenes: bool = True
+    #: with a fixed pose and the scene cache, a scene's frames come from this many seeded
+    #: patterns (its piece placement, light, noise and occluder drawn from a generator seeded
+    #: by the run, the subject, the scene and the pattern's index): the frames that settle a
+    #: scene are pattern 0, each idle frame the next pattern in turn, so a static scene's idle
+    #: frames repeat byte for byte after ``arm_frame_pool`` of them (and the board reader's
+    #: cache answers them) while an unreadable pattern is still followed by fresh ones.
+    #: 0: every idle frame a fresh render from the camera's own generator (the old numbers)
+    arm_frame_pool: int = Field(default=2, ge=0, le=64)
     head_fps: float = Field(default=2.0, gt=0, le=240)
     # robot and operator
     baxter_step_s: float = Field(default=2.5, gt=0, le=600)
@@ -426,11 +437,11 @@ class SimWorld(Component[SimConfig]):
         """The fake E4: one wake-up per EDA sample, samples published in packets.
 
         Every EDA tick advances the user model, draws the SCR triggers, takes the EDA sample
-        and draws the sensor noise of the faster streams' samples taken since the previous
-        tick — the same random draws in the same order as one event per sample would make, so
-        the EDA, the SCRs and every decision downstream are the same. Only the delivery is
-        grouped: EDA every ``eda_packet_samples`` samples, BVP/ACC/TEMP once per ``packet_s``
-        (their values computed for the whole packet at once). At the session's end a partial
+        and notes the faster streams' samples taken since the previous tick; the random draws
+        of the SCRs and the EDA do not depend on the packet sizes, so the EDA is the same
+        sample for sample whatever they are. Only the delivery is grouped: EDA every
+        ``eda_packet_samples`` samples, BVP/ACC/TEMP once per ``packet_s`` (their values and
+        noise computed for the whole packet at once). At the session's end a partial
         fast-stream packet (under ``packet_s`` of samples) is dropped: the subject has gone,
         and nothing reads those streams' last second.
         """
@@ -443,6 +454,7 @@ class SimWorld(Component[SimConfig]):
         dropout_until = -1.0
         tick = 0
         rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 3])
+        noise_rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 6])
         streams = [_FastStream(name, hz, t0_ns) for name, hz in
                    (("bvp", c.bvp_hz), ("acc", c.acc_hz), ("temp", c.temp_hz)) if hz > 0]
         eda_t0_ns: int | None = None
@@ -469,11 +481,11 @@ class SimWorld(Component[SimConfig]):
                      values_us=tuple(eda_values))
                 eda_t0_ns, eda_values = None, []
             for stream in streams:
-                stream.take(dev_t, rng, user.arousal)
+                stream.take(dev_t, user.arousal)
             tick += 1
             if tick % fast_every == 0:
                 for stream in streams:
-                    stream.publish(emit)
+                    stream.publish(emit, noise_rng)
             await clock.sleep(t0 + tick * period_s - clock.now_s())
 
     async def _arm_camera(self) -> None:
@@ -482,28 +494,49 @@ class SimWorld(Component[SimConfig]):
         ``arm_fps_idle`` otherwise. A real camera streams at 30 fps; a static board gives the
         same reading, so the simulator spends no CPU rendering it again and again: with
         ``arm_cache_scenes`` a scene seen before is not rendered again while it settles or is
-        occluded, its frame is sent once more (the pixels are the same object, read-only)."""
+        occluded, its frame is sent once more (the pixels are the same object, read-only).
+        With ``arm_frame_pool`` the frames are drawn from per-scene seeded patterns (see
+        :attr:`SimConfig.arm_frame_pool`) and kept by (scene, pattern)."""
         c = self.cfg
         clock = self.ctx.clock
         rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 4])
         pose_seed = int(rng.integers(2**31)) if c.arm_fixed_pose else None
-        cache: dict[tuple[str, Occluder | None], np.ndarray] = {}  # scene -> its frame
         caching = c.arm_cache_scenes and c.arm_fixed_pose
+        pool = c.arm_frame_pool if caching else 0
+        # (scene, pattern) -> its frame; pattern -1: a fresh render (pool 0)
+        cache: dict[tuple[str, Occluder | None, int], np.ndarray] = {}
+        keep = max(_SCENE_CACHE, 4 * pool)
+        last_scene: tuple[str, Occluder | None] | None = None
+        pattern = 0
         while True:
             scene = (self.board, self.occluder)
             settling = self.occluder is not None or clock.now_s() < self.active_until_s
-            image = cache.get(scene) if caching and settling else None
+            if pool:
+                if scene != last_scene:
+                    pattern = 0
+                elif not settling:
+                    pattern = (pattern + 1) % pool
+                last_scene = scene
+                key = (*scene, pattern)
+                image = cache.get(key)
+            else:
+                key = (*scene, -1)
+                image = cache.get(key) if caching and settling else None
             if image is None:
+                draw = rng if not pool else np.random.default_rng(
+                    [self.ctx.seed, self.subjects_done, 5, pattern,
+                     _OCCLUDER_CODE[scene[1]], *(_PIECE_CODE[p] for p in scene[0])])
+                board, occluder = scene
                 rendered: np.ndarray = await clock.run_blocking(lambda: render_board(
-                    self.board, rng=rng, width=c.arm_width, height=c.arm_height,
+                    board, rng=draw, width=c.arm_width, height=c.arm_height,
                     perspective=c.arm_perspective, blur=c.arm_blur, noise=c.arm_noise,
-                    occluder=self.occluder, config=self.look, pose_seed=pose_seed))
+                    occluder=occluder, config=self.look, pose_seed=pose_seed))
                 image = rendered
-                if caching and (self.board, self.occluder) == scene:
+                if caching:
                     rendered.setflags(write=False)  # shared by every frame of this scene
-                    if len(cache) >= _SCENE_CACHE:
+                    if len(cache) >= keep:
                         del cache[next(iter(cache))]
-                    cache[scene] = rendered
+                    cache[key] = rendered
             self._arm_seq += 1
             self.ctx.emit(Frame, camera="arm", seq=self._arm_seq, width=c.arm_width,
                           height=c.arm_height, image=image)
@@ -519,8 +552,9 @@ class SimWorld(Component[SimConfig]):
             # Sleep in camera ticks so a change of scene is filmed at the next tick.
             while clock.now_s() < deadline - 1e-9:
                 await clock.sleep(min(tick, deadline - clock.now_s()))
-                if (self.board, self.occluder) != scene:
-                    break
+                if (self.board, self.occluder) != scene and (
+                        self.occluder is None or scene[1] is None or not pool):
+                    break  # (with a pool, pieces moved under the hand or arm wait their turn)
 
     async def _head_camera(self) -> None:
         c = self.cfg
@@ -543,37 +577,35 @@ class SimWorld(Component[SimConfig]):
 class _FastStream:
     """BVP, ACC or TEMP of the fake E4: samples taken at each EDA tick, published in packets.
 
-    At every tick :meth:`take` notes the samples whose device time has come and draws their
-    sensor noise from the E4's generator (the draws' order is the stream of random numbers the
-    SCR triggers share, so it is kept tick by tick); :meth:`publish` computes the packet's
-    values in one go: BVP a two-harmonic pulse whose rate follows the arousal of the tick that
-    took the sample, ACC gravity plus noise, TEMP a slow drift around 33 °C.
+    At every tick :meth:`take` notes the samples whose device time has come (and, for BVP, the
+    arousal of the tick that took them); :meth:`publish` computes the packet's values in one
+    go, its sensor noise drawn for the whole packet from the streams' own generator (apart
+    from the SCR triggers' stream of random numbers, so the packet size does not move an SCR):
+    BVP a two-harmonic pulse whose rate follows the arousal, ACC gravity plus noise, TEMP a
+    slow drift around 33 °C.
     """
 
-    __slots__ = ("arousal", "count", "first", "hz", "kind", "name", "noise", "t0_ns")
+    __slots__ = ("arousal", "count", "first", "hz", "kind", "name", "t0_ns")
 
     def __init__(self, name: str, hz: float, t0_ns: int) -> None:
         self.name, self.hz, self.t0_ns = name, hz, t0_ns
         self.kind = {"bvp": BvpSamples, "acc": AccSamples, "temp": TempSamples}[name]
         self.count = 0  # samples taken so far
         self.first = 0  # index of the first sample not yet published
-        self.noise: list[np.ndarray] = []
         self.arousal: list[tuple[int, float]] = []  # (samples, arousal) per tick
 
-    def take(self, dev_t: float, rng: np.random.Generator, arousal: float) -> None:
+    def take(self, dev_t: float, arousal: float) -> None:
         due = int(dev_t * self.hz + 1e-9) + 1  # samples with device time <= now
         n = due - self.count
         if n <= 0:
             return
         if self.name == "bvp":
-            self.noise.append(rng.normal(0, 2, n))
             self.arousal.append((n, arousal))
-        elif self.name == "acc":
-            self.noise.append(rng.normal(0, 0.02, (n, 3)))
         self.count = due
 
-    def publish(self, emit: Any) -> None:
-        if self.count == self.first:
+    def publish(self, emit: Any, rng: np.random.Generator) -> None:
+        n = self.count - self.first
+        if n == 0:
             return
         dev_t = np.arange(self.first, self.count) / self.hz
         fields: dict[str, tuple[float, ...]]
@@ -582,10 +614,12 @@ class _FastStream:
             rate = 1.1 + 0.3 * np.repeat(levels, counts)  # heart rate in beats per second
             phase = 2 * np.pi * rate * dev_t
             values = np.round(40 * np.sin(phase) + 15 * np.sin(2 * phase + 0.8)
-                              + np.concatenate(self.noise), 3)
+                              + rng.normal(0, 2, n), 3)
             fields = {"values": tuple(values.tolist())}
         elif self.name == "acc":
-            xyz = np.round(np.concatenate(self.noise) + [0.0, 0.0, 1.0], 4).T.tolist()  # noqa: RUF005 - numpy addition
+            noise = rng.normal(0, 0.02, (3, n))
+            noise[2] += 1.0
+            xyz = np.round(noise, 4).tolist()
             fields = {"x_g": tuple(xyz[0]), "y_g": tuple(xyz[1]), "z_g": tuple(xyz[2])}
         else:
             fields = {"values_c": tuple(np.round(33.0 + 0.3 * np.sin(dev_t / 600), 3).tolist())}
@@ -593,7 +627,6 @@ class _FastStream:
         emit(self.kind, t0_ns=self.t0_ns + round(first_s * 1e9), rate_hz=self.hz,
              device_t0_s=round(first_s, 6), **fields)
         self.first = self.count
-        self.noise.clear()
         self.arousal.clear()
 
 

@@ -22,8 +22,11 @@ piece looks, written by ``emobot board calibrate [--kings]``; docs/perception.md
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from typing import Any, ClassVar
 
+import numpy as np
 from pydantic import Field
 
 from emobot.errors import PluginError
@@ -44,10 +47,24 @@ class BoardStateConfig(PluginConfig, BoardReaderConfig):
     camera: str = "arm"
     #: consecutive identical confident readings before a position is reported
     stable_frames: int = Field(default=3, ge=1, le=100)
+    #: readings kept by the frame's bytes: a frame byte-identical to one read before (a fixed
+    #: camera over a still scene, as the simulator's pooled frames are) gets that reading
+    #: again without reading it afresh (0: read every frame)
+    read_cache: int = Field(default=32, ge=0, le=4096)
 
     def reader_config(self) -> BoardReaderConfig:
         return BoardReaderConfig.model_validate(
             self.model_dump(include=set(BoardReaderConfig.model_fields)))
+
+
+def frame_key(image: np.ndarray) -> bytes:
+    """A digest of a frame's shape, type and pixels: equal only for byte-identical frames
+    (BLAKE2b, 128 bits; hashing a 512x384 frame costs well under a millisecond, reading it
+    several)."""
+    h = hashlib.blake2b(digest_size=16)
+    h.update(f"{image.shape}{image.dtype.str}".encode())
+    h.update(np.ascontiguousarray(image).data)
+    return h.digest()
 
 
 class BoardState(Component[BoardStateConfig]):
@@ -74,6 +91,8 @@ class BoardState(Component[BoardStateConfig]):
         self._errors_seen: set[str] = set()
         self.frames_read = 0
         self.frames_unconfident = 0
+        self.frames_cached = 0  # of frames_read: answered by the cache
+        self._cache: OrderedDict[bytes, BoardReading] = OrderedDict()
 
     def _reset(self) -> None:
         self._candidate = None
@@ -86,9 +105,18 @@ class BoardState(Component[BoardStateConfig]):
         if event.image is None:
             self._reset()
             return
+        key = frame_key(event.image) if self.cfg.read_cache else b""
+        reading = self._cache.get(key) if key else None
         try:
-            reading: BoardReading = await self.ctx.clock.run_blocking(
-                self._reader.read, event.image)
+            if reading is not None:
+                self._cache.move_to_end(key)
+                self.frames_cached += 1
+            else:
+                reading = await self.ctx.clock.run_blocking(self._reader.read, event.image)
+                if key:
+                    self._cache[key] = reading
+                    if len(self._cache) > self.cfg.read_cache:
+                        self._cache.popitem(last=False)
         except BoardImageError as err:
             # A bad frame is not worth a crash, nor a log line per frame: once per kind.
             self._reset()
@@ -119,4 +147,4 @@ class BoardState(Component[BoardStateConfig]):
     def status(self) -> dict[str, Any]:
         """Counters for diagnostics."""
         return {"frames_read": self.frames_read, "frames_unconfident": self.frames_unconfident,
-                "last_emitted": self._last_emitted}
+                "frames_cached": self.frames_cached, "last_emitted": self._last_emitted}

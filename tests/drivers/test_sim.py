@@ -239,15 +239,27 @@ def test_ble_sized_eda_packets_find_the_same_responses(streams):
 
 
 @pytest.mark.timeout(1200)
-def test_the_scene_cache_renders_each_scene_once_and_changes_no_result(streams, sims):
-    _, cached = streams["default"]
+def test_the_frame_pool_renders_each_scene_pattern_once(streams, sims):
+    """A still scene's frames come from ``arm_frame_pool`` seeded patterns, each rendered
+    once and shared (read-only); without the cache every frame is a fresh render. Either way
+    the study runs through the real reader to the end, and the pooled one is deterministic."""
+    cached_out, cached = streams["default"]
     plain_out, plain = streams["nocache"]
     arm = [f for f in cached.of(Frame) if f.camera == "arm"]
-    assert len({id(f.image) for f in arm}) < 0.7 * len(arm)
-    assert any(not f.image.flags.writeable for f in arm)
+    assert len({id(f.image) for f in arm}) < 0.6 * len(arm)
+    assert all(not f.image.flags.writeable for f in arm)
+    # Byte-identical frames are the same rendered object: no pattern was rendered twice
+    # while it was kept (the keys of the board reader's cache are then few).
+    by_bytes: dict[bytes, set[int]] = {}
+    for f in arm:
+        by_bytes.setdefault(f.image.tobytes(), set()).add(id(f.image))
+    assert len(by_bytes) == len({id(f.image) for f in arm})
     plain_arm = [f for f in plain.of(Frame) if f.camera == "arm"]
     assert len({id(f.image) for f in plain_arm}) == len(plain_arm)
-    # The reader reads the cached frames as it reads fresh renders: the same study as sims["a"].
+    for out in (cached_out, plain_out, sims["a"]):
+        assert rows(out), out
+    # the default run with every E4 stream differs from sims["a"] only in the E4's streams,
+    # which draw from their own generator: the same arm frames, the same study
     assert (sims["a"] / "transitions.csv").read_bytes() == (
-        plain_out / "transitions.csv"
+        cached_out / "transitions.csv"
     ).read_bytes()

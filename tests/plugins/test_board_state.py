@@ -152,3 +152,33 @@ def test_config_is_validated():
         BoardStateConfig.model_validate({"no_such_key": 1})
     cfg = BoardStateConfig.model_validate({"calibration": {"dark_square": [1, 2, 3]}})
     assert cfg.reader_config().calibration.dark_square == (1.0, 2.0, 3.0)
+
+
+async def test_a_byte_identical_frame_gets_the_cached_reading(frames):
+    """A frame with the same bytes as one read before is answered from the cache, with the
+    very reading the reader gave; a frame one grey level off at one pixel is read afresh."""
+    ctx = make_context("board_state")
+    probe = EventProbe(ctx.bus, BoardObserved)
+    comp = _component(ctx)
+    calls: list[np.ndarray] = []
+    real_read = comp._reader.read
+
+    def read(image: np.ndarray):  # counts the reader's calls, reads for real
+        calls.append(image)
+        return real_read(image)
+
+    comp._reader.read = read  # type: ignore[method-assign]
+    image = frames["start"][0]
+    for seq in range(3):
+        await comp.handle(_frame(ctx, seq, image.copy()))  # new objects, same bytes
+    assert len(calls) == 1 and comp.frames_cached == 2 and comp.frames_read == 3
+    assert [e.pieces for e in probe.of(BoardObserved)] == [START_PIECES]  # still 3 readings
+    nudged = image.copy()
+    nudged[0, 0, 0] ^= 1
+    await comp.handle(_frame(ctx, 3, nudged))
+    assert len(calls) == 2 and comp.frames_cached == 2
+    off = _component(make_context("board_state"), read_cache=0)
+    off._reader.read = read  # type: ignore[method-assign]
+    for seq in range(2):
+        await off.handle(_frame(off.ctx, seq, image))
+    assert len(calls) == 4 and off.frames_cached == 0
