@@ -131,11 +131,14 @@ class SimConfig(PluginConfig):
     #: with a fixed pose and the scene cache, a scene's frames come from this many seeded
     #: patterns (its piece placement, light, noise and occluder drawn from a generator seeded
     #: by the run, the subject, the scene and the pattern's index): the frames that settle a
-    #: scene are pattern 0, each idle frame the next pattern in turn, so a static scene's idle
-    #: frames repeat byte for byte after ``arm_frame_pool`` of them (and the board reader's
-    #: cache answers them) while an unreadable pattern is still followed by fresh ones.
+    #: scene are pattern 0, its idle frames the next pattern every ``arm_pattern_frames``, so a
+    #: static scene's frames repeat byte for byte (and the board reader's cache answers them)
+    #: while an unreadable pattern is still followed by a fresh one within a minute or so.
     #: 0: every idle frame a fresh render from the camera's own generator (the old numbers)
     arm_frame_pool: int = Field(default=2, ge=0, le=64)
+    #: frames of a pattern before a still scene's idle frames move on to the next one (the
+    #: settling frames and the first ``arm_pattern_frames - 1`` idle frames are pattern 0)
+    arm_pattern_frames: int = Field(default=3, ge=1, le=1000)
     head_fps: float = Field(default=2.0, gt=0, le=240)
     # robot and operator
     baxter_step_s: float = Field(default=2.5, gt=0, le=600)
@@ -507,15 +510,16 @@ class SimWorld(Component[SimConfig]):
         cache: dict[tuple[str, Occluder | None, int], np.ndarray] = {}
         keep = max(_SCENE_CACHE, 4 * pool)
         last_scene: tuple[str, Occluder | None] | None = None
-        pattern = 0
+        pattern = idle = 0
         while True:
             scene = (self.board, self.occluder)
             settling = self.occluder is not None or clock.now_s() < self.active_until_s
             if pool:
                 if scene != last_scene:
-                    pattern = 0
+                    pattern = idle = 0
                 elif not settling:
-                    pattern = (pattern + 1) % pool
+                    idle += 1
+                    pattern = (idle // c.arm_pattern_frames) % pool
                 last_scene = scene
                 key = (*scene, pattern)
                 image = cache.get(key)

@@ -22,7 +22,7 @@ piece looks, written by ``emobot board calibrate [--kings]``; docs/perception.md
 
 from __future__ import annotations
 
-import hashlib
+import zlib
 from collections import OrderedDict
 from typing import Any, ClassVar
 
@@ -47,7 +47,7 @@ class BoardStateConfig(PluginConfig, BoardReaderConfig):
     camera: str = "arm"
     #: consecutive identical confident readings before a position is reported
     stable_frames: int = Field(default=3, ge=1, le=100)
-    #: readings kept by the frame's bytes: a frame byte-identical to one read before (a fixed
+    #: readings kept with their frames: a frame byte-identical to one read before (a fixed
     #: camera over a still scene, as the simulator's pooled frames are) gets that reading
     #: again without reading it afresh (0: read every frame)
     read_cache: int = Field(default=32, ge=0, le=4096)
@@ -57,14 +57,11 @@ class BoardStateConfig(PluginConfig, BoardReaderConfig):
             self.model_dump(include=set(BoardReaderConfig.model_fields)))
 
 
-def frame_key(image: np.ndarray) -> bytes:
-    """A digest of a frame's shape, type and pixels: equal only for byte-identical frames
-    (BLAKE2b, 128 bits; hashing a 512x384 frame costs well under a millisecond, reading it
-    several)."""
-    h = hashlib.blake2b(digest_size=16)
-    h.update(f"{image.shape}{image.dtype.str}".encode())
-    h.update(np.ascontiguousarray(image).data)
-    return h.digest()
+def frame_key(image: np.ndarray) -> tuple[tuple[int, ...], str, int]:
+    """A cheap key of a frame for the reading cache: its shape, type and the CRC-32 of every
+    8th pixel of every 8th row. Equal keys do not prove equal frames: a hit is confirmed by
+    comparing all the bytes (a memory compare costs a fraction of hashing them all)."""
+    return image.shape, image.dtype.str, zlib.crc32(np.ascontiguousarray(image[::8, ::8]).data)
 
 
 class BoardState(Component[BoardStateConfig]):
@@ -92,7 +89,9 @@ class BoardState(Component[BoardStateConfig]):
         self.frames_read = 0
         self.frames_unconfident = 0
         self.frames_cached = 0  # of frames_read: answered by the cache
-        self._cache: OrderedDict[bytes, BoardReading] = OrderedDict()
+        #: frame key -> (the frame, its reading)
+        self._cache: OrderedDict[tuple[tuple[int, ...], str, int],
+                                 tuple[np.ndarray, BoardReading]] = OrderedDict()
 
     def _reset(self) -> None:
         self._candidate = None
@@ -105,16 +104,16 @@ class BoardState(Component[BoardStateConfig]):
         if event.image is None:
             self._reset()
             return
-        key = frame_key(event.image) if self.cfg.read_cache else b""
-        reading = self._cache.get(key) if key else None
+        image = event.image
+        key = frame_key(image) if self.cfg.read_cache else None
         try:
-            if reading is not None:
-                self._cache.move_to_end(key)
-                self.frames_cached += 1
-            else:
-                reading = await self.ctx.clock.run_blocking(self._reader.read, event.image)
-                if key:
-                    self._cache[key] = reading
+            reading = self._cached(key, image)
+            if reading is None:
+                reading = await self.ctx.clock.run_blocking(self._reader.read, image)
+                if key is not None:
+                    # a copy: a later change to the sender's array cannot alter the entry
+                    self._cache[key] = (image.copy(), reading)
+                    self._cache.move_to_end(key)
                     if len(self._cache) > self.cfg.read_cache:
                         self._cache.popitem(last=False)
         except BoardImageError as err:
@@ -143,6 +142,16 @@ class BoardState(Component[BoardStateConfig]):
                           method=reading.method, cause_id=event.event_id)
             self.ctx.log.debug("board_state.observed", pieces=reading.pieces,
                                method=reading.method, frame_seq=event.seq)
+
+    def _cached(self, key: tuple[tuple[int, ...], str, int] | None,
+                image: np.ndarray) -> BoardReading | None:
+        """The reading of a byte-identical frame read before, or None."""
+        hit = self._cache.get(key) if key is not None else None
+        if key is None or hit is None or not np.array_equal(hit[0], image):
+            return None
+        self._cache.move_to_end(key)
+        self.frames_cached += 1
+        return hit[1]
 
     def status(self) -> dict[str, Any]:
         """Counters for diagnostics."""
