@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
@@ -179,7 +180,8 @@ class SimWorld(Component[SimConfig]):
         self.cfg = config
         self.rng = np.random.default_rng(ctx.seed)
         self.look = BoardLook()
-        self.board = START_PIECES
+        self._scene_changed = asyncio.Event()  # set when the pieces or the occluder change
+        self._board = START_PIECES
         self.occluder: Occluder | None = None
         self.active_until_s = 0.0
         self.user: UserModel | None = None
@@ -194,6 +196,7 @@ class SimWorld(Component[SimConfig]):
         self._board_ready.set()
         self._work: asyncio.Queue[tuple[str, Any]] = asyncio.Queue()
         self._eda: EdaStream | None = None
+        self._e4_state: _E4 | None = None
         self._arm_seq = 0
         self._head_seq = 0
         self._user_ply = -1
@@ -343,13 +346,16 @@ class SimWorld(Component[SimConfig]):
         self.robot_level = status.level
         if prev is not None and prev.game_id == status.game_id and status.ply > prev.ply:
             if status.last_mover == "user":
+                self._e4_catch_up()
                 self.user.on_material(now, captured_by_user=status.captured, lost_by_user=0,
                                       score=status.score)
             elif status.last_mover == "robot":
+                self._e4_catch_up()
                 self.user.on_material(now, captured_by_user=0, lost_by_user=status.captured,
                                       score=status.score)
                 self.user.on_robot_move(now, status.level)
         if status.over:
+            self._e4_catch_up()
             self.user.on_game_over(now, status.result)
             return
         if status.turn == "user" and status.ply != self._user_ply:
@@ -388,6 +394,7 @@ class SimWorld(Component[SimConfig]):
         self.shown_face = cmd.face
         self.ctx.emit(ShownFace, face=cmd.face, message=cmd.message, cause_id=cmd.event_id)
         if self.user is not None:
+            self._e4_catch_up()
             self.user.on_robot_face(self.ctx.clock.now_s(), cmd.face)
 
     async def _execute(self, plan: ArmMove) -> None:
@@ -430,66 +437,53 @@ class SimWorld(Component[SimConfig]):
         self.ctx.emit(ArmStatus, move=plan.move, step_index=-1, phase="done", ok=True,
                       cause_id=plan.event_id)
 
+    @property
+    def board(self) -> str:
+        """The pieces on the physical board (``.bBwW`` per square)."""
+        return self._board
+
+    @board.setter
+    def board(self, pieces: str) -> None:
+        self._board = pieces
+        self._scene_changed.set()
+
     def _set_occluder(self, kind: Occluder | None) -> None:
         self.occluder = kind
         self.active_until_s = self.ctx.clock.now_s() + self.cfg.arm_active_s
+        self._scene_changed.set()
 
     # ------------------------------------------------------------------ devices
 
     async def _e4(self) -> None:
-        """The fake E4: one wake-up per EDA sample, samples published in packets.
+        """The fake E4: samples taken at every EDA tick, published in packets.
 
-        Every EDA tick advances the user model, draws the SCR triggers, takes the EDA sample
-        and notes the faster streams' samples taken since the previous tick; the random draws
-        of the SCRs and the EDA do not depend on the packet sizes, so the EDA is the same
-        sample for sample whatever they are. Only the delivery is grouped: EDA every
-        ``eda_packet_samples`` samples, BVP/ACC/TEMP once per ``packet_s`` (their values and
-        noise computed for the whole packet at once). At the session's end a partial
-        fast-stream packet (under ``packet_s`` of samples) is dropped: the subject has gone,
-        and nothing reads those streams' last second.
+        The E4 wakes only when a packet is due (every ``eda_packet_samples`` EDA ticks, and
+        every ``packet_s`` for BVP/ACC/TEMP) and takes the samples of the ticks since then in
+        one go (:class:`_E4`); before anything changes the simulated user's state (a capture,
+        the robot's face or move, the game's end) the world has it take the ticks up to that
+        instant first, so each tick sees the arousal of its own instant. Every tick draws its
+        SCR trigger (and amplitude) and its EDA sample from the E4's own generators in tick
+        order, so the EDA is the same sample for sample whatever the packet sizes. At the
+        session's end a partial packet is dropped: the subject has gone.
         """
         c = self.cfg
         assert self._eda is not None and self.user is not None
         clock = self.ctx.clock
-        period_s = 1.0 / c.eda_hz
-        t0 = clock.now_s()
-        t0_ns = clock.now_ns()
-        dropout_until = -1.0
-        tick = 0
-        rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 3])
-        noise_rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 6])
-        streams = [_FastStream(name, hz, t0_ns) for name, hz in
-                   (("bvp", c.bvp_hz), ("acc", c.acc_hz), ("temp", c.temp_hz)) if hz > 0]
-        eda_t0_ns: int | None = None
-        eda_dev_t0 = 0.0
-        eda_values: list[float] = []
-        fast_every = max(1, round(c.packet_s * c.eda_hz))  # EDA ticks per fast-stream packet
-        emit = self.ctx.emit
-        while True:
-            now = clock.now_s()
-            dev_t = now - t0
-            user = self.user
-            user.advance(now)
-            if rng.random() < user.scr_rate_per_s() * period_s:
-                self._eda.trigger(now, user.scr_amplitude())
-            if c.eda_dropouts_per_hour and rng.random() < c.eda_dropouts_per_hour * period_s / 3600:
-                dropout_until = now + c.dropout_s
-            self._eda.dropout = now < dropout_until
-            _, value = self._eda.next_sample()
-            if eda_t0_ns is None:
-                eda_t0_ns, eda_dev_t0 = clock.now_ns(), round(dev_t, 6)
-            eda_values.append(value)
-            if len(eda_values) >= c.eda_packet_samples:
-                emit(EdaSamples, t0_ns=eda_t0_ns, rate_hz=c.eda_hz, device_t0_s=eda_dev_t0,
-                     values_us=tuple(eda_values))
-                eda_t0_ns, eda_values = None, []
-            for stream in streams:
-                stream.take(dev_t, user.arousal)
-            tick += 1
-            if tick % fast_every == 0:
-                for stream in streams:
-                    stream.publish(emit, noise_rng)
-            await clock.sleep(t0 + tick * period_s - clock.now_s())
+        e4 = _E4(c, self._eda, self.user, self.ctx.emit, clock.now_s(), clock.now_ns(),
+                 np.random.default_rng([self.ctx.seed, self.subjects_done, 3]),
+                 np.random.default_rng([self.ctx.seed, self.subjects_done, 6]))
+        self._e4_state = e4
+        try:
+            while True:
+                await clock.sleep(e4.next_due_s() - clock.now_s())
+                e4.catch_up(clock.now_s())
+        finally:
+            self._e4_state = None
+
+    def _e4_catch_up(self) -> None:
+        """Let the fake E4 take its samples up to now (before the user's state changes)."""
+        if self._e4_state is not None:
+            self._e4_state.catch_up(self.ctx.clock.now_s())
 
     async def _arm_camera(self) -> None:
         """Render the board when the scene changes, then at ``arm_fps_active`` while it settles
@@ -551,14 +545,39 @@ class SimWorld(Component[SimConfig]):
                 period = 1 / c.arm_fps_active
             else:
                 period = 1 / c.arm_fps_idle
-            deadline = now + period
-            tick = 1 / c.arm_fps_active
-            # Sleep in camera ticks so a change of scene is filmed at the next tick.
-            while clock.now_s() < deadline - 1e-9:
-                await clock.sleep(min(tick, deadline - clock.now_s()))
-                if (self.board, self.occluder) != scene and (
-                        self.occluder is None or scene[1] is None or not pool):
-                    break  # (with a pool, pieces moved under the hand or arm wait their turn)
+            await self._until_next_frame(now, now + period, scene, wait_occluded=bool(pool))
+
+    async def _until_next_frame(self, t_frame: float, deadline: float,
+                                scene: tuple[str, Occluder | None], *,
+                                wait_occluded: bool) -> None:
+        """Wait for the camera's next frame: the deadline, or the first camera tick (at
+        ``arm_fps_active`` from the last frame) after the scene changed. The world announces
+        each change (``_scene_changed``), so the camera does not wake at every tick to look.
+        With ``wait_occluded``, pieces moved under the hand or arm wait for the deadline."""
+        clock = self.ctx.clock
+        tick = 1 / self.cfg.arm_fps_active
+
+        def changed() -> bool:
+            now = (self.board, self.occluder)
+            return now != scene and not (wait_occluded and now[1] is not None
+                                         and scene[1] is not None)
+
+        while True:
+            self._scene_changed.clear()
+            if changed():
+                # filmed at the next tick after the change (the tick the camera is on counts)
+                k = math.ceil((clock.now_s() - t_frame) / tick - 1e-9)
+                at = min(deadline, t_frame + max(k, 1) * tick)
+                await clock.sleep(max(0.0, at - clock.now_s()))
+                return
+            left = deadline - clock.now_s()
+            if left <= 1e-9:
+                return
+            try:
+                async with asyncio.timeout(left):
+                    await self._scene_changed.wait()
+            except TimeoutError:
+                return
 
     async def _head_camera(self) -> None:
         c = self.cfg
@@ -576,6 +595,60 @@ class SimWorld(Component[SimConfig]):
             task.cancel()
         with contextlib.suppress(Exception):
             await asyncio.gather(*self._owned, return_exceptions=True)
+
+
+class _E4:
+    """The fake E4's samples, tick by tick, taken in batches (see :meth:`SimWorld._e4`)."""
+
+    def __init__(self, c: SimConfig, eda: EdaStream, user: UserModel, emit: Any, t0_s: float,
+                 t0_ns: int, rng: np.random.Generator, noise_rng: np.random.Generator) -> None:
+        self.c, self.eda, self.user, self.emit = c, eda, user, emit
+        self.t0_s, self.t0_ns, self.rng, self.noise_rng = t0_s, t0_ns, rng, noise_rng
+        self.period_s = 1.0 / c.eda_hz
+        self.tick = 0  # the next tick to take
+        self.dropout_until = -1.0
+        self.values: list[float] = []  # EDA samples of the packet being filled
+        self.first = 0  # its first tick
+        self.fast_every = max(1, round(c.packet_s * c.eda_hz))  # EDA ticks per fast packet
+        self.streams = [_FastStream(name, hz, t0_ns) for name, hz in
+                        (("bvp", c.bvp_hz), ("acc", c.acc_hz), ("temp", c.temp_hz)) if hz > 0]
+
+    def next_due_s(self) -> float:
+        """When the next packet is complete: the time of its last tick."""
+        n, f, i = self.c.eda_packet_samples, self.fast_every, self.tick
+        last = min(i + (-(i + 1)) % n, i + (-(i + 1)) % f if self.streams else i + n)
+        return self.t0_s + last * self.period_s
+
+    def catch_up(self, now_s: float) -> None:
+        """Take every tick up to ``now_s``; publish each packet its last tick completes."""
+        c, eda, user, rng = self.c, self.eda, self.user, self.rng
+        n = c.eda_packet_samples
+        while True:
+            i = self.tick
+            dev_t = i * self.period_s
+            t = self.t0_s + dev_t
+            if t > now_s + 1e-9:
+                return
+            arousal = user.arousal_at(t)
+            if rng.random() < user.scr_rate_per_s(arousal) * self.period_s:
+                eda.trigger(t, user.scr_amplitude(rng))
+            if c.eda_dropouts_per_hour and (
+                    rng.random() < c.eda_dropouts_per_hour * self.period_s / 3600):
+                self.dropout_until = t + c.dropout_s
+            eda.dropout = t < self.dropout_until
+            _, value = eda.next_sample()
+            self.values.append(value)
+            for stream in self.streams:
+                stream.take(dev_t, arousal)
+            self.tick = i + 1
+            if len(self.values) >= n:
+                first_s = self.first * self.period_s
+                self.emit(EdaSamples, t0_ns=self.t0_ns + round(first_s * 1e9), rate_hz=c.eda_hz,
+                          device_t0_s=round(first_s, 6), values_us=tuple(self.values))
+                self.values, self.first = [], self.tick
+            if self.tick % self.fast_every == 0:
+                for stream in self.streams:
+                    stream.publish(self.emit, self.noise_rng)
 
 
 class _FastStream:

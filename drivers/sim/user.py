@@ -186,12 +186,23 @@ class UserModel:
             self._next_expression_s = t_s + float(self.rng.exponential(self.p.expression_hold_s))
         return self.expression
 
-    def scr_rate_per_s(self) -> float:
-        p = self.p
-        return (p.scr_rate_calm + (p.scr_rate_aroused - p.scr_rate_calm) * self.arousal) / 60.0
+    def arousal_at(self, t_s: float) -> float:
+        """The arousal at ``t_s`` without changing the state: relaxed forward from the state's
+        time, or back to an earlier ``t_s`` (exact while no kick came between the two, which
+        the simulator's E4 ensures by catching up before every kick)."""
+        base = self.p.baseline_arousal
+        return base + (self.arousal - base) * math.exp((self.t_s - t_s) / self.p.arousal_tau_s)
 
-    def scr_amplitude(self) -> float:
-        return float(self.p.scr_amplitude_us * math.exp(self.rng.normal(0.0, 0.5)))
+    def scr_rate_per_s(self, arousal: float | None = None) -> float:
+        """SCRs per second at ``arousal`` (default: the state's)."""
+        p = self.p
+        a = self.arousal if arousal is None else arousal
+        return (p.scr_rate_calm + (p.scr_rate_aroused - p.scr_rate_calm) * a) / 60.0
+
+    def scr_amplitude(self, rng: np.random.Generator | None = None) -> float:
+        """An SCR's amplitude, log-normal, drawn from ``rng`` (default: the user's)."""
+        draw = self.rng if rng is None else rng
+        return float(self.p.scr_amplitude_us * math.exp(draw.normal(0.0, 0.5)))
 
     def think_time_s(self, n_moves: int) -> float:
         extra = 1.0 + 0.15 * math.log1p(max(0, n_moves - 1))
