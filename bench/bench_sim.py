@@ -18,10 +18,12 @@ JSONL. Printed, per build and as ratios (reference / this build):
   user's searches: ``engine``; the recorder task: ``recording``; the simulated cameras' and
   world's own work: ``sim_world``; ``build``: constructing the components (imports); everything
   else — session, policy, game bookkeeping, the loop — ``other``), and ``split_groups_cpu_s``
-  the issue's four parts (sensors, perception incl. rendering, engine, recording) and the rest;
-* ``arm_frames`` / ``arm_renders`` / ``board_reads``: arm-camera frames sent, actually
-  rendered, and actually read by the board reader (a still scene's repeated frame is neither
-  rendered nor read again);
+  the issue's four parts (sensors, perception incl. rendering, engine, recording) and
+  ``other`` (the simulated world, building, the session and the loop);
+* ``arm_frames`` / ``arm_renders`` / ``board_reads`` / ``board_reads_cached``: arm-camera
+  frames sent, actually rendered, actually read by the board reader, and answered by the
+  board-state interpreter's cache of byte-identical frames (a still scene's repeated frame is
+  neither rendered nor read again);
 * ``events``: published on the bus; ``recording_mb_per_sim_hour``: size of the JSONL
   recordings per simulated hour (``recording_mb_per_sim_hour_compressed`` is left for
   compressed recordings: null until they exist);
@@ -65,13 +67,13 @@ _TASKS = {
 }
 
 
-#: the issue's four parts (and the rest), from the finer categories
+#: the issue's four parts and the other costs, from the finer categories
 _GROUPS = {
     "sensors": ("sensors",),
     "perception": ("render", "board_reading", "scr_counting", "face"),
     "engine": ("engine",),
     "recording": ("recording",),
-    "rest": ("sim_world", "build", "other"),
+    "other": ("sim_world", "build", "other"),
 }
 
 
@@ -84,6 +86,7 @@ class _Split:
         self.t = time.process_time()
         self.renders = 0
         self.reads = 0
+        self.cached_reads = 0
 
     def enter(self, cat: str) -> None:
         now = time.process_time()
@@ -147,6 +150,19 @@ class _Split:
         board.BoardReader.read = counted_read  # type: ignore[method-assign]
         sim.choose_move = self.wrap(sim.choose_move, "engine")  # type: ignore[attr-defined]
         game.think = self.wrap(game.think, "engine")  # type: ignore[attr-defined]
+        try:  # the interpreter's reading cache (absent from the per-sample build)
+            import plugins.board_state.handler as board_state
+
+            cached = board_state.BoardState._cached
+        except (ImportError, AttributeError):
+            return
+
+        def counted_cached(state: Any, *args: Any) -> Any:
+            hit = cached(state, *args)
+            self.cached_reads += hit is not None
+            return hit
+
+        board_state.BoardState._cached = counted_cached  # type: ignore[method-assign]
 
 
 def child(args: argparse.Namespace) -> None:
@@ -224,6 +240,7 @@ def child(args: argparse.Namespace) -> None:
                 "arm_frames": counts["arm_frames"],
                 "arm_renders": split.renders,
                 "board_reads": split.reads,
+                "board_reads_cached": split.cached_reads,
                 "recording_mb": round(size / 1e6, 2),
                 "recording_compress": compress,
                 "recording_mb_per_sim_hour": round(size / 1e6 / sim_h, 2) if sim_h else None,

@@ -15,7 +15,9 @@ same events the real drivers do, so everything downstream is the real code:
   they move and the robot's arm while it moves; ``plugins/board_state`` reads these for real.
   Frames come at ``arm_fps_active`` for ``arm_active_s`` after anything changed on the board,
   else at ``arm_fps_idle`` — a real camera streams at 30 fps, but a static board makes the same
-  reading, so the simulator does not spend CPU rendering it;
+  reading, so the simulator does not spend CPU rendering it; a still scene's frames come from
+  a few seeded patterns (``arm_frame_pool``), each rendered once, so they repeat byte for byte
+  and the board-state interpreter's cache answers the repeats;
 * **fake head camera** — pixels of faces cannot be simulated here: frames carry the true
   simulated expression in ``sim_expression`` (no pixels), and the face interpreter's ``sim``
   mode applies its confusion matrix;
@@ -34,6 +36,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
 from typing import Annotated, Any, ClassVar
 
@@ -98,8 +101,9 @@ class SimConfig(PluginConfig):
     acc_hz: float = Field(default=32.0, ge=0, le=1000)
     temp_hz: float = Field(default=4.0, ge=0, le=1000)
     #: EDA samples per packet: 1 delivers each sample when it is taken (the E4 streaming
-    #: server's one line per sample), so the SCR counter, and with it every decision, sees the
-    #: EDA exactly when it would one sample at a time; 6 is the BLE notification's packet
+    #: server's one line per sample), so the SCR counter sees the EDA exactly when it would one
+    #: sample at a time; 6 is the BLE notification's packet; larger packets wake the simulator
+    #: less often (the samples are the same, only later)
     eda_packet_samples: int = Field(default=1, ge=1, le=64)
     #: BVP, ACC and TEMP: one packet per this many seconds of samples (nothing downstream
     #: decides on them, so their latency costs nothing and their event count is what matters)
@@ -126,8 +130,9 @@ class SimConfig(PluginConfig):
     #: with a fixed pose, a scene (the pieces and what is over them) is rendered once and that
     #: frame is sent again while it settles or stays occluded (its sensor noise frozen, the
     #: hand or arm held still): a fixed camera over a static scene sees the same image, and
-    #: rendering it again was most of the simulator's own cost. Idle frames are rendered
-    #: afresh, so a frame the reader could not read is not frozen for good
+    #: rendering it again was most of the simulator's own cost. Idle frames move on through
+    #: ``arm_frame_pool``'s patterns, so a frame the reader could not read is not frozen for
+    #: good (a pool of 0: each idle frame a fresh render)
     arm_cache_scenes: bool = True
     #: with a fixed pose and the scene cache, a scene's frames come from this many seeded
     #: patterns (its piece placement, light, noise and occluder drawn from a generator seeded
@@ -524,11 +529,10 @@ class SimWorld(Component[SimConfig]):
                 draw = rng if not pool else np.random.default_rng(
                     [self.ctx.seed, self.subjects_done, 5, pattern,
                      _OCCLUDER_CODE[scene[1]], *(_PIECE_CODE[p] for p in scene[0])])
-                board, occluder = scene
-                rendered: np.ndarray = await clock.run_blocking(lambda: render_board(
-                    board, rng=draw, width=c.arm_width, height=c.arm_height,
+                rendered: np.ndarray = await clock.run_blocking(functools.partial(
+                    render_board, scene[0], rng=draw, width=c.arm_width, height=c.arm_height,
                     perspective=c.arm_perspective, blur=c.arm_blur, noise=c.arm_noise,
-                    occluder=occluder, config=self.look, pose_seed=pose_seed))
+                    occluder=scene[1], config=self.look, pose_seed=pose_seed))
                 image = rendered
                 if caching:
                     rendered.setflags(write=False)  # shared by every frame of this scene
