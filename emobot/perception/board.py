@@ -60,7 +60,17 @@ Edge = Literal["top", "bottom", "left", "right"]
 #: from a camera off vertical, reaches over its base on the side away from the camera), and
 #: of the two opposite pairs together (a man placed off centre covers more of one strip and
 #: less of the other: the pair's mean hardly moves, and the king's reach shows against it)
-LOOK_SIZE = 33
+#: and the piece's extent across the square up-down and left-right and its area (shares of
+#: the square, not colours; see :func:`_extents`)
+LOOK_SIZE = 36
+#: the learned looks are measured on the top view blurred by these Gaussian sigmas (top-view
+#: pixels, about image pixels): a frame is read at the first, and a calibration photo is
+#: measured at each, so a frame more blurred than the photos (a camera out of focus, motion)
+#: is read against the photo's looks at a matching blur (see :func:`_king_check`). The common
+#: base blur makes the looks of photos of different sharpness alike to begin with: a
+#: stacked king's second rim or a crown's outline is some 0.1 square (4 pixels) wide, and a
+#: blur of 1.5 pixels keeps it while evening out one or two pixels of focus
+LOOK_BLUR: tuple[float, ...] = (1.5, 2.0, 2.5)
 # Square geometry, the pieces string (``BoardObserved.pieces``: PIECE_CHARS) and FEN writing
 # are emobot.checkers.squares's, re-exported here for the reader's users.
 #: top-view resolution in pixels per square
@@ -100,8 +110,10 @@ _STRIP_HALF = 0.2
 #: blur and placement alone move it: the centre and emblem ring (a few hundred pixels) more
 #: than the whole square's mean (some 1,500)
 _LOOK_SPREAD_MIN = np.array([0.03] * 6 + [0.015] * 3 + [0.015] * 6 + [0.03] * 12
-                            + [0.015] * 6,
+                            + [0.015] * 6 + [0.01] * 3,
                             dtype=np.float32)
+#: most blurs a calibration may measure the looks at
+_MAX_LOOK_LEVELS = 6
 #: a look further than this (in spreads) from both man and king is nobody's look
 _LOOK_FAR = 20.0
 #: kings and men closer than this (in spreads) cannot be told apart honestly
@@ -203,6 +215,10 @@ class Calibration(BaseModel):
     white_man_look: tuple[float, ...] = ()
     #: spread of those looks (same size and units); the man/king distance scale
     look_spread: tuple[float, ...] = ()
+    #: the blurs the looks were measured at (:data:`LOOK_BLUR`): each look holds
+    #: :data:`LOOK_SIZE` numbers per blur, in this order. Empty: one look, measured unblurred
+    #: (calibrations written before the blurs existed).
+    look_blur: tuple[float, ...] = ()
 
     @field_validator("light_square", "dark_square", "black_piece", "white_piece", "king_mark")
     @classmethod
@@ -228,19 +244,44 @@ class Calibration(BaseModel):
                      "look_spread")
     @classmethod
     def _look(cls, value: tuple[float, ...]) -> tuple[float, ...]:
-        if len(value) not in (0, LOOK_SIZE):
-            raise ValueError(f"a piece look is [] or {LOOK_SIZE} numbers (9 statistics x BGR "
-                             f"ratios), got {len(value)}; run board calibrate --kings again")
+        if len(value) % LOOK_SIZE or len(value) > LOOK_SIZE * _MAX_LOOK_LEVELS:
+            raise ValueError(f"a piece look is [] or {LOOK_SIZE} numbers per blur (11 "
+                             f"statistics x BGR ratios), got {len(value)}; run board calibrate "
+                             "--kings again")
         if any(not math.isfinite(v) or not 0.0 <= v <= 10.0 for v in value):
             raise ValueError(f"piece look values must be within 0..10, got {list(value)}")
         return value
 
+    @field_validator("look_blur")
+    @classmethod
+    def _look_blur(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if len(value) > _MAX_LOOK_LEVELS or any(not 0.0 <= v <= 10.0 for v in value):
+            raise ValueError(f"look_blur must be at most {_MAX_LOOK_LEVELS} sigmas within "
+                             f"0..10, got {list(value)}")
+        return value
+
+    @property
+    def look_levels(self) -> tuple[float, ...]:
+        """The blurs of the learned looks (``(0.0,)`` for a calibration without them)."""
+        return self.look_blur or (0.0,)
+
     @property
     def kings_learned(self) -> bool:
         """True when the king and man looks come from photos (``--kings``)."""
-        return all(len(v) == LOOK_SIZE for v in (self.black_king_look, self.white_king_look,
-                                          self.black_man_look, self.white_man_look,
-                                          self.look_spread))
+        n = LOOK_SIZE * len(self.look_levels)
+        return all(len(v) == n for v in (self.black_king_look, self.white_king_look,
+                                        self.black_man_look, self.white_man_look,
+                                        self.look_spread))
+
+    @model_validator(mode="after")
+    def _looks_consistent(self) -> Calibration:
+        n = LOOK_SIZE * len(self.look_levels)
+        for key in ("black_king_look", "white_king_look", "black_man_look", "white_man_look",
+                    "look_spread"):
+            if len(getattr(self, key)) not in (0, n):
+                raise ValueError(f"{key} has {len(getattr(self, key))} numbers, but look_blur "
+                                 f"{list(self.look_blur)} needs {n}; run board calibrate again")
+        return self
 
     @model_validator(mode="after")
     def _light_not_black(self) -> Calibration:
@@ -256,7 +297,7 @@ class Calibration(BaseModel):
             if k == "marker_corners":
                 if v:
                     out[k] = [[round(float(x), 3) for x in quad] for quad in v]
-            elif k.endswith("_look") or k == "look_spread":
+            elif k.endswith("_look") or k in ("look_spread", "look_blur"):
                 if v:
                     out[k] = [round(float(x), 4) for x in v]
             else:
@@ -275,7 +316,7 @@ class Calibration(BaseModel):
             if key == "marker_corners":
                 quads = ", ".join("[" + ", ".join(f"{x:.3f}" for x in q) + "]" for q in value)
                 lines.append(f"{key} = [{quads}]")
-            elif key.endswith("_look") or key == "look_spread":
+            elif key.endswith("_look") or key in ("look_spread", "look_blur"):
                 lines.append(f"{key} = [{', '.join(repr(float(x)) for x in value)}]")
             else:
                 lines.append(f"{key} = [{', '.join(f'{x:.1f}' for x in value)}]")
@@ -723,9 +764,12 @@ def _cells(top: np.ndarray) -> np.ndarray:
             .reshape(64, ch, TOP_PX * TOP_PX).astype(np.float32))
 
 
-def _features(top: np.ndarray, *, look: bool = False) -> _Features:
+def _features(top: np.ndarray, *, look: bool = False, look_blur: float = 0.0,
+              dark_ref: np.ndarray | None = None) -> _Features:
     """Colours of the 32 dark squares; ``look`` also asks for the learned-look features
-    (:data:`LOOK_SIZE` per square).
+    (:data:`LOOK_SIZE` per square), measured on the top view blurred by ``look_blur`` and
+    relative to the local light level there (``dark_ref``: the dark squares' ratio colour;
+    see :func:`_looks`).
 
     The region means come from one matrix product per cell set (the regions as weight
     columns), not from gathering each region's pixels: the per-frame cost is a few
@@ -749,13 +793,10 @@ def _features(top: np.ndarray, *, look: bool = False) -> _Features:
     inner_dev = np.abs(dark[:, :, _PIX["inner"]] - inner_mean[:, :, None]).mean(axis=2)
     looks = None
     if look:
-        emblem_dev = np.abs(dark[:, :, _PIX["emblem"]] - means[:, :, 1:2]).mean(axis=2)
-        looks = np.concatenate(
-            [means[:, :, 0], means[:, :, 1], means[:, :, 2], inner_dev, emblem_dev]
-            + [means[:, :, k] for k in range(3, 7)]
-            + [0.5 * (means[:, :, 3] + means[:, :, 4]), 0.5 * (means[:, :, 5] + means[:, :, 6])],
-            axis=1)
-        looks /= np.tile(fld, (1, LOOK_SIZE // 3))
+        if dark_ref is None:
+            raise ValueError("learned looks need the dark squares' colour (dark_ref)")
+        looks = (_looks(top, look_blur, dark_ref) if look_blur > 0
+                 else _looks(top, 0.0, dark_ref, (dark, fld, corner)))
     return _Features(
         inner=inner_mean / fld,
         inner_spread=(inner_dev / fld).mean(axis=1),
@@ -765,6 +806,68 @@ def _features(top: np.ndarray, *, look: bool = False) -> _Features:
         light_outliers=outliers,
         look=looks,
     )
+
+
+def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
+           unblurred: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """(32, LOOK_SIZE) learned-look features of the top view blurred by ``blur``: ratios to
+    the light field, divided by each square's local light level (its corners against
+    ``dark_ref``), all measured on the blurred view (``unblurred``: the dark cells, light
+    field and corner colours of the top view itself, when ``blur`` is 0 and they are at hand).
+
+    The local light level comes from the same blurred view as the looks: a blur spreads a
+    light piece and the light squares into a square's corners, so the level it measures is
+    off by an amount that depends on the blur and the piece, and a look divided by it is off
+    too; measured alike in the photo and the frame, at the same total blur, it is off alike.
+    """
+    if unblurred is None:
+        view = top if blur <= 0 else cv2.GaussianBlur(top, (0, 0), blur)
+        cells = _cells(view)
+        fld = _fit_light((cells[_LIGHT_CELL] @ _W_LIGHT)[:, :, 0])[0].astype(np.float32)
+        dark = cells[_DARK_CELL]
+        corner = _median_last(dark[:, :, _PIX["corner"]]) / fld
+    else:
+        dark, fld, corner = unblurred
+    s_local = _local_brightness(corner, dark_ref)
+    means = dark @ _W_DARK
+    inner_dev = np.abs(dark[:, :, _PIX["inner"]] - means[:, :, 0:1]).mean(axis=2)
+    emblem_dev = np.abs(dark[:, :, _PIX["emblem"]] - means[:, :, 1:2]).mean(axis=2)
+    looks = np.concatenate(
+        [means[:, :, 0], means[:, :, 1], means[:, :, 2], inner_dev, emblem_dev]
+        + [means[:, :, k] for k in range(3, 7)]
+        + [0.5 * (means[:, :, 3] + means[:, :, 4]), 0.5 * (means[:, :, 5] + means[:, :, 6])],
+        axis=1)
+    looks /= np.tile(fld, (1, LOOK_SIZE // 3 - 1)) * s_local[:, None]
+    return np.concatenate([looks, _extents(dark, means[:, :, 0], corner * fld)], axis=1)
+
+
+#: rows (or columns) of a cell inside the square, and the band across its middle
+_ALONG = np.abs((np.arange(TOP_PX) + 0.5) / TOP_PX - 0.5) < 0.49
+_ACROSS = np.abs((np.arange(TOP_PX) + 0.5) / TOP_PX - 0.5) < _STRIP_HALF
+
+
+def _extents(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.ndarray:
+    """(32, 3) how far each square's piece reaches: the share of the square's height, and of
+    its width, that the piece covers along a band through the middle, and of its area.
+
+    Each pixel counts by where its colour lies between the bare board (``bare``: the corners'
+    colour) and the piece (``centre``: its centre's colour), 0 to 1: an integral, so a piece
+    placed off centre covers the same length (a man's diameter, 0.8 square), and a blur moves
+    colour about but keeps it. A stacked king's upper man, seen from a camera off vertical,
+    reaches past its base (about 0.9 square) and its shadow is larger; a crowned piece is a
+    man's size. Measured on a square's own colours, so it needs no light field.
+    """
+    n, ch = dark.shape[0], dark.shape[1]
+    span = centre - bare  # (32, ch)
+    norm = np.maximum((span * span).sum(axis=1), 1e-3)
+    px = dark.reshape(n, ch, TOP_PX, TOP_PX)
+    q = np.clip(np.einsum("nchw,nc->nhw", px - bare[:, :, None, None], span) / norm[:, None, None],
+                0.0, 1.2)
+    inside = q[:, _ALONG][:, :, _ALONG]
+    up_down = q[:, _ALONG][:, :, _ACROSS].mean(axis=(1, 2))
+    left_right = q[:, _ACROSS][:, :, _ALONG].mean(axis=(1, 2))
+    area = inside.mean(axis=(1, 2))
+    return np.stack([up_down, left_right, area], axis=1).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- classification
@@ -781,9 +884,12 @@ class _Refs:
     tau_cls: float
     tau_king_black: float
     tau_king_white: float
-    #: learned looks (ratio units, 9 each) and their spread, when kings were calibrated
+    #: learned looks (ratio units, one row of LOOK_SIZE per blur of ``look_blur``) and their
+    #: spread, when kings were calibrated
     looks: dict[str, np.ndarray] | None = None
     look_spread: np.ndarray | None = None
+    #: the blur a frame's looks are measured at (the first of the calibration's)
+    look_blur: float = 0.0
 
     @classmethod
     def from_calibration(cls, cal: Calibration, *, mono: bool) -> _Refs:
@@ -804,36 +910,59 @@ class _Refs:
         looks = spread = None
         if cal.kings_learned:
             def look_ratio(v: tuple[float, ...]) -> np.ndarray:
-                arr = np.array(v, dtype=np.float32)
+                arr = np.array(v, dtype=np.float32).reshape(-1, LOOK_SIZE)
                 if mono:  # a grey camera: each region's luminance ratio in all three channels
-                    rings = arr.reshape(-1, 3) * light
+                    # (the last three numbers are shares of the square, not colours)
+                    rings = arr[:, :-3].reshape(-1, 3) * light
                     lum = (rings @ _LUMA) / max(float(light @ _LUMA), 1.0)
-                    return np.repeat(lum, 3).astype(np.float32)
+                    colour = np.repeat(lum, 3).reshape(len(arr), -1)
+                    return np.concatenate([colour, arr[:, -3:]], axis=1).astype(np.float32)
                 return arr
-            looks = {"b": look_ratio(cal.black_man_look), "B": look_ratio(cal.black_king_look),
-                     "w": look_ratio(cal.white_man_look), "W": look_ratio(cal.white_king_look)}
-            spread = np.maximum(np.array(cal.look_spread, dtype=np.float32), _LOOK_SPREAD_MIN)
+            levels = len(cal.look_levels)
+            looks = {k: look_ratio(v).reshape(levels, LOOK_SIZE) for k, v in (
+                ("b", cal.black_man_look), ("B", cal.black_king_look),
+                ("w", cal.white_man_look), ("W", cal.white_king_look))}
+            spread = np.maximum(np.array(cal.look_spread, dtype=np.float32)
+                                .reshape(levels, LOOK_SIZE), _LOOK_SPREAD_MIN)
         return cls(dark, black, white, king, tau, float(tau.min()),
                    max(float(np.linalg.norm(king - black)) / 2, 1e-3),
-                   max(float(np.linalg.norm(king - white)) / 2, 1e-3), looks, spread)
+                   max(float(np.linalg.norm(king - white)) / 2, 1e-3), looks, spread,
+                   cal.look_levels[0])
 
 
 def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """(king?, confidence of that) per square, its colours divided by the light level ``s``."""
-    looks = None if refs.looks is None or f.look is None else f.look / s[:, None]
+                occupied: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(king?, confidence of that) per square, its colours divided by the light level ``s``
+    (``occupied``: the squares holding a piece, which choose the blur of learned looks)."""
+    # Learned looks are divided by their own local light level already (see _looks).
+    looks = None if refs.looks is None else f.look
     if looks is not None and refs.looks is not None and refs.look_spread is not None:
         # Learned looks, in units of their spread: the position along the man->king axis
         # decides (1 at either reference, 0 half-way), and a look far off that axis is
         # neither a man nor a king of this set (0: a hand, a stray object). All squares at
-        # once, each against its side's man and king.
-        man = np.where(is_black[:, None], refs.looks["b"], refs.looks["w"])
-        king = np.where(is_black[:, None], refs.looks["B"], refs.looks["W"])
-        axis = (king - man) / refs.look_spread
-        sep = np.linalg.norm(axis, axis=1)
-        v = (looks - man) / refs.look_spread
-        t = (v * axis).sum(axis=1) / np.maximum(sep, 1e-6)
-        off_axis = np.linalg.norm(v - axis * (t / np.maximum(sep, 1e-6))[:, None], axis=1)
+        # once, each against its side's man and king, at every blur the calibration measured
+        # (level, square, number).
+        sel = is_black[None, :, None]
+        man = np.where(sel, refs.looks["b"][:, None, :], refs.looks["w"][:, None, :])
+        king = np.where(sel, refs.looks["B"][:, None, :], refs.looks["W"][:, None, :])
+        spread = refs.look_spread[:, None, :]
+        axis = (king - man) / spread
+        sep = np.linalg.norm(axis, axis=2)
+        v = (looks[None] - man) / spread
+        t = (v * axis).sum(axis=2) / np.maximum(sep, 1e-6)
+        off_axis = np.linalg.norm(v - axis * (t / np.maximum(sep, 1e-6))[:, :, None], axis=2)
+        if len(man) > 1:
+            # The frame's blur is one for the whole frame (the camera's focus), like its light:
+            # the calibration's blur whose men and kings the frame's pieces fit best is the
+            # frame's, and every square is read at it. Each piece's fit is its distance to
+            # the nearer of its side's man and king, capped so one odd square (a hand) does
+            # not choose the blur for the others.
+            d = np.minimum(np.linalg.norm(v, axis=2), np.linalg.norm(v - axis, axis=2))
+            use = np.ones(d.shape[1], bool) if occupied is None else occupied
+            level = int(np.minimum(d[:, use], _LOOK_FAR).sum(axis=1).argmin()) if use.any() else 0
+        else:
+            level = 0
+        t, sep, off_axis = t[level], sep[level], off_axis[level]
         # Beyond either reference is no clearer than at it: a man that looks "more king
         # than the kings" is something the calibration did not see (a blur, a shadow).
         near = np.minimum(np.abs(t), np.abs(t - sep))
@@ -902,12 +1031,12 @@ def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndar
     # texture) differ from a man's by less than a wrong light scale can move them, and under a
     # spot shadow's edge the light field alone once read such a king as a confident man (the
     # robustness bench); they keep the local brightness only.
-    kingly, conf_k = _king_check(f, refs, s, is_black)
+    occupied = best != 0
+    kingly, conf_k = _king_check(f, refs, s, is_black, occupied)
     if refs.looks is None or f.look is None:
         kingly1, conf_k1 = _king_check(f, refs, np.ones_like(s), is_black)
         other = conf_k1 > conf_k
         kingly, conf_k = np.where(other, kingly1, kingly), np.where(other, conf_k1, conf_k)
-    occupied = best != 0
     conf = np.where(occupied, np.minimum(conf, conf_k), conf)
     chars = np.where(kingly, np.char.upper(side), side)
     pieces = [str(c) if o else "." for c, o in zip(chars, occupied, strict=True)]
@@ -1213,7 +1342,8 @@ class BoardReader:
         if homography is None or how is None:
             return BoardReading.not_found(detail, thr, markers)
         refs = self._refs[mono]
-        feats = _features(self.top_view(bgr, homography), look=refs.looks is not None)
+        feats = _features(self.top_view(bgr, homography), look=refs.looks is not None,
+                          look_blur=refs.look_blur, dark_ref=refs.dark)
         pieces, conf, conf_bg = _classify(feats, self._refs[mono])
         method: Method = how
         if self.config.method == "yolo" and self._detector is not None:
@@ -1301,19 +1431,18 @@ class BoardReader:
             king = _rgb(np.clip(np.array(king) / old_light * light_mean, 0, 255))
         # The men's looks (centre, rim, skirt), as colours at this photo's light level.
         dark_ratio = means["dark_square"].astype(np.float32)
-        feats = _features(top, look=True)
-        assert feats.look is not None
-        s_local = _local_brightness(feats.corner, dark_ratio)
-        looks = feats.look / s_local[:, None]
+        # At every blur of LOOK_BLUR, level after level in one row per look.
+        looks = _looks_at_levels(top, dark_ratio, LOOK_BLUR)
         men = {"black_man_look": looks[:12], "white_man_look": looks[20:]}
-        man_looks = {k: tuple(float(np.clip(x, 0, 10)) for x in v.mean(axis=0))
+        man_looks = {k: tuple(float(np.clip(x, 0, 10)) for x in v.mean(axis=0).ravel())
                      for k, v in men.items()}
         spread = np.sqrt((np.concatenate([v - v.mean(axis=0) for v in men.values()]) ** 2)
-                         .mean(axis=0))
+                         .mean(axis=0)).ravel()
         # The men's spread is kept even before kings are learned: a dozen men per side measure
         # it better than the kings photo's few kings can.
-        kept: dict[str, Any] = {"look_spread": tuple(float(np.clip(x, 0, 10)) for x in spread)}
-        if old.kings_learned:
+        kept: dict[str, Any] = {"look_spread": tuple(float(np.clip(x, 0, 10)) for x in spread),
+                                "look_blur": LOOK_BLUR}
+        if old.kings_learned and old.look_blur == LOOK_BLUR:
             # Looks are ratios to the light squares: they carry over to the new light as they are.
             for key in ("black_king_look", "white_king_look"):
                 kept[key] = getattr(old, key)
@@ -1367,7 +1496,9 @@ class BoardReader:
                 raise CalibrationError(f"the kings layout has no {name} king (a 'K' square of "
                                        f"{'B' if side == 'B' else 'W'} in the FEN)")
         cal = self.config.calibration
-        if not (len(cal.black_man_look) == LOOK_SIZE and len(cal.white_man_look) == LOOK_SIZE):
+        levels = cal.look_levels
+        n_look = LOOK_SIZE * len(levels)
+        if not (len(cal.black_man_look) == n_look and len(cal.white_man_look) == n_look):
             raise CalibrationError("calibrate the start position first (the kings photo is "
                                    "read against the men's looks learned from it)")
         bgr, grey, mono = as_bgr8(image)
@@ -1376,8 +1507,7 @@ class BoardReader:
             raise CalibrationError(f"no board found in the kings photo: {detail}")
         top = self.top_view(bgr, homography)
         refs = _Refs.from_calibration(cal, mono=mono)
-        feats = _features(top, look=True)
-        assert feats.look is not None
+        feats = _features(top, look=True, look_blur=levels[0], dark_ref=refs.dark)
         # Body colours against the start photo's classes: every square must hold what the
         # layout says (by colour; man or king is what we are here to learn).
         got, _, _ = _classify(feats, _Refs.from_calibration(
@@ -1388,8 +1518,8 @@ class BoardReader:
         if wrong:
             raise CalibrationError("the kings photo does not show the layout: squares "
                                    + ", ".join(wrong[:6]) + (" ..." if len(wrong) > 6 else ""))
-        s_local = _local_brightness(feats.corner, refs.dark)
-        looks = feats.look / s_local[:, None]
+        # At each blur the men were measured at (one row per blur, flattened in that order).
+        looks = _looks_at_levels(top, refs.dark, levels).reshape(32, -1)
         idx = {ch: [i for i, c in enumerate(pieces) if c == ch] for ch in "bBwW"}
         update: dict[str, Any] = {}
         residuals = []
@@ -1398,16 +1528,18 @@ class BoardReader:
             update[key] = tuple(float(np.clip(x, 0, 10)) for x in vals.mean(axis=0))
             residuals.append(vals - vals.mean(axis=0))
         king_spread = np.sqrt((np.concatenate(residuals) ** 2).mean(axis=0))
-        old_spread = (np.array(cal.look_spread) if len(cal.look_spread) == LOOK_SIZE
+        old_spread = (np.array(cal.look_spread) if len(cal.look_spread) == n_look
                       else king_spread)
         update["look_spread"] = tuple(float(x) for x in np.sqrt((old_spread ** 2
                                                                   + king_spread ** 2) / 2))
         new = cal.model_copy(update=update)
-        spread = np.maximum(np.array(update["look_spread"], dtype=np.float32), _LOOK_SPREAD_MIN)
+        # Separation at the blur frames are read at (the first).
+        spread = np.maximum(np.array(update["look_spread"][:LOOK_SIZE], dtype=np.float32),
+                            _LOOK_SPREAD_MIN)
         for side, man_key, king_key in (("black", "black_man_look", "black_king_look"),
                                         ("white", "white_man_look", "white_king_look")):
-            sep = float(np.linalg.norm((np.array(update[king_key]) - np.array(
-                getattr(cal, man_key))) / spread))
+            sep = float(np.linalg.norm((np.array(update[king_key][:LOOK_SIZE]) - np.array(
+                getattr(cal, man_key)[:LOOK_SIZE])) / spread))
             if sep < _LOOK_CAL_SEP:
                 raise CalibrationError(
                     f"{side} kings look too much like {side} men in this photo (separation "
@@ -1424,6 +1556,13 @@ class BoardReader:
                 f"(squares {', '.join(map(str, bad))} are not read back confidently); use "
                 "kings with a mark or a crown, or a sharper, better lit photo")
         return Calibration.model_validate(new.model_dump())
+
+
+def _looks_at_levels(top: np.ndarray, dark_ref: np.ndarray,
+                     levels: tuple[float, ...]) -> np.ndarray:
+    """(32, levels, LOOK_SIZE) learned looks (:func:`_looks`) of a calibration photo's top
+    view at each blur of ``levels``."""
+    return np.stack([_looks(top, blur, dark_ref) for blur in levels], axis=1)
 
 
 def _local_brightness(corner: np.ndarray, dark: np.ndarray) -> np.ndarray:

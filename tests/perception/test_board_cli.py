@@ -12,7 +12,7 @@ import pytest
 
 from emobot.cli import main
 from emobot.cli.board import replace_calibration_text
-from emobot.perception.board import LOOK_SIZE, START_PIECES, pieces_to_fen
+from emobot.perception.board import LOOK_BLUR, LOOK_SIZE, START_PIECES, pieces_to_fen
 from emobot.perception.board_render import BoardLook, random_position, render_board
 
 
@@ -89,7 +89,11 @@ def test_calibrate_prints_the_section(photos, capsys):
     assert main(["board", "calibrate", str(photos["start"])]) == 0
     table = tomllib.loads(capsys.readouterr().out)["interpreters"]["board_state"]["calibration"]
     assert set(table) == {"light_square", "dark_square", "black_piece", "white_piece", "king_mark",
-                          "black_man_look", "white_man_look", "look_spread", "marker_corners"}
+                          "black_man_look", "white_man_look", "look_spread", "look_blur",
+                          "marker_corners"}
+    # The men's looks at every blur of LOOK_BLUR (frames more blurred than the photo).
+    assert table["look_blur"] == list(LOOK_BLUR)
+    assert len(table["black_man_look"]) == LOOK_SIZE * len(LOOK_BLUR)
     # The markers as measured: the sheet's layout (centres 0.75 square out, side 0.9).
     tl = np.array(table["marker_corners"][0]).reshape(4, 2)
     np.testing.assert_allclose(tl, [[-1.2, -1.2], [-0.3, -1.2], [-0.3, -0.3], [-1.2, -0.3]],
@@ -170,7 +174,8 @@ def test_calibrate_with_a_kings_photo_prints_the_learned_looks(tmp_path, capsys)
                                                pose_seed=2).image)
     assert main(["board", "calibrate", str(start), "--kings", str(kings)]) == 0
     table = tomllib.loads(capsys.readouterr().out)["interpreters"]["board_state"]["calibration"]
-    assert len(table["black_king_look"]) == LOOK_SIZE and len(table["look_spread"]) == LOOK_SIZE
+    n = LOOK_SIZE * len(LOOK_BLUR)
+    assert len(table["black_king_look"]) == n and len(table["look_spread"]) == n
     # The kings photo does not show the layout it is said to show: exit 2 with the squares.
     assert main(["board", "calibrate", str(start), "--kings", str(kings),
                  "--kings-at", "W:WK9:BK1"]) == 2

@@ -11,8 +11,11 @@ import pytest
 
 from emobot.perception.board import (
     KINGS_LAYOUT,
+    LOOK_BLUR,
+    LOOK_SIZE,
     START_PIECES,
     BoardReader,
+    Calibration,
     _median_last,
 )
 from emobot.perception.board_render import BoardLook, random_position, render_board_scene
@@ -125,3 +128,74 @@ def test_top_view_by_kept_maps_matches_the_direct_warp():
     moved = h @ np.array([[1, 0, 0.05], [0, 1, 0], [0, 0, 1.0]])
     again = reader.top_view(scene.image, moved)
     assert reader._warp_cache[2] is not maps and not np.array_equal(again, second)
+
+
+def _embossed_look() -> BoardLook:
+    """Maple/walnut with black and white men, kings with a crown inlaid in a mid grey."""
+    return BoardLook(**MAPLE_WALNUT, king_style="crown", king_mark=(127.0, 130.0, 135.0),
+                     piece_shadow=True)
+
+
+def test_learned_kings_under_a_heavy_blur_are_read_at_the_photos_matching_blur():
+    """Photos taken in focus, frames out of focus: the looks the photos gave at each blur of
+    LOOK_BLUR let the blurred frames be read; without the blurred levels (the first only) the
+    same frames are read confidently less often, and no confident square is ever wrong."""
+    rng = np.random.default_rng(1530)
+    look = _embossed_look()
+    cfg = look.reader_config()
+    render = {"config": look, "pose_seed": 31, "perspective": 0.6}
+    cal = BoardReader(cfg).calibrate(render_board_scene(
+        START_PIECES, rng=rng, blur=0.6, **render).image)
+    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+        render_board_scene(KINGS_LAYOUT, rng=rng, blur=0.6, **render).image, KINGS_LAYOUT)
+    assert cal.look_blur == LOOK_BLUR and len(cal.black_king_look) == LOOK_SIZE * len(LOOK_BLUR)
+    n = LOOK_SIZE
+    first_only = cal.model_copy(update={
+        "look_blur": LOOK_BLUR[:1], **{k: getattr(cal, k)[:n] for k in (
+            "black_king_look", "white_king_look", "black_man_look", "white_man_look",
+            "look_spread")}})
+    readers = [BoardReader(cfg.model_copy(update={"calibration": c})) for c in (cal, first_only)]
+    confident = [0, 0]
+    for _ in range(8):
+        pieces = random_position(rng, kings=0.3)
+        image = render_board_scene(pieces, rng=rng, blur=2.1, **render).image
+        for k, reader in enumerate(readers):
+            reading = reader.read(image)
+            _assert_honest(reading, pieces)
+            confident[k] += reading.confident
+    assert confident[0] >= 6 and confident[0] > confident[1], confident
+
+
+def test_looks_of_another_shape_are_refused_with_a_reason():
+    """A calibration of 33-number looks (before the extents) or looks not matching look_blur:
+    refused, naming what to do."""
+    with pytest.raises(ValueError, match="run board calibrate --kings again"):
+        Calibration(black_man_look=(0.5,) * 33)
+    with pytest.raises(ValueError, match="look_blur"):
+        Calibration(black_man_look=(0.5,) * LOOK_SIZE, look_blur=LOOK_BLUR)
+    ok = Calibration(black_man_look=(0.5,) * (LOOK_SIZE * 3), look_blur=LOOK_BLUR)
+    assert Calibration.from_dict(ok.to_dict()) == ok
+
+
+def test_a_king_look_the_calibration_never_saw_is_not_read_confidently_wrong():
+    """Kings learned as inlaid crowns, then a set whose kings carry a blue disc (and a hand's
+    colour on men): every confident square is right, and the unseen kings are mostly unsure."""
+    rng = np.random.default_rng(1540)
+    look = _embossed_look()
+    cfg = look.reader_config()
+    render = {"pose_seed": 32, "perspective": 0.5}
+    cal = BoardReader(cfg).calibrate(render_board_scene(
+        START_PIECES, rng=rng, config=look, **render).image)
+    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+        render_board_scene(KINGS_LAYOUT, rng=rng, config=look, **render).image, KINGS_LAYOUT)
+    reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+    unseen = BoardLook(**MAPLE_WALNUT, king_style="mark", king_mark=(200.0, 90.0, 30.0),
+                       piece_shadow=True)
+    unsure = kings = 0
+    for _ in range(6):
+        pieces = random_position(rng, kings=0.4)
+        reading = reader.read(render_board_scene(pieces, rng=rng, config=unseen, **render).image)
+        _assert_honest(reading, pieces)
+        kings += sum(ch in "BW" for ch in pieces)
+        unsure += sum(1 for s in reading.unsure_squares if pieces[s - 1] in "BW")
+    assert unsure >= kings // 2, (unsure, kings)
