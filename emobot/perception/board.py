@@ -112,6 +112,9 @@ _STRIP_HALF = 0.2
 _LOOK_SPREAD_MIN = np.array([0.03] * 6 + [0.015] * 3 + [0.015] * 6 + [0.03] * 12
                             + [0.015] * 6 + [0.01] * 3,
                             dtype=np.float32)
+#: a blur next to the best-fitting one whose fit is within this factor of the best also
+#: has its say in each square's confidence (see :func:`_king_check`)
+_LEVEL_FIT_RATIO = 1.5
 #: most blurs a calibration may measure the looks at
 _MAX_LOOK_LEVELS = 6
 #: a look further than this (in spreads) from both man and king is nobody's look
@@ -850,19 +853,19 @@ def _extents(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.ndarr
     """(32, 3) how far each square's piece reaches: the share of the square's height, and of
     its width, that the piece covers along a band through the middle, and of its area.
 
-    Each pixel counts by where its colour lies between the bare board (``bare``: the corners'
-    colour) and the piece (``centre``: its centre's colour), 0 to 1: an integral, so a piece
+    Each pixel counts by its colour's distance from the bare board (``bare``: the corners'
+    colour) relative to the piece's (``centre``: its centre's colour), capped at 1 (a glare
+    spot or a rim of another shade still counts as piece, a piece's shadow on the board as
+    part of it, for a man and a king alike): an integral, so a piece
     placed off centre covers the same length (a man's diameter, 0.8 square), and a blur moves
     colour about but keeps it. A stacked king's upper man, seen from a camera off vertical,
     reaches past its base (about 0.9 square) and its shadow is larger; a crowned piece is a
     man's size. Measured on a square's own colours, so it needs no light field.
     """
     n, ch = dark.shape[0], dark.shape[1]
-    span = centre - bare  # (32, ch)
-    norm = np.maximum((span * span).sum(axis=1), 1e-3)
+    span = np.maximum(np.linalg.norm(centre - bare, axis=1), 1.0)  # (32,)
     px = dark.reshape(n, ch, TOP_PX, TOP_PX)
-    q = np.clip(np.einsum("nchw,nc->nhw", px - bare[:, :, None, None], span) / norm[:, None, None],
-                0.0, 1.2)
+    q = np.minimum(np.linalg.norm(px - bare[:, :, None, None], axis=1) / span[:, None, None], 1.0)
     inside = q[:, _ALONG][:, :, _ALONG]
     up_down = q[:, _ALONG][:, :, _ACROSS].mean(axis=(1, 2))
     left_right = q[:, _ACROSS][:, :, _ALONG].mean(axis=(1, 2))
@@ -951,23 +954,36 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
         v = (looks[None] - man) / spread
         t = (v * axis).sum(axis=2) / np.maximum(sep, 1e-6)
         off_axis = np.linalg.norm(v - axis * (t / np.maximum(sep, 1e-6))[:, :, None], axis=2)
-        if len(man) > 1:
-            # The frame's blur is one for the whole frame (the camera's focus), like its light:
-            # the calibration's blur whose men and kings the frame's pieces fit best is the
-            # frame's, and every square is read at it. Each piece's fit is its distance to
-            # the nearer of its side's man and king, capped so one odd square (a hand) does
-            # not choose the blur for the others.
-            d = np.minimum(np.linalg.norm(v, axis=2), np.linalg.norm(v - axis, axis=2))
-            use = np.ones(d.shape[1], bool) if occupied is None else occupied
-            level = int(np.minimum(d[:, use], _LOOK_FAR).sum(axis=1).argmin()) if use.any() else 0
-        else:
-            level = 0
-        t, sep, off_axis = t[level], sep[level], off_axis[level]
-        # Beyond either reference is no clearer than at it: a man that looks "more king
-        # than the kings" is something the calibration did not see (a blur, a shadow).
-        near = np.minimum(np.abs(t), np.abs(t - sep))
-        conf_k = np.maximum(0.0, 1 - near / np.maximum(sep / 2, 1e-3))
+        # Two limits, the lower counts. The margin from the half-way point: 1 at either
+        # reference and beyond it, 0 half-way. And how plausible the look is: beyond either
+        # reference (a man "more man than the men", a king "more king than the kings") the
+        # look is still on its side but is something the calibration did not quite see (a
+        # shadow, a glare, another blur); it loses confidence with the distance it overshoots,
+        # reaching the threshold at half the man-king separation beyond.
+        half = np.maximum(sep / 2, 1e-3)
+        margin = np.minimum(1.0, np.abs(t - sep / 2) / half)
+        overshoot = np.maximum(0.0, np.maximum(-t, t - sep))
+        conf_k = np.clip(np.minimum(margin, 1 - overshoot / np.maximum(sep, 1e-3)), 0.0, 1.0)
         conf_k[(off_axis > _LOOK_FAR) | (sep < _LOOK_MIN_SEP)] = 0.0
+        kingly = t > sep / 2  # (levels, squares)
+        if len(man) == 1:
+            return kingly[0], conf_k[0]
+        # The frame's blur is one for the whole frame (the camera's focus), like its light:
+        # the calibration's blur whose men and kings the frame's pieces fit best is the
+        # frame's, and every square is read at it. Each piece's fit is its distance to the
+        # nearer of its side's man and king, capped so one odd square (a hand) does not choose
+        # the blur for the others. The fit tells neighbouring blurs apart only roughly, so a
+        # square's confidence is the mean over the chosen blur and those of its neighbours
+        # that fit nearly as well (within _LEVEL_FIT_RATIO), each counted against where it
+        # reads the square otherwise.
+        d = np.minimum(np.linalg.norm(v, axis=2), np.linalg.norm(v - axis, axis=2))
+        use = np.ones(d.shape[1], bool) if occupied is None else occupied
+        fit = np.minimum(d[:, use], _LOOK_FAR).sum(axis=1) if use.any() else np.arange(len(d))
+        level = int(fit.argmin())
+        near = [k for k in (level - 1, level, level + 1)
+                if 0 <= k < len(fit) and fit[k] <= _LEVEL_FIT_RATIO * fit[level]]
+        signed = np.where(kingly[near] == kingly[level], conf_k[near], -conf_k[near])
+        return kingly[level], np.maximum(signed.mean(axis=0), 0.0)
         return t > sep / 2, conf_k
     inner = f.inner / s[:, None]
     body_ref = np.where(is_black[:, None], refs.black, refs.white)
