@@ -20,7 +20,9 @@ frame: it may only be read confidently if it is read right).
 
 Printed, as one JSON line, overall and per condition, scheme and king style:
 ``calibration`` (share of scenes whose photos calibrated), ``squares_right`` (of the frames of
-calibrated scenes), ``confident_clear`` (share of clear frames read confidently),
+calibrated scenes; a frame with no board found counts every square wrong),
+``squares_right_in_view`` (the same, of the squares the hand or its shadow leaves in view:
+the renderer's ``occluded_squares``), ``confident_clear`` (share of clear frames read confidently),
 ``confident_but_wrong`` (count, all frames), and ``cpu_ms`` per ``read`` (process CPU time,
 OpenCV on one thread: median and p90). CPU rather than wall time because the machine is
 shared; figures from a loaded machine are still noisy.
@@ -128,6 +130,7 @@ class _Tally:
     def __init__(self) -> None:
         self.scenes = self.calibrated = 0
         self.frames = self.squares = self.right = 0
+        self.in_view = self.right_in_view = 0
         self.clear = self.clear_confident = self.confident_wrong = 0
         self.cpu_ms: list[float] = []
 
@@ -137,6 +140,7 @@ class _Tally:
             "calibration": round(self.calibrated / max(self.scenes, 1), 4),
             "frames": self.frames,
             "squares_right": round(self.right / max(self.squares, 1), 5),
+            "squares_right_in_view": round(self.right_in_view / max(self.in_view, 1), 5),
             "confident_clear": round(self.clear_confident / max(self.clear, 1), 4),
             "confident_but_wrong": self.confident_wrong,
         }
@@ -194,6 +198,9 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED) -> dict[str, Any]:
             reading = reader.read(scene.image)
             cpu = (time.process_time() - c0) * 1e3
             right = sum(a == b for a, b in zip(reading.pieces or "", pieces, strict=False))
+            hidden = set(scene.occluded_squares())
+            right_in_view = sum(a == b for i, (a, b) in enumerate(
+                zip(reading.pieces or "", pieces, strict=False)) if i + 1 not in hidden)
             clear = condition != "hand"
             wrong = reading.confident and reading.pieces != pieces
             if wrong and len(wrong_examples) < 5:
@@ -204,6 +211,8 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED) -> dict[str, Any]:
                 t.frames += 1
                 t.squares += 32
                 t.right += right
+                t.in_view += 32 - len(hidden)
+                t.right_in_view += right_in_view
                 t.clear += clear
                 t.clear_confident += clear and reading.confident
                 t.confident_wrong += wrong

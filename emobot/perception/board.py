@@ -864,11 +864,13 @@ def _extents(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.ndarr
     """
     n, ch = dark.shape[0], dark.shape[1]
     span = np.maximum(np.linalg.norm(centre - bare, axis=1), 1.0)  # (32,)
-    px = dark.reshape(n, ch, TOP_PX, TOP_PX)
-    q = np.minimum(np.linalg.norm(px - bare[:, :, None, None], axis=1) / span[:, None, None], 1.0)
-    inside = q[:, _ALONG][:, :, _ALONG]
-    up_down = q[:, _ALONG][:, :, _ACROSS].mean(axis=(1, 2))
-    left_right = q[:, _ACROSS][:, :, _ALONG].mean(axis=(1, 2))
+    # Every second pixel each way: a quarter of the work, and an integral hardly moves.
+    px = dark.reshape(n, ch, TOP_PX, TOP_PX)[:, :, ::2, ::2] - bare[:, :, None, None]
+    q = np.minimum(np.sqrt((px * px).sum(axis=1)) / span[:, None, None], 1.0)
+    along, across = _ALONG[::2], _ACROSS[::2]
+    inside = q[:, along][:, :, along]
+    up_down = q[:, along][:, :, across].mean(axis=(1, 2))
+    left_right = q[:, across][:, :, along].mean(axis=(1, 2))
     area = inside.mean(axis=(1, 2))
     return np.stack([up_down, left_right, area], axis=1).astype(np.float32)
 
@@ -1091,6 +1093,8 @@ class BoardReader:
         self._since_full = 0
         self._last_refined = False
         self._needs_confirmation = False
+        #: the refined grid of the last frame the markers located (see :meth:`locate`)
+        self._last_grid: np.ndarray | None = None
         #: (marker quads, refined homography) of the last refined frame: a fixed camera sees
         #: the markers in the same place frame after frame, and the refinement need not be redone
         self._refine_cache: tuple[dict[int, np.ndarray], np.ndarray] | None = None
@@ -1306,7 +1310,19 @@ class BoardReader:
                                   f"corners do not confirm the grid ({why})")
                         h = None
                 if h is not None:
+                    if self._last_refined:
+                        self._last_grid = h
                     return h, "aruco", markers, ""
+            if self.config.refine_grid and self._last_grid is not None:
+                # Too few markers in this frame (a hand over two, a blur): a fixed camera sees
+                # the board where it saw it last, and the squares' own corners, found around
+                # that grid, confirm it (or not) as they confirm a grid from the markers.
+                if callable(board_grey):
+                    board_grey = board_grey()
+                again, _, _ = refine_grid(board_grey if board_grey is not None else grey,
+                                          self._last_grid)
+                if again is not None:
+                    return again, "aruco", markers, ""
             if not self.config.fallback:
                 return None, None, markers, detail
         if callable(board_grey):
@@ -1398,6 +1414,7 @@ class BoardReader:
         self._last_quads = {}
         self._full_quads = {}
         self._refine_cache = None
+        self._last_grid = None
         homography, how, _, detail = self.locate(grey, self.chessboard_image(bgr, mono))
         if homography is None:
             raise CalibrationError(f"no board found in the calibration photo: {detail}")

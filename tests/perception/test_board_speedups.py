@@ -199,3 +199,22 @@ def test_a_king_look_the_calibration_never_saw_is_not_read_confidently_wrong():
         kings += sum(ch in "BW" for ch in pieces)
         unsure += sum(1 for s in reading.unsure_squares if pieces[s - 1] in "BW")
     assert unsure >= kings // 2, (unsure, kings)
+
+
+def test_a_frame_with_too_few_markers_is_read_on_the_last_grid_the_squares_confirm():
+    """A fixed camera: after a frame located by its markers, a frame where three of the four
+    are hidden is still read, on the last grid confirmed by the squares' own corners; a fresh
+    reader (no last grid) finds no board in it (the fallback is off here)."""
+    rng = np.random.default_rng(1550)
+    look = BoardLook()
+    hidden = BoardLook(missing_markers=(0, 1, 2))
+    cfg = look.reader_config(fallback=False)
+    render = {"pose_seed": 33, "perspective": 0.6}
+    reader = BoardReader(cfg)
+    first = random_position(rng)
+    assert reader.read(render_board_scene(first, rng=rng, config=look, **render).image).confident
+    pieces = random_position(rng)
+    image = render_board_scene(pieces, rng=rng, config=hidden, **render).image
+    assert not BoardReader(cfg).read(image).found
+    reading = reader.read(image)
+    assert reading.found and reading.pieces == pieces and reading.confident
