@@ -1093,8 +1093,9 @@ class BoardReader:
         self._since_full = 0
         self._last_refined = False
         self._needs_confirmation = False
-        #: the refined grid of the last frame the markers located (see :meth:`locate`)
-        self._last_grid: np.ndarray | None = None
+        #: the refined grid of the last frame the markers located, with its markers (see
+        #: :meth:`locate`)
+        self._last_grid: tuple[np.ndarray, dict[int, np.ndarray]] | None = None
         #: (marker quads, refined homography) of the last refined frame: a fixed camera sees
         #: the markers in the same place frame after frame, and the refinement need not be redone
         self._refine_cache: tuple[dict[int, np.ndarray], np.ndarray] | None = None
@@ -1230,6 +1231,19 @@ class BoardReader:
                               else ({k: v.copy() for k, v in quads.items()}, refined_new))
         return refined_new, why
 
+    #: markers within this many pixels (each marker's centre) of where they were: the camera
+    #: has not moved (looser than :attr:`_CACHE_PX`: the squares' corners then confirm the grid)
+    _STILL_PX = 3.0
+
+    def _camera_still(self) -> bool:
+        """True when this frame saw at least one marker, and every marker it saw is within
+        :attr:`_STILL_PX` of where it was in the frame of the last grid."""
+        if self._last_grid is None or not self._last_quads:
+            return False
+        prev = self._last_grid[1]
+        return all(k in prev and float(np.linalg.norm((q - prev[k]).mean(axis=0)))
+                   < self._STILL_PX for k, q in self._last_quads.items())
+
     def chessboard_image(self, bgr: np.ndarray, mono: bool) -> np.ndarray:
         """The single channel in which light squares stand out most from everything else.
 
@@ -1311,16 +1325,18 @@ class BoardReader:
                         h = None
                 if h is not None:
                     if self._last_refined:
-                        self._last_grid = h
+                        self._last_grid = (h, {k: v.copy() for k, v in self._last_quads.items()})
                     return h, "aruco", markers, ""
-            if self.config.refine_grid and self._last_grid is not None:
-                # Too few markers in this frame (a hand over two, a blur): a fixed camera sees
-                # the board where it saw it last, and the squares' own corners, found around
-                # that grid, confirm it (or not) as they confirm a grid from the markers.
+            if self.config.refine_grid and self._camera_still():
+                # Too few markers in this frame (a hand over two, a blur), but those seen are
+                # where they were: the camera has not moved, the board is where it was last,
+                # and the squares' own corners, found around that grid, confirm it (or not) as
+                # they confirm a grid from the markers.
+                assert self._last_grid is not None
                 if callable(board_grey):
                     board_grey = board_grey()
                 again, _, _ = refine_grid(board_grey if board_grey is not None else grey,
-                                          self._last_grid)
+                                          self._last_grid[0])
                 if again is not None:
                     return again, "aruco", markers, ""
             if not self.config.fallback:

@@ -204,7 +204,8 @@ def test_a_king_look_the_calibration_never_saw_is_not_read_confidently_wrong():
 def test_a_frame_with_too_few_markers_is_read_on_the_last_grid_the_squares_confirm():
     """A fixed camera: after a frame located by its markers, a frame where three of the four
     are hidden is still read, on the last grid confirmed by the squares' own corners; a fresh
-    reader (no last grid) finds no board in it (the fallback is off here)."""
+    reader (no last grid) finds no board in it, nor does this one once the camera has moved
+    (the fallback is off here)."""
     rng = np.random.default_rng(1550)
     look = BoardLook()
     hidden = BoardLook(missing_markers=(0, 1, 2))
@@ -218,3 +219,7 @@ def test_a_frame_with_too_few_markers_is_read_on_the_last_grid_the_squares_confi
     assert not BoardReader(cfg).read(image).found
     reading = reader.read(image)
     assert reading.found and reading.pieces == pieces and reading.confident
+    # The camera moved (its one marker seen elsewhere): the last grid is not used.
+    moved = render_board_scene(pieces, rng=rng, config=hidden, pose_seed=34,
+                               perspective=0.6).image
+    assert not reader.read(moved).found
