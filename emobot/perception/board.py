@@ -959,13 +959,14 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
         # Two limits, the lower counts. The margin from the half-way point: 1 at either
         # reference and beyond it, 0 half-way. And how plausible the look is: beyond either
         # reference (a man "more man than the men", a king "more king than the kings") the
-        # look is still on its side but is something the calibration did not quite see (a
-        # shadow, a glare, another blur); it loses confidence with the distance it overshoots,
-        # reaching the threshold at half the man-king separation beyond.
+        # look is still on its side but is something the calibration did not see (a shadow,
+        # a glare, another blur); it loses confidence with the distance it overshoots as fast
+        # as inside (a quarter of the separation beyond reaches the threshold: at half the
+        # separation, a stacked king under a spot shadow's edge once read as a confident man).
         half = np.maximum(sep / 2, 1e-3)
         margin = np.minimum(1.0, np.abs(t - sep / 2) / half)
         overshoot = np.maximum(0.0, np.maximum(-t, t - sep))
-        conf_k = np.clip(np.minimum(margin, 1 - overshoot / np.maximum(sep, 1e-3)), 0.0, 1.0)
+        conf_k = np.clip(np.minimum(margin, 1 - overshoot / half), 0.0, 1.0)
         conf_k[(off_axis > _LOOK_FAR) | (sep < _LOOK_MIN_SEP)] = 0.0
         kingly = t > sep / 2  # (levels, squares)
         if len(man) == 1:
