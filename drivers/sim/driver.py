@@ -15,7 +15,9 @@ same events the real drivers do, so everything downstream is the real code:
   they move and the robot's arm while it moves; ``plugins/board_state`` reads these for real.
   Frames come at ``arm_fps_active`` for ``arm_active_s`` after anything changed on the board,
   else at ``arm_fps_idle`` — a real camera streams at 30 fps, but a static board makes the same
-  reading, so the simulator does not spend CPU rendering it;
+  reading, so the simulator does not spend CPU rendering it; a still scene's frames come from
+  a few seeded patterns (``arm_frame_pool``), each rendered once, so they repeat byte for byte
+  and the board-state interpreter's cache answers the repeats;
 * **fake head camera** — pixels of faces cannot be simulated here: frames carry the true
   simulated expression in ``sim_expression`` (no pixels), and the face interpreter's ``sim``
   mode applies its confusion matrix;
@@ -34,6 +36,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
+import math
 from typing import Annotated, Any, ClassVar
 
 import numpy as np
@@ -70,6 +74,9 @@ from emobot.plugin import Component, Context, PluginConfig
 START_PIECES = squares.START_PIECES
 #: rendered scenes kept per subject (a static scene's frames come one after another)
 _SCENE_CACHE = 4
+#: the scene's parts as seed words of its frame patterns
+_PIECE_CODE = {ch: i for i, ch in enumerate(".bBwW")}
+_OCCLUDER_CODE: dict[Occluder | None, int] = {None: 0, "hand": 1, "arm": 2}
 
 
 class SimConfig(PluginConfig):
@@ -94,8 +101,9 @@ class SimConfig(PluginConfig):
     acc_hz: float = Field(default=32.0, ge=0, le=1000)
     temp_hz: float = Field(default=4.0, ge=0, le=1000)
     #: EDA samples per packet: 1 delivers each sample when it is taken (the E4 streaming
-    #: server's one line per sample), so the SCR counter, and with it every decision, sees the
-    #: EDA exactly when it would one sample at a time; 6 is the BLE notification's packet
+    #: server's one line per sample), so the SCR counter sees the EDA exactly when it would one
+    #: sample at a time; 6 is the BLE notification's packet; larger packets wake the simulator
+    #: less often (the samples are the same, only later)
     eda_packet_samples: int = Field(default=1, ge=1, le=64)
     #: BVP, ACC and TEMP: one packet per this many seconds of samples (nothing downstream
     #: decides on them, so their latency costs nothing and their event count is what matters)
@@ -122,9 +130,21 @@ class SimConfig(PluginConfig):
     #: with a fixed pose, a scene (the pieces and what is over them) is rendered once and that
     #: frame is sent again while it settles or stays occluded (its sensor noise frozen, the
     #: hand or arm held still): a fixed camera over a static scene sees the same image, and
-    #: rendering it again was most of the simulator's own cost. Idle frames are rendered
-    #: afresh, so a frame the reader could not read is not frozen for good
+    #: rendering it again was most of the simulator's own cost. Idle frames move on through
+    #: ``arm_frame_pool``'s patterns, so a frame the reader could not read is not frozen for
+    #: good (a pool of 0: each idle frame a fresh render)
     arm_cache_scenes: bool = True
+    #: with a fixed pose and the scene cache, a scene's frames come from this many seeded
+    #: patterns (its piece placement, light, noise and occluder drawn from a generator seeded
+    #: by the run, the subject, the scene and the pattern's index): the frames that settle a
+    #: scene are pattern 0, its idle frames the next pattern every ``arm_pattern_frames``, so a
+    #: static scene's frames repeat byte for byte (and the board reader's cache answers them)
+    #: while an unreadable pattern is still followed by a fresh one within a minute or so.
+    #: 0: every idle frame a fresh render from the camera's own generator (the old numbers)
+    arm_frame_pool: int = Field(default=2, ge=0, le=64)
+    #: frames of a pattern before a still scene's idle frames move on to the next one (the
+    #: settling frames and the first ``arm_pattern_frames - 1`` idle frames are pattern 0)
+    arm_pattern_frames: int = Field(default=3, ge=1, le=1000)
     head_fps: float = Field(default=2.0, gt=0, le=240)
     # robot and operator
     baxter_step_s: float = Field(default=2.5, gt=0, le=600)
@@ -165,7 +185,8 @@ class SimWorld(Component[SimConfig]):
         self.cfg = config
         self.rng = np.random.default_rng(ctx.seed)
         self.look = BoardLook()
-        self.board = START_PIECES
+        self._scene_changed = asyncio.Event()  # set when the pieces or the occluder change
+        self._board = START_PIECES
         self.occluder: Occluder | None = None
         self.active_until_s = 0.0
         self.user: UserModel | None = None
@@ -180,6 +201,7 @@ class SimWorld(Component[SimConfig]):
         self._board_ready.set()
         self._work: asyncio.Queue[tuple[str, Any]] = asyncio.Queue()
         self._eda: EdaStream | None = None
+        self._e4_state: _E4 | None = None
         self._arm_seq = 0
         self._head_seq = 0
         self._user_ply = -1
@@ -329,13 +351,16 @@ class SimWorld(Component[SimConfig]):
         self.robot_level = status.level
         if prev is not None and prev.game_id == status.game_id and status.ply > prev.ply:
             if status.last_mover == "user":
+                self._e4_catch_up()
                 self.user.on_material(now, captured_by_user=status.captured, lost_by_user=0,
                                       score=status.score)
             elif status.last_mover == "robot":
+                self._e4_catch_up()
                 self.user.on_material(now, captured_by_user=0, lost_by_user=status.captured,
                                       score=status.score)
                 self.user.on_robot_move(now, status.level)
         if status.over:
+            self._e4_catch_up()
             self.user.on_game_over(now, status.result)
             return
         if status.turn == "user" and status.ply != self._user_ply:
@@ -374,6 +399,7 @@ class SimWorld(Component[SimConfig]):
         self.shown_face = cmd.face
         self.ctx.emit(ShownFace, face=cmd.face, message=cmd.message, cause_id=cmd.event_id)
         if self.user is not None:
+            self._e4_catch_up()
             self.user.on_robot_face(self.ctx.clock.now_s(), cmd.face)
 
     async def _execute(self, plan: ArmMove) -> None:
@@ -416,65 +442,53 @@ class SimWorld(Component[SimConfig]):
         self.ctx.emit(ArmStatus, move=plan.move, step_index=-1, phase="done", ok=True,
                       cause_id=plan.event_id)
 
+    @property
+    def board(self) -> str:
+        """The pieces on the physical board (``.bBwW`` per square)."""
+        return self._board
+
+    @board.setter
+    def board(self, pieces: str) -> None:
+        self._board = pieces
+        self._scene_changed.set()
+
     def _set_occluder(self, kind: Occluder | None) -> None:
         self.occluder = kind
         self.active_until_s = self.ctx.clock.now_s() + self.cfg.arm_active_s
+        self._scene_changed.set()
 
     # ------------------------------------------------------------------ devices
 
     async def _e4(self) -> None:
-        """The fake E4: one wake-up per EDA sample, samples published in packets.
+        """The fake E4: samples taken at every EDA tick, published in packets.
 
-        Every EDA tick advances the user model, draws the SCR triggers, takes the EDA sample
-        and draws the sensor noise of the faster streams' samples taken since the previous
-        tick — the same random draws in the same order as one event per sample would make, so
-        the EDA, the SCRs and every decision downstream are the same. Only the delivery is
-        grouped: EDA every ``eda_packet_samples`` samples, BVP/ACC/TEMP once per ``packet_s``
-        (their values computed for the whole packet at once). At the session's end a partial
-        fast-stream packet (under ``packet_s`` of samples) is dropped: the subject has gone,
-        and nothing reads those streams' last second.
+        The E4 wakes only when a packet is due (every ``eda_packet_samples`` EDA ticks, and
+        every ``packet_s`` for BVP/ACC/TEMP) and takes the samples of the ticks since then in
+        one go (:class:`_E4`); before anything changes the simulated user's state (a capture,
+        the robot's face or move, the game's end) the world has it take the ticks up to that
+        instant first, so each tick sees the arousal of its own instant. Every tick draws its
+        SCR trigger (and amplitude) and its EDA sample from the E4's own generators in tick
+        order, so the EDA is the same sample for sample whatever the packet sizes. At the
+        session's end a partial packet is dropped: the subject has gone.
         """
         c = self.cfg
         assert self._eda is not None and self.user is not None
         clock = self.ctx.clock
-        period_s = 1.0 / c.eda_hz
-        t0 = clock.now_s()
-        t0_ns = clock.now_ns()
-        dropout_until = -1.0
-        tick = 0
-        rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 3])
-        streams = [_FastStream(name, hz, t0_ns) for name, hz in
-                   (("bvp", c.bvp_hz), ("acc", c.acc_hz), ("temp", c.temp_hz)) if hz > 0]
-        eda_t0_ns: int | None = None
-        eda_dev_t0 = 0.0
-        eda_values: list[float] = []
-        fast_every = max(1, round(c.packet_s * c.eda_hz))  # EDA ticks per fast-stream packet
-        emit = self.ctx.emit
-        while True:
-            now = clock.now_s()
-            dev_t = now - t0
-            user = self.user
-            user.advance(now)
-            if rng.random() < user.scr_rate_per_s() * period_s:
-                self._eda.trigger(now, user.scr_amplitude())
-            if c.eda_dropouts_per_hour and rng.random() < c.eda_dropouts_per_hour * period_s / 3600:
-                dropout_until = now + c.dropout_s
-            self._eda.dropout = now < dropout_until
-            _, value = self._eda.next_sample()
-            if eda_t0_ns is None:
-                eda_t0_ns, eda_dev_t0 = clock.now_ns(), round(dev_t, 6)
-            eda_values.append(value)
-            if len(eda_values) >= c.eda_packet_samples:
-                emit(EdaSamples, t0_ns=eda_t0_ns, rate_hz=c.eda_hz, device_t0_s=eda_dev_t0,
-                     values_us=tuple(eda_values))
-                eda_t0_ns, eda_values = None, []
-            for stream in streams:
-                stream.take(dev_t, rng, user.arousal)
-            tick += 1
-            if tick % fast_every == 0:
-                for stream in streams:
-                    stream.publish(emit)
-            await clock.sleep(t0 + tick * period_s - clock.now_s())
+        e4 = _E4(c, self._eda, self.user, self.ctx.emit, clock.now_s(), clock.now_ns(),
+                 np.random.default_rng([self.ctx.seed, self.subjects_done, 3]),
+                 np.random.default_rng([self.ctx.seed, self.subjects_done, 6]))
+        self._e4_state = e4
+        try:
+            while True:
+                await clock.sleep(e4.next_due_s() - clock.now_s())
+                e4.catch_up(clock.now_s())
+        finally:
+            self._e4_state = None
+
+    def _e4_catch_up(self) -> None:
+        """Let the fake E4 take its samples up to now (before the user's state changes)."""
+        if self._e4_state is not None:
+            self._e4_state.catch_up(self.ctx.clock.now_s())
 
     async def _arm_camera(self) -> None:
         """Render the board when the scene changes, then at ``arm_fps_active`` while it settles
@@ -482,28 +496,49 @@ class SimWorld(Component[SimConfig]):
         ``arm_fps_idle`` otherwise. A real camera streams at 30 fps; a static board gives the
         same reading, so the simulator spends no CPU rendering it again and again: with
         ``arm_cache_scenes`` a scene seen before is not rendered again while it settles or is
-        occluded, its frame is sent once more (the pixels are the same object, read-only)."""
+        occluded, its frame is sent once more (the pixels are the same object, read-only).
+        With ``arm_frame_pool`` the frames are drawn from per-scene seeded patterns (see
+        :attr:`SimConfig.arm_frame_pool`) and kept by (scene, pattern)."""
         c = self.cfg
         clock = self.ctx.clock
         rng = np.random.default_rng([self.ctx.seed, self.subjects_done, 4])
         pose_seed = int(rng.integers(2**31)) if c.arm_fixed_pose else None
-        cache: dict[tuple[str, Occluder | None], np.ndarray] = {}  # scene -> its frame
         caching = c.arm_cache_scenes and c.arm_fixed_pose
+        pool = c.arm_frame_pool if caching else 0
+        # (scene, pattern) -> its frame; pattern -1: a fresh render (pool 0)
+        cache: dict[tuple[str, Occluder | None, int], np.ndarray] = {}
+        keep = max(_SCENE_CACHE, 4 * pool)
+        last_scene: tuple[str, Occluder | None] | None = None
+        pattern = idle = 0
         while True:
             scene = (self.board, self.occluder)
             settling = self.occluder is not None or clock.now_s() < self.active_until_s
-            image = cache.get(scene) if caching and settling else None
+            if pool:
+                if scene != last_scene:
+                    pattern = idle = 0
+                elif not settling:
+                    idle += 1
+                    pattern = (idle // c.arm_pattern_frames) % pool
+                last_scene = scene
+                key = (*scene, pattern)
+                image = cache.get(key)
+            else:
+                key = (*scene, -1)
+                image = cache.get(key) if caching and settling else None
             if image is None:
-                rendered: np.ndarray = await clock.run_blocking(lambda: render_board(
-                    self.board, rng=rng, width=c.arm_width, height=c.arm_height,
+                draw = rng if not pool else np.random.default_rng(
+                    [self.ctx.seed, self.subjects_done, 5, pattern,
+                     _OCCLUDER_CODE[scene[1]], *(_PIECE_CODE[p] for p in scene[0])])
+                rendered: np.ndarray = await clock.run_blocking(functools.partial(
+                    render_board, scene[0], rng=draw, width=c.arm_width, height=c.arm_height,
                     perspective=c.arm_perspective, blur=c.arm_blur, noise=c.arm_noise,
-                    occluder=self.occluder, config=self.look, pose_seed=pose_seed))
+                    occluder=scene[1], config=self.look, pose_seed=pose_seed))
                 image = rendered
-                if caching and (self.board, self.occluder) == scene:
+                if caching:
                     rendered.setflags(write=False)  # shared by every frame of this scene
-                    if len(cache) >= _SCENE_CACHE:
+                    if len(cache) >= keep:
                         del cache[next(iter(cache))]
-                    cache[scene] = rendered
+                    cache[key] = rendered
             self._arm_seq += 1
             self.ctx.emit(Frame, camera="arm", seq=self._arm_seq, width=c.arm_width,
                           height=c.arm_height, image=image)
@@ -514,13 +549,39 @@ class SimWorld(Component[SimConfig]):
                 period = 1 / c.arm_fps_active
             else:
                 period = 1 / c.arm_fps_idle
-            deadline = now + period
-            tick = 1 / c.arm_fps_active
-            # Sleep in camera ticks so a change of scene is filmed at the next tick.
-            while clock.now_s() < deadline - 1e-9:
-                await clock.sleep(min(tick, deadline - clock.now_s()))
-                if (self.board, self.occluder) != scene:
-                    break
+            await self._until_next_frame(now, now + period, scene, wait_occluded=bool(pool))
+
+    async def _until_next_frame(self, t_frame: float, deadline: float,
+                                scene: tuple[str, Occluder | None], *,
+                                wait_occluded: bool) -> None:
+        """Wait for the camera's next frame: the deadline, or the first camera tick (at
+        ``arm_fps_active`` from the last frame) after the scene changed. The world announces
+        each change (``_scene_changed``), so the camera does not wake at every tick to look.
+        With ``wait_occluded``, pieces moved under the hand or arm wait for the deadline."""
+        clock = self.ctx.clock
+        tick = 1 / self.cfg.arm_fps_active
+
+        def changed() -> bool:
+            now = (self.board, self.occluder)
+            return now != scene and not (wait_occluded and now[1] is not None
+                                         and scene[1] is not None)
+
+        while True:
+            self._scene_changed.clear()
+            if changed():
+                # filmed at the next tick after the change (the tick the camera is on counts)
+                k = math.ceil((clock.now_s() - t_frame) / tick - 1e-9)
+                at = min(deadline, t_frame + max(k, 1) * tick)
+                await clock.sleep(max(0.0, at - clock.now_s()))
+                return
+            left = deadline - clock.now_s()
+            if left <= 1e-9:
+                return
+            try:
+                async with asyncio.timeout(left):
+                    await self._scene_changed.wait()
+            except TimeoutError:
+                return
 
     async def _head_camera(self) -> None:
         c = self.cfg
@@ -540,40 +601,92 @@ class SimWorld(Component[SimConfig]):
             await asyncio.gather(*self._owned, return_exceptions=True)
 
 
+class _E4:
+    """The fake E4's samples, tick by tick, taken in batches (see :meth:`SimWorld._e4`)."""
+
+    def __init__(self, c: SimConfig, eda: EdaStream, user: UserModel, emit: Any, t0_s: float,
+                 t0_ns: int, rng: np.random.Generator, noise_rng: np.random.Generator) -> None:
+        self.c, self.eda, self.user, self.emit = c, eda, user, emit
+        self.t0_s, self.t0_ns, self.rng, self.noise_rng = t0_s, t0_ns, rng, noise_rng
+        self.period_s = 1.0 / c.eda_hz
+        self.tick = 0  # the next tick to take
+        self.dropout_until = -1.0
+        self.values: list[float] = []  # EDA samples of the packet being filled
+        self.first = 0  # its first tick
+        self.fast_every = max(1, round(c.packet_s * c.eda_hz))  # EDA ticks per fast packet
+        self.streams = [_FastStream(name, hz, t0_ns) for name, hz in
+                        (("bvp", c.bvp_hz), ("acc", c.acc_hz), ("temp", c.temp_hz)) if hz > 0]
+
+    def next_due_s(self) -> float:
+        """When the next packet is complete: the time of its last tick."""
+        n, f, i = self.c.eda_packet_samples, self.fast_every, self.tick
+        last = min(i + (-(i + 1)) % n, i + (-(i + 1)) % f if self.streams else i + n)
+        return self.t0_s + last * self.period_s
+
+    def catch_up(self, now_s: float) -> None:
+        """Take every tick up to ``now_s``; publish each packet its last tick completes."""
+        c, eda, user, rng = self.c, self.eda, self.user, self.rng
+        n = c.eda_packet_samples
+        while True:
+            i = self.tick
+            dev_t = i * self.period_s
+            t = self.t0_s + dev_t
+            if t > now_s + 1e-9:
+                return
+            arousal = user.arousal_at(t)
+            if rng.random() < user.scr_rate_per_s(arousal) * self.period_s:
+                eda.trigger(t, user.scr_amplitude(rng))
+            if c.eda_dropouts_per_hour and (
+                    rng.random() < c.eda_dropouts_per_hour * self.period_s / 3600):
+                self.dropout_until = t + c.dropout_s
+            eda.dropout = t < self.dropout_until
+            _, value = eda.next_sample()
+            self.values.append(value)
+            for stream in self.streams:
+                stream.take(dev_t, arousal)
+            self.tick = i + 1
+            if len(self.values) >= n:
+                first_s = self.first * self.period_s
+                self.emit(EdaSamples, t0_ns=self.t0_ns + round(first_s * 1e9), rate_hz=c.eda_hz,
+                          device_t0_s=round(first_s, 6), values_us=tuple(self.values))
+                self.values, self.first = [], self.tick
+            if self.tick % self.fast_every == 0:
+                for stream in self.streams:
+                    stream.publish(self.emit, self.noise_rng)
+
+
 class _FastStream:
     """BVP, ACC or TEMP of the fake E4: samples taken at each EDA tick, published in packets.
 
-    At every tick :meth:`take` notes the samples whose device time has come and draws their
-    sensor noise from the E4's generator (the draws' order is the stream of random numbers the
-    SCR triggers share, so it is kept tick by tick); :meth:`publish` computes the packet's
-    values in one go: BVP a two-harmonic pulse whose rate follows the arousal of the tick that
-    took the sample, ACC gravity plus noise, TEMP a slow drift around 33 °C.
+    At every tick :meth:`take` notes the samples whose device time has come (and, for BVP, the
+    arousal of the tick that took them); :meth:`publish` computes the packet's values in one
+    go, its sensor noise drawn for the whole packet from the streams' own generator (apart
+    from the SCR triggers' stream of random numbers, so the packet size does not move an SCR):
+    BVP a two-harmonic pulse whose rate follows the arousal, ACC gravity plus noise, TEMP a
+    slow drift around 33 °C.
     """
 
-    __slots__ = ("arousal", "count", "first", "hz", "kind", "name", "noise", "t0_ns")
+    __slots__ = ("arousal", "count", "first", "hz", "kind", "name", "t0_ns")
 
     def __init__(self, name: str, hz: float, t0_ns: int) -> None:
         self.name, self.hz, self.t0_ns = name, hz, t0_ns
         self.kind = {"bvp": BvpSamples, "acc": AccSamples, "temp": TempSamples}[name]
         self.count = 0  # samples taken so far
         self.first = 0  # index of the first sample not yet published
-        self.noise: list[np.ndarray] = []
         self.arousal: list[tuple[int, float]] = []  # (samples, arousal) per tick
 
-    def take(self, dev_t: float, rng: np.random.Generator, arousal: float) -> None:
+    def take(self, dev_t: float, arousal: float) -> None:
         due = int(dev_t * self.hz + 1e-9) + 1  # samples with device time <= now
         n = due - self.count
         if n <= 0:
             return
         if self.name == "bvp":
-            self.noise.append(rng.normal(0, 2, n))
             self.arousal.append((n, arousal))
-        elif self.name == "acc":
-            self.noise.append(rng.normal(0, 0.02, (n, 3)))
         self.count = due
 
-    def publish(self, emit: Any) -> None:
-        if self.count == self.first:
+    def publish(self, emit: Any, rng: np.random.Generator) -> None:
+        n = self.count - self.first
+        if n == 0:
             return
         dev_t = np.arange(self.first, self.count) / self.hz
         fields: dict[str, tuple[float, ...]]
@@ -582,10 +695,12 @@ class _FastStream:
             rate = 1.1 + 0.3 * np.repeat(levels, counts)  # heart rate in beats per second
             phase = 2 * np.pi * rate * dev_t
             values = np.round(40 * np.sin(phase) + 15 * np.sin(2 * phase + 0.8)
-                              + np.concatenate(self.noise), 3)
+                              + rng.normal(0, 2, n), 3)
             fields = {"values": tuple(values.tolist())}
         elif self.name == "acc":
-            xyz = np.round(np.concatenate(self.noise) + [0.0, 0.0, 1.0], 4).T.tolist()  # noqa: RUF005 - numpy addition
+            noise = rng.normal(0, 0.02, (3, n))
+            noise[2] += 1.0
+            xyz = np.round(noise, 4).tolist()
             fields = {"x_g": tuple(xyz[0]), "y_g": tuple(xyz[1]), "z_g": tuple(xyz[2])}
         else:
             fields = {"values_c": tuple(np.round(33.0 + 0.3 * np.sin(dev_t / 600), 3).tolist())}
@@ -593,7 +708,6 @@ class _FastStream:
         emit(self.kind, t0_ns=self.t0_ns + round(first_s * 1e9), rate_hz=self.hz,
              device_t0_s=round(first_s, 6), **fields)
         self.first = self.count
-        self.noise.clear()
         self.arousal.clear()
 
 

@@ -28,7 +28,7 @@ from emobot.events import (
 )
 from emobot.plugin import Component, Context, register, unregister
 from emobot.runtime import App
-from emobot.testing import EventProbe, make_context, until
+from emobot.testing import WAIT_S, EventProbe, make_context, until
 from emobot.testing.conformance import check_component
 from emobot.testing.mosquitto import LinkProxy, Mosquitto, MqttUser, mosquitto_fixture
 
@@ -44,8 +44,8 @@ broker = mosquitto_fixture(*USERS)
 FAST = {
     "reconnect_initial_s": 0.02,
     "reconnect_max_s": 0.2,
-    "connect_timeout_s": 2.0,
-    "ack_timeout_s": 2.0,
+    "connect_timeout_s": WAIT_S,  # generous: no test here waits for one to expire
+    "ack_timeout_s": WAIT_S,
     "fault_interval_s": 0.0,
 }
 
@@ -112,7 +112,7 @@ async def subscriber(
 async def subscribed(probe: EventProbe) -> None:
     """Connected *and* subscribed to commands: the bridge says "running" only after the SUBACK
     (``bridge.connected`` turns true at the CONNACK, before it subscribes)."""
-    await probe.wait_for(DriverStatus, where=lambda e: e.status == "running", timeout_s=5)
+    await probe.wait_for(DriverStatus, where=lambda e: e.status == "running")
 
 
 def transition(ctx: Context, step: int) -> Transition:
@@ -260,7 +260,7 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
             broker.port,
             username="viewer",
             password="viewer-pw",
-            timeout=2,
+            timeout=WAIT_S,
             identifier="checker",
             clean_session=False,
         )
@@ -290,14 +290,14 @@ async def test_broker_restart_loses_no_qos1_message(broker: Mosquitto) -> None:
                     await asyncio.to_thread(broker.restart, 0.3)
                 elif step % 20 == 0:
                     await asyncio.sleep(0)
-            assert await bridge.wait_idle(10.0), bridge.stats
+            assert await bridge.wait_idle(WAIT_S), bridge.stats
 
             def missing() -> list[str]:
                 seen = {from_json(m.payload).event_id for m in got}  # type: ignore[arg-type]
                 return [e for e in sent if e not in seen]
 
             with contextlib.suppress(TimeoutError):
-                await until(lambda: not missing(), timeout_s=5.0)
+                await until(lambda: not missing())
             assert not missing(), (missing(), bridge.stats, broker.log_text()[-3000:])
             assert bridge.connections >= 2
             assert bridge.stats["dropped_qos1"] == 0
@@ -442,8 +442,9 @@ async def test_an_oversized_packet_never_reaches_the_bridge(
             await op.publish(topic, b'{"action": "pause", "x": "' + b"a" * (4 << 20) + b'"}', qos=1)
             await op.publish(topic, b'{"action": "pause", "x": "' + b"a" * 5000 + b'"}', qos=1)
             await op.publish(topic, b'{"action": "resume"}', qos=1)
+        # one connection, QoS 1: the broker delivers in order, so once "resume" is in, both
+        # commands before it have been handled (refused or never sent)
         await until(lambda: bridge.commands_accepted >= 1)
-        await asyncio.sleep(0.1)
         assert [c.action for c in probe.of(SessionControl)] == ["resume"]
         faults = [f for f in probe.of(Fault) if f.component == "mqtt"]
         assert all("over max_command_bytes (4096)" in f.message for f in faults)
@@ -464,8 +465,8 @@ async def test_conformance(broker: Mosquitto) -> None:
     probe = await check_component(
         MqttBridge,
         bridge_config(broker),
-        run_for_s=0.3,
         feed=[lambda c: c.make(EdaSamples, t0_ns=0, rate_hz=4.0, values_us=(1.0,))],
+        until=lambda p: any(s.status == "running" for s in p.of(DriverStatus)),
     )
     assert any(s.status == "running" for s in probe.of(DriverStatus))
 
@@ -514,6 +515,7 @@ mode = "real"
 enabled = false
 [runtime]
 exit_when_drivers_done = false
+shutdown_timeout_s = {WAIT_S}
 [drivers.burst]
 plugin = "mqtt_test_burst"
 [mqtt]
@@ -523,6 +525,7 @@ station = "{STATION}"
 username = "bridge"
 password = "bridge-pw"
 kinds = ["transition"]
+flush_timeout_s = {WAIT_S}
 """,
         environ={},
     )
@@ -530,9 +533,9 @@ kinds = ["transition"]
         async with subscriber(broker) as got:
             app = App(loaded, RealClock())
             task = asyncio.create_task(app.run())
-            await asyncio.wait_for(_Burst.done.wait(), 5)
+            await asyncio.wait_for(_Burst.done.wait(), WAIT_S)
             app.request_stop("test")
-            assert await asyncio.wait_for(task, 10) == 0
+            assert await asyncio.wait_for(task, WAIT_S) == 0
             await until(lambda: len(payloads(got, f"{BASE}/transition")) >= 50)
             await until(lambda: payloads(got, f"{BASE}/status")[-1:] == [b"offline"])
         steps = sorted(from_json(p).step for p in payloads(got, f"{BASE}/transition"))  # type: ignore[attr-defined]
