@@ -17,8 +17,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from emobot.learning import study, study_pool
+
+# A subprocess study and a fork server importing torch: minutes on a loaded 2-core machine
+# (the hang guard is generous; the tests wait on the work itself).
+pytestmark = pytest.mark.timeout(1800)
 
 GRID = [{"lr": 0.01, "batch_size": 8, "layers": 2, "units": 8, "activation": "tanh"}]
 
