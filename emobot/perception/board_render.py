@@ -11,7 +11,9 @@ stacked men), piece shadows, hand-stuck, turned or missing markers; per frame gl
 shadow, white balance, besides blur, noise, the light gradient, the pose and an occluder.
 
 Typical cost on one core: about 5 ms per 640x480 frame with every effect on, 6-7 ms with an
-occluder (``bench/perception_board.py``).
+occluder (``bench/perception_board.py``). With ``pose_seed`` (a fixed camera, as the
+simulator's) the empty board's warp is kept per pose and only the pixels the pieces change
+are warped again (:class:`_FixedPoseWarp`), byte-identical to a full warp.
 """
 
 from __future__ import annotations
@@ -216,6 +218,103 @@ def _apply_occluder(img: np.ndarray, mask: np.ndarray, colour: tuple[float, floa
     part[roi > 0] = np.array(colour, np.uint8)
     covered[y0:y1, x0:x1] = (roi > 0) | (shadow > 25)
     return covered
+
+
+# --------------------------------------------------------------------------- fixed-pose warp
+
+
+def _warp(tex: np.ndarray, tex_to_image: np.ndarray, width: int, height: int,
+          table: BGR) -> np.ndarray:
+    return cv2.warpPerspective(tex, tex_to_image, (width, height), flags=cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_CONSTANT, borderValue=table)
+
+
+_REMAP_COLS = 1024  # cv2.remap wants maps under SHRT_MAX wide: pixels go in rows of this
+
+
+@dataclass(frozen=True)
+class _FixedPoseWarp:
+    """The warp of one camera pose, kept so that a frame re-warps only what its pieces changed.
+
+    ``warpPerspective`` computes, per image pixel, a fixed-point source position (integer
+    pixel plus 1/32 fractions) and then bilinearly interpolates with those. ``base`` is the
+    empty board (markers included) warped once; ``map1``/``map2`` are the exact fixed-point
+    positions (``cv2.remap``'s CV_16SC2 + CV_16UC1 encoding) of every image pixel whose four
+    source neighbours lie inside the texture, read back from a warp of a coordinate image. A
+    frame's pixels are then ``base`` except where the four neighbours touch a texture pixel
+    that the pieces changed; only those are interpolated again, with the same positions, so
+    the frame is byte-identical to a full warp. Written by hand because OpenCV has no
+    incremental warp; verified against the full warp when built (else not used).
+    """
+
+    homography: np.ndarray  # texture -> image
+    base: np.ndarray  # HxWx3 uint8: the empty board warped
+    src: np.ndarray  # int32: source pixel (sy * (tw - 1) + sx) per interior image pixel
+    dst: np.ndarray  # int32: flat image index of each interior pixel
+    map1: np.ndarray  # Nx2 int16 (sx, sy), C-contiguous
+    map2: np.ndarray  # N uint16 (fy * 32 + fx)
+
+    def render(self, tex: np.ndarray, empty: np.ndarray, table: BGR) -> np.ndarray:
+        diff = np.asarray(cv2.absdiff(tex, empty), np.uint8)
+        changed = (diff[:, :, 0] | diff[:, :, 1] | diff[:, :, 2]) > 0
+        img = self.base.copy()
+        ring = changed[:2].any() or changed[-2:].any() or changed[:, :2].any() \
+            or changed[:, -2:].any()
+        if ring:  # a change at the texture's edge reaches pixels without a kept position
+            return _warp(tex, self.homography, img.shape[1], img.shape[0], table)
+        near = changed[:-1, :-1] | changed[1:, :-1] | changed[:-1, 1:] | changed[1:, 1:]
+        sel = np.flatnonzero(near.ravel()[self.src])
+        if sel.size == 0:
+            return img
+        pad = -sel.size % _REMAP_COLS
+        sel = np.concatenate([sel, np.full(pad, sel[-1], sel.dtype)])
+        rows = sel.size // _REMAP_COLS
+        # map1 gathered as one int32 per pixel (its two int16), cheaper than an Nx2 gather
+        map1 = self.map1.view(np.int32)[sel].view(np.int16)
+        part = cv2.remap(tex, map1.reshape(rows, _REMAP_COLS, 2),
+                         self.map2[sel].reshape(rows, _REMAP_COLS), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=table)
+        img.reshape(-1, 3)[self.dst[sel]] = part.reshape(-1, 3)
+        return img
+
+
+@functools.lru_cache(maxsize=8)
+def _fixed_pose_warp(look: BoardLook, markers: bool, width: int, height: int,
+                     homography: bytes) -> _FixedPoseWarp | None:
+    """The kept warp of one pose (``homography``: the 3x3 float64 bytes); None if unusable."""
+    tex_to_image = np.frombuffer(homography, np.float64).reshape(3, 3).copy()
+    empty = _texture(look, markers)
+    th, tw = empty.shape[:2]
+    base = _warp(empty, tex_to_image, width, height, look.table)
+    coords = np.dstack(np.meshgrid(np.arange(tw, dtype=np.float32),
+                                   np.arange(th, dtype=np.float32)))
+    # Off-texture neighbours pull a pixel far negative (weights are multiples of 1/1024).
+    pos = cv2.warpPerspective(coords, tex_to_image, (width, height), flags=cv2.INTER_LINEAR,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=(-1e6, -1e6))
+    px, py = pos[:, :, 0].ravel(), pos[:, :, 1].ravel()
+    inside = (px >= 0) & (px < tw - 1) & (py >= 0) & (py < th - 1)
+    dst = np.flatnonzero(inside)
+    x, y = px[dst], py[dst]
+    sx, sy = np.floor(x), np.floor(y)
+    fx, fy = np.rint((x - sx) * 32), np.rint((y - sy) * 32)
+    if not (np.array_equal(fx / 32, x - sx) and np.array_equal(fy / 32, y - sy)):
+        return None  # not the exact 1/32 grid: this OpenCV interpolates differently
+    map1 = np.ascontiguousarray(np.stack([sx, sy], axis=1).astype(np.int16))
+    map2 = (fy * 32 + fx).astype(np.uint16)
+    src = (sy * (tw - 1) + sx).astype(np.int32)
+    warp = _FixedPoseWarp(tex_to_image, base, src, dst.astype(np.int32), map1, map2)
+    # Check once that the kept positions reproduce the full warp.
+    pad = -dst.size % _REMAP_COLS
+    idx = np.concatenate([np.arange(dst.size), np.full(pad, max(dst.size - 1, 0))])
+    if dst.size == 0:
+        return None
+    rows = idx.size // _REMAP_COLS
+    again = cv2.remap(empty, map1[idx].reshape(rows, _REMAP_COLS, 2),
+                      map2[idx].reshape(rows, _REMAP_COLS), cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=look.table)
+    if not np.array_equal(again.reshape(-1, 3)[:dst.size], base.reshape(-1, 3)[dst]):
+        return None
+    return warp
 
 
 # --------------------------------------------------------------------------- rendering
@@ -448,8 +547,10 @@ def render_board_scene(
     offset = np.array([[1, 0, look.border_sq], [0, 1, look.border_sq], [0, 0, 1.0]])
     board_to_image = tex_to_image @ np.diag([look.texture_px, look.texture_px, 1.0]) @ offset
     board_to_image /= board_to_image[2, 2]
-    img = cv2.warpPerspective(tex, tex_to_image, (width, height), flags=cv2.INTER_LINEAR,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=look.table)
+    fixed = None if pose_seed is None else _fixed_pose_warp(
+        look, markers, width, height, tex_to_image.tobytes())
+    img = (_warp(tex, tex_to_image, width, height, look.table) if fixed is None
+           else fixed.render(tex, _texture(look, markers), look.table))
 
     # Draw order of the random numbers is fixed: occluder, light, noise.
     mask_out: np.ndarray | None = None

@@ -30,7 +30,7 @@ def _reference_scene(
     illumination_gradient: float = 0.25,
     occluder: br.Occluder | None = None,
     markers: bool = True,
-    config: br.BoardLook = br.BoardLook(),
+    config: br.BoardLook = br.BoardLook(),  # noqa: B008 (as in the module copied)
     pose_seed: int | None = None,
     glare: float = 0.0,
     spot_shadow: float = 0.0,
