@@ -534,6 +534,19 @@ _IDX_STRIPS = tuple(_cell_index(SQUARE_CELLS, _region_offsets(f"strip_{side}"))
                     for side in ("top", "bottom", "left", "right"))
 _TOP_SCALE = np.diag([float(TOP_PX), float(TOP_PX), 1.0])
 
+
+def _top_grid() -> np.ndarray:
+    """(3, n*n) homogeneous pixel coordinates (x, y, 1) of the top view, row-major."""
+    n = 8 * TOP_PX
+    ys, xs = np.mgrid[0:n, 0:n]
+    grid: np.ndarray = np.stack([xs.ravel(), ys.ravel(), np.ones(n * n)])
+    grid.setflags(write=False)
+    return grid
+
+
+#: the top view's pixel grid, built once (see :meth:`BoardReader.top_view`)
+_TOP_GRID = _top_grid()
+
 # Grid refinement (see refine_grid): the 7x7 inner corners of the squares in the board frame,
 # and the sign of each corner's checker pattern (+1: light squares top-left and bottom-right).
 _GRID_RC = np.array([(i, j) for i in range(1, 8) for j in range(1, 8)], dtype=np.int64)
@@ -1368,8 +1381,8 @@ class BoardReader:
         # the same top view however often it is read (warpPerspective rounds differently).
         maps = cache[2] if same and cache is not None else None
         if maps is None:
-            ys, xs = np.mgrid[0:n, 0:n]
-            src = np.linalg.inv(warp) @ np.stack([xs.ravel(), ys.ravel(), np.ones(n * n)])
+            # The pixel grid is a constant (building it each time was most of the maps' cost).
+            src = np.linalg.inv(warp) @ _TOP_GRID
             with np.errstate(divide="ignore", invalid="ignore"):
                 mx = (src[0] / src[2]).reshape(n, n).astype(np.float32)
                 my = (src[1] / src[2]).reshape(n, n).astype(np.float32)
