@@ -144,7 +144,8 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
                 arrived.clear()
                 t0 = time.perf_counter()
                 await bridge.handle(ev)
-                await asyncio.wait_for(arrived.wait(), 5)
+                async with asyncio.timeout(5):
+                    await arrived.wait()
                 lat.append((received[ev.event_id] - t0) * 1e3)
             out["e2e_qos1_ms"] = _pct(lat)
 
@@ -159,7 +160,8 @@ async def _measure(broker: Mosquitto, nodelay: bool, n_rtt: int, n_tp: int) -> d
                     _eda(i, f"pre#{i}")
                 )
                 await bridge.handle(ev)
-                await asyncio.wait_for(arrived.wait(), 5)
+                async with asyncio.timeout(5):
+                    await arrived.wait()
                 lat.append((received[ev.event_id] - t0) * 1e3)
                 await asyncio.sleep(0.002)
             out["e2e_burst_ms"] = _pct(lat)

@@ -483,8 +483,7 @@ class BaxterDriver(Component[BaxterConfig]):
         task, move = self._current, self._current_move
         if task is not None and not task.done():
             task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            await asyncio.wait({task})  # a cancel of this task itself still propagates
         for m in pending:  # commands are never dropped silently
             self._fault(
                 "aborted", f"move {m.move} not started: {reason}", severity="warning", cause=m
@@ -843,5 +842,4 @@ class BaxterDriver(Component[BaxterConfig]):
         finally:
             if link is not None:
                 link.cancel()
-                with contextlib.suppress(asyncio.CancelledError):
-                    await link
+                await asyncio.wait({link})  # a cancel of this task itself still propagates

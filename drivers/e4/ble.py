@@ -370,7 +370,8 @@ class BleLink:
         started = False
         try:
             try:
-                await asyncio.wait_for(client.connect(), cfg.connect_timeout_s)
+                async with asyncio.timeout(cfg.connect_timeout_s):
+                    await client.connect()
                 driver.stats["connects"] += 1
                 self.address = client.address
                 await self._request_mtu(client)
@@ -408,9 +409,11 @@ class BleLink:
             if started and cfg.send_stop_command and client.is_connected:
                 stop = client.write_gatt_char(b.COMMAND_CHAR_UUID, b.stop_command(), response=True)
                 with contextlib.suppress(Exception):
-                    await asyncio.wait_for(stop, cfg.stop_command_timeout_s)
+                    async with asyncio.timeout(cfg.stop_command_timeout_s):
+                        await stop
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(client.disconnect(), cfg.disconnect_timeout_s)
+                async with asyncio.timeout(cfg.disconnect_timeout_s):
+                    await client.disconnect()
 
     async def _request_mtu(self, client: BleakClient) -> None:
         """Ask for ``cfg.mtu`` where the backend can; note what was negotiated.
@@ -423,7 +426,8 @@ class BleLink:
         if plan.request:
             with contextlib.suppress(BleakError, OSError, TimeoutError, NotImplementedError):
                 request = backend.request_mtu  # type: ignore[union-attr]  # plan: it has one
-                await asyncio.wait_for(request(self.cfg.mtu), 5.0)
+                async with asyncio.timeout(5.0):
+                    await request(self.cfg.mtu)
         self.mtu = None
         if plan.read:
             with contextlib.suppress(Exception):
@@ -433,7 +437,10 @@ class BleLink:
     async def _consume(self, address: str) -> None:
         while True:
             try:
-                item = await asyncio.wait_for(self._queue.get(), self.cfg.stale_after_s)
+                # asyncio.timeout, not wait_for: on 3.11 wait_for returns the item and loses a
+                # cancel that lands in the same loop pass as a notification (bpo-42130).
+                async with asyncio.timeout(self.cfg.stale_after_s):
+                    item = await self._queue.get()
             except TimeoutError:
                 raise DeviceUnavailable(
                     f"E4 {address}: connected but no notification for {self.cfg.stale_after_s} s "

@@ -49,7 +49,8 @@ async def check_ble(
 async def check_e4_server(host: str, port: int, timeout_s: float) -> Outcome:
     """The E4 streaming server accepts TCP and answers ``device_list``."""
     try:
-        reader, writer = await asyncio.wait_for(asyncio.open_connection(host, port), timeout_s)
+        async with asyncio.timeout(timeout_s):
+            reader, writer = await asyncio.open_connection(host, port)
     except (OSError, TimeoutError) as err:
         return fail(
             f"{host}:{port} unreachable: {describe_error(err)}",
@@ -60,11 +61,9 @@ async def check_e4_server(host: str, port: int, timeout_s: float) -> Outcome:
         writer.write(b"device_list\r\n")
         await writer.drain()
         while True:
-            line = (
-                (await asyncio.wait_for(reader.readline(), timeout_s))
-                .decode(errors="replace")
-                .strip()
-            )
+            async with asyncio.timeout(timeout_s):
+                raw = await reader.readline()
+            line = raw.decode(errors="replace").strip()
             if not line:
                 return fail("the server closed the connection", "restart the E4 streaming server")
             if line.startswith("R device_list"):

@@ -256,9 +256,8 @@ class TcpLink:
     async def session(self, backoff: Backoff) -> None:
         cfg, driver = self.cfg, self.driver
         try:
-            reader, writer = await asyncio.wait_for(
-                asyncio.open_connection(cfg.host, cfg.port), cfg.connect_timeout_s
-            )
+            async with asyncio.timeout(cfg.connect_timeout_s):
+                reader, writer = await asyncio.open_connection(cfg.host, cfg.port)
         except (OSError, TimeoutError) as err:
             raise DeviceUnavailable(
                 f"cannot reach the E4 streaming server at {cfg.host}:{cfg.port} "
@@ -293,7 +292,8 @@ class TcpLink:
             self.lines.flush_all()
             writer.close()
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(writer.wait_closed(), self.cfg.close_timeout_s)
+                async with asyncio.timeout(self.cfg.close_timeout_s):
+                    await writer.wait_closed()
 
     # ------------------------------------------------------------------ setup and watchdog
 

@@ -21,7 +21,8 @@ async def check_rosbridge(url: str, timeout_s: float) -> Outcome:
     from websockets.asyncio.client import connect
 
     try:
-        ws = await asyncio.wait_for(connect(url, open_timeout=timeout_s, max_size=None), timeout_s)
+        async with asyncio.timeout(timeout_s):
+            ws = await connect(url, open_timeout=timeout_s, max_size=None)
     except (OSError, TimeoutError, EmobotError) as err:
         return fail(
             f"{url} unreachable: {describe_error(err)}",

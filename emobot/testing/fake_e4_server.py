@@ -288,7 +288,8 @@ class FakeE4Server:
             self._sessions.discard(session)
             session.outbox.put_nowait(None)
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(writer_task, 1.0)
+                async with asyncio.timeout(1.0):
+                    await writer_task
             writer.transport.abort()
 
     def _handle(self, session: _Session, words: list[str]) -> bool:

@@ -340,6 +340,23 @@ def test_decode_refuses_what_is_not_a_capture(
         assert str(target) in err and "Traceback" not in err and err.count("\n") == 1
 
 
+async def test_a_cancel_that_lands_with_a_packet_still_stops_the_driver(
+    wristband: FakeE4Peripheral,
+) -> None:
+    """A notification and the cancel in one loop pass: the driver stops (3.11's wait_for did not).
+
+    Found by CI on a loaded machine: ``asyncio.wait_for(queue.get())`` returned the packet and
+    dropped the cancel, so the driver streamed on and ``stop`` waited for ever.
+    """
+    air = FakeBleAir([wristband])
+    async with running(air, streams=["gsr", "bvp"]) as (_, probe, task):
+        await probe.wait_for(EdaSamples, 1)
+        wristband.inject("bvp", bytes(20))  # queued now; the consumer wakes in the next pass
+        task.cancel()
+        done, _ = await asyncio.wait({task}, timeout=WAIT_S)
+        assert done == {task} and task.cancelled()
+
+
 async def test_conformance(wristband: FakeE4Peripheral) -> None:
     """Starts, emits only declared kinds, stops on cancel, config round-trips."""
     air = FakeBleAir([wristband])
