@@ -200,22 +200,35 @@ def _extend(
 
 def captures(black: int, white: int, kings: int, black_to_move: bool) -> list[RawMove]:
     """Every complete capture sequence of the side to move (empty if it has none)."""
-    occ = black | white
-    empty = FULL ^ occ
+    empty = FULL ^ (black | white)
     if black_to_move:
-        opp, crown = white, BLACK_CROWN_ROW
-        men_table = JUMPS_DOWN
         cand = down_jumpers(black, white, empty)
         ok = black & kings
         if ok:
             cand |= up_jumpers(ok, white, empty)
     else:
-        opp, crown = black, WHITE_CROWN_ROW
-        men_table = JUMPS_UP
         cand = up_jumpers(white, black, empty)
         ok = white & kings
         if ok:
             cand |= down_jumpers(ok, black, empty)
+    return capture_sequences(cand, black, white, kings, black_to_move)
+
+
+def capture_sequences(
+    cand: int, black: int, white: int, kings: int, black_to_move: bool
+) -> list[RawMove]:
+    """The complete capture sequences of the pieces ``cand`` of the side to move.
+
+    ``cand`` is :func:`jumpers` (or a subset); the search computes it first to learn whether
+    the position is forced, then passes it here instead of computing it twice.
+    """
+    empty = FULL ^ (black | white)
+    if black_to_move:
+        opp, crown = white, BLACK_CROWN_ROW
+        men_table = JUMPS_DOWN
+    else:
+        opp, crown = black, WHITE_CROWN_ROW
+        men_table = JUMPS_UP
     out: list[RawMove] = []
     king_moves = False
     while cand:

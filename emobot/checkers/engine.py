@@ -216,6 +216,15 @@ class Engine:
             entry costs ~250 bytes and a daemon's engine lives for months, so at the table's
             400,000 it held ~100 MB after a day of games (issue 11); 65,536 (~16 MB) still
             holds several of the largest searches (12,000 nodes).
+
+    The search visits exactly the tree of the straightforward version kept in
+    ``tests/checkers/engine_reference.py`` (same nodes in the same order, so the same move,
+    score, depth and node count under every budget); issue 15 made each node cheaper. The
+    recursive search is a closure made once per search (:func:`_searcher`), written out by hand
+    because Python gives no faster way to run it: locals instead of attribute look-ups, the
+    move generation and the move making inlined, the transposition-table move tried before the
+    other moves are sorted (it sorts first anyway), and the repetition check a scan of the
+    positions with kings on the path instead of a copy of the whole path.
     """
 
     def __init__(
@@ -230,15 +239,18 @@ class Engine:
         self.time_fn = time_fn
         self.tt_max_entries = tt_max_entries
         self.eval_cache_max_entries = eval_cache_max_entries
-        self._tt: dict[tuple[int, int, int, bool], tuple[int, int, int, bb.RawMove | None]] = {}
+        self._tt: dict[tuple[int, int, int, bool], tuple[int, int, int, bb.RawMove]] = {}
         # Static scores are pure functions of the position: safe to keep across searches.
         self._eval_cache: dict[tuple[int, int, int, bool], int] = {}
         self._killers: list[list[bb.RawMove | None]] = []
-        self._history: dict[tuple[int, int], int] = {}
+        #: history heuristic, keyed by ``from_bit | to_bit << 32`` (one int, not a pair)
+        self._history: dict[int, int] = {}
         self._nodes = 0
         self._node_limit = 0
         self._deadline: float | None = None
         self._path: list[tuple[int, int, int, bool]] = []
+        #: per search, like the table: each position's (forced, moves), generated once
+        self._moves: dict[tuple[int, int, int, bool], tuple[bool, list[bb.RawMove]]] = {}
 
     # ------------------------------------------------------------------ public API
 
@@ -270,13 +282,14 @@ class Engine:
         if len(root) == 1:
             only = position._wrap(root[0])
             return SearchResult(only, 0, 0, 0, self.time_fn() - start, "only_move", [only])
-        best_move = self._order(root, None, 0, b, w, k, btm)[0]
+        run, nodes = _searcher(self)
+        best_move = self._order_root(root, None, b, w, k)[0]
         best_score = 0
         done_depth = 0
         stopped: StopReason = "depth"
         for depth in range(1, max_depth + 1):
             try:
-                score, move = self._root(b, w, k, btm, root, depth, best_move)
+                score, move = self._root(run, b, w, k, btm, root, depth, best_move)
             except _Stop:
                 stopped = "time" if self._time_out() else "nodes"
                 break
@@ -284,6 +297,7 @@ class Engine:
             if abs(score) >= WIN_THRESHOLD:
                 stopped = "win"
                 break
+        self._nodes = nodes()
         return SearchResult(
             position._wrap(best_move),
             best_score,
@@ -315,26 +329,27 @@ class Engine:
         root = bb.legal_moves(b, w, k, btm)
         if not root:
             return SearchResult(None, -WIN, 0, 0, 0.0, "no_moves")
+        run, nodes = _searcher(self)
         scores: dict[bb.RawMove, int] = {m: 0 for m in root}
         done_depth = 0
         stopped: StopReason = "depth"
         nbtm = not btm
+        path = self._path
         for d in range(1, max(1, depth) + 1):
             new: dict[bb.RawMove, int] = {}
             try:
                 for m in root:
                     nb, nw, nk = bb.make_move(b, w, k, btm, m)
-                    self._path.append((nb, nw, nk, nbtm))
-                    try:
-                        new[m] = -self._search(nb, nw, nk, nbtm, d - 1, -_INF, _INF, 1)
-                    finally:
-                        self._path.pop()
+                    path.append((nb, nw, nk, nbtm))
+                    new[m] = -run(nb, nw, nk, nbtm, d - 1, -_INF, _INF, 1)
+                    path.pop()
             except _Stop:
                 stopped = "time" if self._time_out() else "nodes"
                 scores.update(new)
                 break
             scores = new
             done_depth = d
+        self._nodes = nodes()
         ranked = sorted(root, key=lambda m: -scores[m])
         pairs = [(position._wrap(m), scores[m]) for m in ranked]
         return SearchResult(
@@ -358,6 +373,7 @@ class Engine:
         history: Iterable[Position],
     ) -> None:
         self._tt.clear()
+        self._moves.clear()
         self._history.clear()
         self._killers = [[None, None] for _ in range(128)]
         self._nodes = 0
@@ -368,30 +384,13 @@ class Engine:
     def _time_out(self) -> bool:
         return self._deadline is not None and self.time_fn() >= self._deadline
 
-    def _tick(self) -> None:
-        self._nodes += 1
-        if self._nodes >= self._node_limit:
-            raise _Stop
-        if (
-            self._deadline is not None
-            and not self._nodes & 255
-            and self.time_fn() >= self._deadline
-        ):
-            raise _Stop
-
-    def _order(
-        self,
-        moves: list[bb.RawMove],
-        tt_move: bb.RawMove | None,
-        ply: int,
-        b: int,
-        w: int,
-        k: int,
-        btm: bool,
+    def _order_root(
+        self, moves: list[bb.RawMove], tt_move: bb.RawMove | None, b: int, w: int, k: int
     ) -> list[bb.RawMove]:
+        """The root's move order: the move to try first, captures, killers, history."""
         if len(moves) < 2:
             return moves
-        killers = self._killers[ply] if ply < len(self._killers) else (None, None)
+        killers = self._killers[0]
         hist = self._history
 
         def key(m: bb.RawMove) -> int:
@@ -403,12 +402,13 @@ class Engine:
                 return -(1 << 25)
             if m == killers[1]:
                 return -(1 << 24)
-            return -hist.get((m[0], m[1]), 0)
+            return -hist.get(m[0] | m[1] << 32, 0)
 
         return sorted(moves, key=key)
 
     def _root(
         self,
+        run: _Search,
         b: int,
         w: int,
         k: int,
@@ -417,109 +417,25 @@ class Engine:
         depth: int,
         first: bb.RawMove,
     ) -> tuple[int, bb.RawMove]:
-        moves = self._order(root, first, 0, b, w, k, btm)
+        moves = self._order_root(root, first, b, w, k)
         alpha, beta = -_INF, _INF
         best = moves[0]
         nbtm = not btm
-        for i, m in enumerate(moves):
-            nb, nw, nk = bb.make_move(b, w, k, btm, m)
-            self._path.append((nb, nw, nk, nbtm))
-            try:
-                if i == 0:
-                    score = -self._search(nb, nw, nk, nbtm, depth - 1, -beta, -alpha, 1)
-                else:
-                    score = -self._search(nb, nw, nk, nbtm, depth - 1, -alpha - 1, -alpha, 1)
-                    if score > alpha:
-                        score = -self._search(nb, nw, nk, nbtm, depth - 1, -beta, -alpha, 1)
-            finally:
-                self._path.pop()
-            if score > alpha:
-                alpha, best = score, m
-        self._tt[(b, w, k, btm)] = (depth, _EXACT, alpha, best)
-        return alpha, best
-
-    def _search(
-        self, b: int, w: int, k: int, btm: bool, depth: int, alpha: int, beta: int, ply: int
-    ) -> int:
-        self._tick()
-        key = (b, w, k, btm)
-        # A repetition along the path (or of the game's recent history) is a draw. Without
-        # kings every move is irreversible, so only positions with kings can repeat.
-        if k and ply > 1 and key in self._path[:-1]:
-            return 0
-        forced = bool(bb.jumpers(b, w, k, btm))
-        if forced:
-            moves = bb.captures(b, w, k, btm)
-            if depth < 0:
-                depth = 0
-        else:
-            if depth <= 0:
-                cache = self._eval_cache
-                s = cache.get(key)
-                if s is None:
-                    s = evaluate_black(b, w, k, self.weights)
-                    if not btm:
-                        s = -s
-                    if len(cache) >= self.eval_cache_max_entries:
-                        cache.clear()
-                    cache[key] = s
-                return s
-            moves = bb.simple_moves(b, w, k, btm)
-            if not moves:
-                return -WIN + ply
-        entry = self._tt.get(key)
-        tt_move = None
-        if entry is not None:
-            e_depth, e_flag, e_score, tt_move = entry
-            if e_depth >= depth:
-                if e_flag == _EXACT:
-                    return e_score
-                if e_flag == _LOWER and e_score >= beta:
-                    return e_score
-                if e_flag == _UPPER and e_score <= alpha:
-                    return e_score
-        alpha0 = alpha
-        moves = self._order(moves, tt_move, ply, b, w, k, btm)
-        best_score = -_INF
-        best_move = moves[0]
-        nbtm = not btm
-        # A forced capture does not use up depth: the quiescence extension.
-        child_depth = depth if forced and depth == 0 else depth - 1
         path = self._path
         for i, m in enumerate(moves):
             nb, nw, nk = bb.make_move(b, w, k, btm, m)
             path.append((nb, nw, nk, nbtm))
-            try:
-                if i == 0:
-                    score = -self._search(nb, nw, nk, nbtm, child_depth, -beta, -alpha, ply + 1)
-                else:
-                    score = -self._search(
-                        nb, nw, nk, nbtm, child_depth, -alpha - 1, -alpha, ply + 1
-                    )
-                    if alpha < score < beta:
-                        score = -self._search(
-                            nb, nw, nk, nbtm, child_depth, -beta, -alpha, ply + 1
-                        )
-            finally:
-                path.pop()
-            if score > best_score:
-                best_score, best_move = score, m
+            if i == 0:
+                score = -run(nb, nw, nk, nbtm, depth - 1, -beta, -alpha, 1)
+            else:
+                score = -run(nb, nw, nk, nbtm, depth - 1, -alpha - 1, -alpha, 1)
                 if score > alpha:
-                    alpha = score
-                    if alpha >= beta:
-                        if not m[2] and ply < len(self._killers):
-                            ks = self._killers[ply]
-                            if ks[0] != m:
-                                ks[1] = ks[0]
-                                ks[0] = m
-                            hk = (m[0], m[1])
-                            self._history[hk] = self._history.get(hk, 0) + depth * depth
-                        break
-        flag = _UPPER if best_score <= alpha0 else _LOWER if best_score >= beta else _EXACT
-        if len(self._tt) >= self.tt_max_entries:
-            self._tt.clear()
-        self._tt[key] = (depth, flag, best_score, best_move)
-        return best_score
+                    score = -run(nb, nw, nk, nbtm, depth - 1, -beta, -alpha, 1)
+            path.pop()
+            if score > alpha:
+                alpha, best = score, m
+        self._tt[(b, w, k, btm)] = (depth, _EXACT, alpha, best)
+        return alpha, best
 
     def _pv(self, position: Position, first: bb.RawMove, depth: int) -> list[Move]:
         pv = [position._wrap(first)]
@@ -540,3 +456,304 @@ class Engine:
             pv.append(mv)
             pos = pos.apply(mv)
         return pv
+
+
+_Search = Callable[[int, int, int, bool, int, int, int, int], int]
+
+# Bulk-shift masks of the move generator (emobot.checkers.board), bound here for the search.
+_FULL: Final = bb.FULL
+_BCROWN: Final = bb.BLACK_CROWN_ROW
+_WCROWN: Final = bb.WHITE_CROWN_ROW
+
+
+def _searcher(engine: Engine) -> tuple[_Search, Callable[[], int]]:
+    """The recursive search of one :meth:`Engine.search`/:meth:`Engine.analyse`, and its node count.
+
+    Hand-written for speed (see :class:`Engine`); node for node it does what the reference
+    ``_search`` does:
+
+    1. count the node (stop at the node budget; every 256 nodes check the time budget);
+    2. a position with kings that is already on the path (below the current node) or in the
+       game's history is a draw (0);
+    3. if the side to move must capture, the node is forced: its moves are the captures and a
+       depth below 0 counts as 0 (the quiescence extension);
+    4. else at depth <= 0 the static score (cached across searches), and with no move at all a
+       loss (``-WIN + ply``);
+    5. the transposition table may answer; else the moves in order (table move, then captures
+       by pieces taken and kings among them, or killers then history), PVS over them, killers
+       and history updated at a cut-off, and the result stored.
+    """
+    tt = engine._tt
+    tt_max = engine.tt_max_entries
+    cache = engine._eval_cache
+    cache_max = engine.eval_cache_max_entries
+    killers = engine._killers
+    n_killers = len(killers)
+    hist = engine._history
+    path = engine._path
+    limit = engine._node_limit
+    deadline = engine._deadline
+    time_fn = engine.time_fn
+    weights = engine.weights
+    evaluate = evaluate_black
+    generate = _generate
+    moves_of = engine._moves
+    nodes = 0
+
+    def count() -> int:
+        return nodes
+
+    def search(b: int, w: int, k: int, btm: bool, depth: int, alpha: int, beta: int,
+               ply: int) -> int:
+        nonlocal nodes
+        nodes += 1
+        if nodes >= limit:
+            raise _Stop
+        if deadline is not None and not nodes & 255 and time_fn() >= deadline:
+            raise _Stop
+        key = (b, w, k, btm)
+        # A repetition along the path (or of the game's recent history) is a draw. Without
+        # kings every move is irreversible, so only positions with kings can repeat; the path
+        # ends with this position (its parent put it there), hence "before the last entry".
+        if k and ply > 1 and path.index(key) != len(path) - 1:
+            return 0
+        if depth <= 0:
+            # A quiet position evaluated before: its score (the cache holds quiet ones only).
+            s = cache.get(key)
+            if s is not None:
+                return s
+        gen = moves_of.get(key)
+        if gen is None:
+            gen = generate(b, w, k, btm, depth > 0)
+            if not gen[0] and depth <= 0:
+                s = evaluate(b, w, k, weights)
+                if not btm:
+                    s = -s
+                if len(cache) >= cache_max:
+                    cache.clear()
+                cache[key] = s
+                return s
+            moves_of[key] = gen
+        forced, moves = gen
+        if forced:
+            if depth < 0:
+                depth = 0
+        else:
+            if depth <= 0:
+                s = evaluate(b, w, k, weights)
+                if not btm:
+                    s = -s
+                if len(cache) >= cache_max:
+                    cache.clear()
+                cache[key] = s
+                return s
+            if not moves:
+                return -WIN + ply
+        entry = tt.get(key)
+        tt_move = None
+        if entry is not None:
+            e_depth, e_flag, e_score, tt_move = entry
+            if e_depth >= depth:
+                if e_flag == _EXACT:
+                    return e_score
+                if e_flag == _LOWER and e_score >= beta:
+                    return e_score
+                if e_flag == _UPPER and e_score <= alpha:
+                    return e_score
+        alpha0 = alpha
+        # Move order: the reference sorts all moves by (table move, captures, killers,
+        # history), stably. The table move sorts first, so it is tried before the rest is
+        # sorted at all: a cut-off on it (the usual case) saves the sort.
+        # The history, which orders the steps, may change while the table move is searched;
+        # the reference sorted before that, so below a depth of 2 (where no step can cut off
+        # in the subtree: its nodes are leaves and forced captures) the sort waits, else the
+        # keys are taken now.
+        rest: list[bb.RawMove] | None = None
+        rest_vals: list[int] | None = None
+        if len(moves) > 1:
+            if tt_move is not None and tt_move in moves:
+                rest = [m for m in moves if m != tt_move]
+                order = [tt_move] * (len(moves) - len(rest))
+                if not forced and depth > 1 and len(rest) > 1:
+                    rest_vals = _step_vals(rest, ply)
+            elif forced:
+                order = _by_vals(moves, _capture_vals(moves, k))
+            else:
+                order = _by_vals(moves, _step_vals(moves, ply))
+        else:
+            order = moves
+        best_score = -_INF
+        best_move = order[0]
+        nbtm = not btm
+        # A forced capture does not use up depth: the quiescence extension.
+        child_depth = depth if forced and depth == 0 else depth - 1
+        crown = _BCROWN if btm else _WCROWN
+        i = 0
+        while True:
+            cut = False
+            for m in order:
+                f, t, caps, _ = m
+                if btm:
+                    nb = (b ^ f) | t
+                    nw = w & ~caps
+                else:
+                    nw = (w ^ f) | t
+                    nb = b & ~caps
+                if k & f:
+                    nk = ((k ^ f) | t) & ~caps
+                else:
+                    nk = k & ~caps
+                    if t & crown:
+                        nk |= t
+                # Only positions with kings can repeat, so only they go on the path.
+                if nk:
+                    path.append((nb, nw, nk, nbtm))
+                if i == 0:
+                    score = -search(nb, nw, nk, nbtm, child_depth, -beta, -alpha, ply + 1)
+                else:
+                    score = -search(nb, nw, nk, nbtm, child_depth, -alpha - 1, -alpha, ply + 1)
+                    if alpha < score < beta:
+                        score = -search(nb, nw, nk, nbtm, child_depth, -beta, -alpha, ply + 1)
+                if nk:
+                    path.pop()
+                i += 1
+                if score > best_score:
+                    best_score, best_move = score, m
+                    if score > alpha:
+                        alpha = score
+                        if alpha >= beta:
+                            if not caps and ply < n_killers:
+                                ks = killers[ply]
+                                if ks[0] != m:
+                                    ks[1] = ks[0]
+                                    ks[0] = m
+                                hk = f | t << 32
+                                hist[hk] = hist.get(hk, 0) + depth * depth
+                            cut = True
+                            break
+            if cut or rest is None:
+                break
+            if len(rest) < 2:
+                order = rest
+            elif forced:
+                order = _by_vals(rest, _capture_vals(rest, k))
+            else:
+                order = _by_vals(rest, rest_vals or _step_vals(rest, ply))
+            rest = None
+        flag = _UPPER if best_score <= alpha0 else _LOWER if best_score >= beta else _EXACT
+        if len(tt) >= tt_max:
+            tt.clear()
+        tt[key] = (depth, flag, best_score, best_move)
+        return best_score
+
+    def _step_vals(moves: list[bb.RawMove], ply: int) -> list[int]:
+        """Sort keys of steps, higher first: the killers of this ply, then the history."""
+        hget = hist.get
+        vals = [hget(m[0] | m[1] << 32, 0) for m in moves]
+        if ply < n_killers:
+            k0, k1 = killers[ply]
+            if k0 is not None:
+                for j, m in enumerate(moves):
+                    if m == k0:
+                        vals[j] = 1 << 25
+                    elif m == k1:
+                        vals[j] = 1 << 24
+        return vals
+
+    return search, count
+
+
+def _capture_vals(moves: list[bb.RawMove], k: int) -> list[int]:
+    """Sort keys of captures, higher first: pieces taken, then whether a king is among them."""
+    return [m[2].bit_count() * 1000 + (100 if k & m[2] else 0) for m in moves]
+
+
+def _by_vals(moves: list[bb.RawMove], vals: list[int]) -> list[bb.RawMove]:
+    """``moves`` stably sorted by ``vals``, higher first (the reference's ascending keys were
+    these negated)."""
+    first = vals[0]
+    for v in vals:
+        if v != first:
+            break
+    else:
+        return moves
+    index = sorted(range(len(moves)), key=vals.__getitem__, reverse=True)
+    return [moves[j] for j in index]
+
+
+def _generate(
+    b: int, w: int, k: int, btm: bool, steps: bool
+) -> tuple[bool, list[bb.RawMove]]:
+    """Whether the side to move must capture, and its moves: the captures (``bb.captures``)
+    or else the steps (``bb.simple_moves``; none unless ``steps``), in their order (it decides
+    ties in the ordering).
+    """
+    d4, d5, d3 = bb._D4, bb._D5, bb._D3
+    u4, u3, u5 = bb._U4, bb._U3, bb._U5
+    jdl4, jdl3, jdr5, jdr4 = bb._JDL4, bb._JDL3, bb._JDR5, bb._JDR4
+    jul4, jul5, jur3, jur4 = bb._JUL4, bb._JUL5, bb._JUR3, bb._JUR4
+    captures_of = bb.capture_sequences
+    empty = _FULL ^ (b | w)
+    if btm:
+        e7 = empty >> 7
+        e9 = empty >> 9
+        jumpers = (
+            (b & jdl4 & (w >> 4) & e7)
+            | (b & jdl3 & (w >> 3) & e7)
+            | (b & jdr5 & (w >> 5) & e9)
+            | (b & jdr4 & (w >> 4) & e9)
+        )
+        up = b & k
+        if up:
+            e9 = empty << 9
+            e7 = empty << 7
+            jumpers |= (
+                (up & jul4 & (w << 4) & e9)
+                | (up & jul5 & (w << 5) & e9)
+                | (up & jur3 & (w << 3) & e7)
+                | (up & jur4 & (w << 4) & e7)
+            )
+    else:
+        e9 = empty << 9
+        e7 = empty << 7
+        jumpers = (
+            (w & jul4 & (b << 4) & e9)
+            | (w & jul5 & (b << 5) & e9)
+            | (w & jur3 & (b << 3) & e7)
+            | (w & jur4 & (b << 4) & e7)
+        )
+        down = w & k
+        if down:
+            e7 = empty >> 7
+            e9 = empty >> 9
+            jumpers |= (
+                (down & jdl4 & (b >> 4) & e7)
+                | (down & jdl3 & (b >> 3) & e7)
+                | (down & jdr5 & (b >> 5) & e9)
+                | (down & jdr4 & (b >> 4) & e9)
+            )
+    if jumpers:
+        return True, captures_of(jumpers, b, w, k, btm)
+    moves: list[bb.RawMove] = []
+    if not steps:
+        return False, moves
+    # The steps, in the order of bb.simple_moves (it decides ties in the ordering).
+    if btm:
+        down, up = b, b & k
+    else:
+        down, up = w & k, w
+    if down:
+        for sh, mask in ((4, d4), (5, d5), (3, d3)):
+            t = ((down & mask) << sh) & empty
+            while t:
+                low = t & -t
+                t ^= low
+                moves.append((low >> sh, low, 0, None))
+    if up:
+        for sh, mask in ((4, u4), (3, u3), (5, u5)):
+            t = ((up & mask) >> sh) & empty
+            while t:
+                low = t & -t
+                t ^= low
+                moves.append((low << sh, low, 0, None))
+    return False, moves
