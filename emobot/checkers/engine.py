@@ -21,7 +21,9 @@ Scores are in hundredths of a man; a won position scores ``WIN - plies to the wi
 
 from __future__ import annotations
 
+import functools
 import time
+from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Final, Literal
@@ -109,63 +111,107 @@ def _hunt_distance(kings: int, targets: int) -> int:
     return total
 
 
-def _mobility(own_down: int, own_up: int, empty: int) -> int:
-    n = 0
-    if own_down:
-        n = (
-            (((own_down & bb._D4) << 4) & empty).bit_count()
-            + (((own_down & bb._D5) << 5) & empty).bit_count()
-            + (((own_down & bb._D3) << 3) & empty).bit_count()
-        )
-    if own_up:
-        n += (
-            (((own_up & bb._U4) >> 4) & empty).bit_count()
-            + (((own_up & bb._U3) >> 3) & empty).bit_count()
-            + (((own_up & bb._U5) >> 5) & empty).bit_count()
-        )
-    return n
-
-
 def evaluate_black(b: int, w: int, k: int, wt: Weights = DEFAULT_WEIGHTS) -> int:
-    """Static evaluation from Black's side (positive: Black is better)."""
-    bk = b & k
-    wk = w & k
-    bm = b ^ bk
-    wm = w ^ wk
-    nbm, nwm, nbk, nwk = bm.bit_count(), wm.bit_count(), bk.bit_count(), wk.bit_count()
-    mat_b = nbm * wt.man + nbk * wt.king
-    mat_w = nwm * wt.man + nwk * wt.king
-    score = mat_b - mat_w
-    adv = 0
-    for m in _B_ADV:
-        adv += (bm & m).bit_count()
-    for m in _W_ADV:
-        adv -= (wm & m).bit_count()
-    score += wt.advance * adv
-    if nwm:
-        score += wt.guard * (bm & _B_GUARD).bit_count() + wt.back * (bm & _B_BACK).bit_count()
-    if nbm:
-        score -= wt.guard * (wm & _W_GUARD).bit_count() + wt.back * (wm & _W_BACK).bit_count()
-    score += wt.centre_man * ((bm & _CENTRE).bit_count() - (wm & _CENTRE).bit_count())
-    score += wt.centre_king * (
-        (bk & (_CENTRE | _NEAR_CENTRE)).bit_count() - (wk & (_CENTRE | _NEAR_CENTRE)).bit_count()
-    )
-    score -= wt.edge_king * ((bk & _EDGE).bit_count() - (wk & _EDGE).bit_count())
-    empty = bb.FULL ^ (b | w)
-    score += wt.mobility * (_mobility(b, bk, empty) - _mobility(wk, w, empty))
-    total = nbm + nwm + nbk + nwk
-    lead = mat_b - mat_w
-    if lead and total < 24:
-        # The same lead is worth more on an emptier board: trading down wins endgames.
-        bonus = abs(lead) * wt.trade * (24 - total) // (100 * 4)
-        score += bonus if lead > 0 else -bonus  # symmetric rounding
-        if total <= 10:
-            # Endgame: the side ahead must go and get the rest, or the 40-move rule draws.
-            if lead > 0 and bk and w:
-                score -= wt.hunt * _hunt_distance(bk, w)
-            elif lead < 0 and wk and b:
-                score += wt.hunt * _hunt_distance(wk, b)
-    return score
+    """Static evaluation from Black's side (positive: Black is better).
+
+    Material (men, kings), men's advancement, the back-rank guard and back row while the
+    opponent still has men, men and kings in the centre, kings on the edge, mobility (steps),
+    the trade-down bonus for the side ahead and, in the endgame, the leading side's kings'
+    distance to the opponent's pieces. Computed by :func:`_evaluator`'s function for ``wt``.
+    """
+    return _evaluator(wt)(b, w, k)
+
+
+@functools.lru_cache(maxsize=16)
+def _evaluator(wt: Weights) -> Callable[[int, int, int], int]:
+    """:func:`evaluate_black` for fixed weights, the weights and masks bound as locals.
+
+    Hand-written for speed (the search calls it at every new quiet leaf): the same integer
+    terms as the straightforward version in ``tests/checkers/engine_reference.py``, summed in
+    another order (exact: integers), with the king terms skipped when there are no kings.
+    """
+    man, king, advance, guard, back = wt.man, wt.king, wt.advance, wt.guard, wt.back
+    centre_man, centre_king, edge_king = wt.centre_man, wt.centre_king, wt.edge_king
+    mobility, trade, hunt = wt.mobility, wt.trade, wt.hunt
+    ba0, ba1, ba2, ba3 = _B_ADV
+    wa0, wa1, wa2, wa3 = _W_ADV
+    b_guard, w_guard, b_back, w_back = _B_GUARD, _W_GUARD, _B_BACK, _W_BACK
+    centre, king_centre, edge = _CENTRE, _CENTRE | _NEAR_CENTRE, _EDGE
+    full = bb.FULL
+    d4, d5, d3 = bb._D4, bb._D5, bb._D3
+    u4, u3, u5 = bb._U4, bb._U3, bb._U5
+
+    def ev(b: int, w: int, k: int) -> int:
+        empty = full ^ (b | w)
+        # Black's pieces all step down; White's all step up.
+        mob = (
+            (((b & d4) << 4) & empty).bit_count()
+            + (((b & d5) << 5) & empty).bit_count()
+            + (((b & d3) << 3) & empty).bit_count()
+            - (((w & u4) >> 4) & empty).bit_count()
+            - (((w & u3) >> 3) & empty).bit_count()
+            - (((w & u5) >> 5) & empty).bit_count()
+        )
+        if k:
+            bk = b & k
+            wk = w & k
+            bm = b ^ bk
+            wm = w ^ wk
+            nbk = bk.bit_count()
+            nwk = wk.bit_count()
+            if bk:
+                mob += (
+                    (((bk & u4) >> 4) & empty).bit_count()
+                    + (((bk & u3) >> 3) & empty).bit_count()
+                    + (((bk & u5) >> 5) & empty).bit_count()
+                )
+            if wk:
+                mob -= (
+                    (((wk & d4) << 4) & empty).bit_count()
+                    + (((wk & d5) << 5) & empty).bit_count()
+                    + (((wk & d3) << 3) & empty).bit_count()
+                )
+            score = (
+                centre_king * ((bk & king_centre).bit_count() - (wk & king_centre).bit_count())
+                - edge_king * ((bk & edge).bit_count() - (wk & edge).bit_count())
+            )
+        else:
+            bk = wk = 0
+            bm, wm = b, w
+            nbk = nwk = score = 0
+        nbm = bm.bit_count()
+        nwm = wm.bit_count()
+        mat_b = nbm * man + nbk * king
+        mat_w = nwm * man + nwk * king
+        lead = mat_b - mat_w
+        score += lead + mobility * mob + advance * (
+            (bm & ba0).bit_count()
+            + (bm & ba1).bit_count()
+            + (bm & ba2).bit_count()
+            + (bm & ba3).bit_count()
+            - (wm & wa0).bit_count()
+            - (wm & wa1).bit_count()
+            - (wm & wa2).bit_count()
+            - (wm & wa3).bit_count()
+        ) + centre_man * ((bm & centre).bit_count() - (wm & centre).bit_count())
+        if nwm:
+            score += guard * (bm & b_guard).bit_count() + back * (bm & b_back).bit_count()
+        if nbm:
+            score -= guard * (wm & w_guard).bit_count() + back * (wm & w_back).bit_count()
+        total = nbm + nwm + nbk + nwk
+        if lead and total < 24:
+            # The same lead is worth more on an emptier board: trading down wins endgames.
+            bonus = abs(lead) * trade * (24 - total) // (100 * 4)
+            score += bonus if lead > 0 else -bonus  # symmetric rounding
+            if total <= 10:
+                # Endgame: the side ahead must go and get the rest, or the 40-move rule draws.
+                if lead > 0 and bk and w:
+                    score -= hunt * _hunt_distance(bk, w)
+                elif lead < 0 and wk and b:
+                    score += hunt * _hunt_distance(wk, b)
+        return score
+
+    return ev
 
 
 def evaluate(position: Position, weights: Weights = DEFAULT_WEIGHTS) -> int:
@@ -243,8 +289,9 @@ class Engine:
         # Static scores are pure functions of the position: safe to keep across searches.
         self._eval_cache: dict[tuple[int, int, int, bool], int] = {}
         self._killers: list[list[bb.RawMove | None]] = []
-        #: history heuristic, keyed by ``from_bit | to_bit << 32`` (one int, not a pair)
-        self._history: dict[int, int] = {}
+        #: history heuristic, keyed by the step itself (``(from, to, 0, None)``: one per
+        #: from/to pair, as the reference's ``(from, to)`` keys); only steps are counted
+        self._history: defaultdict[bb.RawMove, int] = defaultdict(int)
         self._nodes = 0
         self._node_limit = 0
         self._deadline: float | None = None
@@ -402,7 +449,7 @@ class Engine:
                 return -(1 << 25)
             if m == killers[1]:
                 return -(1 << 24)
-            return -hist.get(m[0] | m[1] << 32, 0)
+            return -hist.get(m, 0)
 
         return sorted(moves, key=key)
 
@@ -494,8 +541,7 @@ def _searcher(engine: Engine) -> tuple[_Search, Callable[[], int]]:
     limit = engine._node_limit
     deadline = engine._deadline
     time_fn = engine.time_fn
-    weights = engine.weights
-    evaluate = evaluate_black
+    evaluate = _evaluator(engine.weights)
     generate = _generate
     moves_of = engine._moves
     nodes = 0
@@ -526,7 +572,7 @@ def _searcher(engine: Engine) -> tuple[_Search, Callable[[], int]]:
         if gen is None:
             gen = generate(b, w, k, btm, depth > 0)
             if not gen[0] and depth <= 0:
-                s = evaluate(b, w, k, weights)
+                s = evaluate(b, w, k)
                 if not btm:
                     s = -s
                 if len(cache) >= cache_max:
@@ -540,7 +586,7 @@ def _searcher(engine: Engine) -> tuple[_Search, Callable[[], int]]:
                 depth = 0
         else:
             if depth <= 0:
-                s = evaluate(b, w, k, weights)
+                s = evaluate(b, w, k)
                 if not btm:
                     s = -s
                 if len(cache) >= cache_max:
@@ -627,8 +673,7 @@ def _searcher(engine: Engine) -> tuple[_Search, Callable[[], int]]:
                                 if ks[0] != m:
                                     ks[1] = ks[0]
                                     ks[0] = m
-                                hk = f | t << 32
-                                hist[hk] = hist.get(hk, 0) + depth * depth
+                                hist[m] += depth * depth
                             cut = True
                             break
             if cut or rest is None:
@@ -648,8 +693,8 @@ def _searcher(engine: Engine) -> tuple[_Search, Callable[[], int]]:
 
     def _step_vals(moves: list[bb.RawMove], ply: int) -> list[int]:
         """Sort keys of steps, higher first: the killers of this ply, then the history."""
-        hget = hist.get
-        vals = [hget(m[0] | m[1] << 32, 0) for m in moves]
+        # A missing step reads 0 (and is added with 0: at most 170 steps exist).
+        vals = list(map(hist.__getitem__, moves))
         if ply < n_killers:
             k0, k1 = killers[ply]
             if k0 is not None:
@@ -671,11 +716,7 @@ def _capture_vals(moves: list[bb.RawMove], k: int) -> list[int]:
 def _by_vals(moves: list[bb.RawMove], vals: list[int]) -> list[bb.RawMove]:
     """``moves`` stably sorted by ``vals``, higher first (the reference's ascending keys were
     these negated)."""
-    first = vals[0]
-    for v in vals:
-        if v != first:
-            break
-    else:
+    if vals.count(vals[0]) == len(vals):
         return moves
     index = sorted(range(len(moves)), key=vals.__getitem__, reverse=True)
     return [moves[j] for j in index]
@@ -694,43 +735,32 @@ def _generate(
     jul4, jul5, jur3, jur4 = bb._JUL4, bb._JUL5, bb._JUR3, bb._JUR4
     captures_of = bb.capture_sequences
     empty = _FULL ^ (b | w)
+    # The jumpers of bb.jumpers, each direction's two shifts factored (the same bits).
     if btm:
-        e7 = empty >> 7
-        e9 = empty >> 9
-        jumpers = (
-            (b & jdl4 & (w >> 4) & e7)
-            | (b & jdl3 & (w >> 3) & e7)
-            | (b & jdr5 & (w >> 5) & e9)
-            | (b & jdr4 & (w >> 4) & e9)
+        o4 = w >> 4
+        jumpers = b & (
+            (((jdl4 & o4) | (jdl3 & (w >> 3))) & (empty >> 7))
+            | (((jdr5 & (w >> 5)) | (jdr4 & o4)) & (empty >> 9))
         )
         up = b & k
         if up:
-            e9 = empty << 9
-            e7 = empty << 7
-            jumpers |= (
-                (up & jul4 & (w << 4) & e9)
-                | (up & jul5 & (w << 5) & e9)
-                | (up & jur3 & (w << 3) & e7)
-                | (up & jur4 & (w << 4) & e7)
+            o4 = w << 4
+            jumpers |= up & (
+                (((jul4 & o4) | (jul5 & (w << 5))) & (empty << 9))
+                | (((jur3 & (w << 3)) | (jur4 & o4)) & (empty << 7))
             )
     else:
-        e9 = empty << 9
-        e7 = empty << 7
-        jumpers = (
-            (w & jul4 & (b << 4) & e9)
-            | (w & jul5 & (b << 5) & e9)
-            | (w & jur3 & (b << 3) & e7)
-            | (w & jur4 & (b << 4) & e7)
+        o4 = b << 4
+        jumpers = w & (
+            (((jul4 & o4) | (jul5 & (b << 5))) & (empty << 9))
+            | (((jur3 & (b << 3)) | (jur4 & o4)) & (empty << 7))
         )
         down = w & k
         if down:
-            e7 = empty >> 7
-            e9 = empty >> 9
-            jumpers |= (
-                (down & jdl4 & (b >> 4) & e7)
-                | (down & jdl3 & (b >> 3) & e7)
-                | (down & jdr5 & (b >> 5) & e9)
-                | (down & jdr4 & (b >> 4) & e9)
+            o4 = b >> 4
+            jumpers |= down & (
+                (((jdl4 & o4) | (jdl3 & (b >> 3))) & (empty >> 7))
+                | (((jdr5 & (b >> 5)) | (jdr4 & o4)) & (empty >> 9))
             )
     if jumpers:
         return True, captures_of(jumpers, b, w, k, btm)

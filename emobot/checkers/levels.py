@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import random
+import threading
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -57,6 +58,23 @@ LEVELS: tuple[Level, ...] = (
 )
 
 
+_shared = threading.local()
+
+
+def _thread_engine() -> Engine:
+    """This thread's engine for :func:`think` calls that bring none.
+
+    An engine keeps only its static-score cache from one search to the next (a pure function of
+    the position, bounded), so sharing one changes no result; it saves re-scoring the positions
+    that successive moves of a game have in common (the simulated user's moves, issue 15). One
+    per thread, because an engine is not thread-safe.
+    """
+    engine: Engine | None = getattr(_shared, "engine", None)
+    if engine is None:
+        engine = _shared.engine = Engine()
+    return engine
+
+
 def clamp_level(index: int, levels: tuple[Level, ...] = LEVELS) -> int:
     """``index`` clamped to the ladder."""
     return max(0, min(len(levels) - 1, index))
@@ -89,7 +107,8 @@ def think(
         level: a :class:`Level` or its index (clamped).
         rng: randomness for the sampling levels; None seeds one from the position, so the
             choice is still reproducible.
-        engine: reuse a searcher (saves allocations); a new one otherwise.
+        engine: the searcher to use; by default one kept per thread (see
+            :func:`_thread_engine`).
         node_budget: lower the level's node budget (never raises it).
         max_think_s: lower the level's time limit (never raises it).
         time_limit: False drops the wall-time limit, leaving only the node budget, so the
@@ -100,7 +119,7 @@ def think(
         ValueError: the side to move has no legal move.
     """
     lv = level if isinstance(level, Level) else LEVELS[clamp_level(level)]
-    engine = engine or Engine()
+    engine = engine or _thread_engine()
     nodes = lv.node_budget if node_budget is None else min(lv.node_budget, node_budget)
     think_s: float | None = (
         lv.max_think_s if max_think_s is None else min(lv.max_think_s, max_think_s)

@@ -9,7 +9,8 @@ this module and the three ``Position`` methods the engine called (``_wrap``, ``a
 compare the optimised engine against this code, so it must not be "improved".
 """
 
-# ruff: noqa
+# ruff: noqa: E402, F811, I001
+# (the three modules are concatenated as they were, imports and all)
 # mypy: ignore-errors
 from __future__ import annotations
 
@@ -18,7 +19,6 @@ import math
 import random
 import sys
 from collections.abc import Iterable
-from typing import Any
 
 from emobot.checkers.levels import LEVELS, Level, clamp_level
 
