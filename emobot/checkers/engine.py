@@ -505,6 +505,10 @@ class Engine:
         return pv
 
 
+#: the per-search move cache is cleared when it grows past this (~1 KB an entry; the strong
+#: levels' 12,000-node searches generate moves in fewer positions than that)
+_MOVES_CACHE_MAX: Final = 16_384
+
 _Search = Callable[[int, int, int, bool, int, int, int, int], int]
 
 # Bulk-shift masks of the move generator (emobot.checkers.board), bound here for the search.
@@ -579,6 +583,8 @@ def _searcher(engine: Engine) -> tuple[_Search, Callable[[], int]]:
                     cache.clear()
                 cache[key] = s
                 return s
+            if len(moves_of) >= _MOVES_CACHE_MAX:
+                moves_of.clear()
             moves_of[key] = gen
         forced, moves = gen
         if forced:
