@@ -30,13 +30,22 @@ shared; figures from a loaded machine are still noisy.
 Targets (issue 14): calibration >= 99 %, squares right >= 99.5 %, confident >= 95 % of clear
 frames, confident-but-wrong 0, <= 10 ms per frame on one core.
 
-Usage: ``python bench/bench_board_robustness.py [--scenes 500] [--frames 2] [--seed N]``.
+Each scene draws from its own generator, seeded by (seed, scene number): what one scene draws
+does not depend on the scenes before it (a refused calibration no longer skips draws and shifts
+every later scene), so two versions of the reader are compared on the same scenes, and a
+scene found here can be drawn again alone (``--first N --scenes 1``). ``--kings`` and
+``--conditions`` restrict the draw to some king styles or conditions (the weak ones, while
+working on them); the targets are for the full mix.
+
+Usage: ``python bench/bench_board_robustness.py [--scenes 500] [--frames 2] [--seed N]
+[--first N] [--kings stacked,crown-embossed] [--conditions spot_shadow,glare]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import statistics
 import time
@@ -76,12 +85,14 @@ CONDITIONS = ("plain", "gradient", "spot_shadow", "glare", "white_balance", "blu
               "hand")
 
 
-def _setup(rng: np.random.Generator) -> tuple[Any, str, str, int, float]:
-    """(BoardLook, scheme name, king style, pose seed, perspective) of one lab's setup."""
+def _setup(rng: np.random.Generator, styles: tuple[str, ...] = KING_STYLES,
+           ) -> tuple[Any, str, str, int, float]:
+    """(BoardLook, scheme name, king style, pose seed, perspective) of one lab's setup, its
+    king style one of ``styles``."""
     from emobot.perception.board_render import BoardLook
 
     scheme = str(rng.choice(list(SCHEMES)))
-    style = str(rng.choice(KING_STYLES))
+    style = str(rng.choice(styles))
     colours = SCHEMES[scheme]
     king_mark = (40.0, 175.0, 225.0)
     if style == "crown-embossed":
@@ -147,11 +158,13 @@ class _Tally:
         if self.cpu_ms:
             ordered = sorted(self.cpu_ms)
             out["cpu_ms"] = {"median": round(statistics.median(ordered), 2),
-                             "p90": round(ordered[int(0.9 * (len(ordered) - 1))], 2)}
+                             "p90": round(ordered[math.ceil(0.9 * len(ordered)) - 1], 2)}
         return out
 
 
-def run(scenes: int = 500, frames: int = 2, seed: int = SEED) -> dict[str, Any]:
+def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
+        styles: tuple[str, ...] = KING_STYLES,
+        conditions: tuple[str, ...] = CONDITIONS) -> dict[str, Any]:
     import cv2
 
     from emobot.perception.board import (
@@ -163,14 +176,19 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED) -> dict[str, Any]:
     from emobot.perception.board_render import random_position, render_board_scene
 
     cv2.setNumThreads(1)
-    rng = np.random.default_rng(seed)
+    bad = [k for k in styles if k not in KING_STYLES] + [c for c in conditions
+                                                          if c not in CONDITIONS]
+    if bad or not styles or not conditions:
+        raise ValueError(f"unknown king style or condition {bad} (king styles: "
+                         f"{', '.join(KING_STYLES)}; conditions: {', '.join(CONDITIONS)})")
     tallies: dict[str, _Tally] = defaultdict(_Tally)
     failures: list[str] = []
     wrong_examples: list[dict[str, Any]] = []
     t_start = time.perf_counter()
-    for n in range(scenes):
-        look, scheme, style, pose, perspective = _setup(rng)
-        condition = CONDITIONS[n % len(CONDITIONS)]
+    for n in range(first, first + scenes):
+        rng = np.random.default_rng((seed, n))
+        look, scheme, style, pose, perspective = _setup(rng, styles)
+        condition = conditions[n % len(conditions)]
         keys = ("overall", f"condition:{condition}", f"scheme:{scheme}", f"kings:{style}",
                 "markers:one_missing" if look.missing_markers else "markers:all_four")
         for k in keys:
@@ -227,6 +245,9 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED) -> dict[str, Any]:
         "benchmark": "board_robustness",
         "seed": seed,
         "scenes": scenes,
+        "first": first,
+        "king_styles": list(styles),
+        "conditions": list(conditions),
         "frames_per_scene": frames,
         "opencv": cv2.__version__,
         "python": platform.python_version(),
@@ -248,5 +269,18 @@ if __name__ == "__main__":
     ap.add_argument("--scenes", type=int, default=500)
     ap.add_argument("--frames", type=int, default=2, help="frames read per scene")
     ap.add_argument("--seed", type=int, default=SEED)
+    ap.add_argument("--first", type=int, default=0, help="number of the first scene")
+    ap.add_argument("--kings", default=",".join(KING_STYLES),
+                    help="king styles to draw from, comma-separated")
+    ap.add_argument("--conditions", default=",".join(CONDITIONS),
+                    help="conditions to cycle through, comma-separated")
     args = ap.parse_args()
-    print(json.dumps(run(args.scenes, args.frames, args.seed)))
+    if args.scenes < 1 or args.frames < 1 or args.first < 0:
+        ap.error("--scenes and --frames must be at least 1, --first at least 0")
+    try:
+        result = run(args.scenes, args.frames, args.seed, first=args.first,
+                     styles=tuple(x for x in args.kings.split(",") if x),
+                     conditions=tuple(x for x in args.conditions.split(",") if x))
+    except ValueError as err:
+        ap.error(str(err))
+    print(json.dumps(result))
