@@ -124,6 +124,15 @@ _LOOK_MIN_SEP = 6.0
 #: a kings photo must show them at least this far apart (a margin over the reading's limit:
 #: the photo's few kings measure the king's look less well than a dozen men measure a man's)
 _LOOK_CAL_SEP = 8.0
+#: a *man* read by learned looks is fully confident on a square seen at a resolution (image
+#: pixels per square, each axis) at most this much (as a log) softer than the softest where
+#: both its side's man and king looks were learned, and not confident at all at twice it. A
+#: tilted camera sees the far rows foreshortened, softer than the near rows where one side's
+#: men were learned; less resolution takes away what tells a king (a stacked king's second
+#: rim, an emblem's outline) and a king there once read as a confident man (perspective 0.96:
+#: 34 pixels per square against the men's 39 to 43). A *king* read keeps its confidence (a
+#: softer view does not add a king's detail to a man), and so does a sharper square.
+_LOOK_RES_TOL = 0.08
 
 # Luminance weights (BGR order) used when the image is grey.
 _LUMA = np.array([0.114, 0.587, 0.299], dtype=np.float32)
@@ -222,6 +231,22 @@ class Calibration(BaseModel):
     #: :data:`LOOK_SIZE` numbers per blur, in this order. Empty: one look, measured unblurred
     #: (calibrations written before the blurs existed).
     look_blur: tuple[float, ...] = ()
+    #: where the looks were learned: per look (black man, black king, white man, white king)
+    #: the smallest and largest resolution along x and then along y (image pixels per square,
+    #: from the photo's homography at each square that showed that piece), 16 numbers. Empty:
+    #: not measured (older calibrations; the reader then does not check the resolution).
+    look_resolution: tuple[float, ...] = ()
+
+    @field_validator("look_resolution")
+    @classmethod
+    def _look_resolution(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if len(value) not in (0, 16):
+            raise ValueError(f"look_resolution is [] or 16 numbers (4 looks x min/max x 2 "
+                             f"axes), got {len(value)}; run board calibrate --kings again")
+        if any(not math.isfinite(v) or not 0.5 <= v <= 10000.0 for v in value):
+            raise ValueError(f"look_resolution values must be pixels per square within "
+                             f"0.5..10000, got {list(value)}")
+        return value
 
     @field_validator("light_square", "dark_square", "black_piece", "white_piece", "king_mark")
     @classmethod
@@ -300,7 +325,7 @@ class Calibration(BaseModel):
             if k == "marker_corners":
                 if v:
                     out[k] = [[round(float(x), 3) for x in quad] for quad in v]
-            elif k.endswith("_look") or k in ("look_spread", "look_blur"):
+            elif k.endswith("_look") or k in ("look_spread", "look_blur", "look_resolution"):
                 if v:
                     out[k] = [round(float(x), 4) for x in v]
             else:
@@ -319,7 +344,7 @@ class Calibration(BaseModel):
             if key == "marker_corners":
                 quads = ", ".join("[" + ", ".join(f"{x:.3f}" for x in q) + "]" for q in value)
                 lines.append(f"{key} = [{quads}]")
-            elif key.endswith("_look") or key in ("look_spread", "look_blur"):
+            elif key.endswith("_look") or key in ("look_spread", "look_blur", "look_resolution"):
                 lines.append(f"{key} = [{', '.join(repr(float(x)) for x in value)}]")
             else:
                 lines.append(f"{key} = [{', '.join(f'{x:.1f}' for x in value)}]")
@@ -908,6 +933,8 @@ class _Refs:
     look_spread: np.ndarray | None = None
     #: the blur a frame's looks are measured at (the first of the calibration's)
     look_blur: float = 0.0
+    #: (4 looks b B w W, 2 axes, min/max) resolutions the looks were learned at, or None
+    look_res: np.ndarray | None = None
 
     @classmethod
     def from_calibration(cls, cal: Calibration, *, mono: bool) -> _Refs:
@@ -945,13 +972,57 @@ class _Refs:
         return cls(dark, black, white, king, tau, float(tau.min()),
                    max(float(np.linalg.norm(king - black)) / 2, 1e-3),
                    max(float(np.linalg.norm(king - white)) / 2, 1e-3), looks, spread,
-                   cal.look_levels[0])
+                   cal.look_levels[0],
+                   np.array(cal.look_resolution, dtype=np.float64).reshape(4, 2, 2)
+                   if looks is not None and cal.look_resolution else None)
+
+
+def square_resolution(homography: np.ndarray) -> np.ndarray:
+    """(32, 2) image pixels per square along the board's x and y at each dark square's
+    centre (the lengths of the image of the square's two middle lines)."""
+    centre = SQUARE_CELLS[:, ::-1].astype(np.float64) + 0.5  # (x, y) in squares
+    pts = np.concatenate([centre + d for d in ((-0.5, 0), (0.5, 0), (0, -0.5), (0, 0.5))])
+    img = cv2.perspectiveTransform(pts[None], np.asarray(homography, np.float64))[0]
+    img = img.reshape(4, 32, 2)
+    res: np.ndarray = np.stack([np.linalg.norm(img[1] - img[0], axis=1),
+                                np.linalg.norm(img[3] - img[2], axis=1)], axis=1)
+    return res
+
+
+def _res_range(res: np.ndarray, squares: list[int] | range) -> list[float]:
+    """[min x, max x, min y, max y] of ``res`` (:func:`square_resolution`) over ``squares``."""
+    part = res[list(squares)]
+    return [float(part[:, 0].min()), float(part[:, 0].max()),
+            float(part[:, 1].min()), float(part[:, 1].max())]
+
+
+def _res_off(refs: _Refs, res: np.ndarray, is_black: np.ndarray) -> np.ndarray:
+    """(32,) how far each square's resolution ``res`` (:func:`square_resolution`) lies outside
+    the range where both its side's man and king looks were learned, as a log: positive
+    where the square is seen softer than that (fewer pixels), negative where sharper, 0
+    within (see :data:`_LOOK_RES_TOL`)."""
+    if refs.look_res is None:
+        return np.zeros(len(res))
+    lr = refs.look_res
+    lo = np.where(is_black[:, None], np.maximum(lr[0, :, 0], lr[1, :, 0]),
+                  np.maximum(lr[2, :, 0], lr[3, :, 0]))  # (32, 2 axes)
+    hi = np.where(is_black[:, None], np.minimum(lr[0, :, 1], lr[1, :, 1]),
+                  np.minimum(lr[2, :, 1], lr[3, :, 1]))
+    r = np.maximum(res, 1e-3)
+    # Where the two ranges do not overlap, no resolution is covered by both: the nearer end.
+    softer = np.maximum(np.log(lo / r), 0.0).max(axis=1)
+    sharper = np.maximum(np.log(r / hi), 0.0).max(axis=1)
+    off: np.ndarray = np.where(softer >= sharper, softer, -sharper)
+    return off
 
 
 def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
-                occupied: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                occupied: np.ndarray | None = None,
+                res: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(king?, confidence of that) per square, its colours divided by the light level ``s``
-    (``occupied``: the squares holding a piece, which choose the blur of learned looks)."""
+    (``occupied``: the squares holding a piece, which choose the blur of learned looks;
+    ``res``: each square's resolution, :func:`square_resolution`, checked against where the
+    looks were learned)."""
     # Learned looks are divided by their own local light level already (see _looks).
     looks = None if refs.looks is None else f.look
     if looks is not None and refs.looks is not None and refs.look_spread is not None:
@@ -982,6 +1053,12 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
         conf_k = np.clip(np.minimum(margin, 1 - overshoot / half), 0.0, 1.0)
         conf_k[(off_axis > _LOOK_FAR) | (sep < _LOOK_MIN_SEP)] = 0.0
         kingly = t > sep / 2  # (levels, squares)
+        if res is not None:
+            # A square seen softer than where its side's man and king looks were both learned
+            # (see _LOOK_RES_TOL) is something the calibration did not see.
+            soft = np.maximum(_res_off(refs, res, is_black), 0.0)
+            cap = np.clip(2.0 - soft / _LOOK_RES_TOL, 0.0, 1.0)[None]
+            conf_k = np.where(t > sep / 2, conf_k, np.minimum(conf_k, cap))
         if len(man) == 1:
             return kingly[0], conf_k[0]
         # The frame's blur is one for the whole frame (the camera's focus), like its light:
@@ -1020,8 +1097,10 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
     return d_king < d_man, conf_k
 
 
-def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """(pieces, confidence, background confidence) for the 32 dark squares."""
+def _classify(f: _Features, refs: _Refs,
+              res: np.ndarray | None = None) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(pieces, confidence, background confidence) for the 32 dark squares (``res``: their
+    resolution, :func:`square_resolution`, for the man/king check of learned looks)."""
     # Local brightness of the bare board at this square (shadows, a lamp's hot spot) from its
     # corners; the body and centre are compared after dividing it out, so only a level far
     # off the light field (a third, or three times) costs confidence: a spot shadow's edge
@@ -1064,7 +1143,7 @@ def _classify(f: _Features, refs: _Refs) -> tuple[list[str], np.ndarray, np.ndar
     # spot shadow's edge the light field alone once read such a king as a confident man (the
     # robustness bench); they keep the local brightness only.
     occupied = best != 0
-    kingly, conf_k = _king_check(f, refs, s, is_black, occupied)
+    kingly, conf_k = _king_check(f, refs, s, is_black, occupied, res)
     if refs.looks is None or f.look is None:
         kingly1, conf_k1 = _king_check(f, refs, np.ones_like(s), is_black)
         other = conf_k1 > conf_k
@@ -1406,7 +1485,8 @@ class BoardReader:
         refs = self._refs[mono]
         feats = _features(self.top_view(bgr, homography), look=refs.looks is not None,
                           look_blur=refs.look_blur, dark_ref=refs.dark)
-        pieces, conf, conf_bg = _classify(feats, self._refs[mono])
+        pieces, conf, conf_bg = _classify(
+            feats, refs, square_resolution(homography) if refs.look_res is not None else None)
         method: Method = how
         if self.config.method == "yolo" and self._detector is not None:
             pieces, conf = self._read_yolo(bgr, homography, conf_bg)
@@ -1511,6 +1591,14 @@ class BoardReader:
                 kept[key] = getattr(old, key)
             kept["look_spread"] = tuple(float(x) for x in np.clip(np.maximum(
                 spread, np.array(old.look_spread)), 0, 10))
+        # Where the men's looks were learned; the kings' stay where their photo showed them
+        # (until a kings photo, the men's own: kings are then not read by looks anyway).
+        res = square_resolution(homography)
+        men_res = _res_range(res, range(12)), _res_range(res, range(20, 32))
+        kings_res = ((old.look_resolution[4:8], old.look_resolution[12:16])
+                     if "black_king_look" in kept and len(old.look_resolution) == 16 else men_res)
+        kept["look_resolution"] = tuple(men_res[0]) + tuple(kings_res[0]) + tuple(
+            men_res[1]) + tuple(kings_res[1])
         marker_corners = old.marker_corners
         if how == "aruco" and self._last_refined and self._last_quads:
             marker_corners = self.measure_markers(homography, self._last_quads)
@@ -1595,6 +1683,11 @@ class BoardReader:
                       else king_spread)
         update["look_spread"] = tuple(float(x) for x in np.sqrt((old_spread ** 2
                                                                   + king_spread ** 2) / 2))
+        if len(cal.look_resolution) == 16:  # the men's are known: the kings' from this photo
+            res = square_resolution(homography)
+            old_res = cal.look_resolution
+            update["look_resolution"] = (tuple(old_res[0:4]) + tuple(_res_range(res, idx["B"]))
+                                         + tuple(old_res[8:12]) + tuple(_res_range(res, idx["W"])))
         new = cal.model_copy(update=update)
         # Separation at the blur frames are read at (the first).
         spread = np.maximum(np.array(update["look_spread"][:LOOK_SIZE], dtype=np.float32),

@@ -150,6 +150,69 @@ def test_kings_photo_teaches_the_kings_look():
     assert Calibration.from_dict(table).kings_learned
 
 
+#: a red/white stacked set on a green vinyl board (white men are where stacked kings'
+#: second rims are softest against the board)
+VINYL = {"light_square": (200.0, 225.0, 235.0), "dark_square": (60.0, 120.0, 60.0),
+         "black_piece": (40.0, 40.0, 170.0), "white_piece": (225.0, 230.0, 235.0)}
+
+
+@pytest.mark.parametrize("pose", [13, 24])
+def test_stacked_kings_in_a_tilted_cameras_far_rows_are_never_confidently_wrong(pose):
+    """A camera tilted about as far as the renderer goes sees the far rows with ~15 % fewer
+    pixels than the near rows where the white men were learned: there a white stacked king
+    looks like a man. Such squares may be unsure, never confidently wrong (these poses once
+    read a king on square 2 or 3 as a man at confidence 0.63)."""
+    rng = np.random.default_rng((1414, pose))
+    look = BoardLook(**VINYL, king_style="stacked", piece_shadow=True)  # type: ignore[arg-type]
+    cfg = look.reader_config()
+    kw = {"config": look, "pose_seed": pose, "perspective": float(rng.uniform(0.9, 1.0))}
+
+    def room() -> dict[str, float]:
+        return {"blur": float(rng.uniform(0.5, 1.2)), "noise": float(rng.uniform(2, 5)),
+                "illumination_gradient": float(rng.uniform(0.05, 0.3))}
+
+    cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, **kw,
+                                                        **room()).image)
+    assert len(cal.look_resolution) == 16
+    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+        render_board_scene(KINGS_LAYOUT, rng=rng, **kw, **room()).image, KINGS_LAYOUT)
+    res = np.array(cal.look_resolution).reshape(4, 2, 2)
+    assert (res[:, :, 0] <= res[:, :, 1]).all()
+    # The white men (near rows) were learned sharper than the black men (far rows).
+    assert res[2, :, 0].max() > res[0, :, 1].max()
+    reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+    confident = total = 0
+    for i in range(3):
+        p = list(random_position(rng, kings=0.3))
+        for s in range(8):  # white kings on the far row's squares
+            if rng.random() < 0.5:
+                p[s] = "W"
+        pieces = "".join(p)
+        reading = reader.read(render_board_scene(
+            pieces, rng=rng, **kw, **room(),
+            white_balance_k=float(rng.choice([-1, 1]) * rng.uniform(300, 500))).image)
+        assert reading.pieces is not None
+        for s in range(32):
+            total += 1
+            if reading.confidence[s] >= reading.threshold:
+                confident += 1
+                assert reading.pieces[s] == pieces[s], (i, s + 1, pieces[s], reading.pieces[s])
+    # Unsure where the looks were not learned, not everywhere.
+    assert confident >= 0.75 * total
+
+
+def test_look_resolution_is_checked_and_survives_toml():
+    with pytest.raises(ValueError, match="look_resolution is"):
+        Calibration(look_resolution=(40.0,) * 3)
+    with pytest.raises(ValueError, match="pixels per square"):
+        Calibration(look_resolution=(0.0,) * 16)
+    import tomllib
+
+    cal = Calibration(look_resolution=tuple(float(30 + i) for i in range(16)))
+    back = Calibration.from_dict(tomllib.loads(cal.to_toml("c"))["c"])
+    assert back.look_resolution == cal.look_resolution
+
+
 def test_kings_photo_that_does_not_show_the_layout_is_refused():
     rng = np.random.default_rng(1406)
     look = _crown_look()
