@@ -76,7 +76,8 @@ def _ref_read(reader: BoardReader, image: Any, monkeypatch: pytest.MonkeyPatch) 
         m.setattr(B, "_cells", _ref_cells)
         feats = B._features(_ref_top_view(bgr, homography), look=refs.looks is not None,
                             look_blur=refs.look_blur, dark_ref=refs.dark)
-    pieces, conf, _ = B._classify(feats, refs)
+    pieces, conf, _ = B._classify(feats, refs, None if refs.look_res is None
+                                  else B.square_resolution(homography))
     return BoardReading(True, "".join(pieces), tuple(round(float(c), 4) for c in conf),
                         how, thr, homography, "", markers)
 
