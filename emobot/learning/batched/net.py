@@ -21,7 +21,12 @@ CPU than a last dimension of 9) and the first layer is one GEMM for all rows.
 * activation: relu/tanh run on contiguous runs of rows.
 
 All parameters of a stack live in one flat, block-per-layer buffer (each block contiguous), so
-one optimiser call updates everything and every matmul reads contiguous weights.
+one optimiser call updates everything and every matmul reads contiguous weights. A layer's
+block is its weight matrix with the bias as one more input column, ``[W | b]`` (rows of the
+block: (n_out, n_in + 1)), and its input table carries a constant row of ones, so each layer
+is one matmul forward and one for its weight *and* bias gradient (the bias gradient is then
+the sum over the 19 columns done inside the GEMM: fewer, larger ops than a separate
+broadcast add and a reduction over a last dimension of 19, which is slow on CPU).
 """
 
 from __future__ import annotations
@@ -51,8 +56,9 @@ class Cache:
     __slots__ = ("extra", "h1", "hd", "out", "z1", "z2")
 
     # Set by ``MlpStack.forward``: ``out`` always, ``extra`` with an extra head, ``h1``/``z2``
-    # with two-layer rows, ``z1``/``hd`` when kept for the backward pass. Reading one that was
-    # not set raises AttributeError (a slot left empty), never a silent None.
+    # with two-layer rows, ``z1``/``hd`` when kept for the backward pass (``h1`` and ``hd`` are
+    # activations with their row of ones, (R, units + 1, 19)). Reading one that was not set
+    # raises AttributeError (a slot left empty), never a silent None.
     out: torch.Tensor
     extra: torch.Tensor
     h1: torch.Tensor
@@ -101,31 +107,31 @@ class MlpStack:
         self.r2 = r - n1
         self.n_out, self.n_extra = n_out, n_extra
         # built on the default device (the stack's: see Group)
-        self.xt = obs_table().t().contiguous().to(torch.get_default_device())  # (8, 19)
-        self.x = obs_table().to(torch.get_default_device())  # (19, 8)
-        # torch.where's out= form and addcmul take tensors: 0-d ones on the stack's device
-        self._zero = torch.zeros(())
+        # the observation table with a column of ones (the first layer's bias input)
+        x_aug = torch.cat([obs_table(), torch.ones(N_OBS_ROWS, 1)], 1)
+        self.xt = x_aug.t().contiguous().to(torch.get_default_device())  # (9, 19)
+        self.x = x_aug.to(torch.get_default_device())  # (19, 9)
+        # addcmul takes a tensor: a 0-d one on the stack's device
         self._one = torch.ones(())
         self.runs_all = _runs(relu_a)
         self.runs_1 = _runs(relu_a[:n1]) if n1 else []
         self.runs_2 = [(a + n1, b + n1, f) for a, b, f in _runs(relu_a[n1:])] if self.r2 else []
         n_in = spaces.OBS_SIZE
-        blocks: list[tuple[str, int, int, tuple[int, ...]]] = [
-            ("W1", 0, r, (h, n_in)),
-            ("b1", 0, r, (h,)),
-        ]
+        # one block per layer, [W | b]: (name of the layer's "W"/"b" suffix, rows, shape)
+        blocks: list[tuple[str, int, int, tuple[int, ...]]] = [("1", 0, r, (h, n_in + 1))]
         if self.r2:
-            blocks += [("W2", n1, r, (h, h)), ("b2", n1, r, (h,))]
-        blocks += [("Wo", 0, r, (n_out, h)), ("bo", 0, r, (n_out,))]
+            blocks.append(("2", n1, r, (h, h + 1)))
+        blocks.append(("o", 0, r, (n_out, h + 1)))
         if n_extra:
-            blocks += [("Wi", 0, r, (n_extra, h)), ("bi", 0, r, (n_extra,))]
+            blocks.append(("i", 0, r, (n_extra, h + 1)))
         self.blocks = blocks
         self._views: dict[tuple[int, int], tuple[torch.Tensor, dict[str, torch.Tensor]]] = {}
         self.size = sum((b - a) * int(np.prod(s)) for _, a, b, s in blocks)
 
     # -- the flat buffer
     def views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Contiguous views of ``flat`` per block, shaped (rows of the block, *shape).
+        """Views of ``flat``: ``L<k>`` per layer block (rows of the block, n_out, n_in + 1),
+        contiguous; ``W<k>`` and ``b<k>`` its weight and bias parts (strided views).
 
         Cached per buffer: parameters are updated in place, so their views never go stale.
         """
@@ -140,9 +146,12 @@ class MlpStack:
     def _make_views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
         out = {}
         off = 0
-        for name, a, b, shape in self.blocks:
+        for k, a, b, shape in self.blocks:
             n = (b - a) * int(np.prod(shape))
-            out[name] = flat[off : off + n].view(b - a, *shape)
+            blk = flat[off : off + n].view(b - a, *shape)
+            out[f"L{k}"] = blk
+            out[f"W{k}"] = blk[:, :, :-1]
+            out[f"b{k}"] = blk[:, :, -1]
             off += n
         return out
 
@@ -160,30 +169,30 @@ class MlpStack:
         """bool (size,): True where the element is a real parameter (not width padding)."""
         flat = torch.zeros(self.size, dtype=torch.bool)
         v = self.views(flat)
-        for name, a, b, _ in self.blocks:
-            blk = v[name]
+        for k, a, b, _ in self.blocks:
+            w, bias = v[f"W{k}"], v[f"b{k}"]
             for j, row in enumerate(range(a, b)):
                 u = int(self.units[row])
-                if name == "W1":
-                    blk[j, :u, :] = True
-                elif name in ("b1", "b2"):
-                    blk[j, :u] = True
-                elif name == "W2":
-                    blk[j, :u, :u] = True
-                elif name in ("Wo", "Wi"):
-                    blk[j, :, :u] = True
-                else:
-                    blk[j] = True
+                if k == "1":
+                    w[j, :u, :] = True
+                    bias[j, :u] = True
+                elif k == "2":
+                    w[j, :u, :u] = True
+                    bias[j, :u] = True
+                else:  # a head: every output, the first u inputs
+                    w[j, :, :u] = True
+                    bias[j] = True
         return flat
 
     def pack(self, params: Sequence[dict[str, np.ndarray]]) -> torch.Tensor:
         """The flat buffer from one dict of unpadded arrays per row (d3rlpy's shapes)."""
         flat = torch.zeros(self.size, dtype=torch.float32)
         v = self.views(flat)
-        for name, a, b, _ in self.blocks:
-            for j, row in enumerate(range(a, b)):
-                p = torch.from_numpy(np.asarray(params[row][name], dtype=np.float32))
-                v[name][j][tuple(slice(0, n) for n in p.shape)] = p
+        for k, a, b, _ in self.blocks:
+            for name in (f"W{k}", f"b{k}"):
+                for j, row in enumerate(range(a, b)):
+                    p = torch.from_numpy(np.asarray(params[row][name], dtype=np.float32))
+                    v[name][j][tuple(slice(0, n) for n in p.shape)] = p
         return flat
 
     def unpack(self, flat: torch.Tensor, row: int) -> dict[str, np.ndarray]:
@@ -191,19 +200,18 @@ class MlpStack:
         v = self.views(flat)
         u = int(self.units[row])
         out = {}
-        for name, a, b, _ in self.blocks:
+        for k, a, b, _ in self.blocks:
             if not a <= row < b:
                 continue
-            blk = v[name][row - a]
-            if name == "W1":
-                blk = blk[:u, :]
-            elif name in ("b1", "b2"):
-                blk = blk[:u]
-            elif name == "W2":
-                blk = blk[:u, :u]
-            elif name in ("Wo", "Wi"):
-                blk = blk[:, :u]
-            out[name] = blk.detach().cpu().numpy().copy()
+            w, bias = v[f"W{k}"][row - a], v[f"b{k}"][row - a]
+            if k == "1":
+                w, bias = w[:u, :], bias[:u]
+            elif k == "2":
+                w, bias = w[:u, :u], bias[:u]
+            else:
+                w = w[:, :u]
+            out[f"W{k}"] = w.detach().cpu().numpy().copy()
+            out[f"b{k}"] = bias.detach().cpu().numpy().copy()
         return out
 
     # -- activation
@@ -228,11 +236,14 @@ class MlpStack:
     ) -> None:
         # autograd's formulas in public ops: relu passes the gradient where its output is
         # positive (threshold_backward: 0 where h <= 0), tanh multiplies it by 1 - h²
-        # (tanh_backward: dh * (1 - h*h))
+        # (tanh_backward: dh * (1 - h*h)). A relu output is >= 0, so sign(h) is exactly 1
+        # where it is positive and 0 elsewhere, and sign(h)·dh is that gradient (a zero
+        # may come out as -0, which compares and sums as 0); two float passes instead of
+        # ``where(h > 0, ...)``, whose bool mask is ~8x slower per element on this CPU build.
         for a, b, relu in runs:
             s = slice(a - base, b - base)
             if relu:
-                torch.where(h[s] > 0, dh[s], self._zero, out=out[s])
+                torch.sign(h[s], out=out[s]).mul_(dh[s])
             else:
                 torch.addcmul(self._one, h[s], h[s], value=-1.0, out=out[s]).mul_(dh[s])
 
@@ -242,25 +253,28 @@ class MlpStack:
         p = self.views(flat)
         r, h, n1 = self.rows, self.h, self.n1
         c = Cache()
-        z1 = torch.addmm(p["b1"].reshape(r * h, 1), p["W1"].reshape(r * h, -1), self.xt).view(
-            r, h, N_OBS_ROWS
-        )
-        hd = torch.empty_like(z1)
+        z1 = torch.mm(p["L1"].view(r * h, -1), self.xt).view(r, h, N_OBS_ROWS)
+        # activations carry a last row of ones: the next layer's bias input
+        hd_aug = torch.empty(r, h + 1, N_OBS_ROWS)
+        hd_aug[:, h].fill_(1.0)
+        hd = hd_aug[:, :h]
         if self.r2:
             # hd holds the encoder output: layer 1's for 1-layer rows, layer 2's for the others
-            h1 = torch.empty(self.r2, h, N_OBS_ROWS)
+            h1_aug = torch.empty(self.r2, h + 1, N_OBS_ROWS)
+            h1_aug[:, h].fill_(1.0)
+            h1 = h1_aug[:, :h]
             self._act(z1[:n1], hd[:n1], self.runs_1, 0)
             self._act(z1[n1:], h1, self.runs_2, n1)
-            z2 = torch.baddbmm(p["b2"].unsqueeze(2), p["W2"], h1)
+            z2 = torch.bmm(p["L2"], h1_aug)
             self._act(z2, hd[n1:], self.runs_2, n1)
-            c.h1, c.z2 = h1, z2
+            c.h1, c.z2 = h1_aug, z2
         else:
             self._act(z1, hd, self.runs_all, 0)
-        c.out = torch.baddbmm(p["bo"].unsqueeze(2), p["Wo"], hd)
+        c.out = torch.bmm(p["Lo"], hd_aug)
         if self.n_extra:
-            c.extra = torch.baddbmm(p["bi"].unsqueeze(2), p["Wi"], hd)
+            c.extra = torch.bmm(p["Li"], hd_aug)
         if keep:
-            c.z1, c.hd = z1, hd
+            c.z1, c.hd = z1, hd_aug
         return c
 
     def backward(
@@ -275,26 +289,25 @@ class MlpStack:
         p = self.views(flat)
         gv = self.views(grad)
         r, h, n1 = self.rows, self.h, self.n1
-        torch.bmm(d_out, c.hd.transpose(1, 2), out=gv["Wo"])
-        torch.sum(d_out, 2, out=gv["bo"])
+        hd_aug = c.hd  # (r, h + 1, 19), last row ones: one GEMM gives [dW | db]
+        hd = hd_aug[:, :h]
+        torch.bmm(d_out, hd_aug.transpose(1, 2), out=gv["Lo"])
         dhd = torch.bmm(p["Wo"].transpose(1, 2), d_out)
         if self.n_extra:
             assert d_extra is not None
-            torch.bmm(d_extra, c.hd.transpose(1, 2), out=gv["Wi"])
-            torch.sum(d_extra, 2, out=gv["bi"])
+            torch.bmm(d_extra, hd_aug.transpose(1, 2), out=gv["Li"])
             dhd.baddbmm_(p["Wi"].transpose(1, 2), d_extra)
         dz1 = torch.empty_like(dhd)
         if self.r2:
+            h1_aug = c.h1
             dz2 = torch.empty_like(c.z2)
-            self._act_bwd(dhd[n1:], c.hd[n1:], dz2, self.runs_2, n1)
-            torch.bmm(dz2, c.h1.transpose(1, 2), out=gv["W2"])
-            torch.sum(dz2, 2, out=gv["b2"])
+            self._act_bwd(dhd[n1:], hd[n1:], dz2, self.runs_2, n1)
+            torch.bmm(dz2, h1_aug.transpose(1, 2), out=gv["L2"])
             dh1_2 = torch.bmm(p["W2"].transpose(1, 2), dz2)
             if n1:
-                self._act_bwd(dhd[:n1], c.hd[:n1], dz1[:n1], self.runs_1, 0)
-            self._act_bwd(dh1_2, c.h1, dz1[n1:], self.runs_2, n1)
+                self._act_bwd(dhd[:n1], hd[:n1], dz1[:n1], self.runs_1, 0)
+            self._act_bwd(dh1_2, h1_aug[:, :h], dz1[n1:], self.runs_2, n1)
         else:
-            self._act_bwd(dhd, c.hd, dz1, self.runs_all, 0)
-        torch.mm(dz1.view(r * h, N_OBS_ROWS), self.x, out=gv["W1"].view(r * h, -1))
-        torch.sum(dz1, 2, out=gv["b1"])
+            self._act_bwd(dhd, hd, dz1, self.runs_all, 0)
+        torch.mm(dz1.view(r * h, N_OBS_ROWS), self.x, out=gv["L1"].view(r * h, -1))
         return grad
