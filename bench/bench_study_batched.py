@@ -14,6 +14,9 @@
    CPU time.
 3. ``ratio_*``: d3rlpy / batched, wall and CPU.
 4. ``per_algorithm_batched`` (``--stacks``): ms per step of each 144-member stack, one thread.
+5. ``stack_costs`` (``--calibrate N``): fixed and per-member CPU ms per step of each stack kind,
+   the figures the engine balances its workers by (``engine._STACK_COST``).
+6. ``worker_cpu_ms_per_step`` (with ``--steps``): each worker's CPU per training step.
 
 The machine may be shared: ``machine.loadavg_1m`` before and after says how busy it was; CPU
 seconds are the less load-dependent figures.
@@ -82,6 +85,7 @@ def _study(data: Path, steps: int, workers: int) -> dict[str, Any]:
         if done.get("first_step_at") is None
         else round(done["first_step_at"] - t_exec, 2),
         "train_s": done.get("train_s"),
+        "workers_cpu_each_s": done.get("workers_cpu_each_s"),
     }
 
 
@@ -106,6 +110,53 @@ def _stacks(data: Any, fdata: Any, grid: Any, seed: int, steps: int) -> dict[str
             "members": len(members),
             "ms_per_step": round(1000 * res.wall_s / steps, 3),
             "cpu_ms_per_step": round(1000 * (time.process_time() - c0) / steps, 3),
+        }
+    return out
+
+
+def _calibrate(fdata: Any, grid: Any, seed: int, steps: int) -> dict[str, Any]:
+    """Fixed and per-member CPU ms per step of each stack kind (``engine._STACK_COST``).
+
+    A full paper-grid stack and a quarter of it (every fourth member), each timed twice in
+    turn over ``steps`` steps; the faster of each pair, a line through the two sizes.
+    """
+    import torch
+
+    from emobot.learning.batched import BatchedEngine
+    from emobot.learning.batched.engine import _STACK_COST
+    from emobot.learning.batched.trainer import FUSABLE, data_by_fold, run_group
+    from emobot.learning.engines import Member, member_seed
+
+    torch.set_num_threads(1)
+    kinds = {"DiscreteSAC": ["DiscreteSAC"], "DiscreteBCQ": ["DiscreteBCQ"],
+             "QFamily": sorted(FUSABLE)}  # fmt: skip
+    times: dict[tuple[str, int], list[float]] = {}
+    for _ in range(2):
+        for kind, algos in kinds.items():
+            members = [
+                Member(a, hp, k, member_seed(seed, a, hp.id, k))
+                for a in algos
+                for hp in grid
+                for k in range(3)
+            ]
+            for part in (members, members[::4]):
+                (g,) = BatchedEngine().groups(part, data_by_fold(fdata), 0.99)
+                run_group(g, 50, 50)  # warm-up
+                c0 = time.process_time()
+                run_group(g, steps, EVAL_EVERY)
+                ms = 1000 * (time.process_time() - c0) / steps
+                times.setdefault((kind, len(part)), []).append(ms)
+    out: dict[str, Any] = {}
+    for kind in kinds:
+        (n_full, t_full), (n_part, t_part) = sorted(
+            ((n, min(t)) for (k, n), t in times.items() if k == kind), reverse=True
+        )
+        per = (t_full - t_part) / (n_full - n_part)
+        out[kind] = {
+            "fixed_ms": round(t_full - per * n_full, 3),
+            "per_member_ms": round(per, 4),
+            "full_stack_ms": round(t_full, 2),
+            "in_engine": list(_STACK_COST[kind]),
         }
     return out
 
@@ -173,6 +224,8 @@ def main() -> None:
                     help="grid points of the d3rlpy slice (0: no d3rlpy slice, no ratios)")
     ap.add_argument("--d3rlpy-steps", type=int, default=400, help="steps per d3rlpy slice run")
     ap.add_argument("--stacks", type=int, default=0, help="also time each stack over N steps")
+    ap.add_argument("--calibrate", type=int, default=0,
+                    help="also measure each stack kind's fixed and per-member cost over N steps")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -204,8 +257,18 @@ def main() -> None:
                 slope = (long[key] - short[key]) / (args.steps - EVAL_EVERY)
                 return round(short[key] - slope * EVAL_EVERY + slope * PAPER_STEPS, 1)
 
+            # CPU ms per training step of each worker: the slope between the two studies
+            per_worker = None
+            if long.get("workers_cpu_each_s") and short.get("workers_cpu_each_s"):
+                per_worker = [
+                    round(1000 * (lc - sc) / (args.steps - EVAL_EVERY), 2)
+                    for lc, sc in zip(
+                        long["workers_cpu_each_s"], short["workers_cpu_each_s"], strict=False
+                    )
+                ]
             batched = {
                 "wall_s": extra("wall_s"),
+                "worker_cpu_ms_per_step": per_worker,
                 "cpu_s": extra("cpu_s"),
                 "startup_s": long["startup_s"],
                 "startup_from_exec_s": long["startup_from_exec_s"],
@@ -216,6 +279,7 @@ def main() -> None:
             }
         batched["workers"] = args.workers
         stacks = _stacks(data, fdata, grid, args.seed, args.stacks) if args.stacks else None
+        calib = _calibrate(fdata, grid, args.seed, args.calibrate) if args.calibrate else None
         d3 = (
             _d3rlpy(fdata, grid, args.seed, args.d3rlpy_configs, args.d3rlpy_steps, args.workers)
             if args.d3rlpy_configs > 0
@@ -245,6 +309,8 @@ def main() -> None:
     }
     if stacks is not None:
         out["per_algorithm_batched"] = stacks
+    if calib is not None:
+        out["stack_costs"] = calib
     print(json.dumps(out))
 
 

@@ -672,6 +672,10 @@ def run_study(
         startup_s=None if plan.startup_s is None else round(plan.startup_s, 2),
         first_step_at=bar.first_step_at,
         workers_cpu_s=None if plan.workers_cpu_s is None else round(plan.workers_cpu_s, 1),
+        # each worker's own (the longest one bounds the wall time)
+        workers_cpu_each_s=sorted(round(c, 2) for c in pool.worker_cpu_s.values())
+        if isinstance(pool, _Pool)
+        else None,
         train_s=round(time.perf_counter() - t0, 1),
     )
     return plan

@@ -187,25 +187,35 @@ def test_cli_match_d3rlpy_needs_the_batched_engine(synthetic_csv: Path, tmp_path
 
 
 def test_plan_for_a_pool_gives_each_worker_a_balanced_set_of_stacks() -> None:
-    from emobot.learning.batched.engine import _cost
+    """Small stacks: whole stacks (a split would pay a fixed cost again), the best assignment."""
+    import itertools
+
+    from emobot.learning.batched.engine import _cost, unit_cost
 
     members = study.plan_members(list(ALGOS), study.paper_grid()[:2], 3, 0)
     units = BatchedEngine(fuse=False).plan(members, workers=2)
     assert len(units) == 2
     assert sorted(m.run_id for u in units for m in u) == sorted(m.run_id for m in members)
-    loads = []
     for u in units:
         by_algo: dict[str, list] = {}
         for m in u:
             by_algo.setdefault(m.algo, []).append(m)
-        assert all(len(st) == 6 for st in by_algo.values())  # whole stacks, never split
-        loads.append(sum(_cost(st) for st in by_algo.values()))
-    assert max(loads) / min(loads) < 1.1
+        assert all(len(st) == 6 for st in by_algo.values())  # whole stacks
+    stacks = [[m for m in members if m.algo == a] for a in ALGOS]
+    best = min(
+        max(sum(_cost(st) for st, b in zip(stacks, assign, strict=True) if b == w) for w in (0, 1))
+        for assign in itertools.product((0, 1), repeat=len(stacks))
+    )
+    assert max(unit_cost(u, fuse=False) for u in units) == pytest.approx(best)
 
 
 def test_plan_for_the_paper_study_on_two_workers() -> None:
-    """Fused: SAC and BCQ on one worker, the Q family's 576 members as one stack on the other."""
-    from emobot.learning.batched.engine import _cost
+    """Fused: SAC and BCQ on one worker, the Q family's 576 members as one stack on the other.
+
+    By the measured costs a split of a stack would not shorten the longer worker (each piece
+    pays its fixed cost again), so the three stacks stay whole.
+    """
+    from emobot.learning.batched.engine import unit_cost
 
     members = study.plan_members(list(ALGOS), study.paper_grid(), 3, 0)
     units = get_engine("batched").plan(members, workers=2)
@@ -213,12 +223,26 @@ def test_plan_for_the_paper_study_on_two_workers() -> None:
     kinds = [{m.algo for m in u} for u in units]
     assert {"DiscreteSAC", "DiscreteBCQ"} in kinds
     assert {"NFQ", "DQN", "DoubleDQN", "DiscreteCQL"} in kinds
-    sac_bcq = next(u for u in units if units and "DiscreteSAC" in {m.algo for m in u})
-    family = next(u for u in units if "DQN" in {m.algo for m in u})
-    load_a = _cost([m for m in sac_bcq if m.algo == "DiscreteSAC"]) + _cost(
-        [m for m in sac_bcq if m.algo == "DiscreteBCQ"]
-    )
-    assert 0.7 < load_a / _cost(family) < 1.4
+    loads = [unit_cost(u) for u in units]
+    assert max(loads) / min(loads) < 1.2
+
+
+def test_plan_splits_a_stack_where_that_shortens_the_longest_worker() -> None:
+    """A paper-size SAC stack beside a small BCQ one: part of SAC moves over, shapes spread."""
+    from emobot.learning.batched.engine import unit_cost
+
+    members = study.plan_members(["DiscreteSAC"], study.paper_grid(), 3, 0)
+    members += study.plan_members(["DiscreteBCQ"], study.paper_grid()[:2], 3, 0)
+    units = get_engine("batched").plan(members, workers=2)
+    assert len(units) == 2
+    assert sorted(m.run_id for u in units for m in u) == sorted(m.run_id for m in members)
+    loads = [unit_cost(u) for u in units]
+    assert max(loads) / min(loads) < 1.05
+    sac = [[m for m in u if m.algo == "DiscreteSAC"] for u in units]
+    assert all(sac)  # the SAC stack is split
+    for piece in sac:  # each piece keeps the stack's mix of widths and depths
+        assert {m.config.units for m in piece} == {8, 16, 32}
+        assert {m.config.layers for m in piece} == {1, 2}
 
 
 def test_plan_halves_a_lone_stack_so_that_no_worker_idles() -> None:

@@ -37,41 +37,72 @@ if TYPE_CHECKING:
 NAME = "batched"
 Grouping = Literal["all", "shape", "units"]
 
-#: Relative cost of a member-step per algorithm in a stack of its own (DQN = 1; CPU time per
-#: step of 144-member stacks, measured on the shared 2-core machine with SAC after its
-#: restructure, docs/batched_engine.md), used to balance the work units of the workers.
-_COST = {
-    "DiscreteSAC": 2.6,
-    "DiscreteBCQ": 1.6,
-    "DiscreteCQL": 1.3,
-    "DoubleDQN": 0.85,
-    "DQN": 1.0,
-    "NFQ": 0.9,
+#: Cost of one training step of a stack, ms of one core: (fixed, per member). The fixed part is
+#: the ops a step dispatches whatever the stack's size, the per-member part its arithmetic
+#: (a stack pads its members to the widest, so this is for paper-grid stacks of mixed widths).
+#: Measured by ``bench/bench_study_batched.py --calibrate`` (full and quarter paper-grid stacks
+#: of each kind, the faster of two runs) on the shared 2-core machine at load 5, 2026-12-17;
+#: only the ratios matter.
+_STACK_COST: dict[str, tuple[float, float]] = {
+    "DiscreteSAC": (3.5, 0.070),
+    "DiscreteBCQ": (2.7, 0.037),
+    "QFamily": (2.2, 0.029),  # NFQ, DQN, DoubleDQN and DiscreteCQL members in one stack
 }
-#: A fused Q-family stack (several of NFQ/DQN/DoubleDQN/CQL): a fixed cost per step (in
-#: member-steps of DQN) plus a cost per member (measured: 288 and 576-member stacks).
-_FUSED_FIXED, _FUSED_PER_MEMBER = 95.0, 0.67
+#: An unfused Q-family stack (``fuse=False``): the fused stack's costs, CQL's extra term on top.
+_Q_ALONE = {"NFQ": 1.0, "DQN": 1.0, "DoubleDQN": 1.0, "DiscreteCQL": 1.25}
 #: Algorithms sharing one stack in a unit, and that stack's name (see ``trainer.FUSABLE``;
 #: repeated here so that planning does not import torch).
 _FUSABLE = frozenset({"NFQ", "DQN", "DoubleDQN", "DiscreteCQL"})
 _FUSED = "QFamily"
 #: Largest number of assignments of stacks to workers searched exhaustively (else greedy LPT).
 _EXACT_LIMIT = 50_000
+#: A stack is split across workers only where that shortens the longest worker's time by at
+#: least this fraction (each piece pays the fixed cost again, so the total CPU grows).
+_MIN_SPLIT_GAIN = 0.02
+
+
+def _kind_cost(kind: str) -> tuple[float, float]:
+    """(fixed, per member) ms per step of a stack of ``kind`` (an algorithm or the fused family)."""
+    if kind in _STACK_COST:
+        return _STACK_COST[kind]
+    if kind in _Q_ALONE:
+        fixed, per = _STACK_COST[_FUSED]
+        return fixed, per * _Q_ALONE[kind]
+    return _STACK_COST["DiscreteBCQ"]
+
+
+def _kind(stack: Sequence[Member]) -> str:
+    algos = {m.algo for m in stack}
+    return _FUSED if len(algos) > 1 and algos <= _FUSABLE else stack[0].algo
 
 
 def _cost(stack: Sequence[Member]) -> float:
-    algos = {m.algo for m in stack}
-    if len(algos) > 1 and algos <= _FUSABLE:
-        return _FUSED_FIXED + _FUSED_PER_MEMBER * len(stack)
-    return _COST.get(stack[0].algo, 1.0) * len(stack)
+    """Modelled ms of one core per training step of ``stack`` (one stack: see ``_STACK_COST``)."""
+    if not stack:
+        return 0.0
+    fixed, per = _kind_cost(_kind(stack))
+    return fixed + per * len(stack)
+
+
+def unit_cost(unit: Sequence[Member], fuse: bool = True) -> float:
+    """Modelled ms per training step of a work unit: the sum over the stacks it trains as."""
+    by_kind: dict[str, list[Member]] = {}
+    for m in unit:
+        by_kind.setdefault(_FUSED if fuse and m.algo in _FUSABLE else m.algo, []).append(m)
+    return sum(_cost(st) for st in by_kind.values())
 
 
 def balance(stacks: Sequence[list[Member]], workers: int) -> list[list[list[Member]]]:
     """Split ``stacks`` into ``workers`` bins of nearly equal cost (the makespan minimised).
 
-    Exhaustive for small cases (the paper's 6 stacks on 2-4 workers), longest-processing-time
-    first otherwise. Bins are returned heaviest first, each with its stacks heaviest first;
-    empty bins are dropped.
+    Whole stacks first: exhaustive for small cases (the paper's 3-6 stacks on 2-4 workers),
+    longest-processing-time first otherwise. Then, while it shortens the longest bin by at
+    least ``_MIN_SPLIT_GAIN``, part of one of its stacks moves to the shortest bin (there it
+    joins the stack of its kind, or starts one and pays that stack's fixed cost): the paper's
+    3 fused stacks on 2 workers leave one worker ~15 % longer than the other otherwise. The
+    members that move are spread evenly over the stack's order, so both pieces keep its mix of
+    shapes. Bins are returned heaviest first, each with its stacks heaviest first; empty bins
+    are dropped.
     """
     order = sorted(stacks, key=_cost, reverse=True)
     costs = [_cost(st) for st in order]
@@ -96,11 +127,45 @@ def balance(stacks: Sequence[list[Member]], workers: int) -> list[list[list[Memb
             b = loads.index(min(loads))
             loads[b] += c
             assignment.append(b)
-    bins: list[list[list[Member]]] = [[] for _ in range(k)]
+    # bins as {kind: members}; the split pass may use workers left empty above
+    bins: list[dict[str, list[Member]]] = [{} for _ in range(max(1, workers))]
     for st, b in zip(order, assignment, strict=True):
-        bins[b].append(st)
-    bins = [b for b in bins if b]
-    return sorted(bins, key=lambda b: -sum(_cost(st) for st in b))
+        bins[b].setdefault(_kind(st), []).extend(st)
+    _split_pass(bins)
+    out = [sorted(b.values(), key=_cost, reverse=True) for b in bins if b]
+    return sorted(out, key=lambda b: -sum(_cost(st) for st in b))
+
+
+def _split_pass(bins: list[dict[str, list[Member]]]) -> None:
+    """Move parts of stacks from the longest bin to the shortest while that pays (in place)."""
+
+    def load(b: dict[str, list[Member]]) -> float:
+        return sum(_cost(st) for st in b.values())
+
+    for _ in range(4 * len(bins) + 8):
+        loads = [load(b) for b in bins]
+        hi, lo = loads.index(max(loads)), loads.index(min(loads))
+        if hi == lo:
+            return
+        best: tuple[float, str, int] | None = None
+        for kind, st in bins[hi].items():
+            n = len(st)
+            if n < 2:
+                continue
+            fixed, per = _kind_cost(kind)
+            extra = 0.0 if kind in bins[lo] else fixed
+            x = round((loads[hi] - loads[lo] - extra) / (2 * per)) if per > 0 else 0
+            x = min(max(x, 1), n - 1)
+            span = max(loads[hi] - per * x, loads[lo] + extra + per * x)
+            if best is None or span < best[0]:
+                best = (span, kind, x)
+        if best is None or best[0] > loads[hi] * (1 - _MIN_SPLIT_GAIN):
+            return
+        _, kind, x = best
+        st = bins[hi][kind]
+        picks = {i * len(st) // x for i in range(x)}  # evenly spread over the stack's order
+        bins[lo].setdefault(kind, []).extend(st[i] for i in sorted(picks))
+        bins[hi][kind] = [m for i, m in enumerate(st) if i not in picks]
 
 
 def check_device(device: str) -> str:
@@ -166,13 +231,14 @@ class BatchedEngine:
         self.fuse = fuse
 
     def plan(self, members: Sequence[Member], workers: int = 1) -> list[list[Member]]:
-        """Work units of whole stacks.
+        """Work units of stacks.
 
         One process (``workers=1``): one unit per stack, the most expensive first. A pool:
-        one unit per worker, each holding several stacks, balanced by cost (:func:`balance`);
-        when there are fewer stacks than workers, the largest are halved so that no worker
-        idles. A stack is one algorithm's members, or with ``fuse`` all members of the
-        fusable Q family (NFQ, DQN, DoubleDQN, DiscreteCQL) together.
+        one unit per worker, each holding several stacks, balanced by the modelled cost per
+        step (:func:`balance`): whole stacks where that balances, else part of a stack moves
+        to a shorter worker (so also when there are fewer stacks than workers). A stack is
+        one algorithm's members, or with ``fuse`` all members of the fusable Q family (NFQ,
+        DQN, DoubleDQN, DiscreteCQL) together.
         """
         by_algo: dict[str, list[Member]] = {}
         for m in members:
@@ -181,11 +247,6 @@ class BatchedEngine:
         stacks = sorted(by_algo.values(), key=_cost, reverse=True)
         if workers <= 1:
             return stacks
-        while len(stacks) < workers and max(len(st) for st in stacks) > 1:
-            big = max(stacks, key=_cost)
-            stacks.remove(big)
-            half = len(big) // 2
-            stacks += [big[:half], big[half:]]
         return [[m for st in unit for m in st] for unit in balance(stacks, workers)]
 
     def stacks(self, members: Sequence[Member]) -> list[list[int]]:
