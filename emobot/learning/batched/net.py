@@ -185,15 +185,23 @@ class MlpStack:
         return flat
 
     def pack(self, params: Sequence[dict[str, np.ndarray]]) -> torch.Tensor:
-        """The flat buffer from one dict of unpadded arrays per row (d3rlpy's shapes)."""
-        flat = torch.zeros(self.size, dtype=torch.float32)
-        v = self.views(flat)
-        for k, a, b, _ in self.blocks:
-            for name in (f"W{k}", f"b{k}"):
-                for j, row in enumerate(range(a, b)):
-                    p = torch.from_numpy(np.asarray(params[row][name], dtype=np.float32))
-                    v[name][j][tuple(slice(0, n) for n in p.shape)] = p
-        return flat
+        """The flat buffer from one dict of unpadded arrays per row (d3rlpy's shapes).
+
+        Filled through numpy views (thousands of small copies: a numpy slice assignment costs
+        a fraction of a torch one, which matters at a study's start), then handed to torch.
+        """
+        flat = np.zeros(self.size, dtype=np.float32)
+        off = 0
+        for k, a, b, shape in self.blocks:
+            n = (b - a) * int(np.prod(shape))
+            blk = flat[off : off + n].reshape(b - a, *shape)
+            off += n
+            for j, row in enumerate(range(a, b)):
+                w = np.asarray(params[row][f"W{k}"], dtype=np.float32)
+                bias = np.asarray(params[row][f"b{k}"], dtype=np.float32)
+                blk[j, : w.shape[0], : w.shape[1]] = w
+                blk[j, : bias.shape[0], -1] = bias
+        return torch.from_numpy(flat).to(torch.get_default_device())
 
     def unpack(self, flat: torch.Tensor, row: int) -> dict[str, np.ndarray]:
         """The unpadded parameters of one row (inverse of :meth:`pack`)."""
