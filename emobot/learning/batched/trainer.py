@@ -404,11 +404,12 @@ class _DiscreteSAC:
     ) -> None:
         self.g = g
         m = g.m
-        # critic rows: (member, critic k) sorted by (layers, activation, k, member), so 1-layer
-        # rows come first and each activation is one run per depth (as in a member stack)
+        # critic rows: (member, critic k) sorted by (layers, activation, lr, k, member), so
+        # 1-layer rows come first, each activation is one run per depth (as in a member stack)
+        # and each learning rate one run within those (fewer views for the fused Adam)
         pairs = sorted(
             ((i, k) for i in range(m) for k in (0, 1)),
-            key=lambda ik: (g.layers[ik[0]], not g.relu[ik[0]], ik[1], ik[0]),
+            key=lambda ik: (g.layers[ik[0]], not g.relu[ik[0]], g.lr[ik[0]], ik[1], ik[0]),
         )
         rm = np.array([i for i, _ in pairs])
         which = np.array([k for _, k in pairs])
