@@ -38,7 +38,7 @@ import asyncio
 import contextlib
 import functools
 import math
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import Field
@@ -145,6 +145,13 @@ class SimConfig(PluginConfig):
     #: frames of a pattern before a still scene's idle frames move on to the next one (the
     #: settling frames and the first ``arm_pattern_frames - 1`` idle frames are pattern 0)
     arm_pattern_frames: int = Field(default=3, ge=1, le=1000)
+    #: while a hand or the robot's arm is over the board (with the frame pool): ``"all"``
+    #: renders every frame of what is under it (``arm_fps_occluded``: the pieces it moves
+    #: show up in the next frame, a new render), ``"first"`` renders the scene as the hand or
+    #: arm comes in and sends that frame again until it leaves — the reader refuses an
+    #: occluded frame whatever the pieces under it, so one render per occlusion carries what
+    #: the others did (the stable count restarts) at a fraction of the cost
+    arm_occluded_frames: Literal["all", "first"] = "all"
     head_fps: float = Field(default=2.0, gt=0, le=240)
     # robot and operator
     baxter_step_s: float = Field(default=2.5, gt=0, le=600)
@@ -510,8 +517,12 @@ class SimWorld(Component[SimConfig]):
         keep = max(_SCENE_CACHE, 4 * pool)
         last_scene: tuple[str, Occluder | None] | None = None
         pattern = idle = 0
+        freeze = pool and c.arm_occluded_frames == "first"
         while True:
             scene = (self.board, self.occluder)
+            if freeze and last_scene is not None and scene[1] is not None \
+                    and last_scene[1] == scene[1]:
+                scene = last_scene  # the same occlusion: its first frame again
             settling = self.occluder is not None or clock.now_s() < self.active_until_s
             if pool:
                 if scene != last_scene:

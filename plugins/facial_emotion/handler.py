@@ -20,7 +20,10 @@ columns: reported), after a no-face draw with probability ``no_face_rate``; the 
 are a Dirichlet draw around the reported label (concentration ``sim_concentration`` on it, 1 on
 the others; the label's entry is made the largest). The draws of a frame are seeded by the run's
 seed, the camera and the frame's ``seq`` (not by a stream shared by all frames), so a
-simulated session is reproducible. Untagged frames still go through the model.
+simulated session is reproducible and a replay draws the same whatever frames it skips: each
+frame's draws are a Philox stream (a counter-based generator, made for one stream per item)
+keyed by the run's seed and the camera, at a counter given by ``seq`` (:class:`_FrameDraws`).
+Untagged frames still go through the model.
 
 Default confusion matrix (rows true, columns reported; angry, happy, neutral)::
 
@@ -143,6 +146,7 @@ class FacialEmotion(Component[FacialEmotionConfig]):
         # does not depend on which instance read it (handlers are rebuilt at every session
         # start) nor on when, so a replay reads every frame exactly as the live run did.
         self._sim_seed = [int(ctx.run_info.get("master_seed", ctx.seed)), 0xFACE]
+        self._sim_draws: dict[str, _FrameDraws] = {}  # per camera
         self._confusion = np.asarray(config.confusion, dtype=np.float64)
         # Generator.choice(3, p=row) draws one uniform and looks it up in the row's normalised
         # cumulative sums; done here with the sums computed once: the same draws, bit for bit
@@ -213,8 +217,11 @@ class FacialEmotion(Component[FacialEmotionConfig]):
 
     def _emit_sim(self, frame: Frame) -> None:
         assert frame.sim_expression is not None
-        rng = np.random.default_rng(_entropy([*self._sim_seed, zlib.crc32(frame.camera.encode()),
-                                              frame.seq]))
+        draws = self._sim_draws.get(frame.camera)
+        if draws is None:
+            draws = self._sim_draws[frame.camera] = _FrameDraws(
+                [*self._sim_seed, zlib.crc32(frame.camera.encode())])
+        rng = draws.at(frame.seq)
         if rng.random() < self.cfg.no_face_rate:
             self._emit(frame, None)
             return
@@ -242,13 +249,30 @@ def _cdf(p: np.ndarray) -> np.ndarray:
     return cdf
 
 
-def _entropy(words: list[int]) -> list[int] | np.ndarray:
-    """Seed entropy for ``default_rng``: as a uint32 array when every value is one 32-bit word.
+class _FrameDraws:
+    """One generator per frame, cheaply: a Philox stream keyed by ``words`` at counter ``seq``.
 
-    ``SeedSequence`` turns a list of ints into such words one by one in Python; the array gives
-    the same words (and so the same generator) in one step. A value of 2**32 or more spans
-    several words: the list is kept then.
+    Philox (Salmon et al., 2011, "Parallel random numbers: as easy as 1, 2, 3") is a
+    counter-based generator: its output is a keyed bijection of a 256-bit counter, so a stream
+    can start anywhere. Each frame's stream starts at counter word 3 = ``seq`` (words 0-2 = 0),
+    2**192 draws from the next frame's, so frames never share draws. Setting the state costs a
+    fraction of a fresh ``default_rng`` (whose ``SeedSequence`` hashing was most of a simulated
+    frame's cost); the key is hashed once, by ``SeedSequence``.
     """
-    if all(0 <= w < 2**32 for w in words):
-        return np.array(words, dtype=np.uint32)
-    return words
+
+    def __init__(self, words: list[int]) -> None:
+        key = np.random.SeedSequence(words).generate_state(2, np.uint64)
+        self._bits = np.random.Philox(key=key)
+        self._gen = np.random.Generator(self._bits)
+        self._key = key
+        self._counter = np.zeros(4, dtype=np.uint64)
+        self._buffer = np.zeros(4, dtype=np.uint64)
+
+    def at(self, seq: int) -> np.random.Generator:
+        """The generator of frame ``seq``, at the start of its stream."""
+        self._counter[3] = seq % 2**64
+        self._bits.state = {"bit_generator": "Philox",
+                            "state": {"counter": self._counter, "key": self._key},
+                            "buffer": self._buffer, "buffer_pos": 4, "has_uint32": 0,
+                            "uinteger": 0}
+        return self._gen

@@ -197,19 +197,19 @@ def test_sim_label_lookup_draws_what_generator_choice_draws():
             assert got == want, (row, seed)
 
 
-def test_sim_seed_words_as_an_array_give_the_lists_generator():
-    """The per-frame seed passed as uint32 words is the same generator as the list of ints
-    (and a seed of 2**32 or more stays a list, which SeedSequence splits into words)."""
-    from plugins.facial_emotion.handler import _entropy
+def test_sim_frame_draws_depend_on_the_frame_only():
+    """A frame's draws are fixed by the seed words and its seq, whatever came before (a replay
+    that skips frames draws the same), and frames, cameras and seeds get different draws."""
+    from plugins.facial_emotion.handler import _FrameDraws
 
-    for words in (
-        [7, 0xFACE, 123456789, 0],
-        [0, 0xFACE, 2**32 - 1, 99999],
-        [2**40 + 3, 0xFACE, 5, 6],
-    ):
-        ent = _entropy(words)
-        assert isinstance(ent, list) == (max(words) >= 2**32)
-        want = np.random.default_rng(words)
-        got = np.random.default_rng(ent)
-        assert np.array_equal(want.random(8), got.random(8))
-        assert np.array_equal(want.dirichlet(np.ones(3)), got.dirichlet(np.ones(3)))
+    a, b = _FrameDraws([7, 0xFACE, 1]), _FrameDraws([7, 0xFACE, 1])
+    first = {seq: a.at(seq).random(6).tolist() for seq in range(50)}
+    for seq in reversed(range(50)):
+        assert b.at(seq).random(6).tolist() == first[seq]
+    assert len({tuple(v) for v in first.values()}) == 50
+    assert _FrameDraws([7, 0xFACE, 2]).at(3).random(6).tolist() != first[3]
+    assert _FrameDraws([8, 0xFACE, 1]).at(3).random(6).tolist() != first[3]
+    # a big seq, and draws beyond one Philox block (4 words), stay the frame's own
+    assert a.at(2**63 + 5).random(20).tolist() == b.at(2**63 + 5).random(20).tolist()
+    # uniform enough: the mean of many frames' first draws
+    assert abs(np.mean([a.at(s).random() for s in range(4000)]) - 0.5) < 0.02
