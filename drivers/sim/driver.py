@@ -150,8 +150,12 @@ class SimConfig(PluginConfig):
     #: show up in the next frame, a new render), ``"first"`` renders the scene as the hand or
     #: arm comes in and sends that frame again until it leaves — the reader refuses an
     #: occluded frame whatever the pieces under it, so one render per occlusion carries what
-    #: the others did (the stable count restarts) at a fraction of the cost
-    arm_occluded_frames: Literal["all", "first"] = "all"
+    #: the others did (the stable count restarts) at a fraction of the cost; ``"none"`` sends
+    #: no frame while it is there (the camera's next frame is the first tick after it left):
+    #: in the simulator the pieces it moved change the reading anyway, so the stable count
+    #: restarts all the same — the board-state interpreter's refusal of occluded frames is
+    #: then left to its own tests (``tests/plugins/test_board_state.py``)
+    arm_occluded_frames: Literal["all", "first", "none"] = "all"
     head_fps: float = Field(default=2.0, gt=0, le=240)
     # robot and operator
     baxter_step_s: float = Field(default=2.5, gt=0, le=600)
@@ -518,8 +522,14 @@ class SimWorld(Component[SimConfig]):
         last_scene: tuple[str, Occluder | None] | None = None
         pattern = idle = 0
         freeze = pool and c.arm_occluded_frames == "first"
+        skip_occluded = c.arm_occluded_frames == "none"
+        t_last = -math.inf
         while True:
             scene = (self.board, self.occluder)
+            if skip_occluded and scene[1] is not None:
+                since = t_last if math.isfinite(t_last) else clock.now_s()
+                await self._until_next_frame(since, math.inf, scene, wait_occluded=True)
+                continue
             if freeze and last_scene is not None and scene[1] is not None \
                     and last_scene[1] == scene[1]:
                 scene = last_scene  # the same occlusion: its first frame again
@@ -553,7 +563,7 @@ class SimWorld(Component[SimConfig]):
             self._arm_seq += 1
             self.ctx.emit(Frame, camera="arm", seq=self._arm_seq, width=c.arm_width,
                           height=c.arm_height, image=image)
-            now = clock.now_s()
+            now = t_last = clock.now_s()
             if self.occluder is not None:
                 period = 1 / c.arm_fps_occluded
             elif now < self.active_until_s:
@@ -588,6 +598,9 @@ class SimWorld(Component[SimConfig]):
             left = deadline - clock.now_s()
             if left <= 1e-9:
                 return
+            if math.isinf(left):  # no deadline: until the scene changes
+                await self._scene_changed.wait()
+                continue
             try:
                 async with asyncio.timeout(left):
                     await self._scene_changed.wait()
@@ -635,29 +648,44 @@ class _E4:
         return self.t0_s + last * self.period_s
 
     def catch_up(self, now_s: float) -> None:
-        """Take every tick up to ``now_s``; publish each packet its last tick completes."""
+        """Take every tick up to ``now_s``; publish each packet its last tick completes.
+
+        Two passes: the ticks' SCR triggers, amplitudes and dropout draws first, one tick after
+        the other from the E4's generator (as a tick-by-tick loop draws them), then the EDA of
+        all those ticks in one call (:meth:`EdaStream.next_samples`, the same values whatever
+        the batch) and the packets in tick order. Nothing else happens in between: the world
+        catches up before it changes the user's state, so the ticks' arousal is fixed here."""
         c, eda, user, rng = self.c, self.eda, self.user, self.rng
-        n = c.eda_packet_samples
+        period, t0 = self.period_s, self.t0_s
+        dropouts = c.eda_dropouts_per_hour * period / 3600
+        first = i = self.tick
+        arousals: list[float] = []
+        drop: list[bool] = []
         while True:
-            i = self.tick
-            dev_t = i * self.period_s
-            t = self.t0_s + dev_t
+            dev_t = i * period
+            t = t0 + dev_t
             if t > now_s + 1e-9:
-                return
+                break
             arousal = user.arousal_at(t)
-            if rng.random() < user.scr_rate_per_s(arousal) * self.period_s:
+            arousals.append(arousal)
+            if rng.random() < user.scr_rate_per_s(arousal) * period:
                 eda.trigger(t, user.scr_amplitude(rng))
-            if c.eda_dropouts_per_hour and (
-                    rng.random() < c.eda_dropouts_per_hour * self.period_s / 3600):
+            if dropouts and rng.random() < dropouts:
                 self.dropout_until = t + c.dropout_s
-            eda.dropout = t < self.dropout_until
-            _, value = eda.next_sample()
-            self.values.append(value)
+            drop.append(t < self.dropout_until)
+            i += 1
+        if i == first:
+            return
+        values = eda.next_samples(i - first, drop)
+        n = c.eda_packet_samples
+        for k, arousal in enumerate(arousals):
+            tick = first + k
+            self.values.append(values[k])
             for stream in self.streams:
-                stream.take(dev_t, arousal)
-            self.tick = i + 1
+                stream.take(tick * period, arousal)
+            self.tick = tick + 1
             if len(self.values) >= n:
-                first_s = self.first * self.period_s
+                first_s = self.first * period
                 self.emit(EdaSamples, t0_ns=self.t0_ns + round(first_s * 1e9), rate_hz=c.eda_hz,
                           device_t0_s=round(first_s, 6), values_us=tuple(self.values))
                 self.values, self.first = [], self.tick

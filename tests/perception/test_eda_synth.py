@@ -112,3 +112,54 @@ def test_stream_is_deterministic_for_a_seed() -> None:
 
     assert run(1) == run(1)
     assert run(1) != run(2)
+
+
+def _batched(batches: list[int], **kw: float) -> list[float]:
+    """A stream read in ``batches``, with responses triggered just before the batch that
+    holds their onset (as the simulator's E4 triggers them while taking its ticks)."""
+    stream = EdaStream(sampling_rate_hz=4.0, tonic_us=2.0, drift_us_per_s=0.001, noise_us=0.003,
+                       seed=5, t0_s=100.0, **kw)
+    rng = np.random.default_rng(1)
+    onsets = sorted((100 + float(rng.uniform(0, 600)), float(rng.uniform(0.05, 0.5)))
+                    for _ in range(60))
+    out: list[float] = []
+    done = 0
+    for n in batches:
+        end = 100 + (done + n) / 4
+        while onsets and onsets[0][0] < end:
+            stream.trigger(*onsets.pop(0))
+        drops = [(done + j) % 500 < 20 for j in range(n)]  # a dropout spell now and then
+        out += stream.next_samples(n, drops)
+        done += n
+    return out
+
+
+def test_batched_samples_do_not_depend_on_the_batches_and_match_one_at_a_time() -> None:
+    one = _batched([1] * 2400)
+    same = np.array(one).tobytes()  # bit for bit (NaN included)
+    assert np.array(_batched([6] * 400)).tobytes() == same
+    assert np.array(_batched([7, 13, 400, 1, 1979])).tobytes() == same
+    assert sum(math.isnan(v) for v in one) == 5 * 20
+    # the same signal as next_sample, up to the last bit of the responses' sum
+    stream = EdaStream(sampling_rate_hz=4.0, tonic_us=2.0, drift_us_per_s=0.001, noise_us=0.003,
+                       seed=5, t0_s=100.0)
+    rng = np.random.default_rng(1)
+    onsets = sorted((100 + float(rng.uniform(0, 600)), float(rng.uniform(0.05, 0.5)))
+                    for _ in range(60))
+    ref = []
+    for i in range(2400):
+        while onsets and onsets[0][0] < 100 + (i + 1) / 4:
+            stream.trigger(*onsets.pop(0))
+        stream.dropout = i % 500 < 20
+        ref.append(stream.next_sample()[1])
+    got = np.array(one)
+    assert np.array_equal(np.isnan(got), np.isnan(ref))
+    assert np.nanmax(np.abs(got - np.array(ref))) < 1e-12
+    assert np.nanmax(got) > 2.3  # the responses are in it
+
+
+def test_batched_samples_check_the_dropout_flags() -> None:
+    stream = EdaStream()
+    with pytest.raises(ValueError, match="need 3 flags"):
+        stream.next_samples(3, [True])
+    assert stream.next_samples(0) == []
