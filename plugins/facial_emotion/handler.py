@@ -261,7 +261,7 @@ class _FrameDraws:
     """
 
     def __init__(self, words: list[int]) -> None:
-        key = np.random.SeedSequence(words).generate_state(2, np.uint64)
+        key = np.random.SeedSequence(words).generate_state(2, np.uint64).astype(np.uint64)
         self._bits = np.random.Philox(key=key)
         self._gen = np.random.Generator(self._bits)
         self._key = key
