@@ -177,8 +177,21 @@ async def test_a_byte_identical_frame_gets_the_cached_reading(frames):
     nudged[0, 0, 0] ^= 1
     await comp.handle(_frame(ctx, 3, nudged))
     assert len(calls) == 2 and comp.frames_cached == 2
+    # off the key's sample of every 8th pixel: the same key, caught by comparing the bytes
+    hidden = image.copy()
+    hidden[3, 5, 2] ^= 1
+    from plugins.board_state.handler import _same_bytes, frame_key
+
+    assert frame_key(hidden) == frame_key(image)
+    await comp.handle(_frame(ctx, 4, hidden))
+    assert len(calls) == 3 and comp.frames_cached == 2
+    # the word-wise compare and the element-wise one (a non-contiguous view) agree
+    assert _same_bytes(image, image.copy()) and not _same_bytes(image, hidden)
+    assert _same_bytes(image[:, ::2], hidden[:, ::2])  # column 5 is not in these views
+    assert not _same_bytes(image[:, 1::2], hidden[:, 1::2])
+    assert not _same_bytes(image, image[:, :-1])
     off = _component(make_context("board_state"), read_cache=0)
     off._reader.read = read  # type: ignore[method-assign]
     for seq in range(2):
         await off.handle(_frame(off.ctx, seq, image))
-    assert len(calls) == 4 and off.frames_cached == 0
+    assert len(calls) == 5 and off.frames_cached == 0
