@@ -232,47 +232,58 @@ class EdaStream:
     def next_samples(self, n: int, dropout: Sequence[bool] | None = None) -> list[float]:
         """The values (µS) of the next ``n`` samples in one go, for a simulator that takes its
         ticks in batches: the samples ``n`` calls of :meth:`next_sample` give, with the same
-        times, wander, noise draws and responses, except that the responses are summed one by
-        one in trigger order (``next_sample`` takes a dot product, which may round the last
-        bit differently). Responses triggered before the call count from their onsets, also
-        those whose onset falls inside the batch. ``dropout``: per sample, NaN instead of the
-        value (default: the :attr:`dropout` flag for every sample).
+        times, wander and noise draws and the same responses, up to the last bits of the
+        responses' sum (computed here sample by sample with :func:`math.exp` and added one by
+        one in trigger order; :meth:`next_sample` uses numpy's ``exp`` and a dot product).
+        Responses triggered before the call count from their onsets, also those whose onset
+        falls inside the batch. ``dropout``: per sample, NaN instead of the value (default:
+        the :attr:`dropout` flag for every sample).
 
-        Hand-written rather than :func:`synthesize` because the stream is open-ended and its
-        responses arrive while it runs; a sample's value does not depend on how the samples
-        are batched (the per-sample sums add the same terms in the same order; a response
-        outside a sample's window adds an exact 0.0)."""
+        Hand-written in plain Python rather than numpy because a batch is a few samples (the
+        simulator's E4 packet, 6) with a few live responses: numpy's per-call overhead was
+        most of the simulator's EDA cost. A sample's value does not depend on how the samples
+        are batched: each is computed alone, and the noise draws come in stream order.
+        """
         if n <= 0:
             return []
-        drop = np.asarray(dropout, dtype=bool) if dropout is not None else np.full(n, self.dropout)
-        if drop.shape != (n,):
-            raise ValueError(f"dropout: need {n} flags, got {drop.shape[0] if drop.ndim else 0}")
+        drops = list(dropout) if dropout is not None else [self.dropout] * n
+        if len(drops) != n:
+            raise ValueError(f"dropout: need {n} flags, got {len(drops)}")
         i0 = self._i
-        t = self.t0_s + np.arange(i0, i0 + n) / self.sampling_rate_hz
-        wander = np.array([self._wander_at(i) for i in range(i0, i0 + n)])
-        x = self.tonic_us + self.drift_us_per_s * (t - self.t0_s) + wander
         self._i += n
-        horizon = t - 10 * self.tau_decay_s
-        first = float(horizon[0])
-        self._scrs = [s for s in self._scrs if s.onset_s > first]
-        if self._scrs:
-            total = np.zeros(n)
-            for scr in self._scrs:
-                shape = scr_shape(t - scr.onset_s, self.tau_rise_s, self.tau_decay_s)
-                total += np.where(scr.onset_s > horizon, scr.amplitude_us * shape, 0.0)
-            x += total
-            last = float(horizon[-1])
-            self._scrs = [s for s in self._scrs if s.onset_s > last]
-        noise = (self._rng.normal(0.0, self.noise_us, n) if self.noise_us else np.zeros(n))
-        if self.off_wrist:
-            x = np.abs(noise) / 4 if self.noise_us else np.zeros(n)
-        else:
-            x += noise
-            if self.quantum_us:
-                x = np.round(x / self.quantum_us) * self.quantum_us
-        x[drop] = math.nan
-        values: list[float] = x.tolist()
-        return values
+        t0, rate = self.t0_s, self.sampling_rate_hz
+        tonic, drift = self.tonic_us, self.drift_us_per_s
+        tau_r, tau_d, window = self.tau_rise_s, self.tau_decay_s, 10 * self.tau_decay_s
+        tp = peak_delay_s(tau_r, tau_d)
+        norm = math.exp(-tp / tau_d) - math.exp(-tp / tau_r)
+        noise = self._rng.normal(0.0, self.noise_us, n).tolist() if self.noise_us else [0.0] * n
+        scrs = [(s.onset_s, s.amplitude_us) for s in self._scrs]
+        exp = math.exp
+        out: list[float] = []
+        t = t0
+        for k in range(n):
+            t = t0 + (i0 + k) / rate
+            x = tonic + drift * (t - t0) + self._wander_at(i0 + k)
+            if scrs:
+                horizon = t - window
+                total = 0.0
+                for onset, amp in scrs:
+                    lag = t - onset
+                    if onset > horizon and lag > 0:
+                        total += amp * ((exp(-lag / tau_d) - exp(-lag / tau_r)) / norm)
+                x += total
+            if drops[k]:
+                out.append(math.nan)
+            elif self.off_wrist:
+                out.append(abs(noise[k]) / 4 if self.noise_us else 0.0)
+            else:
+                x += noise[k]
+                if self.quantum_us:
+                    x = round(x / self.quantum_us) * self.quantum_us
+                out.append(x)
+        horizon = t - window  # responses older than ten decay constants have vanished
+        self._scrs = [s for s in self._scrs if s.onset_s > horizon]
+        return out
 
     def next_sample(self) -> tuple[float, float]:
         """The next (time_s, value_us) sample."""
