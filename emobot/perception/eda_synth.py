@@ -229,6 +229,62 @@ class EdaStream:
             self._block_start, k = i, 0
         return self._block[k]
 
+    def next_samples(self, n: int, dropout: Sequence[bool] | None = None) -> list[float]:
+        """The values (µS) of the next ``n`` samples in one go, for a simulator that takes its
+        ticks in batches: the samples ``n`` calls of :meth:`next_sample` give, with the same
+        times, wander and noise draws and the same responses, up to the last bits of the
+        responses' sum (computed here sample by sample with :func:`math.exp` and added one by
+        one in trigger order; :meth:`next_sample` uses numpy's ``exp`` and a dot product).
+        Responses triggered before the call count from their onsets, also those whose onset
+        falls inside the batch. ``dropout``: per sample, NaN instead of the value (default:
+        the :attr:`dropout` flag for every sample).
+
+        Hand-written in plain Python rather than numpy because a batch is a few samples (the
+        simulator's E4 packet, 6) with a few live responses: numpy's per-call overhead was
+        most of the simulator's EDA cost. A sample's value does not depend on how the samples
+        are batched: each is computed alone, and the noise draws come in stream order.
+        """
+        if n <= 0:
+            return []
+        drops = list(dropout) if dropout is not None else [self.dropout] * n
+        if len(drops) != n:
+            raise ValueError(f"dropout: need {n} flags, got {len(drops)}")
+        i0 = self._i
+        self._i += n
+        t0, rate = self.t0_s, self.sampling_rate_hz
+        tonic, drift = self.tonic_us, self.drift_us_per_s
+        tau_r, tau_d, window = self.tau_rise_s, self.tau_decay_s, 10 * self.tau_decay_s
+        tp = peak_delay_s(tau_r, tau_d)
+        norm = math.exp(-tp / tau_d) - math.exp(-tp / tau_r)
+        noise = self._rng.normal(0.0, self.noise_us, n).tolist() if self.noise_us else [0.0] * n
+        scrs = [(s.onset_s, s.amplitude_us) for s in self._scrs]
+        exp = math.exp
+        out: list[float] = []
+        t = t0
+        for k in range(n):
+            t = t0 + (i0 + k) / rate
+            x = tonic + drift * (t - t0) + self._wander_at(i0 + k)
+            if scrs:
+                horizon = t - window
+                total = 0.0
+                for onset, amp in scrs:
+                    lag = t - onset
+                    if onset > horizon and lag > 0:
+                        total += amp * ((exp(-lag / tau_d) - exp(-lag / tau_r)) / norm)
+                x += total
+            if drops[k]:
+                out.append(math.nan)
+            elif self.off_wrist:
+                out.append(abs(noise[k]) / 4 if self.noise_us else 0.0)
+            else:
+                x += noise[k]
+                if self.quantum_us:
+                    x = round(x / self.quantum_us) * self.quantum_us
+                out.append(x)
+        horizon = t - window  # responses older than ten decay constants have vanished
+        self._scrs = [s for s in self._scrs if s.onset_s > horizon]
+        return out
+
     def next_sample(self) -> tuple[float, float]:
         """The next (time_s, value_us) sample."""
         t = self.next_t_s
