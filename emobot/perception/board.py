@@ -131,7 +131,8 @@ _LOOK_CAL_SEP = 8.0
 #: men were learned; less resolution takes away what tells a king (a stacked king's second
 #: rim, an emblem's outline) and a king there once read as a confident man (perspective 0.96:
 #: 34 pixels per square against the men's 39 to 43). A *king* read keeps its confidence (a
-#: softer view does not add a king's detail to a man), and so does a sharper square.
+#: softer view does not add a king's detail to a man), and so does a sharper square, and so
+#: does a read that hardly depends on the blur (see :func:`_king_check`).
 _LOOK_RES_TOL = 0.08
 
 # Luminance weights (BGR order) used when the image is grey.
@@ -1058,7 +1059,13 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
             # (see _LOOK_RES_TOL) is something the calibration did not see.
             soft = np.maximum(_res_off(refs, res, is_black), 0.0)
             cap = np.clip(2.0 - soft / _LOOK_RES_TOL, 0.0, 1.0)[None]
-            conf_k = np.where(t > sep / 2, conf_k, np.minimum(conf_k, cap))
+            # Only where the read depends on the blur (a softer view is a larger blur): the
+            # position along the axis moving by a tenth of the separation or more from one
+            # measured blur to the next (a stacked king's rims; a crown's colour hardly).
+            rel = t / np.maximum(sep, 1e-6)
+            moves = (np.abs(np.diff(rel, axis=0)).max(axis=0) >= 0.1 if len(rel) > 1
+                     else np.ones(rel.shape[1], bool))[None]
+            conf_k = np.where((t > sep / 2) | ~moves, conf_k, np.minimum(conf_k, cap))
         if len(man) == 1:
             return kingly[0], conf_k[0]
         # The frame's blur is one for the whole frame (the camera's focus), like its light:
