@@ -575,17 +575,10 @@ def _searcher(engine: Engine) -> tuple[_Search, Callable[[], int]]:
         gen = moves_of.get(key)
         if gen is None:
             gen = generate(b, w, k, btm, depth > 0)
-            if not gen[0] and depth <= 0:
-                s = evaluate(b, w, k)
-                if not btm:
-                    s = -s
-                if len(cache) >= cache_max:
-                    cache.clear()
-                cache[key] = s
-                return s
-            if len(moves_of) >= _MOVES_CACHE_MAX:
-                moves_of.clear()
-            moves_of[key] = gen
+            if gen[0] or depth > 0:  # a quiet leaf was generated without its steps: not kept
+                if len(moves_of) >= _MOVES_CACHE_MAX:
+                    moves_of.clear()
+                moves_of[key] = gen
         forced, moves = gen
         if forced:
             if depth < 0:
@@ -735,8 +728,6 @@ def _generate(
     or else the steps (``bb.simple_moves``; none unless ``steps``), in their order (it decides
     ties in the ordering).
     """
-    d4, d5, d3 = bb._D4, bb._D5, bb._D3
-    u4, u3, u5 = bb._U4, bb._U3, bb._U5
     jdl4, jdl3, jdr5, jdr4 = bb._JDL4, bb._JDL3, bb._JDR5, bb._JDR4
     jul4, jul5, jur3, jur4 = bb._JUL4, bb._JUL5, bb._JUR3, bb._JUR4
     captures_of = bb.capture_sequences
@@ -770,26 +761,5 @@ def _generate(
             )
     if jumpers:
         return True, captures_of(jumpers, b, w, k, btm)
-    moves: list[bb.RawMove] = []
-    if not steps:
-        return False, moves
-    # The steps, in the order of bb.simple_moves (it decides ties in the ordering).
-    if btm:
-        down, up = b, b & k
-    else:
-        down, up = w & k, w
-    if down:
-        for sh, mask in ((4, d4), (5, d5), (3, d3)):
-            t = ((down & mask) << sh) & empty
-            while t:
-                low = t & -t
-                t ^= low
-                moves.append((low >> sh, low, 0, None))
-    if up:
-        for sh, mask in ((4, u4), (3, u3), (5, u5)):
-            t = ((up & mask) >> sh) & empty
-            while t:
-                low = t & -t
-                t ^= low
-                moves.append((low << sh, low, 0, None))
-    return False, moves
+    # Steps only at inner nodes (a leaf without captures is scored, never expanded).
+    return False, (bb.simple_moves(b, w, k, btm) if steps else [])
