@@ -14,7 +14,9 @@ import pytest
 from emobot import spaces
 from emobot.events import Transition
 from emobot.learning import study
+from emobot.learning.batched import trainer
 from emobot.learning.batched.engine import BatchedEngine, to_qnet
+from emobot.learning.batched.net import WidthStack, part_widths
 from emobot.learning.batched.trainer import FUSED, LOSS_NAMES, MemberData, run_group
 from emobot.learning.dataset import TransitionsDataset, from_transitions
 from emobot.learning.engines import ALGOS, HyperParams, Member, member_seed
@@ -184,3 +186,66 @@ def test_padding_is_exact(algo: str, folds: dict[int, study.FoldData]) -> None:
         np.testing.assert_allclose(
             tables[m.run_id], q_alone, rtol=2e-6, atol=2e-6 * np.abs(q_alone).max()
         )
+
+
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize(
+    "algos", [("NFQ", "DQN", "DoubleDQN", "DiscreteCQL"), ("DiscreteBCQ",), ("DiscreteSAC",)]
+)
+def test_width_parts_equal_d3rlpy(
+    algos: tuple[str, ...], folds: dict[int, study.FoldData], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Stacks trained one part per width (as the large Q-family stack is): still d3rlpy's runs."""
+    monkeypatch.setattr(trainer, "SPLIT_WIDTHS_MIN_MEMBERS", 1)
+    members = [m for algo in algos for m in _members(algo)]
+    (g,) = BatchedEngine(match_d3rlpy=False).groups(
+        members,
+        [MemberData(folds[m.fold].train, folds[m.fold].test_initial_states) for m in members],
+        0.99,
+    )
+    assert (
+        g.widths is None
+        and len(g.impl.net.parts if hasattr(g.impl, "net") else g.impl.critic.parts) == 3
+    )
+    assert _compare_with_d3rlpy(members, folds) == (FUSED if len(algos) > 1 else algos[0])
+
+
+@pytest.mark.parametrize("algo", ["DQN", "DiscreteSAC"])
+def test_width_parts_equal_padded_stack(
+    algo: str, folds: dict[int, study.FoldData], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The same members in one padded stack and in one part per width: the same numbers to
+    float32 rounding (the matmuls differ only in shape)."""
+    grid = study.paper_grid()
+    members = [
+        Member(algo, hp, k % 3, member_seed(2, algo, hp.id, k % 3))
+        for k, hp in enumerate(grid[::4])
+    ]
+    data = [MemberData(folds[m.fold].train, folds[m.fold].test_initial_states) for m in members]
+    eng = BatchedEngine(match_d3rlpy=False)
+    (padded,) = eng.groups(members, data, 0.99)
+    monkeypatch.setattr(trainer, "SPLIT_WIDTHS_MIN_MEMBERS", 1)
+    (parts,) = eng.groups(members, data, 0.99)
+    assert padded.widths is not None and parts.widths is None
+    a, b = run_group(padded, 150, 50), run_group(parts, 150, 50)
+    by_run = {m.run_id: i for i, m in enumerate(parts.members)}
+    for i, m in enumerate(padded.members):
+        j = by_run[m.run_id]
+        np.testing.assert_allclose(a.v_hat[i], b.v_hat[j], rtol=2e-6, atol=2e-6)
+        q_pad = to_qnet(m, padded.export(i)).q_table()
+        q_parts = to_qnet(m, parts.export(j)).q_table()
+        np.testing.assert_allclose(q_parts, q_pad, rtol=2e-6, atol=2e-6 * np.abs(q_pad).max())
+
+
+def test_part_widths_and_contiguous_parts() -> None:
+    units = np.array([8, 16, 32, 8])
+    assert part_widths(units, None).tolist() == [8, 16, 32, 8]
+    assert part_widths(units, (16, 32)).tolist() == [16, 16, 32, 16]
+    assert part_widths(units, (1 << 30,)).tolist() == [1 << 30] * 4
+    with pytest.raises(ValueError, match="one contiguous run"):
+        WidthStack(units, [1, 1, 1, 1], [True] * 4)
+    ws = WidthStack([8, 8, 32], [1, 2, 1], [True, False, True])
+    assert [(a, b) for a, b, _, _ in ws.parts] == [(0, 2), (2, 3)]
+    # no padding across parts: every element is a real parameter
+    assert bool(ws.real_mask().all())
+    assert ws.size == sum(p.size for *_, p in ws.parts)

@@ -39,7 +39,7 @@ import torch
 from emobot import spaces
 from emobot.learning.batched.adam import StackedAdam
 from emobot.learning.batched.init import initial
-from emobot.learning.batched.net import N_OBS_ROWS, ZERO_OBS, MlpStack
+from emobot.learning.batched.net import N_OBS_ROWS, ZERO_OBS, WidthStack, part_widths
 from emobot.learning.dataset import TransitionsDataset
 from emobot.learning.engines import Member
 
@@ -113,12 +113,26 @@ def _scatter(rows: int, index: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
     return torch.zeros(rows, NA * N_OBS_ROWS).scatter_add_(1, index, src).view(rows, NA, N_OBS_ROWS)
 
 
-def _sort_key(m: Member) -> tuple[Any, ...]:
+#: Stacks of at least this many members train each width in a part of its own (no padding);
+#: smaller ones pad every row to the widest (fewer ops). Measured on the paper's stacks
+#: (``WidthStack``): the 576-member Q family ~12 % faster split, SAC and BCQ (144) ~7-14 %
+#: slower.
+SPLIT_WIDTHS_MIN_MEMBERS = 288
+
+
+def stack_widths(n_members: int) -> tuple[int, ...] | None:
+    """``WidthStack`` parts for a stack of ``n_members``: None (one per width) or one padded."""
+    return None if n_members >= SPLIT_WIDTHS_MIN_MEMBERS else (1 << 30,)
+
+
+def _sort_key(m: Member, widths: tuple[int, ...] | None) -> tuple[Any, ...]:
     hp = m.config
-    # 1-layer rows first (the stack's layout), then runs of equal activation
-    # and runs of equal learning rate (one fused-Adam call per learning rate)
+    # one run per part of the WidthStack, in it 1-layer rows first (its layout), then runs of
+    # equal activation and runs of equal learning rate (one fused-Adam view per rate)
+    part = int(part_widths(np.array([hp.units]), widths)[0])
     return (
-        hp.layers, hp.activation != "relu", hp.lr, hp.units, hp.batch_size, m.algo, m.fold, m.seed
+        part, hp.layers, hp.activation != "relu", hp.lr, hp.units, hp.batch_size, m.algo, m.fold,
+        m.seed,
     )  # fmt: skip
 
 
@@ -138,7 +152,9 @@ class Group:
         device: str = "cpu",
     ) -> None:
         self.device = torch.device(device)
-        order = sorted(range(len(members)), key=lambda i: _sort_key(members[i]))
+        #: the WidthStack parts (see :func:`stack_widths`)
+        self.widths = stack_widths(len(members))
+        order = sorted(range(len(members)), key=lambda i: _sort_key(members[i], self.widths))
         members = [members[i] for i in order]
         data = [data[i] for i in order]
         self.members = members
@@ -262,7 +278,7 @@ class _QFamily:
         self.g = g
         self.algo = g.algo
         self.bcq = g.algo == "DiscreteBCQ"
-        self.net = MlpStack(g.units, g.layers, g.relu, NA, NA if self.bcq else 0)
+        self.net = WidthStack(g.units, g.layers, g.relu, NA, NA if self.bcq else 0, g.widths)
         self.theta = self.net.pack([n["q"] for n in nets])
         self.grad = torch.zeros_like(self.theta)
         self.opt = StackedAdam(
@@ -404,21 +420,25 @@ class _DiscreteSAC:
     ) -> None:
         self.g = g
         m = g.m
-        # critic rows: (member, critic k) sorted by (layers, activation, lr, k, member), so
-        # 1-layer rows come first, each activation is one run per depth (as in a member stack)
-        # and each learning rate one run within those (fewer views for the fused Adam)
+        # critic rows: (member, critic k) sorted by (part, layers, activation, lr, k, member),
+        # so each WidthStack part is one run (members are in Group order, sorted by part),
+        # 1-layer rows come first in it, each activation is one run per depth (as in a member
+        # stack) and each learning rate one run within those (fewer views for the fused Adam)
+        part = part_widths(g.units, g.widths)
         pairs = sorted(
             ((i, k) for i in range(m) for k in (0, 1)),
-            key=lambda ik: (g.layers[ik[0]], not g.relu[ik[0]], g.lr[ik[0]], ik[1], ik[0]),
-        )
+            key=lambda ik: (
+                part[ik[0]], g.layers[ik[0]], not g.relu[ik[0]], g.lr[ik[0]], ik[1], ik[0]
+            ),
+        )  # fmt: skip
         rm = np.array([i for i, _ in pairs])
         which = np.array([k for _, k in pairs])
         self.row_of = [
             torch.as_tensor(np.flatnonzero(which == k)[np.argsort(rm[which == k])]) for k in (0, 1)
         ]
         self.row_member = torch.as_tensor(rm)
-        self.critic = MlpStack(g.units[rm], g.layers[rm], g.relu[rm])
-        self.policy = MlpStack(g.units, g.layers, g.relu)
+        self.critic = WidthStack(g.units[rm], g.layers[rm], g.relu[rm], widths=g.widths)
+        self.policy = WidthStack(g.units, g.layers, g.relu, widths=g.widths)
         size = self.critic.size
         packed = self.critic.pack([nets[i][f"critic{k}"] for i, k in zip(rm, which, strict=True)])
         # [critic parameters | log temperature per member]: one buffer, one Adam
