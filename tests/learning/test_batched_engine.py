@@ -210,21 +210,28 @@ def test_plan_for_a_pool_gives_each_worker_a_balanced_set_of_stacks() -> None:
 
 
 def test_plan_for_the_paper_study_on_two_workers() -> None:
-    """Fused: SAC and BCQ on one worker, the Q family's 576 members as one stack on the other.
+    """Fused: SAC on one worker, the Q family's 576 members as one stack on the other, BCQ split.
 
-    By the measured costs a split of a stack would not shorten the longer worker (each piece
-    pays its fixed cost again), so the three stacks stay whole.
+    By the measured costs the Q family (trained one part per width) is the cheaper stack, so
+    part of BCQ moves beside it (the piece pays BCQ's fixed cost again, and still shortens
+    the longer worker); SAC and the family stay whole.
     """
     from emobot.learning.batched.engine import unit_cost
 
     members = study.plan_members(list(ALGOS), study.paper_grid(), 3, 0)
     units = get_engine("batched").plan(members, workers=2)
+    assert len(units) == 2
     assert sorted(m.run_id for u in units for m in u) == sorted(m.run_id for m in members)
+    family = {"NFQ", "DQN", "DoubleDQN", "DiscreteCQL"}
     kinds = [{m.algo for m in u} for u in units]
     assert {"DiscreteSAC", "DiscreteBCQ"} in kinds
-    assert {"NFQ", "DQN", "DoubleDQN", "DiscreteCQL"} in kinds
+    assert family | {"DiscreteBCQ"} in kinds
+    for u in units:  # whole stacks of SAC and of the family
+        algos = [m.algo for m in u]
+        assert algos.count("DiscreteSAC") in (0, 144)
+        assert sum(a in family for a in algos) in (0, 576)
     loads = [unit_cost(u) for u in units]
-    assert max(loads) / min(loads) < 1.2
+    assert max(loads) / min(loads) < 1.05
 
 
 def test_plan_splits_a_stack_where_that_shortens_the_longest_worker() -> None:

@@ -46,7 +46,7 @@ Grouping = Literal["all", "shape", "units"]
 _STACK_COST: dict[str, tuple[float, float]] = {
     "DiscreteSAC": (3.5, 0.070),
     "DiscreteBCQ": (2.7, 0.037),
-    "QFamily": (2.2, 0.029),  # NFQ, DQN, DoubleDQN and DiscreteCQL members in one stack
+    "QFamily": (1.94, 0.0255),  # NFQ, DQN, DoubleDQN and DiscreteCQL members in one stack
 }
 #: An unfused Q-family stack (``fuse=False``): the fused stack's costs, CQL's extra term on top.
 _Q_ALONE = {"NFQ": 1.0, "DQN": 1.0, "DoubleDQN": 1.0, "DiscreteCQL": 1.25}
