@@ -17,6 +17,9 @@
 5. ``stack_costs`` (``--calibrate N``): fixed and per-member CPU ms per step of each stack kind,
    the figures the engine balances its workers by (``engine._STACK_COST``).
 6. ``worker_cpu_ms_per_step`` (with ``--steps``): each worker's CPU per training step.
+7. ``profile`` (``--profile N``): torch.profiler over N steps of each paper stack: top-level
+   torch ops per step, the stack's WidthStack parts, profiled CPU ms per step and the share
+   of the matmuls and of Adam, and the five most expensive ops.
 
 The machine may be shared: ``machine.loadavg_1m`` before and after says how busy it was; CPU
 seconds are the less load-dependent figures.
@@ -161,6 +164,57 @@ def _calibrate(fdata: Any, grid: Any, seed: int, steps: int) -> dict[str, Any]:
     return out
 
 
+def _profile(fdata: Any, grid: Any, seed: int, steps: int) -> dict[str, Any]:
+    """torch.profiler over ``steps`` steps of each paper stack (after a warm-up)."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    from emobot.learning.batched import BatchedEngine
+    from emobot.learning.batched.trainer import FUSABLE, cpu_settings, data_by_fold, run_group
+    from emobot.learning.engines import Member, member_seed
+
+    torch.set_num_threads(1)
+    kinds = {"DiscreteSAC": ["DiscreteSAC"], "DiscreteBCQ": ["DiscreteBCQ"],
+             "QFamily": sorted(FUSABLE)}  # fmt: skip
+    out: dict[str, Any] = {}
+    for kind, algos in kinds.items():
+        members = [
+            Member(a, hp, k, member_seed(seed, a, hp.id, k)) for a in algos for hp in grid
+            for k in range(3)
+        ]  # fmt: skip
+        (g,) = BatchedEngine().groups(members, data_by_fold(fdata), 0.99)
+        run_group(g, 25, 25)  # warm-up
+        batches = g.draw(steps)
+        with torch.no_grad(), cpu_settings(), profile(activities=[ProfilerActivity.CPU]) as prof:
+            for b in batches:
+                g.step(b)
+        events = [e for e in prof.events() if e.name.startswith("aten::")]
+        top = sum(
+            1 for e in events if e.cpu_parent is None or not e.cpu_parent.name.startswith("aten::")
+        )
+        avg = prof.key_averages()
+        total = sum(e.self_cpu_time_total for e in avg)
+
+        def share(names: tuple[str, ...], avg: Any = avg, total: float = total) -> float:
+            part = sum(e.self_cpu_time_total for e in avg if e.key in names)
+            return round(part / total, 3)
+
+        nets = [g.impl.critic, g.impl.policy] if kind == "DiscreteSAC" else [g.impl.net]
+        out[kind] = {
+            "members": g.m,
+            "parts": [len(n.parts) for n in nets],
+            "top_level_ops_per_step": round(top / steps, 1),
+            "profiled_cpu_ms_per_step": round(total / steps / 1000, 2),
+            "matmul_share": share(("aten::bmm", "aten::mm", "aten::baddbmm_")),
+            "adam_share": share(("aten::_fused_adam_",)),
+            "top_ops": [
+                [e.key, round(e.self_cpu_time_total / steps / 1000, 3)]
+                for e in sorted(avg, key=lambda e: -e.self_cpu_time_total)[:5]
+            ],
+        }
+    return out
+
+
 def _d3rlpy(fdata: Any, grid: Any, seed: int, n_configs: int, steps: int, workers: int) -> dict:
     from emobot.learning.engines import ALGOS, Member, Schedule, get_engine, member_seed
 
@@ -217,15 +271,33 @@ def main() -> None:
     ap.add_argument(
         "--data", type=Path, help="transitions.csv (default: a synthetic paper-sized one)"
     )
-    ap.add_argument("--steps", type=int, default=PAPER_STEPS,
-                    help="steps per run of the timed study (< 10000: extrapolated)")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=PAPER_STEPS,
+        help="steps per run of the timed study (< 10000: extrapolated)",
+    )
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--d3rlpy-configs", type=int, default=1,
-                    help="grid points of the d3rlpy slice (0: no d3rlpy slice, no ratios)")
+    ap.add_argument(
+        "--d3rlpy-configs",
+        type=int,
+        default=1,
+        help="grid points of the d3rlpy slice (0: no d3rlpy slice, no ratios)",
+    )
     ap.add_argument("--d3rlpy-steps", type=int, default=400, help="steps per d3rlpy slice run")
     ap.add_argument("--stacks", type=int, default=0, help="also time each stack over N steps")
-    ap.add_argument("--calibrate", type=int, default=0,
-                    help="also measure each stack kind's fixed and per-member cost over N steps")
+    ap.add_argument(
+        "--calibrate",
+        type=int,
+        default=0,
+        help="also measure each stack kind's fixed and per-member cost over N steps",
+    )
+    ap.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        help="also profile N steps of each stack (ops per step, where the time goes)",
+    )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -280,6 +352,7 @@ def main() -> None:
         batched["workers"] = args.workers
         stacks = _stacks(data, fdata, grid, args.seed, args.stacks) if args.stacks else None
         calib = _calibrate(fdata, grid, args.seed, args.calibrate) if args.calibrate else None
+        prof = _profile(fdata, grid, args.seed, args.profile) if args.profile else None
         d3 = (
             _d3rlpy(fdata, grid, args.seed, args.d3rlpy_configs, args.d3rlpy_steps, args.workers)
             if args.d3rlpy_configs > 0
@@ -311,6 +384,8 @@ def main() -> None:
         out["per_algorithm_batched"] = stacks
     if calib is not None:
         out["stack_costs"] = calib
+    if prof is not None:
+        out["profile"] = prof
     print(json.dumps(out))
 
 

@@ -249,3 +249,35 @@ def test_part_widths_and_contiguous_parts() -> None:
     # no padding across parts: every element is a real parameter
     assert bool(ws.real_mask().all())
     assert ws.size == sum(p.size for *_, p in ws.parts)
+
+
+@pytest.mark.parametrize("match_d3rlpy", [False, True])
+def test_padded_weights_stay_exactly_zero(
+    match_d3rlpy: bool, folds: dict[int, study.FoldData]
+) -> None:
+    """In a padded stack (widths 8/16/32 in one), every padding element starts at 0, gets a
+    gradient of exactly 0 and is still exactly 0 after training (either Adam form)."""
+    members = [
+        Member(algo, hp, k % 3, member_seed(4, algo, hp.id, k % 3))
+        for algo in ("DiscreteBCQ", "DiscreteSAC")
+        for k, hp in enumerate(study.paper_grid()[::5])
+    ]
+    data = [MemberData(folds[m.fold].train, folds[m.fold].test_initial_states) for m in members]
+    for g in BatchedEngine(match_d3rlpy=match_d3rlpy).groups(members, data, 0.99):
+        assert g.widths is not None and len({m.config.units for m in g.members}) == 3
+        nets = (
+            [
+                (g.impl.critic, g.impl.theta_c, g.impl.grad_c),
+                (g.impl.policy, g.impl.theta_p, g.impl.grad_p),
+            ]
+            if g.algo == "DiscreteSAC"
+            else [(g.impl.net, g.impl.theta, g.impl.grad)]
+        )
+        pads = [~net.real_mask() for net, _, _ in nets]
+        assert all(int(p.sum()) > 0 for p in pads)
+        assert all(bool((theta[p] == 0).all()) for (_, theta, _), p in zip(nets, pads, strict=True))
+        run_group(g, 60, 30)
+        for (_, theta, grad), p in zip(nets, pads, strict=True):
+            assert bool((grad[p] == 0).all())  # the last step's gradient
+            assert bool((theta[p] == 0).all())
+            assert bool((theta[~p] != 0).any())

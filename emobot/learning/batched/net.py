@@ -16,7 +16,8 @@ CPU than a last dimension of 9) and the first layer is one GEMM for all rows.
 
 * width: every row is padded to the widest; padded units have zero weights in and out, so they
   output exactly 0, get exactly 0 gradient and never move (their Adam state: see
-  :mod:`~emobot.learning.batched.adam`);
+  :mod:`~emobot.learning.batched.adam`); a :class:`WidthStack` instead trains each width (or
+  group of widths) as a stack of its own over one flat buffer, which large stacks prefer;
 * depth (1 or 2): rows are ordered 1-layer first and layer 2 exists only for the 2-layer rows;
 * activation: relu/tanh run on contiguous runs of rows.
 
