@@ -192,6 +192,17 @@ def _noise_tile(height: int, width: int, sigma: float, sign: int) -> np.ndarray:
     return np.round(sign * sigma * tile).astype(np.int16)
 
 
+@functools.lru_cache(maxsize=8)
+def _noise_parts(height: int, width: int, sigma: float, sign: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_noise_tile` split into its positive and negative parts (uint8): a saturating
+    uint8 add then subtract gives ``saturate(img + tile)`` exactly (one part is 0 at every
+    pixel), at half the cost of the mixed-type add."""
+    tile = _noise_tile(height, width, sigma, sign)
+    pos = np.clip(tile, 0, 255).astype(np.uint8)
+    neg = np.clip(-tile.astype(np.int32), 0, 255).astype(np.uint8)
+    return pos, neg
+
+
 def _apply_occluder(img: np.ndarray, mask: np.ndarray, colour: tuple[float, float, float],
                     shift: np.ndarray) -> np.ndarray:
     """Paint the occluder and its soft shadow into ``img`` (in place); returns the covered mask."""
@@ -278,6 +289,153 @@ class _FixedPoseWarp:
         return img
 
 
+@dataclass(frozen=True)
+class _CellWarp:
+    """A fixed pose's warp and blur split by square, for frames whose pieces stay in their cells.
+
+    A piece (with its jitter, rim, king mark, crown, glare or stacked top) changes texture
+    pixels only within ``margin`` pixels of its own square's cell (:func:`_piece_reach_px`),
+    so the image pixels to warp again are known before drawing: per square, the interior
+    pixels (of :class:`_FixedPoseWarp`) whose four source neighbours touch the square's
+    widened cell, their positions gathered once. A frame concatenates the occupied squares'
+    lists instead of comparing the whole texture with the empty board; a pixel listed twice
+    (widened cells overlap at their corners) is interpolated twice to the same value.
+
+    The Gaussian blur is local as well: a pixel farther than the kernel's radius from every
+    re-warped pixel keeps the blurred empty board's value, so ``blur`` starts from that
+    (blurred once per sigma) and blurs again only each occupied square's re-warped box
+    widened by the radius, from a slice widened by the radius once more, and keeps the
+    inner part; at the image's edges the slice ends where the image does, so the border
+    rule is the full blur's. Both are checked against the full warp and blur when built
+    (else not used). Written by hand: OpenCV has no incremental warp or blur.
+    """
+
+    dst: tuple[np.ndarray, ...]  # per square (0..31): flat image indices (int32)
+    map1: tuple[np.ndarray, ...]  # per square: packed (sx, sy) int16 pairs as int32
+    map2: tuple[np.ndarray, ...]  # per square: uint16 fractions
+    #: per square: (y0, y1, x0, x1) bounding box of its image pixels (empty: y0 == y1)
+    boxes: tuple[tuple[int, int, int, int], ...]
+    blurred: dict[float, np.ndarray]  # sigma -> the empty board's warp, blurred
+
+    def render(self, base: np.ndarray, tex: np.ndarray, occupied: list[int],
+               table: BGR) -> np.ndarray:
+        img = base.copy()
+        if not occupied:
+            return img
+        dst = np.concatenate([self.dst[k] for k in occupied])
+        if dst.size == 0:
+            return img
+        map1 = np.concatenate([self.map1[k] for k in occupied])
+        map2 = np.concatenate([self.map2[k] for k in occupied])
+        pad = -dst.size % _REMAP_COLS
+        if pad:
+            map1 = np.concatenate([map1, np.full(pad, map1[-1], map1.dtype)])
+            map2 = np.concatenate([map2, np.full(pad, map2[-1], map2.dtype)])
+        rows = map1.size // _REMAP_COLS
+        part = cv2.remap(tex, map1.view(np.int16).reshape(rows, _REMAP_COLS, 2),
+                         map2.reshape(rows, _REMAP_COLS), cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=table)
+        img.reshape(-1, 3)[dst] = part.reshape(-1, 3)[:dst.size]
+        return img
+
+    def blur(self, img: np.ndarray, base: np.ndarray, occupied: list[int],
+             sigma: float) -> np.ndarray:
+        blurred = self.blurred.get(sigma)
+        if blurred is None:
+            blurred = cv2.GaussianBlur(base, (0, 0), sigma)
+            blurred.setflags(write=False)
+            self.blurred[sigma] = blurred
+        boxes = [self.boxes[k] for k in occupied if self.boxes[k][0] < self.boxes[k][1]]
+        if not boxes:
+            return blurred.copy()
+        height, width = img.shape[:2]
+        r = _blur_radius(sigma)
+        # One box around them all: a blur call costs ~50 us before its first pixel, so
+        # one per square would cost as much as the whole frame's.
+        oy0 = max(0, min(b[0] for b in boxes) - r)
+        oy1 = min(height, max(b[1] for b in boxes) + r)
+        ox0 = max(0, min(b[2] for b in boxes) - r)
+        ox1 = min(width, max(b[3] for b in boxes) + r)
+        iy0, iy1 = max(0, oy0 - r), min(height, oy1 + r)
+        ix0, ix1 = max(0, ox0 - r), min(width, ox1 + r)
+        out = blurred.copy()
+        part = cv2.GaussianBlur(img[iy0:iy1, ix0:ix1], (0, 0), sigma)
+        out[oy0:oy1, ox0:ox1] = part[oy0 - iy0:oy1 - iy0, ox0 - ix0:ox1 - ix0]
+        return out
+
+
+def _blur_radius(sigma: float) -> int:
+    """At least the radius of OpenCV's Gaussian kernel for ``sigma`` (8-bit: 3 sigma, else 4)."""
+    return math.ceil(4 * sigma) + 1
+
+
+def _piece_reach_px(look: BoardLook) -> float | None:
+    """How far (texture pixels, per axis) past its cell a piece may change the texture; None
+    where it may reach anywhere (``piece_shadow`` darkens the whole texture's pixels)."""
+    if look.piece_shadow:
+        return None
+    px = look.texture_px
+    rad = max(1, round(0.07 * px))
+    reach = max(look.piece_radius_sq * px,
+                0.17 * px + 2 * rad,  # the glare's patch
+                look.king_radius_sq * 1.3 * px)  # the crown
+    if look.king_style == "stacked":
+        reach += max(abs(v) for v in look.stack_shift_sq) * px
+    reach += look.piece_jitter_sq * px + 2  # anti-aliasing and rounding
+    return max(0.0, reach - px / 2)
+
+
+@functools.lru_cache(maxsize=8)
+def _cell_warp(look: BoardLook, markers: bool, width: int, height: int,
+               homography: bytes) -> _CellWarp | None:
+    """The per-square split of a fixed pose's warp (see :class:`_CellWarp`); None if unusable."""
+    fixed = _fixed_pose_warp(look, markers, width, height, homography)
+    margin = _piece_reach_px(look)
+    if fixed is None or margin is None:
+        return None
+    empty = _texture(look, markers)
+    th, tw = empty.shape[:2]
+    px = look.texture_px
+    o = look.border_sq * px
+    sx = fixed.src % (tw - 1)
+    sy = fixed.src // (tw - 1)
+    dst, map1, map2, boxes = [], [], [], []
+    packed = fixed.map1.view(np.int32).ravel()
+    for r, c in SQUARE_CELLS:
+        x0 = math.floor(o + c * px - margin)
+        x1 = math.ceil(o + (c + 1) * px + margin)
+        y0 = math.floor(o + r * px - margin)
+        y1 = math.ceil(o + (r + 1) * px + margin)
+        if x0 < 2 or y0 < 2 or x1 > tw - 2 or y1 > th - 2:
+            return None  # a change there would reach pixels without a kept position
+        sel = np.flatnonzero((sx + 1 >= x0) & (sx < x1) & (sy + 1 >= y0) & (sy < y1))
+        dst.append(fixed.dst[sel])
+        map1.append(np.ascontiguousarray(packed[sel]))
+        map2.append(np.ascontiguousarray(fixed.map2[sel]))
+        if sel.size:
+            iy, ix = np.divmod(fixed.dst[sel], width)
+            boxes.append((int(iy.min()), int(iy.max()) + 1, int(ix.min()), int(ix.max()) + 1))
+        else:
+            boxes.append((0, 0, 0, 0))
+    cells = _CellWarp(tuple(dst), tuple(map1), tuple(map2), tuple(boxes), {})
+    # Check once, on a full board of men and kings, that the split reproduces the full warp and
+    # blur (the fractions of a pixel and OpenCV's kernels are its, not ours).
+    pieces = "bBbBbBbBbBbBwWwWwWwWwWwWbWbWbWbW"
+    tex = empty.copy()
+    _draw_pieces(tex, pieces, look, np.random.default_rng(0), glare=0.5)
+    occupied = list(range(32))
+    got = cells.render(fixed.base, tex, occupied, look.table)
+    want = _warp(tex, fixed.homography, width, height, look.table)
+    if not np.array_equal(got, want):
+        return None
+    for sigma in (0.8, 1.3):
+        if not np.array_equal(cells.blur(got, fixed.base, occupied, sigma),
+                              cv2.GaussianBlur(want, (0, 0), sigma)):
+            return None
+    cells.blurred.clear()
+    return cells
+
+
 @functools.lru_cache(maxsize=8)
 def _fixed_pose_warp(look: BoardLook, markers: bool, width: int, height: int,
                      homography: bytes) -> _FixedPoseWarp | None:
@@ -345,6 +503,15 @@ def _camera(look: BoardLook, rng: np.random.Generator, width: int, height: int,
     return cv2.getPerspectiveTransform(src, quad.astype(np.float32))
 
 
+@functools.lru_cache(maxsize=16)
+def _fixed_camera(look: BoardLook, pose_seed: int, width: int, height: int,
+                  perspective: float) -> np.ndarray:
+    """:func:`_camera` drawn from ``pose_seed`` (a fixed camera's pose), kept; read-only."""
+    pose = _camera(look, np.random.default_rng(pose_seed), width, height, perspective)
+    pose.setflags(write=False)
+    return pose
+
+
 def _crown_points(centre: tuple[float, float], radius: float) -> np.ndarray:
     """A five-point crown outline (pixels) centred on ``centre``, about ``radius`` wide."""
     cx, cy = centre
@@ -352,6 +519,9 @@ def _crown_points(centre: tuple[float, float], radius: float) -> np.ndarray:
     pts = [(-1.0, 0.55), (-1.0, -0.35), (-0.6, 0.05), (-0.3, -0.6), (0.0, -0.05), (0.3, -0.6),
            (0.6, 0.05), (1.0, -0.35), (1.0, 0.55)]
     return np.array([(cx + x * r, cy + y * r) for x, y in pts], np.float64)
+
+
+_CELLS = [(int(r), int(c)) for r, c in SQUARE_CELLS]  # (row, column) per square, Python ints
 
 
 def _draw_pieces(tex: np.ndarray, pieces: str, look: BoardLook, rng: np.random.Generator,
@@ -380,18 +550,23 @@ def _draw_pieces(tex: np.ndarray, pieces: str, look: BoardLook, rng: np.random.G
         mult = (255 - 0.45 * blurred.astype(np.float32)) / 255.0
         tex[:] = (tex.astype(np.float32) * mult[:, :, None]).astype(np.uint8)
     shift = np.array(look.stack_shift_sq)
+    # Python floats and ints (the same IEEE doubles as numpy's scalars, without their cost).
+    jitter = jit.tolist()
+    rims = {"b": tuple(min(255.0, v + 25) for v in look.black_piece),
+            "w": tuple(0.75 * v for v in look.white_piece)}
     for i, ch in enumerate(pieces):
         if ch == ".":
             continue
-        r, c = SQUARE_CELLS[i]
-        centre_f = np.array([o + (c + 0.5 + jit[i, 0]) * px, o + (r + 0.5 + jit[i, 1]) * px])
+        r, c = _CELLS[i]
+        jx, jy = jitter[i]
+        centre_f = (o + (c + 0.5 + jx) * px, o + (r + 0.5 + jy) * px)
         body = look.black_piece if ch in "bB" else look.white_piece
         # A rim a shade off the body, as turned pieces have.
-        rim = (tuple(0.75 * v for v in body) if ch in "wW"
-               else tuple(min(255.0, v + 25) for v in body))
-        layers = [centre_f]
+        rim = rims[ch.lower()]
+        layers: list[tuple[float, float]] = [centre_f]
         if ch in "BW" and look.king_style == "stacked":
-            layers.append(centre_f + shift * px)
+            top_f = np.array(centre_f) + shift * px
+            layers.append((float(top_f[0]), float(top_f[1])))
         for k, at in enumerate(layers):
             centre = (round(at[0] * scale), round(at[1] * scale))
             if k + 1 < len(layers):
@@ -414,7 +589,7 @@ def _draw_pieces(tex: np.ndarray, pieces: str, look: BoardLook, rng: np.random.G
         if glare > 0:
             # A lamp's highlight on the lacquer, up-left of the top face's centre.
             a = float(glare) * rng.uniform(0.5, 1.0)
-            spot = top + np.array([-0.17, -0.17]) * px
+            spot = np.array(top) + np.array([-0.17, -0.17]) * px
             rad = max(1, round(0.07 * px))
             x0, y0 = int(spot[0]) - 2 * rad, int(spot[1]) - 2 * rad
             part = tex[y0:y0 + 4 * rad, x0:x0 + 4 * rad]
@@ -542,15 +717,24 @@ def render_board_scene(
     look = config
     tex = _texture(look, markers).copy()
     _draw_pieces(tex, pieces, look, rng, glare=float(glare))
-    pose_rng = rng if pose_seed is None else np.random.default_rng(pose_seed)
-    tex_to_image = _camera(look, pose_rng, width, height, float(np.clip(perspective, 0.0, 1.0)))
+    tilt = float(np.clip(perspective, 0.0, 1.0))
+    tex_to_image = (_camera(look, rng, width, height, tilt) if pose_seed is None
+                    else _fixed_camera(look, pose_seed, width, height, tilt))
     offset = np.array([[1, 0, look.border_sq], [0, 1, look.border_sq], [0, 0, 1.0]])
     board_to_image = tex_to_image @ np.diag([look.texture_px, look.texture_px, 1.0]) @ offset
     board_to_image /= board_to_image[2, 2]
-    fixed = None if pose_seed is None else _fixed_pose_warp(
-        look, markers, width, height, tex_to_image.tobytes())
-    img = (_warp(tex, tex_to_image, width, height, look.table) if fixed is None
-           else fixed.render(tex, _texture(look, markers), look.table))
+    fixed = cells = None
+    if pose_seed is not None:
+        key = (look, markers, width, height, tex_to_image.tobytes())
+        fixed = _fixed_pose_warp(*key)
+        cells = _cell_warp(*key)
+    occupied = [i for i, ch in enumerate(pieces) if ch != "."]
+    if cells is not None and fixed is not None:
+        img = cells.render(fixed.base, tex, occupied, look.table)
+    elif fixed is not None:
+        img = fixed.render(tex, _texture(look, markers), look.table)
+    else:
+        img = _warp(tex, tex_to_image, width, height, look.table)
 
     # Draw order of the random numbers is fixed: occluder, light, noise.
     mask_out: np.ndarray | None = None
@@ -561,7 +745,10 @@ def render_board_scene(
         shift = rng.uniform(6, 14, size=2)
         mask_out = _apply_occluder(img, mask, colour, shift)
     if blur > 0:
-        img = cv2.GaussianBlur(img, (0, 0), float(blur))
+        if cells is not None and fixed is not None and occluder is None:
+            img = cells.blur(img, fixed.base, occupied, float(blur))
+        else:
+            img = cv2.GaussianBlur(img, (0, 0), float(blur))
     theta = rng.uniform(0, 2 * math.pi)
     gain = float(illumination_gradient) * rng.uniform(0.6, 1.0)
     oy, ox = (int(v) for v in rng.integers(0, _NOISE_PAD, size=2))
@@ -592,8 +779,9 @@ def render_board_scene(
         gains /= gains.max()
         img = cv2.transform(img, np.diag(gains).astype(np.float32))
     if noise > 0:
-        tile = _noise_tile(height, width, round(float(noise), 2), sign)
-        img = cv2.add(img, tile[oy:oy + height, ox:ox + width], dtype=cv2.CV_8U)
+        pos, neg = _noise_parts(height, width, round(float(noise), 2), sign)
+        img = cv2.subtract(cv2.add(img, pos[oy:oy + height, ox:ox + width]),
+                           neg[oy:oy + height, ox:ox + width])
     return RenderedBoard(img, board_to_image, mask_out)
 
 

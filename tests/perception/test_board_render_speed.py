@@ -1,7 +1,8 @@
 """Byte-identity of the optimised renderer: every frame equals the pre-optimisation renderer's.
 
 ``_reference_scene`` is :func:`emobot.perception.board_render.render_board_scene` as it was
-before the fixed-pose warp cache, copied here (its helpers, unchanged, are the module's).
+before the fixed-pose warp cache, copied here with ``_draw_pieces`` as it was before the
+per-square warp and blur (the other helpers, unchanged, are the module's).
 Scenes are drawn with the benchmark's condition generators (``bench/perception_board.py``),
 with and without a fixed pose, occluders, every BoardLook variation and per-frame effect.
 """
@@ -42,7 +43,7 @@ def _reference_scene(
         raise ValueError(f"image size must be at least 64x64, got {width}x{height}")
     look = config
     tex = br._texture(look, markers).copy()
-    br._draw_pieces(tex, pieces, look, rng, glare=float(glare))
+    _reference_draw_pieces(tex, pieces, look, rng, glare=float(glare))
     pose_rng = rng if pose_seed is None else np.random.default_rng(pose_seed)
     tex_to_image = br._camera(look, pose_rng, width, height, float(np.clip(perspective, 0.0, 1.0)))
     offset = np.array([[1, 0, look.border_sq], [0, 1, look.border_sq], [0, 0, 1.0]])
@@ -94,6 +95,77 @@ def _reference_scene(
         tile = br._noise_tile(height, width, round(float(noise), 2), sign)
         img = cv2.add(img, tile[oy:oy + height, ox:ox + width], dtype=cv2.CV_8U)
     return br.RenderedBoard(img, board_to_image, mask_out)
+
+
+def _reference_draw_pieces(tex: np.ndarray, pieces: str, look: br.BoardLook,
+                           rng: np.random.Generator, glare: float = 0.0) -> None:
+    """The module's ``_draw_pieces`` as it was before its loop used Python scalars."""
+    px = look.texture_px
+    o = look.border_sq * px
+    scale = 1 << br._SHIFT
+    jit = rng.uniform(-look.piece_jitter_sq, look.piece_jitter_sq, size=(32, 2))
+    r_piece = round(look.piece_radius_sq * px * scale)
+    r_rim = round((look.piece_radius_sq - 0.03) * px * scale)
+    r_king = round(look.king_radius_sq * px * scale)
+    if look.piece_shadow:
+        # Shadows first (they fall on the board, under every piece).
+        shade = np.zeros(tex.shape[:2], np.uint8)
+        for i, ch in enumerate(pieces):
+            if ch == ".":
+                continue
+            r, c = br.SQUARE_CELLS[i]
+            stacked = ch in "BW" and look.king_style == "stacked"
+            d = 0.07 if stacked else 0.04
+            centre = (round((o + (c + 0.5 + jit[i, 0] + d) * px) * scale),
+                      round((o + (r + 0.5 + jit[i, 1] + d) * px) * scale))
+            rad = round((look.piece_radius_sq + (0.03 if stacked else 0.01)) * px * scale)
+            cv2.circle(shade, centre, rad, 255 if stacked else 170, -1, cv2.LINE_AA, br._SHIFT)
+        blurred = cv2.GaussianBlur(shade, (0, 0), max(1.0, px / 20))
+        mult = (255 - 0.45 * blurred.astype(np.float32)) / 255.0
+        tex[:] = (tex.astype(np.float32) * mult[:, :, None]).astype(np.uint8)
+    shift = np.array(look.stack_shift_sq)
+    for i, ch in enumerate(pieces):
+        if ch == ".":
+            continue
+        r, c = br.SQUARE_CELLS[i]
+        centre_f = np.array([o + (c + 0.5 + jit[i, 0]) * px, o + (r + 0.5 + jit[i, 1]) * px])
+        body = look.black_piece if ch in "bB" else look.white_piece
+        # A rim a shade off the body, as turned pieces have.
+        rim = (tuple(0.75 * v for v in body) if ch in "wW"
+               else tuple(min(255.0, v + 25) for v in body))
+        layers = [centre_f]
+        if ch in "BW" and look.king_style == "stacked":
+            layers.append(centre_f + shift * px)
+        for k, at in enumerate(layers):
+            centre = (round(at[0] * scale), round(at[1] * scale))
+            if k + 1 < len(layers):
+                # The lower man's edge seen under the upper one: a darker band.
+                cv2.circle(tex, centre, r_piece, tuple(0.6 * v for v in rim), -1,
+                           cv2.LINE_AA, br._SHIFT)
+                continue
+            cv2.circle(tex, centre, r_piece, rim, -1, cv2.LINE_AA, br._SHIFT)
+            cv2.circle(tex, centre, r_rim, body, -1, cv2.LINE_AA, br._SHIFT)
+        top = layers[-1]
+        if ch in "BW" and look.king_style == "mark":
+            centre = (round(top[0] * scale), round(top[1] * scale))
+            cv2.circle(tex, centre, r_king, look.king_mark, -1, cv2.LINE_AA, br._SHIFT)
+            ring = tuple(0.7 * v for v in look.king_mark)
+            cv2.circle(tex, centre, r_king, ring, max(1, px // 40), cv2.LINE_AA, br._SHIFT)
+        elif ch in "BW" and look.king_style == "crown":
+            pts = br._crown_points((top[0], top[1]), look.king_radius_sq * 1.3 * px)
+            cv2.fillPoly(tex, [np.round(pts * scale).astype(np.int32)], look.king_mark,
+                         cv2.LINE_AA, br._SHIFT)
+        if glare > 0:
+            # A lamp's highlight on the lacquer, up-left of the top face's centre.
+            a = float(glare) * rng.uniform(0.5, 1.0)
+            spot = top + np.array([-0.17, -0.17]) * px
+            rad = max(1, round(0.07 * px))
+            x0, y0 = int(spot[0]) - 2 * rad, int(spot[1]) - 2 * rad
+            part = tex[y0:y0 + 4 * rad, x0:x0 + 4 * rad]
+            blob = np.zeros(part.shape[:2], np.float32)
+            cv2.circle(blob, (2 * rad, 2 * rad), rad, 1.0, -1, cv2.LINE_AA)
+            blob = cv2.GaussianBlur(blob, (0, 0), rad / 2)[:, :, None] * a
+            part[:] = (part * (1 - blob) + 255 * blob).astype(np.uint8)
 
 
 _LOOKS = (
@@ -153,3 +225,20 @@ def test_a_fixed_pose_frame_after_other_scenes_is_still_exact() -> None:
         got = br.render_board_scene(pieces, rng=np.random.default_rng(k), pose_seed=9,
                                     config=look, glare=0.5)
         assert np.array_equal(got.image, want.image)
+
+
+@pytest.mark.parametrize("look", [br.BoardLook(), _LOOKS[2], _LOOKS[3],
+                                  br.BoardLook(king_style="stacked")])
+def test_the_per_square_split_is_in_use_for_a_fixed_camera(look: br.BoardLook) -> None:
+    """The simulator's camera (and the looks without piece shadows) take the per-square warp
+    and blur, which the identity test above then checks frame by frame."""
+    for seed, (w, h) in enumerate([(512, 384), (640, 480), (512, 384)]):
+        pose = br._fixed_camera(look, seed, w, h, 0.4)
+        assert br._cell_warp(look, True, w, h, pose.tobytes()) is not None
+
+
+def test_piece_shadows_keep_the_whole_texture_comparison() -> None:
+    look = br.BoardLook(piece_shadow=True)
+    pose = br._fixed_camera(look, 1, 512, 384, 0.4)
+    assert br._fixed_pose_warp(look, True, 512, 384, pose.tobytes()) is not None
+    assert br._cell_warp(look, True, 512, 384, pose.tobytes()) is None
