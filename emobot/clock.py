@@ -83,11 +83,22 @@ class RealClock:
 class _VirtualSelector(selectors.DefaultSelector):
     """A selector that, instead of sleeping, advances the virtual time by the timeout."""
 
+    #: with callbacks ready, look at the file descriptors only every this many iterations: a
+    #: poll costs ~5 us, and a simulated run is mostly callbacks (a thread's result or a
+    #: signal's handler is queued without the poll; the poll only wakes an idle loop)
+    POLL_EVERY = 16
+
     def __init__(self, clock: VirtualClock) -> None:
         super().__init__()
         self._clock = clock
+        self._busy = 0
 
     def select(self, timeout: float | None = None) -> list[Any]:
+        if timeout == 0:
+            self._busy += 1
+            if self._busy < self.POLL_EVERY:
+                return []
+        self._busy = 0
         ready = super().select(0)
         if ready or timeout == 0:
             return ready

@@ -48,6 +48,7 @@ NeuroKit2-simulated 60 s windows and 97% of the varied synthetic ones, presence 
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -239,7 +240,8 @@ class _CentredFir:
     def _emit(self) -> list[tuple[int, float]]:
         if len(self._xs) < len(self._taps) or not self._times:
             return []
-        y = sum(c * v for c, v in zip(self._taps, self._xs, strict=True))
+        # map(mul): the same products summed in the same order as a generator, at half the cost
+        y = sum(map(operator.mul, self._taps, self._xs))
         return [(self._times.popleft(), y)]
 
     def flush(self) -> list[tuple[int, float]]:
