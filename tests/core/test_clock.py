@@ -67,3 +67,45 @@ def test_real_clock_is_monotonic():
     a = clock.now_ns()
     assert clock.now_ns() >= a
     assert abs(clock.wall_ns() - time.time_ns()) < 10**9
+
+
+def test_a_busy_virtual_loop_still_serves_its_sockets():
+    """With callbacks always ready the loop polls its descriptors only every few iterations;
+    a ready socket is still served within that many, and virtual time does not move."""
+    import socket
+
+    from emobot.clock import _VirtualSelector
+
+    loop, clock = new_event_loop("virtual")
+    a, b = socket.socketpair()
+    a.setblocking(False)
+    spins = 0
+    served: list[int] = []
+
+    def spin() -> None:
+        nonlocal spins
+        spins += 1
+        if not served and spins < 10_000:
+            loop.call_soon(spin)
+
+    def readable() -> None:
+        served.append(spins)
+        a.recv(16)
+        loop.remove_reader(a)
+
+    async def main() -> None:
+        loop.add_reader(a, readable)
+        await asyncio.sleep(0)
+        b.send(b"x")
+        loop.call_soon(spin)
+        while not served and spins < 10_000:
+            await asyncio.sleep(0)
+
+    try:
+        loop.run_until_complete(main())
+    finally:
+        loop.close()
+        a.close()
+        b.close()
+    assert served and served[0] <= _VirtualSelector.POLL_EVERY + 2
+    assert clock.now_ns() == 0
