@@ -23,7 +23,7 @@ JSONL. Printed, per build and as ratios (reference / this build):
 * ``arm_frames`` / ``arm_renders`` / ``board_reads`` / ``board_reads_cached``: arm-camera
   frames sent, actually rendered, actually read by the board reader, and answered by the
   board-state interpreter's cache of byte-identical frames (a still scene's repeated frame is
-  neither rendered nor read again);
+  neither rendered nor read again); ``render_cpu_ms_per_render``: the render's CPU per frame;
 * ``events``: published on the bus; ``recording_mb_per_sim_hour``: size of the JSONL
   recordings per simulated hour (``recording_mb_per_sim_hour_compressed`` is left for
   compressed recordings: null until they exist);
@@ -239,6 +239,9 @@ def child(args: argparse.Namespace) -> None:
                 "events": buses[0].published if buses else None,
                 "arm_frames": counts["arm_frames"],
                 "arm_renders": split.renders,
+                "render_cpu_ms_per_render": (
+                    round(1e3 * split.cpu.get("render", 0.0) / split.renders, 2)
+                    if split.renders else None),
                 "board_reads": split.reads,
                 "board_reads_cached": split.cached_reads,
                 "recording_mb": round(size / 1e6, 2),
