@@ -89,6 +89,13 @@ class SamplePacket(Event):
         times: np.ndarray = self.t0_ns + np.rint(np.arange(n) * step).astype(np.int64)
         return times
 
+    def sample_times_list(self) -> list[int]:
+        """:meth:`sample_times_ns` as Python ints, without numpy (the same values: ``round``
+        rounds half to even, as ``np.rint`` does); cheaper for a short packet."""
+        step = 1e9 / self.rate_hz
+        t0 = self.t0_ns
+        return [t0 + round(i * step) for i in range(len(self.columns()[0]))]
+
     def columns(self) -> tuple[tuple[float, ...], ...]:
         """The packet's channels, each a tuple of one value per sample (overridden per stream)."""
         raise NotImplementedError

@@ -118,9 +118,8 @@ class EdaArousal(Component[EdaArousalConfig]):
         if last is not None and abs(event.t0_ns - last) > self.cfg.restart_after_s * 1e9:
             self.ctx.log.warning("eda_arousal.stream_restarted", gap_s=(event.t0_ns - last) / 1e9)
             self.counter = self._new_counter()
-        # One sample (the E4 streaming server's line, the simulator's default): its time is
-        # t0_ns, what sample_times_ns() computes, without building numpy arrays for it.
-        times = [event.t0_ns] if len(event.values_us) == 1 else event.sample_times_ns().tolist()
+        # A packet's few sample times, without building numpy arrays for them.
+        times = event.sample_times_list()
         self._last_t_ns = times[-1]
         self._last_arrival_ns = now
         self._sample.set()

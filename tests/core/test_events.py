@@ -77,6 +77,30 @@ def test_sample_packets_round_trip_with_nan_and_give_sample_times() -> None:
     assert len(back) == 3 and back.gap_before == 6
 
 
+def test_sample_times_list_equals_the_numpy_times() -> None:
+    """The pure-Python sample times are numpy's, value for value, at the E4's rates and odd
+    ones (ties in the rounding included: 1e9 / 3 * 3 is not an integer)."""
+    import numpy as np
+
+    from emobot.events import AccSamples, BvpSamples, EdaSamples
+
+    rng = np.random.default_rng(15)
+    for rate in (4.0, 32.0, 64.0, 3.0, 7.0, 1000.0, 0.5, 44.1, 9999.0):
+        for _ in range(20):
+            n = int(rng.integers(1, 700))
+            t0 = int(rng.integers(0, 10**13))
+            values = tuple(float(v) for v in rng.normal(size=n))
+            for packet in (
+                EdaSamples(t_ns=0, source="s", event_id="s#1", t0_ns=t0, rate_hz=rate,
+                           values_us=values),
+                BvpSamples(t_ns=0, source="s", event_id="s#1", t0_ns=t0, rate_hz=rate,
+                           values=values),
+                AccSamples(t_ns=0, source="s", event_id="s#1", t0_ns=t0, rate_hz=rate,
+                           x_g=values, y_g=values, z_g=values),
+            ):
+                assert packet.sample_times_list() == packet.sample_times_ns().tolist()
+
+
 def test_acc_packet_axes_must_have_equal_length() -> None:
     import pydantic
 
