@@ -688,18 +688,28 @@ class ScrCounter:
 
         Returns the SCRs it confirmed and the windows it settled, in time order.
         """
-        if self._anchor_ns is None:
-            self._anchor_ns = t_ns
+        anchor = self._anchor_ns
+        if anchor is None:
+            anchor = self._anchor_ns = t_ns
         self._last_arrival_ns = t_ns if arrival_ns is None else arrival_ns
         if self._started_ns is None:
             self._started_ns = self._last_arrival_ns
-        out = self._take(self._det.push(t_ns, value_us))
-        if self._det.last_status != "dropped":
+        det = self._det
+        scrs = det.push(t_ns, value_us)
+        out = self._take(scrs) if scrs else []
+        status = det.last_status
+        window = self.window_ns
+        if status != "dropped":
             self._last_sample_ns = t_ns
-            stats = self._stats_for(self._index(t_ns))
-            if stats is not None:
-                stats.add(self._det.last_status, value_us)
-        while self._window(self._next_k)[1] + self.settle_ns <= t_ns:
+            # _stats_for(_index(t_ns)), inline: this runs once per sample
+            k = (t_ns - anchor) // window
+            if k >= self._next_k:
+                stats = self._stats.get(k)
+                if stats is None:
+                    stats = self._stats[k] = _WindowStats()
+                stats.add(status, value_us)
+        # the end of window _next_k (see _window) plus the settling time
+        while anchor + (self._next_k + 1) * window + self.settle_ns <= t_ns:
             out.append(self._close(self._next_k, stale=False))
         return out
 
