@@ -12,8 +12,10 @@ shadow, white balance, besides blur, noise, the light gradient, the pose and an 
 
 Typical cost on one core: about 5 ms per 640x480 frame with every effect on, 6-7 ms with an
 occluder (``bench/perception_board.py``). With ``pose_seed`` (a fixed camera, as the
-simulator's) the empty board's warp is kept per pose and only the pixels the pieces change
-are warped again (:class:`_FixedPoseWarp`), byte-identical to a full warp.
+simulator's) the pose and the empty board's warp are kept and only the pixels the pieces change
+are warped again (:class:`_FixedPoseWarp`), found per occupied square without comparing the
+whole texture, and without an occluder only the pieces' box is blurred again
+(:class:`_CellWarp`): byte-identical to a full warp and blur, about half the frame's time.
 """
 
 from __future__ import annotations
