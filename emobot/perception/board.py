@@ -722,19 +722,20 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
     keep = light.max(axis=1) < 240
     if keep.sum() < 10:
         keep = np.ones(len(light), dtype=bool)
-    saturated = ~keep
-    coef = None
+    unsaturated = keep.copy()  # (not near saturation)
+    coef = pred = pred_norm = None
     for _ in range(3):
         if keep.sum() < 10:
             break
         coef, *_ = np.linalg.lstsq(_A_LIGHT[keep], light[keep], rcond=None)
         pred = _A_LIGHT @ coef
-        rel = np.linalg.norm(light - pred, axis=1) / np.maximum(np.linalg.norm(pred, axis=1), 1.0)
-        new_keep = (rel < 0.12) & ~saturated
+        pred_norm = np.linalg.norm(pred, axis=1)
+        rel = np.linalg.norm(light - pred, axis=1) / np.maximum(pred_norm, 1.0)
+        new_keep = (rel < 0.12) & unsaturated
         if np.array_equal(new_keep, keep):
             break
         keep = new_keep
-    if coef is None or keep.sum() < 10:
+    if coef is None or pred is None or pred_norm is None or keep.sum() < 10:
         # Too much is hidden for a quadratic model: fall back to a constant (and let the
         # per-square checks decide what is still readable).
         med = np.median(light, axis=0)
@@ -746,11 +747,11 @@ def _fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
     # A light square in a shadow is a darker light square, not an occluder: same colour
     # direction, less light. It is no good for the smooth global fit but exactly what the
     # local estimate of its neighbours needs (a spot shadow's edge crosses the board).
-    pred = _A_LIGHT @ coef
-    cos = (light * pred).sum(axis=1) / np.maximum(
-        np.linalg.norm(light, axis=1) * np.linalg.norm(pred, axis=1), 1e-6)
-    level = np.linalg.norm(light, axis=1) / np.maximum(np.linalg.norm(pred, axis=1), 1e-6)
-    shaded = (cos > 0.99) & (level > 0.3) & (level < 1.1) & ~saturated
+    # (pred and its norms: the loop's last, from this coef)
+    light_norm = np.linalg.norm(light, axis=1)
+    cos = (light * pred).sum(axis=1) / np.maximum(light_norm * pred_norm, 1e-6)
+    level = light_norm / np.maximum(pred_norm, 1e-6)
+    shaded = (cos > 0.99) & (level > 0.3) & (level < 1.1) & unsaturated
     idx = np.maximum(_LIGHT_NEIGHBOURS, 0)
     ok = (_LIGHT_NEIGHBOURS >= 0) & (keep | shaded)[idx]
     count = ok.sum(axis=1)
@@ -799,11 +800,23 @@ def _median_last(x: np.ndarray) -> np.ndarray:
     return median
 
 
-def _cells(top: np.ndarray) -> np.ndarray:
-    """The top view as (64 cells, channels, TOP_PX * TOP_PX pixels) float32, row-major cells."""
+def _dark_light_cells(top: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The top view's 32 dark and 32 light cells, each as (cells, channels, TOP_PX * TOP_PX
+    pixels) float32, cells in row-major order: one cast of each half of the board (an array
+    of all 64 cells and a gather from it cost some 40 % more).
+
+    Rows of cells in pairs: in an even row the dark cells are the odd columns, in an odd row
+    the even ones (square 1 is ``b8``); cells stay in row-major order.
+    """
     ch = top.shape[2]
-    return (top.reshape(8, TOP_PX, 8, TOP_PX, ch).transpose(0, 2, 4, 1, 3)
-            .reshape(64, ch, TOP_PX * TOP_PX).astype(np.float32))
+    v = top.reshape(4, 2, TOP_PX, 4, 2, TOP_PX, ch)  # (row pair, row, y, col pair, col, x, ch)
+    out = []
+    for col_even_row, col_odd_row in ((1, 0), (0, 1)):  # dark, then light
+        half = np.empty((4, 2, 4, ch, TOP_PX, TOP_PX), np.float32)
+        half[:, 0] = v[:, 0, :, :, col_even_row].transpose(0, 2, 4, 1, 3)
+        half[:, 1] = v[:, 1, :, :, col_odd_row].transpose(0, 2, 4, 1, 3)
+        out.append(half.reshape(32, ch, TOP_PX * TOP_PX))
+    return out[0], out[1]
 
 
 def _features(top: np.ndarray, *, look: bool = False, look_blur: float = 0.0,
@@ -817,11 +830,10 @@ def _features(top: np.ndarray, *, look: bool = False, look_blur: float = 0.0,
     columns), not from gathering each region's pixels: the per-frame cost is a few
     milliseconds less. Medians and deviations are taken on the few pixels they need.
     """
-    cells = _cells(top)
-    light = (cells[_LIGHT_CELL] @ _W_LIGHT)[:, :, 0]
+    dark, light_cells = _dark_light_cells(top)
+    light = (light_cells @ _W_LIGHT)[:, :, 0]
     fld, outliers = _fit_light(light)
     fld = fld.astype(np.float32)
-    dark = cells[_DARK_CELL]
     means = dark @ _W_DARK  # (32, channels, len(_MEAN_KINDS))
     inner_mean = means[:, :, 0]
     # Statistics first, then the division: the light field is constant within one square.
@@ -864,9 +876,8 @@ def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
     """
     if unblurred is None:
         view = top if blur <= 0 else cv2.GaussianBlur(top, (0, 0), blur)
-        cells = _cells(view)
-        fld = _fit_light((cells[_LIGHT_CELL] @ _W_LIGHT)[:, :, 0])[0].astype(np.float32)
-        dark = cells[_DARK_CELL]
+        dark, light_cells = _dark_light_cells(view)
+        fld = _fit_light((light_cells @ _W_LIGHT)[:, :, 0])[0].astype(np.float32)
         corner = _median_last(dark[:, :, _PIX["corner"]]) / fld
     else:
         dark, fld, corner = unblurred
@@ -1163,6 +1174,19 @@ def _classify(f: _Features, refs: _Refs,
 
 # --------------------------------------------------------------------------- the reader
 
+#: OpenCV's default bounds on a marker candidate's contour length, as rates of the image side
+_MIN_PERIMETER_RATE = 0.03
+_MAX_PERIMETER_RATE = 4.0
+
+
+def _fast_marker_params() -> Any:
+    """The first marker pass's detector parameters: one adaptive-threshold window size (see
+    :class:`BoardReader`), sub-pixel corners."""
+    fast = cv2.aruco.DetectorParameters()
+    fast.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    fast.adaptiveThreshWinSizeMin = fast.adaptiveThreshWinSizeMax = 7
+    return fast
+
 
 class BoardReader:
     """Find, warp and classify a checkers board (see the module docstring).
@@ -1179,13 +1203,14 @@ class BoardReader:
         # three and enough for the markers in most frames), then the full default set only when
         # the first pass found too few. Sub-pixel corners in both: the homography comes from
         # 16 marker corners.
-        fast = cv2.aruco.DetectorParameters()
-        fast.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        fast.adaptiveThreshWinSizeMin = fast.adaptiveThreshWinSizeMax = 7
         full = cv2.aruco.DetectorParameters()
         full.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        self._aruco_passes = (cv2.aruco.ArucoDetector(dictionary, fast),
+        self._aruco_passes = (cv2.aruco.ArucoDetector(dictionary, _fast_marker_params()),
                               cv2.aruco.ArucoDetector(dictionary, full))
+        #: the first pass's detector for the search near the last markers, its contour sizes
+        #: bounded per window (see :meth:`_markers_near_last`)
+        self._near_params = _fast_marker_params()
+        self._near_detector = cv2.aruco.ArucoDetector(dictionary, self._near_params)
         self._marker_corners = marker_board_corners(self.config)
         self._last_quads: dict[int, np.ndarray] = {}
         #: the markers of the last full-frame search (see :meth:`_markers_near_last`)
@@ -1278,6 +1303,13 @@ class BoardReader:
         fraction of the frame's. None (search the whole frame) when there is no last search,
         when any of its markers is not found again, or every :attr:`_FULL_EVERY` frames while
         a marker is missing.
+
+        In each window only contours of :attr:`_NEAR_PERIMETER` times the last marker's
+        perimeter are candidates. The first pass's own bound is a share of the image side:
+        in a window some twice a marker wide that lets every speck of camera noise through,
+        and each candidate costs a polygon fit (about two thirds of the window's time on a
+        noisy frame). The marker itself is the same contour as before and its corners come out
+        the same; one that shrank that much is a moved camera, searched for in the whole frame.
         """
         last = self._full_quads
         if len(last) < self.config.min_markers:
@@ -1287,12 +1319,20 @@ class BoardReader:
             return None
         h, w = grey.shape[:2]
         found: dict[int, np.ndarray] = {}
+        params, detector = self._near_params, self._near_detector
+        least, most = self._NEAR_PERIMETER
         for marker_id, quad in last.items():
             lo, hi = quad.min(axis=0), quad.max(axis=0)
             pad = 0.6 * float((hi - lo).max()) + 4
             x0, y0 = (max(0, int(v - pad)) for v in lo)
             x1, y1 = min(w, int(hi[0] + pad) + 1), min(h, int(hi[1] + pad) + 1)
-            corners, ids, _ = self._aruco_passes[0].detectMarkers(grey[y0:y1, x0:x1])
+            # Bounds on a candidate's contour length (pixels), as rates of the window's side.
+            perimeter = float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).sum())
+            side = float(max(x1 - x0, y1 - y0))
+            params.minMarkerPerimeterRate = max(_MIN_PERIMETER_RATE, least * perimeter / side)
+            params.maxMarkerPerimeterRate = max(_MAX_PERIMETER_RATE, most * perimeter / side)
+            detector.setDetectorParameters(params)
+            corners, ids, _ = detector.detectMarkers(grey[y0:y1, x0:x1])
             if ids is None:
                 return None
             hits = [c.reshape(4, 2) for i, c in zip(ids.ravel().tolist(), corners, strict=True)
@@ -1302,15 +1342,21 @@ class BoardReader:
             found[marker_id] = hits[0] + np.array([x0, y0], np.float32)
         return found
 
+    #: contour lengths a marker searched for near its last place may have, as shares of its
+    #: last perimeter: a contour of an upright marker's border has about as many pixels as
+    #: the perimeter is long, one of a marker at 45 degrees some 0.7 as many (diagonal steps)
+    _NEAR_PERIMETER = (0.5, 2.0)
+
     #: markers this close to where they were (image pixels, each marker's centre) are the same
     #: view: marker centres move by a few tenths of a pixel with camera noise alone, and a
     #: pixel is about 0.03 square on a board some 300 px wide, within what the refinement
     #: achieves
     _CACHE_PX = 1.0
 
-    def _refined(self, homography: np.ndarray, channel: np.ndarray,
+    def _refined(self, homography: np.ndarray, channel: Callable[[], np.ndarray],
                  ) -> tuple[np.ndarray | None, str]:
-        """:func:`refine_grid` of ``homography``, reused while the camera has not moved.
+        """:func:`refine_grid` of ``homography`` in the image ``channel()`` gives (only asked
+        for when the refinement runs), reused while the camera has not moved.
 
         The camera has not moved when at least two markers seen now were seen in the frame
         the refinement came from, each within :attr:`_CACHE_PX` of where it was. The markers
@@ -1326,7 +1372,7 @@ class BoardReader:
                     float(np.linalg.norm((quads[k] - prev[k]).mean(axis=0))) for k in common
             ) < self._CACHE_PX:
                 return refined, ""
-        refined_new, _, why = refine_grid(channel, homography)
+        refined_new, _, why = refine_grid(channel(), homography)
         self._refine_cache = (None if refined_new is None or len(quads) < 2
                               else ({k: v.copy() for k, v in quads.items()}, refined_new))
         return refined_new, why
@@ -1408,14 +1454,21 @@ class BoardReader:
         """
         markers: tuple[int, ...] = ()
         detail = ""
+        made: list[np.ndarray] = []
+
+        def board_channel() -> np.ndarray:
+            """``board_grey`` (or ``grey``), made once and only when needed: a fixed camera's
+            frame reuses its grid and needs no channel at all."""
+            if not made:
+                made.append(board_grey() if callable(board_grey)
+                            else grey if board_grey is None else board_grey)
+            return made[0]
+
         if self.config.method in ("aruco", "yolo"):
             h, markers, detail = self.locate_markers(grey)
             if h is not None:
                 if self.config.refine_grid:
-                    if callable(board_grey):
-                        board_grey = board_grey()
-                    refined, why = self._refined(h, board_grey if board_grey is not None
-                                                 else grey)
+                    refined, why = self._refined(h, board_channel)
                     self._last_refined = refined is not None
                     if refined is not None:
                         h = refined
@@ -1433,17 +1486,12 @@ class BoardReader:
                 # and the squares' own corners, found around that grid, confirm it (or not) as
                 # they confirm a grid from the markers.
                 assert self._last_grid is not None
-                if callable(board_grey):
-                    board_grey = board_grey()
-                again, _, _ = refine_grid(board_grey if board_grey is not None else grey,
-                                          self._last_grid[0])
+                again, _, _ = refine_grid(board_channel(), self._last_grid[0])
                 if again is not None:
                     return again, "aruco", markers, ""
             if not self.config.fallback:
                 return None, None, markers, detail
-        if callable(board_grey):
-            board_grey = board_grey()
-        h, why = self.locate_chessboard(grey if board_grey is None else board_grey)
+        h, why = self.locate_chessboard(board_channel())
         if h is not None:
             return h, "chessboard", markers, ""
         return None, None, markers, "; ".join(x for x in (detail, why) if x)

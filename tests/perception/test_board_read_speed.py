@@ -51,6 +51,11 @@ def _ref_cells(top: np.ndarray) -> np.ndarray:
             .reshape(64, ch, TOP_PX * TOP_PX).astype(np.float32))
 
 
+def _ref_dark_light_cells(top: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    cells = _ref_cells(top)
+    return cells[B._DARK_CELL], cells[B._LIGHT_CELL]
+
+
 def _ref_top_view(image: np.ndarray, homography: np.ndarray) -> np.ndarray:
     n = 8 * TOP_PX
     warp = B._TOP_SCALE @ np.linalg.inv(homography)
@@ -73,7 +78,7 @@ def _ref_read(reader: BoardReader, image: Any, monkeypatch: pytest.MonkeyPatch) 
         return BoardReading.not_found(detail, thr, markers)
     refs = reader._refs[mono]
     with monkeypatch.context() as m:
-        m.setattr(B, "_cells", _ref_cells)
+        m.setattr(B, "_dark_light_cells", _ref_dark_light_cells)
         feats = B._features(_ref_top_view(bgr, homography), look=refs.looks is not None,
                             look_blur=refs.look_blur, dark_ref=refs.dark)
     pieces, conf, _ = B._classify(feats, refs, None if refs.look_res is None
@@ -122,7 +127,7 @@ def _same_features(reader: BoardReader, homography: np.ndarray, frame: np.ndarra
                           "dark_ref": refs.dark}
     new = B._features(reader.top_view(bgr, homography), **kw)
     with monkeypatch.context() as m:
-        m.setattr(B, "_cells", _ref_cells)
+        m.setattr(B, "_dark_light_cells", _ref_dark_light_cells)
         old = B._features(_ref_top_view(bgr, homography), **kw)
     for name in ("inner", "body", "corner", "body_spread", "inner_spread", "look"):
         x, y = getattr(new, name), getattr(old, name)
@@ -162,8 +167,9 @@ def test_cells_and_top_view_equal_the_old_exactly() -> None:
     reader = BoardReader()
     for ch in (3, 1):
         top = rng.integers(0, 256, size=(8 * TOP_PX, 8 * TOP_PX, ch), dtype=np.uint8)
-        new, old = B._cells(top), _ref_cells(top)
-        assert new.dtype == old.dtype and new.shape == old.shape and np.array_equal(new, old)
+        for a, b in zip(B._dark_light_cells(top), _ref_dark_light_cells(top), strict=True):
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b)
+            assert a.flags.c_contiguous  # the layout the region-mean products were taken on
     image = rng.integers(0, 256, size=(480, 640, 3), dtype=np.uint8)
     for _ in range(5):
         h = np.array([[40.0, 3.0, 150.0], [-2.0, 38.0, 90.0], [0.0, 0.0, 1.0]])
