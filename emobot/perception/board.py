@@ -788,6 +788,27 @@ def _mean_weights(kinds: tuple[str, ...]) -> np.ndarray:
 _W_DARK = _mean_weights(_MEAN_KINDS)
 _W_LIGHT = _mean_weights(("light",))
 
+#: the pixels of a cell the colour features read when no learned looks are asked for: the
+#: centre, the body ring and the corners of a dark cell, the middle of a light cell (see
+#: :meth:`BoardReader.sampled_cells`)
+_SAMPLED_DARK = np.union1d(np.union1d(_PIX["inner"], _PIX["body"]), _PIX["corner"])
+_SAMPLED_LIGHT = _PIX["light"]
+
+
+def _sampled_top_pixels() -> np.ndarray:
+    """Flat top-view indices of those pixels: every dark cell's (square order), then every
+    light cell's."""
+    def flat(cells: np.ndarray, pix: np.ndarray) -> np.ndarray:
+        py, px = np.divmod(pix, TOP_PX)
+        rows = cells[:, 0:1] * TOP_PX + py[None, :]
+        cols = cells[:, 1:2] * TOP_PX + px[None, :]
+        index: np.ndarray = (rows * (8 * TOP_PX) + cols).ravel()
+        return index
+    return np.concatenate([flat(SQUARE_CELLS, _SAMPLED_DARK), flat(LIGHT_CELLS, _SAMPLED_LIGHT)])
+
+
+_SAMPLED_TOP = _sampled_top_pixels()
+
 
 def _median_last(x: np.ndarray) -> np.ndarray:
     """``np.median(x, axis=-1)``, by a full sort: numpy's vectorised sort of short rows is
@@ -819,18 +840,25 @@ def _dark_light_cells(top: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return out[0], out[1]
 
 
-def _features(top: np.ndarray, *, look: bool = False, look_blur: float = 0.0,
-              dark_ref: np.ndarray | None = None) -> _Features:
+def _features(top: np.ndarray | None, *, look: bool = False, look_blur: float = 0.0,
+              dark_ref: np.ndarray | None = None,
+              cells: tuple[np.ndarray, np.ndarray] | None = None) -> _Features:
     """Colours of the 32 dark squares; ``look`` also asks for the learned-look features
     (:data:`LOOK_SIZE` per square), measured on the top view blurred by ``look_blur`` and
     relative to the local light level there (``dark_ref``: the dark squares' ratio colour;
-    see :func:`_looks`).
+    see :func:`_looks`). ``cells``: the dark and light cells (:func:`_dark_light_cells`) when
+    they are at hand, e.g. :meth:`BoardReader.sampled_cells` (then ``top`` is only needed for
+    looks).
 
     The region means come from one matrix product per cell set (the regions as weight
     columns), not from gathering each region's pixels: the per-frame cost is a few
     milliseconds less. Medians and deviations are taken on the few pixels they need.
     """
-    dark, light_cells = _dark_light_cells(top)
+    if cells is None:
+        if top is None:
+            raise ValueError("the colour features need the top view or its cells")
+        cells = _dark_light_cells(top)
+    dark, light_cells = cells
     light = (light_cells @ _W_LIGHT)[:, :, 0]
     fld, outliers = _fit_light(light)
     fld = fld.astype(np.float32)
@@ -847,8 +875,9 @@ def _features(top: np.ndarray, *, look: bool = False, look_blur: float = 0.0,
     inner_dev = np.abs(dark[:, :, _PIX["inner"]] - inner_mean[:, :, None]).mean(axis=2)
     looks = None
     if look:
-        if dark_ref is None:
-            raise ValueError("learned looks need the dark squares' colour (dark_ref)")
+        if dark_ref is None or top is None:
+            raise ValueError("learned looks need the top view and the dark squares' colour "
+                             "(dark_ref)")
         looks = (_looks(top, look_blur, dark_ref) if look_blur > 0
                  else _looks(top, 0.0, dark_ref, (dark, fld, corner)))
     return _Features(
@@ -1227,6 +1256,9 @@ class BoardReader:
         #: (image shape, homography, remap maps) of the last top view (see :meth:`top_view`)
         self._warp_cache: tuple[tuple[int, ...], np.ndarray,
                                 tuple[np.ndarray, np.ndarray] | None] | None = None
+        #: (the top view's maps, the sampled pixels' maps) (see :meth:`sampled_cells`)
+        self._sampled_maps: tuple[tuple[np.ndarray, np.ndarray],
+                                  tuple[np.ndarray, np.ndarray]] | None = None
         self._refs = {m: _Refs.from_calibration(self.config.calibration, mono=m)
                       for m in (False, True)}
         self._fallback_channel = _contrast_channel(self.config.calibration)
@@ -1506,8 +1538,43 @@ class BoardReader:
         grid is reused) that is about half the cost of ``warpPerspective`` recomputing them
         (the two agree to within 2 grey levels, in one pixel of some ten thousand).
         """
+        maps = self._top_maps(image, homography)
+        return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT)
+
+    def sampled_cells(self, image: np.ndarray,
+                      homography: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The dark and light cells of the top view (:func:`_dark_light_cells`) with only the
+        pixels the colour features read warped (:data:`_SAMPLED_DARK`, :data:`_SAMPLED_LIGHT`:
+        some 30 % of the view), the others 0.
+
+        Each pixel comes from the top view's own map entry (:meth:`top_view`), and a remap
+        computes every output pixel from its entry alone: the pixels are those of the top
+        view to the bit. The zeros only meet zero weights in the region means (``_W_DARK``'s
+        centre column, ``_W_LIGHT``), so those come out the same too; the region means that
+        would read them (the looks' rings, the whole square) are not used without looks.
+        """
+        maps = self._top_maps(image, homography)
+        cache = self._sampled_maps
+        if cache is None or cache[0] is not maps:
+            sampled = (np.ascontiguousarray(maps[0].reshape(-1, 2)[_SAMPLED_TOP][None]),
+                       np.ascontiguousarray(maps[1].reshape(-1)[_SAMPLED_TOP][None]))
+            self._sampled_maps = cache = (maps, sampled)
+        px = cv2.remap(image, cache[1][0], cache[1][1], cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_CONSTANT).reshape(len(_SAMPLED_TOP), -1)
+        ch = px.shape[1]
+        n_dark = 32 * len(_SAMPLED_DARK)
+        out = []
+        for part, pix in ((px[:n_dark], _SAMPLED_DARK), (px[n_dark:], _SAMPLED_LIGHT)):
+            cells = np.zeros((32, ch, TOP_PX * TOP_PX), np.float32)
+            cells[:, :, pix] = part.reshape(32, len(pix), ch).transpose(0, 2, 1)
+            out.append(cells)
+        return out[0], out[1]
+
+    def _top_maps(self, image: np.ndarray,
+                  homography: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The top view's fixed-point remap maps for ``homography``, kept while it stays."""
         n = 8 * TOP_PX
-        warp = _TOP_SCALE @ np.linalg.inv(homography)
         cache = self._warp_cache
         same = (cache is not None and cache[0] == image.shape[:2]
                 and np.array_equal(cache[1], homography))
@@ -1516,14 +1583,14 @@ class BoardReader:
         maps = cache[2] if same and cache is not None else None
         if maps is None:
             # The pixel grid is a constant (building it each time was most of the maps' cost).
+            warp = _TOP_SCALE @ np.linalg.inv(homography)
             src = np.linalg.inv(warp) @ _TOP_GRID
             with np.errstate(divide="ignore", invalid="ignore"):
                 mx = (src[0] / src[2]).reshape(n, n).astype(np.float32)
                 my = (src[1] / src[2]).reshape(n, n).astype(np.float32)
             maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
             self._warp_cache = (tuple(image.shape[:2]), homography.copy(), maps)
-        return cv2.remap(image, maps[0], maps[1], cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT)
+        return maps
 
     def read(self, image: Any) -> BoardReading:
         """Read the position in one camera image.
@@ -1538,8 +1605,11 @@ class BoardReader:
         if homography is None or how is None:
             return BoardReading.not_found(detail, thr, markers)
         refs = self._refs[mono]
-        feats = _features(self.top_view(bgr, homography), look=refs.looks is not None,
-                          look_blur=refs.look_blur, dark_ref=refs.dark)
+        if refs.looks is None:  # the colours alone: only the pixels they read
+            feats = _features(None, cells=self.sampled_cells(bgr, homography))
+        else:
+            feats = _features(self.top_view(bgr, homography), look=True,
+                              look_blur=refs.look_blur, dark_ref=refs.dark)
         pieces, conf, conf_bg = _classify(
             feats, refs, square_resolution(homography) if refs.look_res is not None else None)
         method: Method = how

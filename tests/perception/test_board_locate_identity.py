@@ -201,3 +201,34 @@ def test_light_fit_equals_the_old_on_hard_cases() -> None:
     for light in cases:
         (f_new, n_new), (f_old, n_old) = B._fit_light(light), _ref_fit_light(light)
         assert n_new == n_old and f_new.dtype == f_old.dtype and np.array_equal(f_new, f_old)
+
+
+def test_sampled_cells_are_the_top_views_pixels_and_give_the_same_colours() -> None:
+    """Only the pixels the colour features read are warped without looks: each is the top
+    view's pixel to the bit, the rest are 0, and the features from them are the same."""
+    rng = np.random.default_rng(SEED + 3)
+    reader = BoardReader()
+    for pose in range(6):
+        scene = render_board_scene(random_position(rng), rng=rng, pose_seed=pose,
+                                   perspective=0.8, noise=4.0)
+        dark, light = reader.sampled_cells(scene.image, scene.homography)
+        top = reader.top_view(scene.image, scene.homography)
+        full_dark, full_light = B._dark_light_cells(top)
+        for got, want, pix in ((dark, full_dark, B._SAMPLED_DARK),
+                               (light, full_light, B._SAMPLED_LIGHT)):
+            assert got.dtype == want.dtype and got.shape == want.shape
+            assert np.array_equal(got[:, :, pix], want[:, :, pix])
+            rest = np.setdiff1d(np.arange(B.TOP_PX * B.TOP_PX), pix)
+            assert not got[:, :, rest].any()
+        new, old = B._features(None, cells=(dark, light)), B._features(top)
+        for name in ("inner", "body", "corner", "body_spread", "inner_spread"):
+            assert np.array_equal(getattr(new, name), getattr(old, name)), name
+        assert new.light_outliers == old.light_outliers
+    # A moved camera gets new maps for its pixels too.
+    moved = scene.homography @ np.array([[1, 0, 0.1], [0, 1, 0], [0, 0, 1.0]])
+    again = reader.sampled_cells(scene.image, moved)[0]
+    assert np.array_equal(again[:, :, B._SAMPLED_DARK],
+                          B._dark_light_cells(reader.top_view(scene.image, moved))[0][
+                              :, :, B._SAMPLED_DARK])
+    with pytest.raises(ValueError, match="top view"):
+        B._features(None)
