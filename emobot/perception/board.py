@@ -846,14 +846,15 @@ def _features(top: np.ndarray | None, *, look: bool = False, look_blur: float = 
     """Colours of the 32 dark squares; ``look`` also asks for the learned-look features
     (:data:`LOOK_SIZE` per square), measured on the top view blurred by ``look_blur`` and
     relative to the local light level there (``dark_ref``: the dark squares' ratio colour;
-    see :func:`_looks`). ``cells``: the dark and light cells (:func:`_dark_light_cells`) when
-    they are at hand, e.g. :meth:`BoardReader.sampled_cells` (then ``top`` is only needed for
-    looks).
+    see :func:`_looks`). ``cells``: the dark and light cells when they are at hand, e.g.
+    :meth:`BoardReader.sampled_cells` (only the pixels these colours read; ``top`` is then
+    only needed for looks, which are measured on ``top`` itself).
 
     The region means come from one matrix product per cell set (the regions as weight
     columns), not from gathering each region's pixels: the per-frame cost is a few
     milliseconds less. Medians and deviations are taken on the few pixels they need.
     """
+    given = cells is not None
     if cells is None:
         if top is None:
             raise ValueError("the colour features need the top view or its cells")
@@ -878,7 +879,7 @@ def _features(top: np.ndarray | None, *, look: bool = False, look_blur: float = 
         if dark_ref is None or top is None:
             raise ValueError("learned looks need the top view and the dark squares' colour "
                              "(dark_ref)")
-        looks = (_looks(top, look_blur, dark_ref) if look_blur > 0
+        looks = (_looks(top, look_blur, dark_ref) if look_blur > 0 or given
                  else _looks(top, 0.0, dark_ref, (dark, fld, corner)))
     return _Features(
         inner=inner_mean / fld,

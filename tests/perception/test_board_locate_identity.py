@@ -232,3 +232,17 @@ def test_sampled_cells_are_the_top_views_pixels_and_give_the_same_colours() -> N
                               :, :, B._SAMPLED_DARK])
     with pytest.raises(ValueError, match="top view"):
         B._features(None)
+
+
+def test_looks_come_from_the_top_view_even_when_sampled_cells_are_given() -> None:
+    """Sampled cells (zeros outside the colour regions) never reach the looks."""
+    rng = np.random.default_rng(SEED + 4)
+    scene = render_board_scene(random_position(rng), rng=rng, perspective=0.4)
+    reader = BoardReader()
+    top = reader.top_view(scene.image, scene.homography)
+    sampled = reader.sampled_cells(scene.image, scene.homography)
+    dark_ref = reader._refs[False].dark
+    for blur in (0.0, 1.5):
+        a = B._features(top, look=True, look_blur=blur, dark_ref=dark_ref, cells=sampled)
+        b = B._features(top, look=True, look_blur=blur, dark_ref=dark_ref)
+        assert a.look is not None and b.look is not None and np.array_equal(a.look, b.look)
