@@ -48,6 +48,7 @@ NeuroKit2-simulated 60 s windows and 97% of the varied synthetic ones, presence 
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -239,7 +240,8 @@ class _CentredFir:
     def _emit(self) -> list[tuple[int, float]]:
         if len(self._xs) < len(self._taps) or not self._times:
             return []
-        y = sum(c * v for c, v in zip(self._taps, self._xs, strict=True))
+        # map(mul): the same products summed in the same order as a generator, at half the cost
+        y = sum(map(operator.mul, self._taps, self._xs))
         return [(self._times.popleft(), y)]
 
     def flush(self) -> list[tuple[int, float]]:
@@ -686,18 +688,28 @@ class ScrCounter:
 
         Returns the SCRs it confirmed and the windows it settled, in time order.
         """
-        if self._anchor_ns is None:
-            self._anchor_ns = t_ns
+        anchor = self._anchor_ns
+        if anchor is None:
+            anchor = self._anchor_ns = t_ns
         self._last_arrival_ns = t_ns if arrival_ns is None else arrival_ns
         if self._started_ns is None:
             self._started_ns = self._last_arrival_ns
-        out = self._take(self._det.push(t_ns, value_us))
-        if self._det.last_status != "dropped":
+        det = self._det
+        scrs = det.push(t_ns, value_us)
+        out = self._take(scrs) if scrs else []
+        status = det.last_status
+        window = self.window_ns
+        if status != "dropped":
             self._last_sample_ns = t_ns
-            stats = self._stats_for(self._index(t_ns))
-            if stats is not None:
-                stats.add(self._det.last_status, value_us)
-        while self._window(self._next_k)[1] + self.settle_ns <= t_ns:
+            # _stats_for(_index(t_ns)), inline: this runs once per sample
+            k = (t_ns - anchor) // window
+            if k >= self._next_k:
+                stats = self._stats.get(k)
+                if stats is None:
+                    stats = self._stats[k] = _WindowStats()
+                stats.add(status, value_us)
+        # the end of window _next_k (see _window) plus the settling time
+        while anchor + (self._next_k + 1) * window + self.settle_ns <= t_ns:
             out.append(self._close(self._next_k, stale=False))
         return out
 
