@@ -863,7 +863,7 @@ def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
     too; measured alike in the photo and the frame, at the same total blur, it is off alike.
     """
     if unblurred is None:
-        view = top if blur <= 0 else cv2.GaussianBlur(top, (0, 0), blur)
+        view = top if blur <= 0 else _blur_board(top, blur)
         cells = _cells(view)
         fld = _fit_light((cells[_LIGHT_CELL] @ _W_LIGHT)[:, :, 0])[0].astype(np.float32)
         dark = cells[_DARK_CELL]
@@ -881,6 +881,25 @@ def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
         axis=1)
     looks /= np.tile(fld, (1, LOOK_SIZE // 3 - 1)) * s_local[:, None]
     return np.concatenate([looks, _extents(dark, means[:, :, 0], corner * fld)], axis=1)
+
+
+def _blur_board(top: np.ndarray, blur: float) -> np.ndarray:
+    """The top view blurred by a Gaussian of sigma ``blur`` as if the board went on beyond its
+    edges. A blur reaches across a square's edge into the next square, and every dark square
+    not on the board's edge has a light square there; OpenCV's default border (the square
+    mirrored) gave an edge square's outer strip a dark neighbour instead, so the looks of
+    pieces on the edges came out unlike those the calibration averaged over the board (a man
+    on the left edge read a third of the way towards a stacked king, a king there near
+    half-way). The view is padded, before the blur, with itself shifted by two squares (the
+    colours a board continued would have there) and cropped back after. Written out because
+    no OpenCV border mode repeats an image with a period other than its own size.
+    """
+    pad = min(math.ceil(3.0 * blur), 2 * TOP_PX)
+    two = 2 * TOP_PX
+    wide = np.concatenate([top[:, two - pad:two], top, top[:, -two:-two + pad]], axis=1)
+    tall = np.concatenate([wide[two - pad:two], wide, wide[-two:-two + pad]], axis=0)
+    out: np.ndarray = cv2.GaussianBlur(tall, (0, 0), blur)[pad:-pad, pad:-pad]
+    return out
 
 
 #: rows (or columns) of a cell inside the square, and the band across its middle

@@ -201,6 +201,56 @@ def test_stacked_kings_in_a_tilted_cameras_far_rows_are_never_confidently_wrong(
     assert confident >= 0.75 * total
 
 
+@pytest.mark.parametrize("pose", [1, 2])
+def test_stacked_kings_read_as_confidently_on_the_boards_edges_as_inside(pose):
+    """A blur reaches across a square's edge into its neighbour. The learned looks were once
+    blurred with each square on the board's edge mirrored into itself where the others have
+    a light square, so pieces on the edges looked unlike those the calibration averaged:
+    black stacked kings on the left edge read near half-way to a man (confidence 0.3 to
+    0.5; two to five squares of a board of them unsure). A board of black kings, and one of
+    black men, must read right, and confidently on all squares but at most one (the left
+    edge is still the least sure: the camera's own blur there takes in the frame)."""
+    rng = np.random.default_rng((1415, pose))
+    scheme = {"light_square": (150.0, 200.0, 225.0), "dark_square": (50.0, 105.0, 40.0),
+              "black_piece": (38.0, 38.0, 42.0), "white_piece": (45.0, 50.0, 185.0)}
+    look = BoardLook(**scheme, king_style="stacked", piece_shadow=True)  # type: ignore[arg-type]
+    cfg = look.reader_config()
+    kw = {"config": look, "pose_seed": pose, "perspective": 0.7, "blur": 0.8, "noise": 3.0,
+          "illumination_gradient": 0.1}
+    cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, **kw).image)
+    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+        render_board_scene(KINGS_LAYOUT, rng=rng, **kw).image, KINGS_LAYOUT)
+    reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+    for pieces in ("B" * 32, "b" * 32):
+        reading = reader.read(render_board_scene(pieces, rng=rng, **kw).image)
+        assert reading.pieces == pieces
+        unsure = reading.unsure_squares
+        assert len(unsure) <= 1, (pieces[0], unsure, [reading.confidence[s - 1] for s in unsure])
+
+
+def test_looks_are_blurred_as_if_the_board_went_on():
+    """The looks' blur at the board's edge is the blur of the board continued (squares of the
+    same colours beyond the edge), and inside it is OpenCV's own."""
+    import cv2
+
+    from emobot.perception.board import TOP_PX, _blur_board
+
+    rng = np.random.default_rng(1416)
+    tile = rng.integers(0, 256, size=(2 * TOP_PX, 2 * TOP_PX, 3), dtype=np.uint8)
+    wide = np.tile(tile, (6, 6, 1))  # 12 x 12 squares, repeating every two
+    board = wide[2 * TOP_PX:10 * TOP_PX, 2 * TOP_PX:10 * TOP_PX]
+    for sigma in (1.5, 2.5):
+        want = cv2.GaussianBlur(wide, (0, 0), sigma)[2 * TOP_PX:10 * TOP_PX,
+                                                        2 * TOP_PX:10 * TOP_PX]
+        got = _blur_board(np.ascontiguousarray(board), sigma)
+        assert got.shape == board.shape and got.dtype == board.dtype
+        assert np.array_equal(got, want)
+        plain = cv2.GaussianBlur(board, (0, 0), sigma)
+        inner = slice(3 * TOP_PX // 4, -3 * TOP_PX // 4)
+        assert np.array_equal(got[inner, inner], plain[inner, inner])
+        assert not np.array_equal(got[:, :4], plain[:, :4])  # the edge differs
+
+
 def test_look_resolution_is_checked_and_survives_toml():
     with pytest.raises(ValueError, match="look_resolution is"):
         Calibration(look_resolution=(40.0,) * 3)
