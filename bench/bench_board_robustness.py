@@ -85,6 +85,25 @@ CONDITIONS = ("plain", "gradient", "spot_shadow", "glare", "white_balance", "blu
               "hand")
 
 
+def calibrate_scene(cfg: Any, render: dict[str, Any], style: str,
+                    rng: np.random.Generator) -> Any:
+    """The calibration a lab makes for a new scene (reader config ``cfg``, render arguments
+    ``render``, king style ``style``): ``board calibrate`` on a start photo, then ``--kings``
+    on a photo of ``KINGS_LAYOUT`` unless the kings are a plain mark, both photos in their own
+    room light drawn from ``rng``. Raises ``CalibrationError`` as the CLI would refuse them
+    (the robustness tests draw their scenes through this too)."""
+    from emobot.perception.board import KINGS_LAYOUT, START_PIECES, BoardReader
+    from emobot.perception.board_render import render_board_scene
+
+    start = render_board_scene(START_PIECES, rng=rng, **render, **_room(rng)).image
+    cal = BoardReader(cfg).calibrate(start)
+    if style != "mark":
+        kings = render_board_scene(KINGS_LAYOUT, rng=rng, **render, **_room(rng)).image
+        cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+            kings, KINGS_LAYOUT)
+    return cal
+
+
 def _setup(rng: np.random.Generator, styles: tuple[str, ...] = KING_STYLES,
            ) -> tuple[Any, str, str, int, float]:
     """(BoardLook, scheme name, king style, pose seed, perspective) of one lab's setup, its
@@ -168,8 +187,6 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
     import cv2
 
     from emobot.perception.board import (
-        KINGS_LAYOUT,
-        START_PIECES,
         BoardReader,
         CalibrationError,
     )
@@ -196,12 +213,7 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
         cfg = look.reader_config()
         render = {"config": look, "pose_seed": pose, "perspective": perspective}
         try:
-            start = render_board_scene(START_PIECES, rng=rng, **render, **_room(rng)).image
-            cal = BoardReader(cfg).calibrate(start)
-            if style != "mark":
-                kings = render_board_scene(KINGS_LAYOUT, rng=rng, **render, **_room(rng)).image
-                cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
-                    kings, KINGS_LAYOUT)
+            cal = calibrate_scene(cfg, render, style, rng)
         except CalibrationError as err:
             if len(failures) < 10:
                 failures.append(f"scene {n} ({scheme}, {style}): {err}")

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from emobot.perception import board as B
-from emobot.perception.board import KINGS_LAYOUT, START_PIECES, BoardReader, CalibrationError
+from emobot.perception.board import BoardReader, CalibrationError
 from emobot.perception.board_render import random_position, render_board_scene
 
 SEED = 0x10CA7E
@@ -114,13 +114,7 @@ def _sequences(count: int) -> list[tuple[B.BoardReaderConfig, list[np.ndarray]]]
         cfg = look.reader_config()
         render = {"config": look, "pose_seed": pose, "perspective": perspective}
         try:
-            start = render_board_scene(START_PIECES, rng=rng, **render, **bench._room(rng)).image
-            cal = BoardReader(cfg).calibrate(start)
-            if style != "mark":
-                kings = render_board_scene(KINGS_LAYOUT, rng=rng, **render,
-                                           **bench._room(rng)).image
-                cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
-                    kings, KINGS_LAYOUT)
+            cal = bench.calibrate_scene(cfg, render, style, rng)
         except CalibrationError:
             continue
         frames = []

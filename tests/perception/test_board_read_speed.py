@@ -20,8 +20,6 @@ import pytest
 
 from emobot.perception import board as B
 from emobot.perception.board import (
-    KINGS_LAYOUT,
-    START_PIECES,
     TOP_PX,
     BoardReader,
     BoardReading,
@@ -102,13 +100,7 @@ def _scenes(count: int) -> list[tuple[Any, list[np.ndarray]]]:
         cfg = look.reader_config()
         render = {"config": look, "pose_seed": pose, "perspective": perspective}
         try:
-            start = render_board_scene(START_PIECES, rng=rng, **render, **bench._room(rng)).image
-            cal = BoardReader(cfg).calibrate(start)
-            if style != "mark":
-                kings = render_board_scene(KINGS_LAYOUT, rng=rng, **render,
-                                           **bench._room(rng)).image
-                cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
-                    kings, KINGS_LAYOUT)
+            cal = bench.calibrate_scene(cfg, render, style, rng)
         except CalibrationError:
             continue
         frames = [render_board_scene(random_position(rng), rng=rng, **render,
