@@ -317,7 +317,9 @@ class _CellWarp:
     map2: tuple[np.ndarray, ...]  # per square: uint16 fractions
     #: per square: (y0, y1, x0, x1) bounding box of its image pixels (empty: y0 == y1)
     boxes: tuple[tuple[int, int, int, int], ...]
-    blurred: dict[float, np.ndarray]  # sigma -> the empty board's warp, blurred
+    #: sigma -> the empty board's warp, blurred: the last sigma's only (a fixed camera's
+    #: blur is one setting; a new sigma replaces it, so memory stays one frame per pose)
+    blurred: dict[float, np.ndarray]
 
     def render(self, base: np.ndarray, tex: np.ndarray, occupied: list[int],
                table: BGR) -> np.ndarray:
@@ -346,6 +348,7 @@ class _CellWarp:
         if blurred is None:
             blurred = cv2.GaussianBlur(base, (0, 0), sigma)
             blurred.setflags(write=False)
+            self.blurred.clear()
             self.blurred[sigma] = blurred
         boxes = [self.boxes[k] for k in occupied if self.boxes[k][0] < self.boxes[k][1]]
         if not boxes:
