@@ -6,6 +6,12 @@
    study logs as ``workers_cpu_s``: they are forks of its fork server), and its start-up: from the
    command's start to the first training step (``startup_from_exec_s``, the progress bar
    moving) and from ``run_study``'s call (``startup_s``), from the ``study.done`` log line.
+   ``startup``, every figure in seconds from starting the command: ``first_output_s`` (the
+   first byte on stderr: the bar, which is on, written to a pipe), ``bar_phases_s`` (each
+   start-up phase the bar showed), ``folds_s`` (the fold split back), ``workers_up_s`` (every
+   worker forked and initialised), ``first_step_s``, and per worker ``forked_s`` (the fork
+   server done with its imports), ``init_s``, ``ready_s``, ``unit_s`` (its first work unit
+   received) and ``first_step_s`` (after building its first stack).
    ``--steps N`` runs shortened studies instead (N and 200 steps) and extrapolates linearly
    to 10,000 (the intercept is the fixed cost).
 2. ``d3rlpy``: the reference engine in this process on a slice (``--d3rlpy-configs`` grid
@@ -17,7 +23,13 @@
 5. ``stack_costs`` (``--calibrate N``): fixed and per-member CPU ms per step of each stack kind,
    the figures the engine balances its workers by (``engine._STACK_COST``).
 6. ``worker_cpu_ms_per_step`` (with ``--steps``): each worker's CPU per training step.
-7. ``profile`` (``--profile N``): torch.profiler over N steps of each paper stack: top-level
+7. ``imports``: wall and CPU seconds of the start-up's imports, each chain in a fresh
+   interpreter in the same run: the fork server's (torch, the batched trainer, the study), the
+   fold split helper's (scikit-learn) and the parent's (the CLI, tqdm, the study's modules).
+   ``import torch`` bounds the start-up from below: the first step needs it.
+8. ``--startup-only N``: only ``imports`` and N short (200-step) studies' ``startup``, with
+   the medians of the first output and the first step.
+9. ``profile`` (``--profile N``): torch.profiler over N steps of each paper stack: top-level
    torch ops per step, the stack's WidthStack parts, profiled CPU ms per step and the share
    of the matmuls and of Adam, and the five most expensive ops.
 
@@ -52,30 +64,78 @@ def _children_cpu() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def _study(data: Path, steps: int, workers: int) -> dict[str, Any]:
-    """One ``emobot study`` subprocess: wall, CPU of it and its workers, start-up."""
+def _read_stderr(proc: subprocess.Popen[bytes], t0: float) -> tuple[float | None, list[str]]:
+    """Read the study's stderr as it comes: (seconds to its first byte, its lines).
+
+    tqdm's frames end in ``\\r``, log lines in ``\\n``: both split lines; a JSON log line
+    written right after a frame is cut off at its ``{``.
+    """
+    assert proc.stderr is not None
+    first: float | None = None
+    chunks: list[bytes] = []
+    while True:
+        chunk = os.read(proc.stderr.fileno(), 1 << 16)
+        if not chunk:
+            break
+        if first is None:
+            first = time.perf_counter() - t0
+        chunks.append(chunk)
+    text = b"".join(chunks).decode(errors="replace").replace("\r", "\n")
+    return first, [line for line in text.split("\n") if line.strip()]
+
+
+def _study(data: Path, steps: int, workers: int, progress: bool = True) -> dict[str, Any]:
+    """One ``emobot study`` subprocess: wall, CPU of it and its workers, start-up.
+
+    With ``progress`` the bar is on (to a pipe), and ``startup.first_output_s`` is the time
+    from starting the command to the first byte it writes (the bar, unless a log line comes
+    first).
+    """
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [
             sys.executable, "-m", "emobot.cli", "--log-format", "json", "--log-level", "info",
             "study", str(data), "-o", str(Path(tmp) / "study"), "--workers", str(workers),
-            "--steps", str(steps), "--eval-every", str(EVAL_EVERY), "--no-progress",
+            "--steps", str(steps), "--eval-every", str(EVAL_EVERY),
+            *([] if progress else ["--no-progress"]),
         ]  # fmt: skip
         c0 = _children_cpu()
         t0 = time.perf_counter()
         t_exec = time.time()
-        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        first_output, lines = _read_stderr(proc, t0)
+        proc.wait()
         wall = time.perf_counter() - t0
         cpu = _children_cpu() - c0
         if proc.returncode != 0:
-            raise SystemExit(f"emobot study failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+            tail = "\n".join(lines[-30:])
+            raise SystemExit(f"emobot study failed ({proc.returncode}):\n{tail}")
         runs = len(list((Path(tmp) / "study" / "runs").glob("*/*/fold*.json")))
     done: dict[str, Any] = {}
-    for line in proc.stderr.splitlines():
+    for line in lines:
         if '"study.done"' in line:
-            done = json.loads(line)
+            done = json.loads(line[line.index("{") :])
     # the workers are forks of the study's fork server, not children it waits for: their CPU
     # time comes from the study itself (the fork server's one-off imports are not counted)
     workers_cpu = done.get("workers_cpu_s") or 0.0
+
+    def since_exec(at: float | None) -> float | None:
+        return None if at is None else round(at - t_exec, 2)
+
+    at = done.get("startup_at") or {}
+    startup = {
+        "first_output_s": None if first_output is None else round(first_output, 2),
+        "bar_shown_s": since_exec(at.get("bar_shown")),
+        "bar_phases_s": [[text, since_exec(t)] for text, t in at.get("bar_phases", [])],
+        "folds_s": since_exec(at.get("folds")),
+        "workers_up_s": since_exec(at.get("workers_up")),
+        "first_step_s": since_exec(done.get("first_step_at")),
+        # each worker: forked (the fork server done importing), initialised, first unit
+        # received, first training step
+        "workers": [
+            {k.removesuffix("_at") + "_s": since_exec(v) for k, v in w.items() if k != "pid"}
+            for w in sorted(at.get("workers", []), key=lambda w: w.get("first_step_at", 0))
+        ],
+    }
     return {
         "steps": steps,
         "runs": runs,
@@ -84,11 +144,67 @@ def _study(data: Path, steps: int, workers: int) -> dict[str, Any]:
         "startup_s": done.get("startup_s"),
         # from starting the command to the first training step (the progress bar moving):
         # interpreter start-up, imports, dataset, folds, workers and the first stack included
-        "startup_from_exec_s": None
-        if done.get("first_step_at") is None
-        else round(done["first_step_at"] - t_exec, 2),
+        "startup_from_exec_s": startup["first_step_s"],
+        "startup": startup,
         "train_s": done.get("train_s"),
         "workers_cpu_each_s": done.get("workers_cpu_each_s"),
+    }
+
+
+_IMPORTS = """
+import json, resource, sys, time
+
+def cpu():
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+out = {}
+for mod in sys.argv[1:]:
+    t, c = time.perf_counter(), cpu()
+    __import__(mod)
+    out[mod] = [round(time.perf_counter() - t, 2), round(cpu() - c, 2)]
+print(json.dumps(out))
+"""
+
+
+def _imports() -> dict[str, Any]:
+    """Wall and CPU seconds of the start-up's imports, each in a fresh interpreter, in order.
+
+    The fork server's (torch, then the batched trainer and the study on top), the fold split
+    helper's (scikit-learn) and the parent's own (the CLI, then the study's modules).
+    """
+    chains = {
+        "fork_server": ["torch", "emobot.learning.batched.trainer", "emobot.learning.study"],
+        "fold_split_helper": ["numpy", "sklearn.model_selection"],
+        "parent": ["emobot.cli", "tqdm", "emobot.learning.study"],
+    }
+    out: dict[str, Any] = {}
+    for name, mods in chains.items():
+        proc = subprocess.run(
+            [sys.executable, "-c", _IMPORTS, *mods], capture_output=True, text=True, check=True
+        )
+        times = json.loads(proc.stdout)
+        out[name] = {
+            "wall_s": {m: w for m, (w, _) in times.items()},
+            "cpu_s": {m: c for m, (_, c) in times.items()},
+        }
+    return out
+
+
+def _startup_only(data: Path, n: int, workers: int) -> dict[str, Any]:
+    """``n`` short studies (200 steps): the start-up figures of each, and their medians."""
+    studies = [_study(data, EVAL_EVERY, workers) for _ in range(n)]
+
+    def median(key: str) -> float | None:
+        vals = [s["startup"][key] for s in studies if s["startup"][key] is not None]
+        return None if not vals else round(float(np.median(vals)), 2)
+
+    return {
+        "studies": n,
+        "median_first_output_s": median("first_output_s"),
+        "median_first_step_s": median("first_step_s"),
+        "each": [s["startup"] for s in studies],
+        "wall_s": [s["wall_s"] for s in studies],
     }
 
 
@@ -266,6 +382,18 @@ def _d3rlpy(fdata: Any, grid: Any, seed: int, n_configs: int, steps: int, worker
     }
 
 
+def _machine(load0: float) -> dict[str, Any]:
+    import torch
+
+    return {
+        "cpus": os.cpu_count(),
+        "loadavg_1m_before": round(load0, 2),
+        "loadavg_1m_after": round(os.getloadavg()[0], 2),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument(
@@ -298,6 +426,13 @@ def main() -> None:
         default=0,
         help="also profile N steps of each stack (ops per step, where the time goes)",
     )
+    ap.add_argument(
+        "--startup-only",
+        type=int,
+        default=0,
+        metavar="N",
+        help="only the start-up: N short (200-step) studies, their start-up figures",
+    )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
 
@@ -318,6 +453,17 @@ def main() -> None:
         fdata = {f.index: study.fold_data(data, f) for f in folds}
         grid = study.paper_grid()
 
+        if args.startup_only:
+            out = {
+                "bench": "study_batched_startup",
+                "imports": _imports(),
+                "startup": _startup_only(path, args.startup_only, args.workers),
+                "workers": args.workers,
+                "target_startup_s": 2,
+                "machine": _machine(load0),
+            }
+            print(json.dumps(out))
+            return
         if args.steps >= PAPER_STEPS:
             full = _study(path, PAPER_STEPS, args.workers)
             batched = {**full, "how": "measured: the full 864-run study, 10,000 steps"}
@@ -350,6 +496,7 @@ def main() -> None:
                 f"extrapolated linearly to {PAPER_STEPS}",
             }
         batched["workers"] = args.workers
+        imports = _imports()
         stacks = _stacks(data, fdata, grid, args.seed, args.stacks) if args.stacks else None
         calib = _calibrate(fdata, grid, args.seed, args.calibrate) if args.calibrate else None
         prof = _profile(fdata, grid, args.seed, args.profile) if args.profile else None
@@ -358,8 +505,6 @@ def main() -> None:
             if args.d3rlpy_configs > 0
             else None
         )
-
-    import torch
 
     out = {
         "bench": "study_batched",
@@ -372,13 +517,8 @@ def main() -> None:
         if d3 is None
         else round(d3["projected_full_study_cpu_s"] / batched["cpu_s"], 1),
         "target_wall_s": 60,
-        "machine": {
-            "cpus": os.cpu_count(),
-            "loadavg_1m_before": round(load0, 2),
-            "loadavg_1m_after": round(os.getloadavg()[0], 2),
-            "python": platform.python_version(),
-            "torch": torch.__version__,
-        },
+        "imports": imports,
+        "machine": _machine(load0),
     }
     if stacks is not None:
         out["per_algorithm_batched"] = stacks

@@ -35,7 +35,37 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+#: The top-level options that take a value (``_command`` skips it).
+_VALUED = ("--log-format", "--log-level")
+
+
+def _command(argv: Sequence[str]) -> str | None:
+    """The subcommand named in ``argv`` (the first word that is no top-level option), if any."""
+    it = iter(argv)
+    for word in it:
+        if word in _VALUED:
+            next(it, None)
+        elif not word.startswith("-"):
+            return word
+    return None
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser of every subcommand, or with ``command`` that of its module only, if it has
+    one that registers it: start-up time (issue 15), since some modules import the runtime."""
+    if command is not None:
+        parser = _build([command])
+        if command in _choices(parser):
+            return parser
+    return _build(None)
+
+
+def _choices(parser: argparse.ArgumentParser) -> set[str]:
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    return set(subs[0].choices) if subs else set()
+
+
+def _build(only: list[str] | None) -> argparse.ArgumentParser:
     parser = _Parser(
         prog="emobot",
         description="Emotion-adaptive checkers robot: daemon, tools and research kit.",
@@ -47,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "and `replay`, whose -v gives info)")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
-        if info.name.startswith("_"):
+        if info.name.startswith("_") or (only is not None and info.name not in only):
             continue
         module = importlib.import_module(f"{__name__}.{info.name}")
         register = getattr(module, "register", None)
@@ -57,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(_command(sys.argv[1:] if argv is None else argv))
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from typing import Any
 
 from emobot.cli._common import input_files, output_dir, positive_float, positive_int
@@ -111,45 +112,55 @@ def _engine(args: argparse.Namespace) -> Any:
 
 
 def _run(args: argparse.Namespace) -> int:
-    if args.workers > 1 and args.executor == "pool":
-        # the workers' fork server imports torch while this process does the rest (issue 15)
-        from emobot.learning import study_pool
-
-        engine = args.engine or ("d3rlpy" if args.encoding == "belief" else "batched")
-        study_pool.start_early(engine)
-    from emobot.learning import dataset, study
-    from emobot.learning.engines import ALGOS, Schedule
-
     output_dir(args.output, option="-o")
     if not 0 < args.gamma <= 1:
         raise UserInputError(f"--gamma {args.gamma}: must be in (0, 1]")
     if args.folds < 2:
         raise UserInputError(f"--folds {args.folds}: must be >= 2")
+    # Start-up (issue 15): first what takes longest and needs nothing from here, each in a
+    # process of its own: the workers' fork server importing torch, and the fold split
+    # helper importing scikit-learn; then the bar, before this process imports its own modules.
+    if args.workers > 1 and args.executor == "pool":
+        from emobot.learning import study_pool
 
-    algos = (
-        list(ALGOS)
-        if args.algos == "all"
-        else [study.resolve_algo(a.strip()) for a in args.algos.split(",")]
-    )
-    grid = study.load_grid(args.grid) if args.grid else study.paper_grid()
-    schedule = Schedule(n_steps=args.steps, eval_every=args.eval_every, gamma=args.gamma)
-    data = dataset.load(input_files(args.inputs)).with_encoding(args.encoding)
-    plan = study.run_study(
-        data,
-        args.output,
-        algos=algos,
-        grid=grid,
-        schedule=schedule,
-        n_folds=args.folds,
-        seed=args.seed,
-        engine=_engine(args),
-        workers=args.workers,
-        only=args.only,
-        progress=not args.no_progress,
-        seeds=args.seeds,
-        executor=args.executor,
-        address=args.address,
-    )
+        engine = args.engine or ("d3rlpy" if args.encoding == "belief" else "batched")
+        study_pool.start_early(engine)
+    from emobot.learning.foldsplit import Splitter
+    from emobot.learning.progress import StudyProgress
+
+    with Splitter() as splitter, contextlib.closing(
+        StudyProgress(enabled=not args.no_progress)
+    ) as bar:
+        bar.phase("loading")
+        from emobot.learning import dataset, study
+        from emobot.learning.engines import ALGOS, Schedule
+
+        algos = (
+            list(ALGOS)
+            if args.algos == "all"
+            else [study.resolve_algo(a.strip()) for a in args.algos.split(",")]
+        )
+        grid = study.load_grid(args.grid) if args.grid else study.paper_grid()
+        schedule = Schedule(n_steps=args.steps, eval_every=args.eval_every, gamma=args.gamma)
+        bar.phase("reading the dataset")
+        data = dataset.load(input_files(args.inputs)).with_encoding(args.encoding)
+        plan = study.run_study(
+            data,
+            args.output,
+            algos=algos,
+            grid=grid,
+            schedule=schedule,
+            n_folds=args.folds,
+            seed=args.seed,
+            engine=_engine(args),
+            workers=args.workers,
+            only=args.only,
+            progress=bar,
+            seeds=args.seeds,
+            executor=args.executor,
+            address=args.address,
+            splitter=splitter,
+        )
     print(
         f"{args.output}: {len(plan.members)} runs ({len(plan.done)} already done, "
         f"{len(plan.todo)} run now)"

@@ -40,12 +40,11 @@ import functools
 import hashlib
 import itertools
 import json
-import multiprocessing
 import os
 import queue
+import sys
 import time
-import warnings
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +56,7 @@ import structlog
 from emobot import __version__, spaces
 from emobot.errors import UserInputError
 from emobot.learning import dataset as dsmod
+from emobot.learning import foldsplit
 from emobot.learning.dataset import TransitionsDataset
 from emobot.learning.engines import (
     ALGOS,
@@ -70,6 +70,8 @@ from emobot.learning.engines import (
     get_engine,
     member_seed,
 )
+from emobot.learning.foldsplit import Splitter
+from emobot.learning.progress import StudyProgress
 from emobot.learning.records import BestPoint, RunRecord, StudyManifest, StudyProtocol
 
 _LOGGER = structlog.get_logger("emobot.learning.study")
@@ -164,15 +166,21 @@ class Fold:
 
 
 def make_folds(
-    ds: TransitionsDataset, n_splits: int = 3, seed: int = 0, gamma: float = 0.99
+    ds: TransitionsDataset,
+    n_splits: int = 3,
+    seed: int = 0,
+    gamma: float = 0.99,
+    splitter: Splitter | None = None,
 ) -> list[Fold]:
     """StratifiedGroupKFold over transitions: subjects as groups, stratified on the reward sign.
+
+    ``splitter``: a :class:`~emobot.learning.foldsplit.Splitter` started earlier, to split in
+    its process (scikit-learn already imported there) instead of importing it here; the
+    folds are the same.
 
     Raises:
         UserInputError: fewer subjects than folds.
     """
-    from sklearn.model_selection import StratifiedGroupKFold
-
     subjects = ds.subjects
     if n_splits < 2:
         raise UserInputError(f"--folds must be at least 2, got {n_splits}")
@@ -182,13 +190,15 @@ def make_folds(
         )
     y = dsmod.reward_sign(ds.reward)
     groups = np.array([subjects.index(s) for s in ds.subject.tolist()])
-    splitter = StratifiedGroupKFold(n_splits=n_splits, shuffle=True, random_state=seed)
+    tests = (
+        splitter.split(y.tolist(), groups.tolist(), n_splits, seed)
+        if splitter is not None
+        else foldsplit.split_indices(y.tolist(), groups.tolist(), n_splits, seed)
+    )
     folds = []
-    with warnings.catch_warnings():
-        # sklearn warns when a reward sign has fewer rows than folds; the split is still valid
-        warnings.simplefilter("ignore", UserWarning)
-        splits = list(splitter.split(np.zeros(len(ds)), y, groups))
-    for k, (train_idx, test_idx) in enumerate(splits):
+    for k, test_rows in enumerate(tests):
+        test_idx = np.asarray(test_rows, dtype=np.int64)
+        train_idx = np.setdiff1d(np.arange(len(ds)), test_idx)
         train_s = sorted({subjects[g] for g in groups[train_idx]})
         test_s = sorted({subjects[g] for g in groups[test_idx]})
         test = ds.subset(test_s)
@@ -404,6 +414,10 @@ def _worker_init(channel: Any = None, engine: str | Engine | None = None) -> Non
     here (an engine object's module is imported by unpickling it), so that the workers load
     torch while the parent prepares the folds.
     """
+    _WORKER_T["init_at"] = time.time()
+    started = _process_started_at()
+    if started is not None:
+        _WORKER_T["forked_at"] = started
     import signal
 
     import torch
@@ -419,6 +433,23 @@ def _worker_init(channel: Any = None, engine: str | Engine | None = None) -> Non
     log.configure(fmt="json", level="warning")
     if isinstance(engine, str):
         get_engine(engine)
+    _WORKER_T["ready_at"] = time.time()
+
+
+#: A worker's start-up, as ``time.time()``: forked (where /proc says), in its initializer,
+#: ready (initialised), its first unit received, its first training step. The parent logs them.
+_WORKER_T: dict[str, float] = {}
+
+
+def _process_started_at() -> float | None:
+    """This process's start as ``time.time()`` (Linux: /proc, to 1/CLK_TCK s), else None."""
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        ticks = int(stat.rpartition(")")[2].split()[19])  # field 22: starttime, since boot
+        since_boot = time.clock_gettime(time.CLOCK_BOOTTIME)
+        return time.time() - since_boot + ticks / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError, AttributeError):
+        return None
 
 
 def _warm() -> None:
@@ -438,11 +469,15 @@ def _work(
     its CPU seconds so far: workers are children of the fork server, so their CPU time is not
     in the parent's ``RUSAGE_CHILDREN``, and the parent adds it up itself.
     """
+    _WORKER_T.setdefault("unit_at", time.time())
     eng = get_engine(engine_name) if isinstance(engine_name, str) else engine_name
     ch = _CHANNEL
     sent: set[str] = set()
 
     def progress(n: int) -> None:
+        if "first_step_at" not in _WORKER_T:
+            _WORKER_T["first_step_at"] = time.time()
+            ch.put((uid, "startup", {"pid": os.getpid(), **_WORKER_T}))
         ch.put((uid, "steps", n))
 
     def on_results(results: list[MemberResult]) -> None:
@@ -459,59 +494,6 @@ def _work(
     return len(sent), os.getpid(), ru.ru_utime + ru.ru_stime
 
 
-class _Progress:
-    """The study's progress bar: training steps summed over all members, with an ETA."""
-
-    def __init__(
-        self, done_runs: int, total_runs: int, n_steps: int, enabled: bool, t0: float
-    ) -> None:
-        from tqdm import tqdm
-
-        self.n_steps = n_steps
-        self.runs, self.total_runs = done_runs, total_runs
-        self.bar = tqdm(
-            total=total_runs * n_steps,
-            initial=done_runs * n_steps,
-            desc="study",
-            unit="step",
-            unit_scale=True,
-            disable=not enabled,
-            dynamic_ncols=True,
-            mininterval=0.25,
-            smoothing=0.05,
-        )
-        self.bar.set_postfix_str("starting", refresh=True)
-        self._by_unit: dict[int, int] = {}
-        self.t0 = t0
-        self.first_step_s: float | None = None
-        #: wall-clock time (time.time()) of the first step, to measure start-up from outside
-        self.first_step_at: float | None = None
-
-    def steps(self, uid: int, n: int) -> None:
-        if self.first_step_s is None:
-            self.first_step_s = time.perf_counter() - self.t0
-            self.first_step_at = time.time()
-            self._postfix()
-        self._by_unit[uid] = self._by_unit.get(uid, 0) + n
-        self.bar.update(n)
-
-    def unit_done(self, uid: int, size: int) -> None:
-        """Account for any steps of a finished unit that were not reported."""
-        missing = size * self.n_steps - self._by_unit.get(uid, 0)
-        if missing > 0:
-            self.steps(uid, missing)
-
-    def run_stored(self) -> None:
-        self.runs += 1
-        self._postfix()
-
-    def _postfix(self) -> None:
-        self.bar.set_postfix_str(f"runs {self.runs}/{self.total_runs}", refresh=False)
-
-    def close(self) -> None:
-        self.bar.close()
-
-
 def run_study(
     data: TransitionsDataset,
     out_dir: str | Path,
@@ -524,11 +506,12 @@ def run_study(
     engine: str | Engine = "batched",
     workers: int = 1,
     only: Iterable[str] | None = None,
-    progress: bool = True,
+    progress: bool | StudyProgress = True,
     on_result: Callable[[RunRecord], None] | None = None,
     seeds: int = 1,
     executor: str = "pool",
     address: str | None = None,
+    splitter: Splitter | None = None,
 ) -> StudyPlan:
     """Run (or resume) the study into ``out_dir``.
 
@@ -540,18 +523,56 @@ def run_study(
             to the workers, e.g. ``BatchedEngine(match_d3rlpy=True)``).
         workers: worker processes (each with one torch thread); 1 runs in this process.
         only: run ids (``ALGO/CONFIG_ID/foldK``) to restrict to; finished ones are rerun.
-        progress: show a progress bar on stderr (training steps over all members, ETA).
+        progress: show a progress bar on stderr (training steps over all members, ETA), or
+            the bar to use (the CLI's, shown before this call; closed here).
         on_result: called with each run record as it is stored.
         seeds: repetitions K of every member, each under its own seed (:func:`repeat_seed`).
         executor: ``pool`` (local worker processes, the default) or ``ray`` (Ray tasks;
             ``workers`` is then the number of work units the plan makes).
         address: with ``executor="ray"``, the cluster to join (``ray.init(address=...)``);
             None starts a local Ray instance on 127.0.0.1 with ``workers`` CPUs.
+        splitter: a fold split helper started earlier (:func:`make_folds`); used or closed.
 
     Raises:
         UserInputError: bad options, or ``out_dir`` holds a different study.
     """
     t_call = time.perf_counter()
+    bar = progress if isinstance(progress, StudyProgress) else None
+    with contextlib.ExitStack() as stack:
+        if splitter is not None:
+            stack.callback(splitter.close)
+        if bar is not None:
+            stack.callback(bar.close)
+        return _run_study(
+            data, out_dir, algos=algos, grid=grid, schedule=schedule, n_folds=n_folds,
+            seed=seed, engine=engine, workers=workers, only=only, progress=progress,
+            on_result=on_result, seeds=seeds, executor=executor, address=address,
+            splitter=splitter, t_call=t_call,
+        )  # fmt: skip
+
+
+def _run_study(
+    data: TransitionsDataset,
+    out_dir: str | Path,
+    *,
+    algos: Sequence[str],
+    grid: Sequence[HyperParams] | None,
+    schedule: Schedule | None,
+    n_folds: int,
+    seed: int,
+    engine: str | Engine,
+    workers: int,
+    only: Iterable[str] | None,
+    progress: bool | StudyProgress,
+    on_result: Callable[[RunRecord], None] | None,
+    seeds: int,
+    executor: str,
+    address: str | None,
+    splitter: Splitter | None,
+    t_call: float,
+) -> StudyPlan:
+    """:func:`run_study` (which closes its bar and splitter, however this ends)."""
+    phases: dict[str, float] = {"run_study": time.time()}
     grid = list(grid) if grid is not None else paper_grid()
     schedule = schedule or Schedule()
     if workers < 1:
@@ -605,34 +626,31 @@ def run_study(
         seeds=seeds,
         executor=executor,
     )
-    bar = (
-        _Progress(len(done), len(plan.members), schedule.n_steps, progress, t_call)
-        if todo
-        else None
-    )
+    bar = progress if isinstance(progress, StudyProgress) else None
+    if todo and bar is None:
+        bar = StudyProgress(enabled=bool(progress))
     with contextlib.ExitStack() as stack:
+        if bar is not None:
+            stack.callback(bar.close)
+            if todo:
+                bar.begin(len(done), len(plan.members), schedule.n_steps)
         pool: _Pool | _RayPool | None = None
-        folds_job: Future[list[Fold]] | None = None
-        if todo and executor == "pool" and workers > 1:
-            # scikit-learn (with scipy and pandas) in a process of its own, beside the workers'
-            # fork server importing torch: the parent itself imports neither
-            folds_job = stack.enter_context(_elsewhere()).submit(
-                make_folds, data, n_folds, seed, schedule.gamma
-            )
         if todo and executor == "ray":
-            if bar is not None:
-                stack.callback(bar.close)
             pool = stack.enter_context(_RayPool(engine, workers, address))
         elif todo and workers > 1:
-            if bar is not None:
-                stack.callback(bar.close)
+            # the workers fork from the fork server as soon as it has imported torch
             pool = stack.enter_context(_Pool(engine, workers))
-        # the folds (scikit-learn) while the workers import torch
-        folds = (
-            folds_job.result()
-            if folds_job is not None
-            else make_folds(data, n_folds, seed, schedule.gamma)
-        )
+        phases["pool_started"] = time.time()
+        if old is not None:
+            # a resumed study: the same protocol (dataset, folds, seed, gamma) as its manifest,
+            # whose folds its finished runs were trained on; no need for scikit-learn
+            folds = [Fold(**f) for f in old["folds"]]
+        else:
+            # the folds (scikit-learn, in the splitter's process if there is one) meanwhile
+            if bar is not None:
+                bar.phase("splitting the folds (importing scikit-learn)")
+            folds = make_folds(data, n_folds, seed, schedule.gamma, splitter=splitter)
+        phases["folds"] = time.time()
         _write_manifest(store, data, protocol, folds, algos, grid, old, eng.name, seeds)
         if not todo:
             return plan
@@ -640,6 +658,7 @@ def run_study(
         t0 = time.perf_counter()
         fold_by_index = {f.index: f for f in folds}
         fdata = {f.index: fold_data(data, f) for f in folds}
+        phases["fold_data"] = time.time()
         stored: set[str] = set()
 
         def store_results(results: list[MemberResult]) -> None:
@@ -660,10 +679,11 @@ def run_study(
                 pool.run(eng.plan(todo, workers), fdata, schedule, bar, store_results)
         finally:
             bar.close()
-    plan.startup_s = bar.first_step_s
+    if bar.first_step_perf is not None:
+        plan.startup_s = bar.first_step_perf - t_call
     if isinstance(pool, _Pool):
         plan.workers_cpu_s = sum(pool.worker_cpu_s.values())
-    plan.wall_s = time.perf_counter() - bar.t0
+    plan.wall_s = time.perf_counter() - t_call
     _LOGGER.info(
         "study.done",
         out=str(store.root),
@@ -677,18 +697,16 @@ def run_study(
         if isinstance(pool, _Pool)
         else None,
         train_s=round(time.perf_counter() - t0, 1),
+        # where the start-up went, as time.time() (the bench subtracts its exec time)
+        startup_at={
+            **phases,
+            "bar_shown": bar.shown_at,
+            "bar_phases": bar.phases,
+            "workers_up": pool.workers_up_at if isinstance(pool, _Pool) else None,
+            "workers": pool.worker_startup if isinstance(pool, _Pool) else [],
+        },
     )
     return plan
-
-
-@contextlib.contextmanager
-def _elsewhere() -> Iterator[ProcessPoolExecutor]:
-    """A one-process executor (a fresh interpreter), shut down on exit."""
-    ex = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
-    try:
-        yield ex
-    finally:
-        ex.shutdown(wait=True, cancel_futures=True)
 
 
 def _split_todo(
@@ -763,12 +781,15 @@ def _run_here(
     units: list[list[Member]],
     fdata: dict[int, FoldData],
     schedule: Schedule,
-    bar: _Progress,
+    bar: StudyProgress,
     store_results: Callable[[list[MemberResult]], None],
 ) -> None:
     """Train in this process, one torch thread."""
+    if "torch" not in sys.modules:
+        bar.phase("importing torch")
     import torch
 
+    bar.phase("building the first stack")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -820,14 +841,19 @@ class _Pool:
         self.engine = engine
         #: CPU seconds of each worker (by pid) at the end of its last unit
         self.worker_cpu_s: dict[int, float] = {}
+        #: each worker's start-up timestamps (:data:`_WORKER_T`), as they arrive
+        self.worker_startup: list[dict[str, float]] = []
         self._start_error: BaseException | None = None
+        self.workers_up_at: float | None = None
         self._starter = threading.Thread(target=self._start, name="study-pool-start", daemon=True)
         self._starter.start()
 
     def _start(self) -> None:
         try:
-            for _ in range(self.workers):
-                self.pool.submit(_warm)
+            warm = [self.pool.submit(_warm) for _ in range(self.workers)]
+            for f in warm:
+                f.result()
+            self.workers_up_at = time.time()
         except BaseException as err:  # re-raised in the parent's thread by run()
             self._start_error = err
 
@@ -852,10 +878,13 @@ class _Pool:
         units: list[list[Member]],
         fdata: dict[int, FoldData],
         schedule: Schedule,
-        bar: _Progress,
+        bar: StudyProgress,
         store_results: Callable[[list[MemberResult]], None],
     ) -> None:
+        if self._starter.is_alive():
+            bar.phase("starting the workers (importing torch)")
         self._starter.join()
+        bar.phase("building the first stacks")
         if self._start_error is not None:
             raise self._start_error
         received: dict[int, int] = {}
@@ -864,6 +893,8 @@ class _Pool:
             uid, kind, payload = msg
             if kind == "steps":
                 bar.steps(uid, payload)
+            elif kind == "startup":
+                self.worker_startup.append(payload)
             else:
                 received[uid] = received.get(uid, 0) + len(payload)
                 store_results(payload)
@@ -984,7 +1015,7 @@ class _RayPool:
         units: list[list[Member]],
         fdata: dict[int, FoldData],
         schedule: Schedule,
-        bar: _Progress,
+        bar: StudyProgress,
         store_results: Callable[[list[MemberResult]], None],
     ) -> None:
         ray = self.ray

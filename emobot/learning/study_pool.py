@@ -17,10 +17,15 @@ from __future__ import annotations
 import multiprocessing
 from multiprocessing.context import BaseContext
 
-#: Modules a worker of each engine imports, preloaded by the fork server.
+#: Modules a worker of each engine imports, preloaded by the fork server. ``__main__``: the
+#: parent's main script, when it is one (the ``emobot`` console script, which imports the CLI):
+#: multiprocessing imports it in every child it starts, so the server imports it once for all
+#: (a no-op under ``python -m``); ``emobot.learning.study`` holds the worker's functions.
 WORKER_MODULES: dict[str, tuple[str, ...]] = {
-    "batched": ("torch", "emobot.learning.batched.trainer"),
-    "d3rlpy": ("torch", "emobot.learning.engines.d3rlpy_engine"),
+    "batched": ("torch", "emobot.learning.batched.trainer", "emobot.learning.study", "__main__"),
+    "d3rlpy": (
+        "torch", "emobot.learning.engines.d3rlpy_engine", "emobot.learning.study", "__main__"
+    ),
 }
 
 _started: list[str] = []
