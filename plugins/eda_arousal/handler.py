@@ -10,7 +10,10 @@ with ``gap_before`` breaks the detector first) and emits
   ``signal`` (``ok``, ``no_signal``, ``short`` or ``stale``).
 
 Stale detection runs off the clock: ``run()`` polls the counter every ``poll_interval_s``, so a
-dead stream is flagged even though no sample arrives to trigger anything.
+dead stream is flagged even though no sample arrives to trigger anything. The log says so as a
+warning while a session runs (or where no session was ever seen: a monitor without the step
+machine); between sessions a silent wristband is expected (it comes off when a subject leaves),
+so it is logged at info, and a session that starts on a stream still stale warns then.
 
 A stream silent for longer than ``restart_after_s`` is over: polling pauses until the next
 sample, and a sample that far from the previous one starts a fresh counter instead of closing
@@ -24,7 +27,7 @@ from typing import ClassVar
 
 from pydantic import Field, model_validator
 
-from emobot.events import ArousalState, EdaSamples, Event, ScrPeak
+from emobot.events import ArousalState, EdaSamples, Event, ScrPeak, SessionEnded, SessionStarted
 from emobot.perception.scr import Scr, ScrCounter, ScrParams, WindowResult
 from emobot.plugin import Component, Context, PluginConfig
 
@@ -64,7 +67,7 @@ class EdaArousal(Component[EdaArousalConfig]):
     """Counts SCRs in the EDA stream and reports arousal per window."""
 
     Config: ClassVar[type[PluginConfig]] = EdaArousalConfig
-    consumes: ClassVar[tuple[type[Event], ...]] = (EdaSamples,)
+    consumes: ClassVar[tuple[type[Event], ...]] = (EdaSamples, SessionStarted, SessionEnded)
     emits: ClassVar[tuple[type[Event], ...]] = (ScrPeak, ArousalState)
     # A sensor stream: losing the oldest samples under overload beats blocking the bus.
     overflow = "drop_oldest"
@@ -76,6 +79,8 @@ class EdaArousal(Component[EdaArousalConfig]):
         self.cfg = config
         self.counter = self._new_counter()
         self._stale = False
+        #: None until a session event is seen; then whether a session is running
+        self._in_session: bool | None = None
         self._last_t_ns: int | None = None
         self._last_arrival_ns: int | None = None
         self._sample = asyncio.Event()
@@ -100,14 +105,23 @@ class EdaArousal(Component[EdaArousalConfig]):
             self._publish(self.counter.poll(now), cause_id=None)
             stale = self.counter.stale(now)
             if stale and not self._stale:
-                self.ctx.log.warning(
-                    "eda_arousal.stale", timeout_s=self.cfg.stale_timeout_s, t_ns=now
-                )
+                say = self.ctx.log.info if self._in_session is False else self.ctx.log.warning
+                say("eda_arousal.stale", timeout_s=self.cfg.stale_timeout_s, t_ns=now,
+                    between_sessions=self._in_session is False)
             self._stale = stale
             await self.ctx.clock.sleep(self.cfg.poll_interval_s)
 
     async def handle(self, event: Event) -> None:
         """Feed one packet of EDA samples to the counter and publish what it settles."""
+        if isinstance(event, SessionStarted):
+            self._in_session = True
+            if self._stale:
+                self.ctx.log.warning("eda_arousal.stale_at_session_start", subject=event.subject,
+                                     timeout_s=self.cfg.stale_timeout_s, t_ns=event.t_ns)
+            return
+        if isinstance(event, SessionEnded):
+            self._in_session = False
+            return
         if not isinstance(event, EdaSamples):
             return
         if self._stale:

@@ -7,12 +7,13 @@ import asyncio
 from typing import ClassVar
 
 import pytest
+import structlog
 
 from emobot.bus import Bus, dispatch
 from emobot.clock import Clock, run
 from emobot.config import parse
 from emobot.errors import PluginError
-from emobot.events import ArousalState, EdaSamples, Event, ScrPeak
+from emobot.events import ArousalState, EdaSamples, Event, ScrPeak, SessionEnded, SessionStarted
 from emobot.perception.eda_synth import EdaStream, peak_delay_s
 from emobot.perception.scr import Scr, ScrCounter
 from emobot.plugin import Component, PluginConfig, load, register, unregister, validate_config
@@ -183,6 +184,50 @@ def test_dead_stream_flagged_on_a_plain_bus_with_a_virtual_clock() -> None:
     assert [(s.window_start_ns // NS, s.signal) for s in states[:2]] == [(0, "ok"), (5, "stale")]
     assert len(states) >= 6
     assert all(s.signal == "stale" and s.t_ns > last + 2 * NS for s in states[1:])
+
+
+def test_a_silent_wristband_warns_in_a_session_and_not_between_sessions() -> None:
+    """Stale in a session: a warning; stale after the session ended (the band came off): info;
+    the next session starting on a stream still silent: a warning naming the subject."""
+
+    async def main(clock: Clock) -> None:
+        bus = Bus()
+        ctx = make_context("eda", bus=bus, clock=clock)
+        comp = EdaArousal(EdaArousalConfig(window_s=5.0, stale_timeout_s=2.0), ctx)
+        sub = bus.subscribe(EdaArousal.consumes, overflow=EdaArousal.overflow)
+        tasks = [asyncio.create_task(dispatch(sub, comp.handle, component="eda")),
+                 asyncio.create_task(comp.run())]  # fmt: skip
+        stream = EdaStream(seed=2)
+
+        async def samples(seconds: float) -> None:
+            for _ in range(int(seconds * 4)):
+                await clock.sleep(0.25)
+                bus.publish(ctx.make(EdaSamples, t0_ns=clock.now_ns(), rate_hz=4.0,
+                                     values_us=(stream.next_sample()[1],)))  # fmt: skip
+
+        for subject in ("S01", "S02"):
+            bus.publish(ctx.make(SessionStarted, subject=subject, session_id=subject))
+            await clock.sleep(1)
+            await samples(6)
+            await clock.sleep(10)  # the band goes quiet in the session
+            await samples(3)
+            bus.publish(ctx.make(SessionEnded, subject=subject, session_id=subject))
+            await clock.sleep(10)  # the band comes off between subjects
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+    with structlog.testing.capture_logs() as logs:
+        run(main, "virtual")
+    said = [(e["log_level"], e["event"], e.get("subject")) for e in logs
+            if e["event"].startswith("eda_arousal.stale")]
+    assert said == [
+        ("warning", "eda_arousal.stale", None),  # S01, in the session
+        ("info", "eda_arousal.stale", None),  # after S01 left
+        ("warning", "eda_arousal.stale_at_session_start", "S02"),
+        ("warning", "eda_arousal.stale", None),  # S02, in the session
+        ("info", "eda_arousal.stale", None),
+    ]
 
 
 def test_bad_config_is_refused_with_the_key_named() -> None:
