@@ -40,9 +40,12 @@ _VALUED = ("--log-format", "--log-level")
 
 
 def _command(argv: Sequence[str]) -> str | None:
-    """The subcommand named in ``argv`` (the first word that is no top-level option), if any."""
+    """The subcommand named in ``argv`` (the first word that is no top-level option), if any
+    (None after ``-h``: the top-level help lists every command)."""
     it = iter(argv)
     for word in it:
+        if word in ("-h", "--help"):
+            return None
         if word in _VALUED:
             next(it, None)
         elif not word.startswith("-"):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+from pathlib import Path
 from typing import Any
 
 from emobot.cli._common import input_files, output_dir, positive_float, positive_int
@@ -128,9 +129,13 @@ def _run(args: argparse.Namespace) -> int:
     from emobot.learning.foldsplit import Splitter
     from emobot.learning.progress import StudyProgress
 
-    with Splitter() as splitter, contextlib.closing(
-        StudyProgress(enabled=not args.no_progress)
-    ) as bar:
+    # a resumed study takes its folds from its manifest: no split, no helper
+    resuming = (Path(args.output) / "manifest.json").exists()
+    with contextlib.ExitStack() as stack:
+        splitter = None if resuming else stack.enter_context(Splitter())
+        bar = stack.enter_context(
+            contextlib.closing(StudyProgress(enabled=not args.no_progress))
+        )
         bar.phase("loading")
         from emobot.learning import dataset, study
         from emobot.learning.engines import ALGOS, Schedule

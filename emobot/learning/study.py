@@ -641,10 +641,17 @@ def _run_study(
             # the workers fork from the fork server as soon as it has imported torch
             pool = stack.enter_context(_Pool(engine, workers))
         phases["pool_started"] = time.time()
+        if todo and pool is None and splitter is not None and "torch" not in sys.modules:
+            # one process: torch here while the helper splits the folds (both take seconds)
+            if bar is not None:
+                bar.phase("importing torch")
+            import torch  # noqa: F401
         if old is not None:
             # a resumed study: the same protocol (dataset, folds, seed, gamma) as its manifest,
             # whose folds its finished runs were trained on; no need for scikit-learn
             folds = [Fold(**f) for f in old["folds"]]
+            if splitter is not None:
+                splitter.close()
         else:
             # the folds (scikit-learn, in the splitter's process if there is one) meanwhile
             if bar is not None:

@@ -1,7 +1,8 @@
 """The study's start-up (issue 15): a light parent, workers forked from a preloaded fork server.
 
-* the parent of ``emobot study --workers 2`` never imports torch, d3rlpy, scikit-learn or
-  pandas (the workers do the training, the fold split helper imports scikit-learn), checked in
+* the parent of ``emobot study --workers 2`` never imports torch, d3rlpy, scikit-learn, scipy,
+  pandas or the runtime's modules (the workers do the training, the fold split helper imports
+  scikit-learn; the CLI parses with the study command's module only), checked in
   a fresh interpreter; there the bar is drawn before the parent imports the study's modules
   (numpy included), and shows each start-up phase before the first step;
 * the workers are forks of a fork server that already imported torch and the batched trainer;
@@ -49,7 +50,8 @@ class Watch:
 sys.meta_path.insert(0, Watch())
 from emobot.cli import main
 rc = main(sys.argv[1:])
-heavy = sorted(m for m in ("torch", "d3rlpy", "pandas", "sklearn") if m in sys.modules)
+heavy = sorted(m for m in ("torch", "d3rlpy", "pandas", "sklearn", "scipy", "emobot.plugin")
+               if m in sys.modules)
 print(json.dumps({"rc": rc, "heavy_in_parent": heavy}))
 """
 
@@ -198,3 +200,17 @@ def test_a_resumed_study_takes_its_folds_from_its_manifest(
     assert not again.used  # closed unused by run_study
     assert again._proc is None
     assert (tmp_path / "s" / "manifest.json").read_text() == manifest
+
+
+def test_the_cli_builds_one_commands_parser_when_it_can() -> None:
+    from emobot import cli
+
+    assert cli._command(["--log-level", "info", "study", "d.csv"]) == "study"
+    assert cli._command(["--log-format=json", "study"]) == "study"
+    assert cli._command(["-h", "study"]) is None  # the top-level help lists every command
+    assert cli._command(["--log-level", "info"]) is None
+    assert cli._choices(cli.build_parser("study")) == {"study"}
+    everything = cli._choices(cli.build_parser(None))
+    assert {"study", "run", "dataset", "replay"} <= everything
+    # a word that is no command's module: every command (argparse then names the mistake)
+    assert cli._choices(cli.build_parser("studdy")) == everything
