@@ -87,21 +87,24 @@ def test_parent_stays_light_and_the_bar_comes_first(synthetic_csv: Path, tmp_pat
     assert [first[p] for p in phases] == sorted(first[p] for p in phases)
 
 
-def _loaded(q: multiprocessing.Queue) -> None:  # type: ignore[type-arg]
-    q.put(sorted(m for m in ("torch", "emobot.learning.batched.trainer") if m in sys.modules))
+def _loaded(q: multiprocessing.Queue, names: list[str]) -> None:  # type: ignore[type-arg]
+    q.put(sorted(m for m in names if m in sys.modules))
 
 
 def test_workers_fork_from_a_server_that_imported_torch() -> None:
     study_pool.start_early("batched")
+    # in this test process the fork server may have been started by an earlier test, for
+    # either engine (start_early is once per process): it holds torch and that engine's modules
+    engine = study_pool._started[0]
+    wanted = sorted(m for m in study_pool.WORKER_MODULES[engine] if m != "__main__")
+    assert "torch" in wanted and "emobot.learning.study" in wanted
     ctx = study_pool.context()
     assert ctx.get_start_method() == "forkserver"  # Linux
     q = ctx.Queue()
-    p = ctx.Process(target=_loaded, args=(q,))
+    p = ctx.Process(target=_loaded, args=(q, wanted))
     p.start()
     try:
-        # in this test process the fork server may have been started by an earlier test with
-        # the same preload (start_early is once per process): either way it holds both
-        assert q.get(timeout=300) == ["emobot.learning.batched.trainer", "torch"]
+        assert q.get(timeout=300) == wanted
     finally:
         p.join(timeout=60)
 
