@@ -582,6 +582,12 @@ _REFINE_PX = 20  # pixels per square of the refinement's top view
 _REFINE_BOX = 5  # box side (pixels of that view) of each quadrant sample, ~0.25 square
 _REFINE_OFF = 3  # quadrant sample centre from the corner, ~0.15 square per axis
 _REFINE_WIN = 9  # search half-width around the predicted corner, 0.45 square
+#: the corners' places in that view, and the flat indices of their search windows there
+_REFINE_CY = _GRID_RC[:, 0] * _REFINE_PX
+_REFINE_CX = _GRID_RC[:, 1] * _REFINE_PX
+_REFINE_OFFS = np.arange(-_REFINE_WIN, _REFINE_WIN + 1)
+_REFINE_TAKE = ((_REFINE_CY[:, None, None] + _REFINE_OFFS[None, :, None]) * (8 * _REFINE_PX)
+                + _REFINE_CX[:, None, None] + _REFINE_OFFS[None, None, :])
 
 
 def refine_grid(channel: np.ndarray, homography: np.ndarray,
@@ -610,19 +616,9 @@ def refine_grid(channel: np.ndarray, homography: np.ndarray,
     except np.linalg.LinAlgError:
         return None, 0, "singular homography"
     top = cv2.warpPerspective(channel, to_top, (8 * p, 8 * p), flags=cv2.INTER_LINEAR)
-    box = cv2.boxFilter(top.astype(np.float32), -1, (_REFINE_BOX, _REFINE_BOX))
-    o = _REFINE_OFF
-    pad = cv2.copyMakeBorder(box, o, o, o, o, cv2.BORDER_REPLICATE)
-    n = 8 * p
-    response = (pad[0:n, 0:n] + pad[2 * o:n + 2 * o, 2 * o:n + 2 * o]
-                - pad[0:n, 2 * o:n + 2 * o] - pad[2 * o:n + 2 * o, 0:n])
+    win = _saddle_windows(cv2.boxFilter(top.astype(np.float32), -1, (_REFINE_BOX, _REFINE_BOX)))
     w = _REFINE_WIN
-    offs = np.arange(-w, w + 1)
-    cy = _GRID_RC[:, 0] * p
-    cx = _GRID_RC[:, 1] * p
-    ys = cy[:, None, None] + offs[None, :, None]
-    xs = cx[:, None, None] + offs[None, None, :]
-    win = response[ys, xs] * _GRID_SIGN[:, None, None]  # (49, 2w+1, 2w+1)
+    cy, cx = _REFINE_CY, _REFINE_CX
     flat = win.reshape(len(win), -1)
     best = flat.argmax(axis=1)
     peak = flat[np.arange(len(flat)), best]
@@ -669,6 +665,26 @@ def refine_grid(channel: np.ndarray, homography: np.ndarray,
     if shift > 0.8 * sq_px:
         return None, used, f"square corners disagree with the markers by {shift / sq_px:.2f} square"
     return refined, used, ""
+
+
+def _saddle_windows(box: np.ndarray) -> np.ndarray:
+    """(49, 2w+1, 2w+1) checker-corner (saddle) response of :func:`refine_grid`'s box-filtered
+    top view ``box`` in the search window around each inner corner, signed so that the
+    corner's own pattern is positive: the sum of the quadrant samples on one diagonal minus
+    those on the other.
+
+    The response is taken in place, in the order ``(a + b) - c - d``, and the windows are one
+    ``take`` of precomputed flat indices (:data:`_REFINE_TAKE`) rather than a gather by
+    broadcast row and column indices built per call: the same floats, some 0.15 ms less.
+    """
+    o = _REFINE_OFF
+    n = 8 * _REFINE_PX
+    pad = cv2.copyMakeBorder(box, o, o, o, o, cv2.BORDER_REPLICATE)
+    response = np.add(pad[0:n, 0:n], pad[2 * o:n + 2 * o, 2 * o:n + 2 * o])
+    response -= pad[0:n, 2 * o:n + 2 * o]
+    response -= pad[2 * o:n + 2 * o, 0:n]
+    win: np.ndarray = response.take(_REFINE_TAKE) * _GRID_SIGN[:, None, None]
+    return win
 
 
 def _quad_design(cells: np.ndarray) -> np.ndarray:
@@ -1258,8 +1274,10 @@ class BoardReader:
                               cv2.aruco.ArucoDetector(dictionary, full))
         #: the first pass's detector for the search near the last markers, its contour sizes
         #: bounded per window (see :meth:`_markers_near_last`)
-        self._near_params = _fast_marker_params()
-        self._near_detector = cv2.aruco.ArucoDetector(dictionary, self._near_params)
+        self._near_detector = cv2.aruco.ArucoDetector(dictionary, _fast_marker_params())
+        #: (the full search's markers, image size, windows) (see :meth:`_near_windows`)
+        self._near_plan: tuple[dict[int, np.ndarray], tuple[int, ...],
+                               list[tuple[int, slice, slice, Any, np.ndarray]]] | None = None
         self._marker_corners = marker_board_corners(self.config)
         self._last_quads: dict[int, np.ndarray] = {}
         #: the markers of the last full-frame search (see :meth:`_markers_near_last`)
@@ -1369,30 +1387,55 @@ class BoardReader:
         self._since_full += 1
         if len(last) < len(self._marker_corners) and self._since_full >= self._FULL_EVERY:
             return None
-        h, w = grey.shape[:2]
         found: dict[int, np.ndarray] = {}
-        params, detector = self._near_params, self._near_detector
-        least, most = self._NEAR_PERIMETER
-        for marker_id, quad in last.items():
-            lo, hi = quad.min(axis=0), quad.max(axis=0)
-            pad = 0.6 * float((hi - lo).max()) + 4
-            x0, y0 = (max(0, int(v - pad)) for v in lo)
-            x1, y1 = min(w, int(hi[0] + pad) + 1), min(h, int(hi[1] + pad) + 1)
-            # Bounds on a candidate's contour length (pixels), as rates of the window's side.
-            perimeter = float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).sum())
-            side = float(max(x1 - x0, y1 - y0))
-            params.minMarkerPerimeterRate = max(_MIN_PERIMETER_RATE, least * perimeter / side)
-            params.maxMarkerPerimeterRate = max(_MAX_PERIMETER_RATE, most * perimeter / side)
+        detector = self._near_detector
+        for marker_id, rows, cols, params, origin in self._near_windows(grey.shape[:2]):
             detector.setDetectorParameters(params)
-            corners, ids, _ = detector.detectMarkers(grey[y0:y1, x0:x1])
+            corners, ids, _ = detector.detectMarkers(grey[rows, cols])
             if ids is None:
                 return None
             hits = [c.reshape(4, 2) for i, c in zip(ids.ravel().tolist(), corners, strict=True)
                     if i == marker_id]
             if len(hits) != 1:
                 return None
-            found[marker_id] = hits[0] + np.array([x0, y0], np.float32)
+            found[marker_id] = hits[0] + origin
         return found
+
+    def _near_windows(self, shape: tuple[int, ...]) -> list[tuple[int, slice, slice, Any,
+                                                                  np.ndarray]]:
+        """(marker id, rows, columns, detector parameters, window origin) of each window of
+        :meth:`_markers_near_last`, worked out once per full-frame search (they depend only on
+        its markers and the image size) rather than on every frame."""
+        plan = self._near_plan
+        if plan is not None and plan[0] is self._full_quads and plan[1] == shape:
+            return plan[2]
+        h, w = shape[:2]
+        least, most = self._NEAR_PERIMETER
+        windows: list[tuple[int, slice, slice, Any, np.ndarray]] = []
+        if not self._full_quads:
+            return windows
+        # All markers at once (the per-marker numpy calls were most of this): each marker's
+        # bounding box, and its perimeter as the sum of its sides' float32 lengths.
+        quads = np.stack(list(self._full_quads.values()))
+        lows, highs = quads.min(axis=1), quads.max(axis=1)
+        extents = (highs - lows).max(axis=1)
+        sides = quads - quads[:, (3, 0, 1, 2)]
+        perimeters = np.sqrt(np.add.reduce(sides * sides, axis=2)).sum(axis=1)
+        for k, marker_id in enumerate(self._full_quads):
+            lo, hi = lows[k], highs[k]
+            pad = 0.6 * float(extents[k]) + 4
+            x0, y0 = (max(0, int(v - pad)) for v in lo)
+            x1, y1 = min(w, int(hi[0] + pad) + 1), min(h, int(hi[1] + pad) + 1)
+            # Bounds on a candidate's contour length (pixels), as rates of the window's side.
+            perimeter = float(perimeters[k])
+            side = float(max(x1 - x0, y1 - y0))
+            params = _fast_marker_params()
+            params.minMarkerPerimeterRate = max(_MIN_PERIMETER_RATE, least * perimeter / side)
+            params.maxMarkerPerimeterRate = max(_MAX_PERIMETER_RATE, most * perimeter / side)
+            windows.append((marker_id, slice(y0, y1), slice(x0, x1), params,
+                            np.array([x0, y0], np.float32)))
+        self._near_plan = (self._full_quads, tuple(shape[:2]), windows)
+        return windows
 
     #: contour lengths a marker searched for near its last place may have, as shares of its
     #: last perimeter: a contour of an upright marker's border has about as many pixels as
@@ -1605,10 +1648,12 @@ class BoardReader:
             # The pixel grid is a constant (building it each time was most of the maps' cost).
             warp = _TOP_SCALE @ np.linalg.inv(homography)
             src = np.linalg.inv(warp) @ _TOP_GRID
+            # Divided in float64 and rounded to float32 as it is written (what ``astype`` of
+            # the quotient gives), without the two float64 temporaries.
+            mxy = np.empty((2, n, n), np.float32)
             with np.errstate(divide="ignore", invalid="ignore"):
-                mx = (src[0] / src[2]).reshape(n, n).astype(np.float32)
-                my = (src[1] / src[2]).reshape(n, n).astype(np.float32)
-            maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+                np.divide(src[:2], src[2], out=mxy.reshape(2, n * n), casting="same_kind")
+            maps = cv2.convertMaps(mxy[0], mxy[1], cv2.CV_16SC2)
             self._warp_cache = (tuple(image.shape[:2]), homography.copy(), maps)
         return maps
 

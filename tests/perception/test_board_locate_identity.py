@@ -16,6 +16,7 @@ import importlib.util
 from pathlib import Path
 from types import MethodType, ModuleType
 
+import cv2
 import numpy as np
 import pytest
 
@@ -240,3 +241,89 @@ def test_looks_come_from_the_top_view_even_when_sampled_cells_are_given() -> Non
         a = B._features(top, look=True, look_blur=blur, dark_ref=dark_ref, cells=sampled)
         b = B._features(top, look=True, look_blur=blur, dark_ref=dark_ref)
         assert a.look is not None and b.look is not None and np.array_equal(a.look, b.look)
+
+
+# ----------------------------------------------------------------- near windows, corner response
+
+
+def _ref_near_windows(quads: dict[int, np.ndarray], shape: tuple[int, int],
+                      ) -> list[tuple[int, int, int, int, int, float, float]]:
+    """The per-marker window arithmetic as :meth:`_markers_near_last` did it on every frame."""
+    h, w = shape
+    out = []
+    for marker_id, quad in quads.items():
+        lo, hi = quad.min(axis=0), quad.max(axis=0)
+        pad = 0.6 * float((hi - lo).max()) + 4
+        x0, y0 = (max(0, int(v - pad)) for v in lo)
+        x1, y1 = min(w, int(hi[0] + pad) + 1), min(h, int(hi[1] + pad) + 1)
+        perimeter = float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).sum())
+        side = float(max(x1 - x0, y1 - y0))
+        out.append((marker_id, y0, y1, x0, x1,
+                    max(B._MIN_PERIMETER_RATE, 0.5 * perimeter / side),
+                    max(B._MAX_PERIMETER_RATE, 2.0 * perimeter / side)))
+    return out
+
+
+def test_near_windows_are_the_per_marker_arithmetic_and_follow_the_full_search() -> None:
+    """The windows worked out once per full search are those the per-frame arithmetic gave
+    (bounds and contour-length rates to the bit), on markers anywhere in the image, on its
+    edges too, any number of them; a new full search or another image size gets new windows."""
+    rng = np.random.default_rng(SEED + 5)
+    reader = BoardReader()
+    assert reader._near_windows((480, 640)) == []
+    for _ in range(2000):
+        shape = (int(rng.integers(64, 1200)), int(rng.integers(64, 1600)))
+        # Markers as a detection gives them: corners within the image, near its edges too.
+        size = (shape[1], shape[0])
+        quads = {int(i): np.clip(rng.uniform(0, 1, 2) * size
+                                 + rng.normal(0, rng.uniform(2, 60), (4, 2)),
+                                 0, np.array(size) - 1).astype(np.float32)
+                 for i in rng.permutation(4)[:int(rng.integers(1, 5))]}
+        reader._full_quads = quads
+        got = [(m, r.start, r.stop, c.start, c.stop, p.minMarkerPerimeterRate,
+                p.maxMarkerPerimeterRate) for m, r, c, p, _ in reader._near_windows(shape)]
+        assert got == _ref_near_windows(quads, shape)
+        for _, r, c, _, origin in reader._near_windows(shape):
+            assert origin.dtype == np.float32 and tuple(origin) == (c.start, r.start)
+    kept = reader._near_windows((480, 640))
+    assert reader._near_windows((480, 640)) is kept  # the same full search: the same windows
+    assert reader._near_windows((240, 320)) is not kept
+    reader._full_quads = dict(reader._full_quads)  # a new full search (the same markers)
+    assert reader._near_windows((240, 320)) is not kept
+
+
+def _ref_saddle_windows(box: np.ndarray) -> np.ndarray:
+    """:func:`refine_grid`'s corner response and its windows as they were written."""
+    p, o, w = B._REFINE_PX, B._REFINE_OFF, B._REFINE_WIN
+    pad = cv2.copyMakeBorder(box, o, o, o, o, cv2.BORDER_REPLICATE)
+    n = 8 * p
+    response = (pad[0:n, 0:n] + pad[2 * o:n + 2 * o, 2 * o:n + 2 * o]
+                - pad[0:n, 2 * o:n + 2 * o] - pad[2 * o:n + 2 * o, 0:n])
+    offs = np.arange(-w, w + 1)
+    cy = B._GRID_RC[:, 0] * p
+    cx = B._GRID_RC[:, 1] * p
+    ys = cy[:, None, None] + offs[None, :, None]
+    xs = cx[:, None, None] + offs[None, None, :]
+    win: np.ndarray = response[ys, xs] * B._GRID_SIGN[:, None, None]
+    return win
+
+
+def test_saddle_windows_equal_the_old_gather() -> None:
+    """The corner response windows are the old expression's floats, on raw random views and
+    on the box-filtered views of rendered boards (pieces, noise, tilt)."""
+    rng = np.random.default_rng(SEED + 6)
+    n = 8 * B._REFINE_PX
+    boxes = [rng.uniform(-300, 300, size=(n, n)).astype(np.float32) for _ in range(20)]
+    for pose in range(10):
+        scene = render_board_scene(random_position(rng), rng=rng, pose_seed=pose,
+                                   perspective=0.9, noise=6.0)
+        grey = B.as_bgr8(scene.image)[1]
+        to_top = np.diag([float(B._REFINE_PX), float(B._REFINE_PX), 1.0]) @ np.linalg.inv(
+            scene.homography)
+        top = cv2.warpPerspective(grey, to_top, (n, n), flags=cv2.INTER_LINEAR)
+        boxes.append(cv2.boxFilter(top.astype(np.float32), -1, (B._REFINE_BOX, B._REFINE_BOX)))
+    for box in boxes:
+        got, want = B._saddle_windows(box), _ref_saddle_windows(box)
+        assert got.dtype == want.dtype == np.float32 and got.shape == want.shape == (
+            49, 2 * B._REFINE_WIN + 1, 2 * B._REFINE_WIN + 1)
+        assert np.array_equal(got, want)
