@@ -1380,6 +1380,8 @@ class BoardReader:
         and each candidate costs a polygon fit (about two thirds of the window's time on a
         noisy frame). The marker itself is the same contour as before and its corners come out
         the same; one that shrank that much is a moved camera, searched for in the whole frame.
+        The windows and their bounds depend only on the last full search's markers and the
+        image size (:meth:`_near_windows`): they are worked out once per full search.
         """
         last = self._full_quads
         if len(last) < self.config.min_markers:
