@@ -134,6 +134,9 @@ _LOOK_CAL_SEP = 8.0
 #: softer view does not add a king's detail to a man), and so does a sharper square, and so
 #: does a read that hardly depends on the blur (see :func:`_king_check`).
 _LOOK_RES_TOL = 0.08
+#: softer than this (as a log) even a man that reads a man at every learned blur is not
+#: confident: the blurs of :data:`LOOK_BLUR` stand for about that much less resolution
+_LOOK_RES_SPAN = 0.24
 
 # Luminance weights (BGR order) used when the image is grey.
 _LUMA = np.array([0.114, 0.587, 0.299], dtype=np.float32)
@@ -237,6 +240,23 @@ class Calibration(BaseModel):
     #: from the photo's homography at each square that showed that piece), 16 numbers. Empty:
     #: not measured (older calibrations; the reader then does not check the resolution).
     look_resolution: tuple[float, ...] = ()
+    #: how the board's frame shows in the looks of the squares along it, learned from the
+    #: empty squares of the kings photo: per edge (top, bottom, left, right: Black's home row,
+    #: White's, the a-file, the h-file) the mean look of its empty squares less that of the
+    #: empty squares inside, in the layout of the looks (:data:`LOOK_SIZE` numbers per blur;
+    #: only the whole square's mean and the edge strips, the rest 0). A camera's blur mixes the
+    #: frame's wood into an edge square's outer strip where every inner square gets a light
+    #: square's colour, the same for an empty square, a man or a king (a blur adds what it
+    #: brings from beyond the square): the reader subtracts it before comparing a look. Empty:
+    #: not learned (squares on the edges are read as they are).
+    edge_look: tuple[float, ...] = ()
+
+    @field_validator("edge_look")
+    @classmethod
+    def _edge_look(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if any(not math.isfinite(v) or abs(v) > 10.0 for v in value):
+            raise ValueError(f"edge_look values must be within -10..10, got {list(value)}")
+        return value
 
     @field_validator("look_resolution")
     @classmethod
@@ -310,6 +330,10 @@ class Calibration(BaseModel):
             if len(getattr(self, key)) not in (0, n):
                 raise ValueError(f"{key} has {len(getattr(self, key))} numbers, but look_blur "
                                  f"{list(self.look_blur)} needs {n}; run board calibrate again")
+        if len(self.edge_look) not in (0, 4 * n):
+            raise ValueError(f"edge_look has {len(self.edge_look)} numbers, but look_blur "
+                             f"{list(self.look_blur)} needs {4 * n} (4 edges); run board "
+                             "calibrate --kings again")
         return self
 
     @model_validator(mode="after")
@@ -977,6 +1001,17 @@ def _extents(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.ndarr
 # --------------------------------------------------------------------------- classification
 
 
+#: (32, 4) which edges of the board (top, bottom, left, right) each dark square lies on
+_SQUARE_EDGES = np.stack([SQUARE_CELLS[:, 0] == 0, SQUARE_CELLS[:, 0] == 7,
+                          SQUARE_CELLS[:, 1] == 0, SQUARE_CELLS[:, 1] == 7],
+                         axis=1).astype(np.float32)
+#: the numbers of a look a board's frame reaches (the whole square's mean and the edge strips,
+#: one by one and in pairs); the centre, the emblem ring and the extents are left as they are
+_EDGE_PART = np.zeros(LOOK_SIZE, np.float32)
+_EDGE_PART[6:9] = 1.0
+_EDGE_PART[15:33] = 1.0
+
+
 @dataclass(frozen=True)
 class _Refs:
     dark: np.ndarray
@@ -996,6 +1031,9 @@ class _Refs:
     look_blur: float = 0.0
     #: (4 looks b B w W, 2 axes, min/max) resolutions the looks were learned at, or None
     look_res: np.ndarray | None = None
+    #: (levels, 32, LOOK_SIZE) the frame's part in each square's look (the sum of its edges'
+    #: ``edge_look``), added to the references there; None where not learned
+    edge: np.ndarray | None = None
 
     @classmethod
     def from_calibration(cls, cal: Calibration, *, mono: bool) -> _Refs:
@@ -1030,12 +1068,18 @@ class _Refs:
                 ("w", cal.white_man_look), ("W", cal.white_king_look))}
             spread = np.maximum(np.array(cal.look_spread, dtype=np.float32)
                                 .reshape(levels, LOOK_SIZE), _LOOK_SPREAD_MIN)
+        edge = None
+        if looks is not None and cal.edge_look:
+            # Differences of looks: the grey camera's conversion is linear, so it applies too.
+            per_edge = np.stack([look_ratio(tuple(part)) for part in np.split(
+                np.array(cal.edge_look, dtype=np.float32), 4)])  # (4, levels, LOOK_SIZE)
+            edge = np.einsum("se,elk->lsk", _SQUARE_EDGES, per_edge).astype(np.float32)
         return cls(dark, black, white, king, tau, float(tau.min()),
                    max(float(np.linalg.norm(king - black)) / 2, 1e-3),
                    max(float(np.linalg.norm(king - white)) / 2, 1e-3), looks, spread,
                    cal.look_levels[0],
                    np.array(cal.look_resolution, dtype=np.float64).reshape(4, 2, 2)
-                   if looks is not None and cal.look_resolution else None)
+                   if looks is not None and cal.look_resolution else None, edge)
 
 
 def square_resolution(homography: np.ndarray) -> np.ndarray:
@@ -1095,6 +1139,9 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
         sel = is_black[None, :, None]
         man = np.where(sel, refs.looks["b"][:, None, :], refs.looks["w"][:, None, :])
         king = np.where(sel, refs.looks["B"][:, None, :], refs.looks["W"][:, None, :])
+        if refs.edge is not None:  # the references as a square on an edge shows them
+            man = man + refs.edge
+            king = king + refs.edge
         spread = refs.look_spread[:, None, :]
         axis = (king - man) / spread
         sep = np.linalg.norm(axis, axis=2)
@@ -1125,6 +1172,14 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
             rel = t / np.maximum(sep, 1e-6)
             moves = (np.abs(np.diff(rel, axis=0)).max(axis=0) >= 0.1 if len(rel) > 1
                      else np.ones(rel.shape[1], bool))[None]
+            # A softer view is a larger blur, and the calibration measured its looks at
+            # larger blurs: a man that reads a man at every one of them, by the margin the
+            # reading needs (a quarter of the separation from half-way: half the confidence),
+            # is no king seen soft, up to the softness those blurs span (_LOOK_RES_SPAN).
+            if len(rel) > 1:
+                man_everywhere = np.clip((0.5 - rel.max(axis=0)) / 0.5, 0.0, 1.0)
+                within = soft <= _LOOK_RES_SPAN
+                cap = np.where(within[None], np.maximum(cap, man_everywhere[None]), cap)
             conf_k = np.where((t > sep / 2) | ~moves, conf_k, np.minimum(conf_k, cap))
         if len(man) == 1:
             return kingly[0], conf_k[0]
@@ -1732,8 +1787,13 @@ class BoardReader:
                                 "look_blur": LOOK_BLUR}
         if old.kings_learned and old.look_blur == LOOK_BLUR:
             # Looks are ratios to the light squares: they carry over to the new light as they are.
-            for key in ("black_king_look", "white_king_look"):
+            for key in ("black_king_look", "white_king_look", "edge_look"):
                 kept[key] = getattr(old, key)
+            if old.edge_look:  # the men's looks without the frame's part (see edge_look)
+                edge = np.array(old.edge_look).reshape(4, -1)
+                for key, sq in (("black_man_look", range(12)), ("white_man_look", range(20, 32))):
+                    man_looks[key] = tuple(float(x) for x in np.clip(np.array(man_looks[key])
+                                           - _SQUARE_EDGES[list(sq)].mean(axis=0) @ edge, 0, 10))
             kept["look_spread"] = tuple(float(x) for x in np.clip(np.maximum(
                 spread, np.array(old.look_spread)), 0, 10))
         # Where the men's looks were learned; the kings' stay where their photo showed them
@@ -1818,9 +1878,22 @@ class BoardReader:
         looks = _looks_at_levels(top, refs.dark, levels).reshape(32, -1)
         idx = {ch: [i for i, c in enumerate(pieces) if c == ch] for ch in "bBwW"}
         update: dict[str, Any] = {}
+        # The frame's part in the looks of the squares along it, from this photo's empty
+        # squares (see Calibration.edge_look): the looks learned from here on are without it
+        # (the kings' square by square, the men's by their squares' mean of it; learned from
+        # the start photo, they still held it).
+        edge = _edge_looks(looks, pieces, len(levels))
+        old_edge = (np.array(cal.edge_look, dtype=np.float64).reshape(4, -1) if cal.edge_look
+                    else np.zeros_like(edge))
+        update["edge_look"] = tuple(float(x) for x in edge.ravel())
+        for key, men in (("black_man_look", range(12)), ("white_man_look", range(20, 32))):
+            shift = _SQUARE_EDGES[list(men)].mean(axis=0) @ (edge - old_edge)
+            update[key] = tuple(float(x) for x in np.clip(
+                np.array(getattr(cal, key)) - shift, 0, 10))
+            cal = cal.model_copy(update={key: update[key]})
         residuals = []
         for ch, key in (("B", "black_king_look"), ("W", "white_king_look")):
-            vals = looks[idx[ch]]
+            vals = looks[idx[ch]] - _SQUARE_EDGES[idx[ch]] @ edge
             update[key] = tuple(float(np.clip(x, 0, 10)) for x in vals.mean(axis=0))
             residuals.append(vals - vals.mean(axis=0))
         king_spread = np.sqrt((np.concatenate(residuals) ** 2).mean(axis=0))
@@ -1857,6 +1930,26 @@ class BoardReader:
                 f"(squares {', '.join(map(str, bad))} are not read back confidently); use "
                 "kings with a mark or a crown, or a sharper, better lit photo")
         return Calibration.model_validate(new.model_dump())
+
+
+def _edge_looks(looks: np.ndarray, pieces: str, levels: int) -> np.ndarray:
+    """(4, levels * LOOK_SIZE) ``Calibration.edge_look`` from a photo's looks (32, levels *
+    LOOK_SIZE) and its position: per edge the mean look of its empty squares (not in a
+    corner) less the mean of the empty squares off every edge; 0 for an edge without such a
+    square, or when fewer than two inner squares are empty. Only :data:`_EDGE_PART`."""
+    empty = np.array([c == "." for c in pieces])
+    on_edges = _SQUARE_EDGES.sum(axis=1)
+    inside = empty & (on_edges == 0)
+    out = np.zeros((4, looks.shape[1]))
+    if inside.sum() < 2:
+        return out
+    base = looks[inside].mean(axis=0)
+    part = np.tile(_EDGE_PART, levels)
+    for e in range(4):
+        sel = empty & (on_edges == 1) & (_SQUARE_EDGES[:, e] > 0)
+        if sel.any():
+            out[e] = (looks[sel].mean(axis=0) - base) * part
+    return out
 
 
 def _looks_at_levels(top: np.ndarray, dark_ref: np.ndarray,

@@ -228,6 +228,62 @@ def test_stacked_kings_read_as_confidently_on_the_boards_edges_as_inside(pose):
         assert len(unsure) <= 1, (pieces[0], unsure, [reading.confidence[s - 1] for s in unsure])
 
 
+MAPLE_WALNUT = {"light_square": (150.0, 200.0, 225.0), "dark_square": (40.0, 65.0, 100.0),
+                "black_piece": (30.0, 30.0, 35.0), "white_piece": (225.0, 230.0, 235.0)}
+
+
+def test_kings_where_they_are_crowned_read_right_with_the_frames_part_learned():
+    """A camera's blur mixes the board's frame into the outer strip of a square on the edge,
+    where every inner square gets a light square's colour: men on the home rows once read a
+    third of the way to a stacked king, kings there half-way (on these scenes 18 of 80
+    squares unsure, and one king read as a man). The kings photo's empty squares on each edge
+    teach the frame's part (``edge_look``); the references on an edge carry it."""
+    unsure = 0
+    for pose in range(1, 6):
+        rng = np.random.default_rng((1419, pose))
+        look = BoardLook(**(MAPLE_WALNUT if pose % 2 else CREAM_BROWN),  # type: ignore[arg-type]
+                         king_style="stacked", piece_shadow=True)
+        cfg = look.reader_config()
+        kw = {"config": look, "pose_seed": pose, "perspective": 0.5, "blur": 0.8,
+              "noise": 3.0, "illumination_gradient": 0.1}
+        cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, **kw).image)
+        cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+            render_board_scene(KINGS_LAYOUT, rng=rng, **kw).image, KINGS_LAYOUT)
+        edge = np.array(cal.edge_look).reshape(4, len(cal.look_blur), -1)
+        assert np.abs(edge).max() > 0.01  # learned, and only where the frame reaches
+        assert not edge[:, :, :6].any() and not edge[:, :, 33:].any()
+        reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+        # White's kings on Black's home row, Black's on White's; then men there
+        for pieces in ("WWWW" + "." * 24 + "BBBB", "wwww" + "." * 24 + "bbbb"):
+            reading = reader.read(render_board_scene(pieces, rng=rng, **kw).image)
+            assert reading.pieces == pieces, (pose, reading.pieces)
+            unsure += len(reading.unsure_squares)
+    assert unsure <= 10
+
+
+@pytest.mark.parametrize("pose", [2, 3, 5, 6])
+def test_men_on_the_far_rows_of_a_tilted_camera_read_confidently(pose):
+    """A tilted camera sees the far rows softer than where the men were learned; a man read
+    there was capped to no confidence at 16 % fewer pixels, however plainly a man (these
+    poses: white men on Black's home rows unsure). A softer view is a larger blur, and the
+    looks were measured at larger blurs too: a man that reads a man at every one of them is
+    confident; kings there still read right (and the stacked kings' test above keeps them
+    never confidently wrong)."""
+    rng = np.random.default_rng((1418, pose))
+    look = BoardLook(**VINYL, king_style="crown", piece_shadow=True)  # type: ignore[arg-type]
+    cfg = look.reader_config()
+    kw = {"config": look, "pose_seed": pose, "perspective": 1.0, "blur": 0.8, "noise": 3.0,
+          "illumination_gradient": 0.1}
+    cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, **kw).image)
+    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+        render_board_scene(KINGS_LAYOUT, rng=rng, **kw).image, KINGS_LAYOUT)
+    reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+    for pieces in ("w" * 12 + "." * 8 + "b" * 12, "W" * 12 + "." * 8 + "B" * 12):
+        reading = reader.read(render_board_scene(pieces, rng=rng, **kw).image)
+        assert reading.pieces == pieces
+        assert reading.confident, (pieces[0], reading.unsure_squares)
+
+
 def test_looks_are_blurred_as_if_the_board_went_on():
     """The looks' blur at the board's edge is the blur of the board continued (squares of the
     same colours beyond the edge), and inside it is OpenCV's own."""
