@@ -247,7 +247,8 @@ class Calibration(BaseModel):
     #: only the whole square's mean and the edge strips, the rest 0). A camera's blur mixes the
     #: frame's wood into an edge square's outer strip where every inner square gets a light
     #: square's colour, the same for an empty square, a man or a king (a blur adds what it
-    #: brings from beyond the square): the reader subtracts it before comparing a look. Empty:
+    #: brings from beyond the square): the learned looks are kept without it, and the reader
+    #: adds it to the references of a square on an edge (a corner square: both edges'). Empty:
     #: not learned (squares on the edges are read as they are).
     edge_look: tuple[float, ...] = ()
 

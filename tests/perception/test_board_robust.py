@@ -319,6 +319,24 @@ def test_look_resolution_is_checked_and_survives_toml():
     assert back.look_resolution == cal.look_resolution
 
 
+def test_edge_look_is_checked_and_survives_toml():
+    import tomllib
+
+    from emobot.perception.board import LOOK_BLUR, LOOK_SIZE
+
+    n = LOOK_SIZE * len(LOOK_BLUR)
+    looks = {k: (0.5,) * n for k in ("black_man_look", "black_king_look", "white_man_look",
+                                     "white_king_look", "look_spread")}
+    with pytest.raises(ValueError, match="edge_look has 3 numbers"):
+        Calibration(look_blur=LOOK_BLUR, edge_look=(0.1,) * 3, **looks)
+    with pytest.raises(ValueError, match="edge_look values must be within"):
+        Calibration(look_blur=LOOK_BLUR, edge_look=(11.0,) * (4 * n), **looks)
+    edge = tuple(round(-0.05 + 0.001 * i, 4) for i in range(4 * n))  # negative ones too
+    cal = Calibration(look_blur=LOOK_BLUR, edge_look=edge, **looks)
+    back = Calibration.from_dict(tomllib.loads(cal.to_toml("c"))["c"])
+    assert back.edge_look == cal.edge_look
+
+
 def test_kings_photo_that_does_not_show_the_layout_is_refused():
     rng = np.random.default_rng(1406)
     look = _crown_look()
