@@ -134,6 +134,9 @@ _LOOK_CAL_SEP = 8.0
 #: softer view does not add a king's detail to a man), and so does a sharper square, and so
 #: does a read that hardly depends on the blur (see :func:`_king_check`).
 _LOOK_RES_TOL = 0.08
+#: softer than this (as a log) even a man that reads a man at every learned blur is not
+#: confident: the blurs of :data:`LOOK_BLUR` stand for about that much less resolution
+_LOOK_RES_SPAN = 0.24
 
 # Luminance weights (BGR order) used when the image is grey.
 _LUMA = np.array([0.114, 0.587, 0.299], dtype=np.float32)
@@ -237,6 +240,24 @@ class Calibration(BaseModel):
     #: from the photo's homography at each square that showed that piece), 16 numbers. Empty:
     #: not measured (older calibrations; the reader then does not check the resolution).
     look_resolution: tuple[float, ...] = ()
+    #: how the board's frame shows in the looks of the squares along it, learned from the
+    #: empty squares of the kings photo: per edge (top, bottom, left, right: Black's home row,
+    #: White's, the a-file, the h-file) the mean look of its empty squares less that of the
+    #: empty squares inside, in the layout of the looks (:data:`LOOK_SIZE` numbers per blur;
+    #: only the whole square's mean and the edge strips, the rest 0). A camera's blur mixes the
+    #: frame's wood into an edge square's outer strip where every inner square gets a light
+    #: square's colour, the same for an empty square, a man or a king (a blur adds what it
+    #: brings from beyond the square): the learned looks are kept without it, and the reader
+    #: adds it to the references of a square on an edge (a corner square: both edges'). Empty:
+    #: not learned (squares on the edges are read as they are).
+    edge_look: tuple[float, ...] = ()
+
+    @field_validator("edge_look")
+    @classmethod
+    def _edge_look(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if any(not math.isfinite(v) or abs(v) > 10.0 for v in value):
+            raise ValueError(f"edge_look values must be within -10..10, got {list(value)}")
+        return value
 
     @field_validator("look_resolution")
     @classmethod
@@ -310,6 +331,10 @@ class Calibration(BaseModel):
             if len(getattr(self, key)) not in (0, n):
                 raise ValueError(f"{key} has {len(getattr(self, key))} numbers, but look_blur "
                                  f"{list(self.look_blur)} needs {n}; run board calibrate again")
+        if len(self.edge_look) not in (0, 4 * n):
+            raise ValueError(f"edge_look has {len(self.edge_look)} numbers, but look_blur "
+                             f"{list(self.look_blur)} needs {4 * n} (4 edges); run board "
+                             "calibrate --kings again")
         return self
 
     @model_validator(mode="after")
@@ -582,6 +607,12 @@ _REFINE_PX = 20  # pixels per square of the refinement's top view
 _REFINE_BOX = 5  # box side (pixels of that view) of each quadrant sample, ~0.25 square
 _REFINE_OFF = 3  # quadrant sample centre from the corner, ~0.15 square per axis
 _REFINE_WIN = 9  # search half-width around the predicted corner, 0.45 square
+#: the corners' places in that view, and the flat indices of their search windows there
+_REFINE_CY = _GRID_RC[:, 0] * _REFINE_PX
+_REFINE_CX = _GRID_RC[:, 1] * _REFINE_PX
+_REFINE_OFFS = np.arange(-_REFINE_WIN, _REFINE_WIN + 1)
+_REFINE_TAKE = ((_REFINE_CY[:, None, None] + _REFINE_OFFS[None, :, None]) * (8 * _REFINE_PX)
+                + _REFINE_CX[:, None, None] + _REFINE_OFFS[None, None, :])
 
 
 def refine_grid(channel: np.ndarray, homography: np.ndarray,
@@ -610,19 +641,9 @@ def refine_grid(channel: np.ndarray, homography: np.ndarray,
     except np.linalg.LinAlgError:
         return None, 0, "singular homography"
     top = cv2.warpPerspective(channel, to_top, (8 * p, 8 * p), flags=cv2.INTER_LINEAR)
-    box = cv2.boxFilter(top.astype(np.float32), -1, (_REFINE_BOX, _REFINE_BOX))
-    o = _REFINE_OFF
-    pad = cv2.copyMakeBorder(box, o, o, o, o, cv2.BORDER_REPLICATE)
-    n = 8 * p
-    response = (pad[0:n, 0:n] + pad[2 * o:n + 2 * o, 2 * o:n + 2 * o]
-                - pad[0:n, 2 * o:n + 2 * o] - pad[2 * o:n + 2 * o, 0:n])
+    win = _saddle_windows(cv2.boxFilter(top.astype(np.float32), -1, (_REFINE_BOX, _REFINE_BOX)))
     w = _REFINE_WIN
-    offs = np.arange(-w, w + 1)
-    cy = _GRID_RC[:, 0] * p
-    cx = _GRID_RC[:, 1] * p
-    ys = cy[:, None, None] + offs[None, :, None]
-    xs = cx[:, None, None] + offs[None, None, :]
-    win = response[ys, xs] * _GRID_SIGN[:, None, None]  # (49, 2w+1, 2w+1)
+    cy, cx = _REFINE_CY, _REFINE_CX
     flat = win.reshape(len(win), -1)
     best = flat.argmax(axis=1)
     peak = flat[np.arange(len(flat)), best]
@@ -669,6 +690,26 @@ def refine_grid(channel: np.ndarray, homography: np.ndarray,
     if shift > 0.8 * sq_px:
         return None, used, f"square corners disagree with the markers by {shift / sq_px:.2f} square"
     return refined, used, ""
+
+
+def _saddle_windows(box: np.ndarray) -> np.ndarray:
+    """(49, 2w+1, 2w+1) checker-corner (saddle) response of :func:`refine_grid`'s box-filtered
+    top view ``box`` in the search window around each inner corner, signed so that the
+    corner's own pattern is positive: the sum of the quadrant samples on one diagonal minus
+    those on the other.
+
+    The response is taken in place, in the order ``(a + b) - c - d``, and the windows are one
+    ``take`` of precomputed flat indices (:data:`_REFINE_TAKE`) rather than a gather by
+    broadcast row and column indices built per call: the same floats, some 0.15 ms less.
+    """
+    o = _REFINE_OFF
+    n = 8 * _REFINE_PX
+    pad = cv2.copyMakeBorder(box, o, o, o, o, cv2.BORDER_REPLICATE)
+    response = np.add(pad[0:n, 0:n], pad[2 * o:n + 2 * o, 2 * o:n + 2 * o])
+    response -= pad[0:n, 2 * o:n + 2 * o]
+    response -= pad[2 * o:n + 2 * o, 0:n]
+    win: np.ndarray = response.take(_REFINE_TAKE) * _GRID_SIGN[:, None, None]
+    return win
 
 
 def _quad_design(cells: np.ndarray) -> np.ndarray:
@@ -977,6 +1018,17 @@ def _extents(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.ndarr
 # --------------------------------------------------------------------------- classification
 
 
+#: (32, 4) which edges of the board (top, bottom, left, right) each dark square lies on
+_SQUARE_EDGES = np.stack([SQUARE_CELLS[:, 0] == 0, SQUARE_CELLS[:, 0] == 7,
+                          SQUARE_CELLS[:, 1] == 0, SQUARE_CELLS[:, 1] == 7],
+                         axis=1).astype(np.float32)
+#: the numbers of a look a board's frame reaches (the whole square's mean and the edge strips,
+#: one by one and in pairs); the centre, the emblem ring and the extents are left as they are
+_EDGE_PART = np.zeros(LOOK_SIZE, np.float32)
+_EDGE_PART[6:9] = 1.0
+_EDGE_PART[15:33] = 1.0
+
+
 @dataclass(frozen=True)
 class _Refs:
     dark: np.ndarray
@@ -996,6 +1048,9 @@ class _Refs:
     look_blur: float = 0.0
     #: (4 looks b B w W, 2 axes, min/max) resolutions the looks were learned at, or None
     look_res: np.ndarray | None = None
+    #: (levels, 32, LOOK_SIZE) the frame's part in each square's look (the sum of its edges'
+    #: ``edge_look``), added to the references there; None where not learned
+    edge: np.ndarray | None = None
 
     @classmethod
     def from_calibration(cls, cal: Calibration, *, mono: bool) -> _Refs:
@@ -1030,12 +1085,18 @@ class _Refs:
                 ("w", cal.white_man_look), ("W", cal.white_king_look))}
             spread = np.maximum(np.array(cal.look_spread, dtype=np.float32)
                                 .reshape(levels, LOOK_SIZE), _LOOK_SPREAD_MIN)
+        edge = None
+        if looks is not None and cal.edge_look:
+            # Differences of looks: the grey camera's conversion is linear, so it applies too.
+            per_edge = np.stack([look_ratio(tuple(part)) for part in np.split(
+                np.array(cal.edge_look, dtype=np.float32), 4)])  # (4, levels, LOOK_SIZE)
+            edge = np.einsum("se,elk->lsk", _SQUARE_EDGES, per_edge).astype(np.float32)
         return cls(dark, black, white, king, tau, float(tau.min()),
                    max(float(np.linalg.norm(king - black)) / 2, 1e-3),
                    max(float(np.linalg.norm(king - white)) / 2, 1e-3), looks, spread,
                    cal.look_levels[0],
                    np.array(cal.look_resolution, dtype=np.float64).reshape(4, 2, 2)
-                   if looks is not None and cal.look_resolution else None)
+                   if looks is not None and cal.look_resolution else None, edge)
 
 
 def square_resolution(homography: np.ndarray) -> np.ndarray:
@@ -1095,6 +1156,9 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
         sel = is_black[None, :, None]
         man = np.where(sel, refs.looks["b"][:, None, :], refs.looks["w"][:, None, :])
         king = np.where(sel, refs.looks["B"][:, None, :], refs.looks["W"][:, None, :])
+        if refs.edge is not None:  # the references as a square on an edge shows them
+            man = man + refs.edge
+            king = king + refs.edge
         spread = refs.look_spread[:, None, :]
         axis = (king - man) / spread
         sep = np.linalg.norm(axis, axis=2)
@@ -1125,6 +1189,14 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
             rel = t / np.maximum(sep, 1e-6)
             moves = (np.abs(np.diff(rel, axis=0)).max(axis=0) >= 0.1 if len(rel) > 1
                      else np.ones(rel.shape[1], bool))[None]
+            # A softer view is a larger blur, and the calibration measured its looks at
+            # larger blurs: a man that reads a man at every one of them, by the margin the
+            # reading needs (a quarter of the separation from half-way: half the confidence),
+            # is no king seen soft, up to the softness those blurs span (_LOOK_RES_SPAN).
+            if len(rel) > 1:
+                man_everywhere = np.clip((0.5 - rel.max(axis=0)) / 0.5, 0.0, 1.0)
+                within = soft <= _LOOK_RES_SPAN
+                cap = np.where(within[None], np.maximum(cap, man_everywhere[None]), cap)
             conf_k = np.where((t > sep / 2) | ~moves, conf_k, np.minimum(conf_k, cap))
         if len(man) == 1:
             return kingly[0], conf_k[0]
@@ -1258,8 +1330,10 @@ class BoardReader:
                               cv2.aruco.ArucoDetector(dictionary, full))
         #: the first pass's detector for the search near the last markers, its contour sizes
         #: bounded per window (see :meth:`_markers_near_last`)
-        self._near_params = _fast_marker_params()
-        self._near_detector = cv2.aruco.ArucoDetector(dictionary, self._near_params)
+        self._near_detector = cv2.aruco.ArucoDetector(dictionary, _fast_marker_params())
+        #: (the full search's markers, image size, windows) (see :meth:`_near_windows`)
+        self._near_plan: tuple[dict[int, np.ndarray], tuple[int, ...],
+                               list[tuple[int, slice, slice, Any, np.ndarray]]] | None = None
         self._marker_corners = marker_board_corners(self.config)
         self._last_quads: dict[int, np.ndarray] = {}
         #: the markers of the last full-frame search (see :meth:`_markers_near_last`)
@@ -1362,6 +1436,8 @@ class BoardReader:
         and each candidate costs a polygon fit (about two thirds of the window's time on a
         noisy frame). The marker itself is the same contour as before and its corners come out
         the same; one that shrank that much is a moved camera, searched for in the whole frame.
+        The windows and their bounds depend only on the last full search's markers and the
+        image size (:meth:`_near_windows`): they are worked out once per full search.
         """
         last = self._full_quads
         if len(last) < self.config.min_markers:
@@ -1369,30 +1445,55 @@ class BoardReader:
         self._since_full += 1
         if len(last) < len(self._marker_corners) and self._since_full >= self._FULL_EVERY:
             return None
-        h, w = grey.shape[:2]
         found: dict[int, np.ndarray] = {}
-        params, detector = self._near_params, self._near_detector
-        least, most = self._NEAR_PERIMETER
-        for marker_id, quad in last.items():
-            lo, hi = quad.min(axis=0), quad.max(axis=0)
-            pad = 0.6 * float((hi - lo).max()) + 4
-            x0, y0 = (max(0, int(v - pad)) for v in lo)
-            x1, y1 = min(w, int(hi[0] + pad) + 1), min(h, int(hi[1] + pad) + 1)
-            # Bounds on a candidate's contour length (pixels), as rates of the window's side.
-            perimeter = float(np.linalg.norm(quad - np.roll(quad, 1, axis=0), axis=1).sum())
-            side = float(max(x1 - x0, y1 - y0))
-            params.minMarkerPerimeterRate = max(_MIN_PERIMETER_RATE, least * perimeter / side)
-            params.maxMarkerPerimeterRate = max(_MAX_PERIMETER_RATE, most * perimeter / side)
+        detector = self._near_detector
+        for marker_id, rows, cols, params, origin in self._near_windows(grey.shape[:2]):
             detector.setDetectorParameters(params)
-            corners, ids, _ = detector.detectMarkers(grey[y0:y1, x0:x1])
+            corners, ids, _ = detector.detectMarkers(grey[rows, cols])
             if ids is None:
                 return None
             hits = [c.reshape(4, 2) for i, c in zip(ids.ravel().tolist(), corners, strict=True)
                     if i == marker_id]
             if len(hits) != 1:
                 return None
-            found[marker_id] = hits[0] + np.array([x0, y0], np.float32)
+            found[marker_id] = hits[0] + origin
         return found
+
+    def _near_windows(self, shape: tuple[int, ...]) -> list[tuple[int, slice, slice, Any,
+                                                                  np.ndarray]]:
+        """(marker id, rows, columns, detector parameters, window origin) of each window of
+        :meth:`_markers_near_last`, worked out once per full-frame search (they depend only on
+        its markers and the image size) rather than on every frame."""
+        plan = self._near_plan
+        if plan is not None and plan[0] is self._full_quads and plan[1] == shape:
+            return plan[2]
+        h, w = shape[:2]
+        least, most = self._NEAR_PERIMETER
+        windows: list[tuple[int, slice, slice, Any, np.ndarray]] = []
+        if not self._full_quads:
+            return windows
+        # All markers at once (the per-marker numpy calls were most of this): each marker's
+        # bounding box, and its perimeter as the sum of its sides' float32 lengths.
+        quads = np.stack(list(self._full_quads.values()))
+        lows, highs = quads.min(axis=1), quads.max(axis=1)
+        extents = (highs - lows).max(axis=1)
+        sides = quads - quads[:, (3, 0, 1, 2)]
+        perimeters = np.sqrt(np.add.reduce(sides * sides, axis=2)).sum(axis=1)
+        for k, marker_id in enumerate(self._full_quads):
+            lo, hi = lows[k], highs[k]
+            pad = 0.6 * float(extents[k]) + 4
+            x0, y0 = (max(0, int(v - pad)) for v in lo)
+            x1, y1 = min(w, int(hi[0] + pad) + 1), min(h, int(hi[1] + pad) + 1)
+            # Bounds on a candidate's contour length (pixels), as rates of the window's side.
+            perimeter = float(perimeters[k])
+            side = float(max(x1 - x0, y1 - y0))
+            params = _fast_marker_params()
+            params.minMarkerPerimeterRate = max(_MIN_PERIMETER_RATE, least * perimeter / side)
+            params.maxMarkerPerimeterRate = max(_MAX_PERIMETER_RATE, most * perimeter / side)
+            windows.append((marker_id, slice(y0, y1), slice(x0, x1), params,
+                            np.array([x0, y0], np.float32)))
+        self._near_plan = (self._full_quads, tuple(shape[:2]), windows)
+        return windows
 
     #: contour lengths a marker searched for near its last place may have, as shares of its
     #: last perimeter: a contour of an upright marker's border has about as many pixels as
@@ -1605,10 +1706,12 @@ class BoardReader:
             # The pixel grid is a constant (building it each time was most of the maps' cost).
             warp = _TOP_SCALE @ np.linalg.inv(homography)
             src = np.linalg.inv(warp) @ _TOP_GRID
+            # Divided in float64 and rounded to float32 as it is written (what ``astype`` of
+            # the quotient gives), without the two float64 temporaries.
+            mxy = np.empty((2, n, n), np.float32)
             with np.errstate(divide="ignore", invalid="ignore"):
-                mx = (src[0] / src[2]).reshape(n, n).astype(np.float32)
-                my = (src[1] / src[2]).reshape(n, n).astype(np.float32)
-            maps = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+                np.divide(src[:2], src[2], out=mxy.reshape(2, n * n), casting="same_kind")
+            maps = cv2.convertMaps(mxy[0], mxy[1], cv2.CV_16SC2)
             self._warp_cache = (tuple(image.shape[:2]), homography.copy(), maps)
         return maps
 
@@ -1732,8 +1835,13 @@ class BoardReader:
                                 "look_blur": LOOK_BLUR}
         if old.kings_learned and old.look_blur == LOOK_BLUR:
             # Looks are ratios to the light squares: they carry over to the new light as they are.
-            for key in ("black_king_look", "white_king_look"):
+            for key in ("black_king_look", "white_king_look", "edge_look"):
                 kept[key] = getattr(old, key)
+            if old.edge_look:  # the men's looks without the frame's part (see edge_look)
+                edge = np.array(old.edge_look).reshape(4, -1)
+                for key, sq in (("black_man_look", range(12)), ("white_man_look", range(20, 32))):
+                    man_looks[key] = tuple(float(x) for x in np.clip(np.array(man_looks[key])
+                                           - _SQUARE_EDGES[list(sq)].mean(axis=0) @ edge, 0, 10))
             kept["look_spread"] = tuple(float(x) for x in np.clip(np.maximum(
                 spread, np.array(old.look_spread)), 0, 10))
         # Where the men's looks were learned; the kings' stay where their photo showed them
@@ -1818,9 +1926,22 @@ class BoardReader:
         looks = _looks_at_levels(top, refs.dark, levels).reshape(32, -1)
         idx = {ch: [i for i, c in enumerate(pieces) if c == ch] for ch in "bBwW"}
         update: dict[str, Any] = {}
+        # The frame's part in the looks of the squares along it, from this photo's empty
+        # squares (see Calibration.edge_look): the looks learned from here on are without it
+        # (the kings' square by square, the men's by their squares' mean of it; learned from
+        # the start photo, they still held it).
+        edge = _edge_looks(looks, pieces, len(levels))
+        old_edge = (np.array(cal.edge_look, dtype=np.float64).reshape(4, -1) if cal.edge_look
+                    else np.zeros_like(edge))
+        update["edge_look"] = tuple(float(x) for x in edge.ravel())
+        for key, men in (("black_man_look", range(12)), ("white_man_look", range(20, 32))):
+            shift = _SQUARE_EDGES[list(men)].mean(axis=0) @ (edge - old_edge)
+            update[key] = tuple(float(x) for x in np.clip(
+                np.array(getattr(cal, key)) - shift, 0, 10))
+            cal = cal.model_copy(update={key: update[key]})
         residuals = []
         for ch, key in (("B", "black_king_look"), ("W", "white_king_look")):
-            vals = looks[idx[ch]]
+            vals = looks[idx[ch]] - _SQUARE_EDGES[idx[ch]] @ edge
             update[key] = tuple(float(np.clip(x, 0, 10)) for x in vals.mean(axis=0))
             residuals.append(vals - vals.mean(axis=0))
         king_spread = np.sqrt((np.concatenate(residuals) ** 2).mean(axis=0))
@@ -1857,6 +1978,26 @@ class BoardReader:
                 f"(squares {', '.join(map(str, bad))} are not read back confidently); use "
                 "kings with a mark or a crown, or a sharper, better lit photo")
         return Calibration.model_validate(new.model_dump())
+
+
+def _edge_looks(looks: np.ndarray, pieces: str, levels: int) -> np.ndarray:
+    """(4, levels * LOOK_SIZE) ``Calibration.edge_look`` from a photo's looks (32, levels *
+    LOOK_SIZE) and its position: per edge the mean look of its empty squares (not in a
+    corner) less the mean of the empty squares off every edge; 0 for an edge without such a
+    square, or when fewer than two inner squares are empty. Only :data:`_EDGE_PART`."""
+    empty = np.array([c == "." for c in pieces])
+    on_edges = _SQUARE_EDGES.sum(axis=1)
+    inside = empty & (on_edges == 0)
+    out = np.zeros((4, looks.shape[1]))
+    if inside.sum() < 2:
+        return out
+    base = looks[inside].mean(axis=0)
+    part = np.tile(_EDGE_PART, levels)
+    for e in range(4):
+        sel = empty & (on_edges == 1) & (_SQUARE_EDGES[:, e] > 0)
+        if sel.any():
+            out[e] = (looks[sel].mean(axis=0) - base) * part
+    return out
 
 
 def _looks_at_levels(top: np.ndarray, dark_ref: np.ndarray,
