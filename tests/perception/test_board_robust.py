@@ -27,6 +27,16 @@ CREAM_BROWN = {"light_square": (165.0, 210.0, 235.0), "dark_square": (45.0, 75.0
                "black_piece": (45.0, 50.0, 180.0), "white_piece": (220.0, 228.0, 232.0)}
 
 
+def _reader_with_kings(cfg: BoardReaderConfig, rng: np.random.Generator,
+                       kw: dict[str, object]) -> tuple[BoardReader, Calibration]:
+    """A reader calibrated as a lab does it: the start photo, then the kings photo, both
+    rendered with ``kw`` (the scene's look, pose and room) from ``rng``."""
+    cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, **kw).image)
+    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
+        render_board_scene(KINGS_LAYOUT, rng=rng, **kw).image, KINGS_LAYOUT)
+    return BoardReader(cfg.model_copy(update={"calibration": cal})), cal
+
+
 def _hand_stuck(rng: np.random.Generator, **look: object) -> BoardLook:
     shift = tuple(tuple(float(v) for v in rng.uniform(-0.3, 0.3, size=2)) for _ in range(4))
     rotation = tuple(float(v) for v in rng.uniform(-5, 5, size=4))
@@ -217,10 +227,7 @@ def test_stacked_kings_read_as_confidently_on_the_boards_edges_as_inside(pose):
     cfg = look.reader_config()
     kw = {"config": look, "pose_seed": pose, "perspective": 0.7, "blur": 0.8, "noise": 3.0,
           "illumination_gradient": 0.1}
-    cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, **kw).image)
-    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
-        render_board_scene(KINGS_LAYOUT, rng=rng, **kw).image, KINGS_LAYOUT)
-    reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+    reader, _ = _reader_with_kings(cfg, rng, kw)
     for pieces in ("B" * 32, "b" * 32):
         reading = reader.read(render_board_scene(pieces, rng=rng, **kw).image)
         assert reading.pieces == pieces
@@ -246,13 +253,10 @@ def test_kings_where_they_are_crowned_read_right_with_the_frames_part_learned():
         cfg = look.reader_config()
         kw = {"config": look, "pose_seed": pose, "perspective": 0.5, "blur": 0.8,
               "noise": 3.0, "illumination_gradient": 0.1}
-        cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, **kw).image)
-        cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
-            render_board_scene(KINGS_LAYOUT, rng=rng, **kw).image, KINGS_LAYOUT)
+        reader, cal = _reader_with_kings(cfg, rng, kw)
         edge = np.array(cal.edge_look).reshape(4, len(cal.look_blur), -1)
         assert np.abs(edge).max() > 0.01  # learned, and only where the frame reaches
         assert not edge[:, :, :6].any() and not edge[:, :, 33:].any()
-        reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
         # White's kings on Black's home row, Black's on White's; then men there
         for pieces in ("WWWW" + "." * 24 + "BBBB", "wwww" + "." * 24 + "bbbb"):
             reading = reader.read(render_board_scene(pieces, rng=rng, **kw).image)
@@ -274,10 +278,7 @@ def test_men_on_the_far_rows_of_a_tilted_camera_read_confidently(pose):
     cfg = look.reader_config()
     kw = {"config": look, "pose_seed": pose, "perspective": 1.0, "blur": 0.8, "noise": 3.0,
           "illumination_gradient": 0.1}
-    cal = BoardReader(cfg).calibrate(render_board_scene(START_PIECES, rng=rng, **kw).image)
-    cal = BoardReader(cfg.model_copy(update={"calibration": cal})).calibrate_kings(
-        render_board_scene(KINGS_LAYOUT, rng=rng, **kw).image, KINGS_LAYOUT)
-    reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
+    reader, _ = _reader_with_kings(cfg, rng, kw)
     for pieces in ("w" * 12 + "." * 8 + "b" * 12, "W" * 12 + "." * 8 + "B" * 12):
         reading = reader.read(render_board_scene(pieces, rng=rng, **kw).image)
         assert reading.pieces == pieces
