@@ -1,17 +1,30 @@
 """The main job (``emobot run``'s simulated study) against the per-sample build; one JSON line.
 
-Runs the default configuration (``--subjects``, default 5: the whole default study) twice, each
-in a fresh interpreter: once with this checkout, once with the reference build (``--reference``,
-default ``7844af2``: the last commit whose fake E4 published one event per sample), extracted
-with ``git archive`` into a temporary directory and put first on ``PYTHONPATH``. Both go through
-the real board renderer and reader, the real SCR counter and the real engine, and record to
-JSONL. Printed, per build and as ratios (reference / this build):
+Runs the default configuration (``--subjects``, default 5: the whole default study) three
+times, each in a fresh interpreter, one after another:
+
+* ``current``: this checkout as ``emobot run`` runs it — one run per subject, ``--jobs`` at once
+  (default: one per core; :mod:`emobot.cli.run_subjects`); ``run_wall_s`` / ``run_cpu_s`` are
+  the subjects' runs and the merge (CPU of the workers included), ``per_subject_wall_s`` each
+  subject's run, ``parallel_efficiency`` their sum over jobs × wall;
+* ``current_one_process``: this checkout with every subject in one ``App``, one after another
+  (the layout of the reference, so the two compare step for step; its ``transitions.csv`` is
+  byte-identical to the reference's), instrumented for the CPU split below;
+* ``reference``: the reference build (``--reference``, default ``7844af2``: the last commit
+  whose fake E4 published one event per sample), extracted with ``git archive`` into a
+  temporary directory and put first on ``PYTHONPATH``, run the same one-process way.
+
+All go through the real board renderer and reader, the real SCR counter and the real engine,
+and record to JSONL. Printed, per build and as ratios (reference / this build;
+``speedup_run_wall`` against ``current``, the ``*_one_process`` ratios against the other):
 
 * ``run_wall_s`` / ``run_cpu_s``: the run itself (``App.run``: building the components, the
   simulated study, closing the recordings), wall and CPU (``time.process_time``) seconds;
   ``process_wall_s`` / ``process_cpu_s``: the whole process (imports, config, summary);
 * ``sim_x_realtime``: simulated seconds per wall second of the run (target 1,000: the 5-subject
-  study in <= 12 s), and per CPU second;
+  study in <= 12 s), and per CPU second; for ``current`` the simulated seconds are the sum of the
+  subjects' runs (the gaps between subjects are not simulated there), for the one-process runs
+  the clock at the end (the gaps between subjects included, which cost nothing);
 * ``split_cpu_s``: where the run's CPU time goes, from the event loop's callbacks charged to the
   task that ran them (the fake E4 task: ``sensors``; ``render``: board rendering;
   ``board_reading``, ``scr_counting``, ``face``: the interpreters; the robot's and the simulated
@@ -263,6 +276,55 @@ def child(args: argparse.Namespace) -> None:
     )
 
 
+def child_split(args: argparse.Namespace) -> None:
+    """The main job as ``emobot run`` runs it: one run per subject, ``--jobs`` at once."""
+    import contextlib
+    import io
+
+    from emobot.cli import main as cli_main
+    from emobot.cli import run as _run_cmd  # noqa: F401 - imported before the clock starts
+    from emobot.cli import run_subjects
+
+    got: dict[str, Any] = {}
+    orig = run_subjects.run_split
+
+    def timed(*a: Any, **kw: Any) -> Any:
+        t0, c0 = time.perf_counter(), _cpu_with_children()
+        got["outcomes"] = res = orig(*a, **kw)
+        got["wall"], got["cpu"] = time.perf_counter() - t0, _cpu_with_children() - c0
+        got["jobs"] = kw.get("jobs")
+        return res
+
+    run_subjects.run_split = timed  # type: ignore[assignment]
+    argv = ["run", "--config", str(args.config), "--out", str(args.out), "--subjects",
+            str(args.subjects), "--seed", str(args.seed), "-q"]
+    if args.jobs:
+        argv += ["--jobs", str(args.jobs)]
+    with contextlib.redirect_stdout(io.StringIO()):
+        code = cli_main(argv)
+    outs = got["outcomes"]
+    sim = sum(o.simulated_s for o in outs)
+    print(json.dumps({
+        "exit_code": code,
+        "jobs": got["jobs"],
+        "simulated_s": round(sim, 1),
+        "run_wall_s": round(got["wall"], 2),
+        "run_cpu_s": round(got["cpu"], 2),
+        "sim_x_realtime": round(sim / got["wall"], 1),
+        "per_subject_wall_s": [round(o.wall_s, 2) for o in outs],
+        "per_subject_simulated_s": [round(o.simulated_s, 1) for o in outs],
+        "serial_sum_wall_s": round(sum(o.wall_s for o in outs), 2),
+        "parallel_efficiency": round(sum(o.wall_s for o in outs)
+                                     / (got["wall"] * max(1, got["jobs"] or 1)), 2),
+    }))
+
+
+def _cpu_with_children() -> float:
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def _latencies(marks: list[tuple[str, float]]) -> tuple[list[float], list[float]]:
     total, excl = [], []
     pending_board: float | None = None
@@ -287,13 +349,17 @@ def _pct(xs: list[float], q: float) -> float | None:
     return round(xs[min(len(xs) - 1, int(q * len(xs)))], 2) if xs else None
 
 
-def _build(root: Path, out: Path, args: argparse.Namespace) -> dict[str, Any]:
+def _build(root: Path, out: Path, args: argparse.Namespace, *,
+           split: bool = False) -> dict[str, Any]:
     """Run the child for the tree at ``root``; its JSON plus the process's wall and CPU."""
     env = {**os.environ, "PYTHONPATH": str(root)}
     env.pop("EMOBOT_CONFIG", None)
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--child", "--out", str(out),
+    cmd = [sys.executable, str(Path(__file__).resolve()),
+           "--child-split" if split else "--child", "--out", str(out),
            "--subjects", str(args.subjects), "--seed", str(args.seed),
            "--config", str(root / "config.toml")]
+    if split and args.jobs:
+        cmd += ["--jobs", str(args.jobs)]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
@@ -330,7 +396,10 @@ def main() -> None:
     ap.add_argument("--reference", default=REFERENCE,
                     help="git revision of the per-sample build (default %(default)s)")
     ap.add_argument("--no-reference", action="store_true", help="measure this checkout only")
+    ap.add_argument("--jobs", type=int, default=None,
+                    help="emobot run --jobs for the main job (default: its own, one per core)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--child-split", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--config", type=Path, default=REPO / "config.toml", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -339,27 +408,34 @@ def main() -> None:
     if args.child:
         child(args)
         return
+    if args.child_split:
+        child_split(args)
+        return
     with tempfile.TemporaryDirectory(prefix="emobot-bench-sim-") as tmp:
         base = Path(tmp)
         result: dict[str, Any] = {"bench": "sim", "subjects": args.subjects, "seed": args.seed}
-        cur = _build(REPO, base / "current", args)
+        cur = _build(REPO, base / "current", args, split=True)
+        one = _build(REPO, base / "one-process", args)
         result["current"] = cur
+        result["current_one_process"] = one
         result["simulated_s"] = cur["simulated_s"]
         result["target_sim_x_realtime"] = TARGET_X
         result["target_run_wall_s"] = round(cur["simulated_s"] / TARGET_X, 1)
         result["meets_target"] = cur["sim_x_realtime"] >= TARGET_X
+        result["split_vs_one_process_run_wall"] = round(one["run_wall_s"] / cur["run_wall_s"], 2)
         if not args.no_reference:
             ref_root = _reference_tree(args.reference, base / "reference-tree")
             ref = _build(ref_root, base / "reference", args)
             result["reference_rev"] = args.reference
             result["reference"] = ref
             result["speedup_run_wall"] = round(ref["run_wall_s"] / cur["run_wall_s"], 2)
-            result["speedup_run_cpu"] = round(ref["run_cpu_s"] / cur["run_cpu_s"], 2)
+            result["speedup_run_wall_one_process"] = round(ref["run_wall_s"] / one["run_wall_s"], 2)
+            result["speedup_run_cpu_one_process"] = round(ref["run_cpu_s"] / one["run_cpu_s"], 2)
             result["speedup_process_cpu"] = round(ref["process_cpu_s"] / cur["process_cpu_s"], 2)
-            result["events_ratio"] = round(ref["events"] / cur["events"], 1)
-            result["recording_size_ratio"] = round(ref["recording_mb"] / cur["recording_mb"], 1)
+            result["events_ratio"] = round(ref["events"] / one["events"], 1)
+            result["recording_size_ratio"] = round(ref["recording_mb"] / one["recording_mb"], 1)
             result["transitions_identical_to_reference"] = (
-                (base / "current" / "transitions.csv").read_bytes()
+                (base / "one-process" / "transitions.csv").read_bytes()
                 == (base / "reference" / "transitions.csv").read_bytes())
         result["load_avg_1min"] = round(os.getloadavg()[0], 2)
     print(json.dumps(result))

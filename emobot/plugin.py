@@ -73,8 +73,12 @@ class RunInfo(TypedDict, total=False):
     raw_frames: bool
     #: the run's master seed (``[runtime] seed``), from which per-session seeds derive
     master_seed: int
-    #: a replay's counters to resume from (a recording header's ``ids``: ``first_game_id``)
+    #: counters to start from (a recording header's ``ids``: ``first_game_id``): a replay
+    #: resumes the recorded ones, a simulated subject run on its own starts at its slot's
     resume_ids: dict[str, int]
+    #: the simulated subjects (0-based indices) this run simulates, when it is one subject's
+    #: share of a study split into one run per subject (absent: all of them)
+    subject_indices: list[int]
     #: ``[state] encoding``: what a learned policy observes (``onehot`` or ``belief``)
     state_encoding: str
 

@@ -212,6 +212,7 @@ class App:
         record: bool | None = None,
         run_info: RunInfo | None = None,
         on_bus: Callable[[Bus], object] | None = None,
+        transitions_path: Path | None = None,
     ) -> None:
         self.loaded = loaded
         self.settings = loaded.settings
@@ -224,6 +225,8 @@ class App:
         if on_bus is not None:
             on_bus(self.bus)
         self.recorder: Recorder | None = None
+        #: where the recorder writes transitions.csv (default: in the recording directory)
+        self.transitions_path = transitions_path
         self._stop = asyncio.Event()
         self.stop_reason = ""
         self.running: list[_Running] = []
@@ -451,6 +454,7 @@ class App:
                 exclude_kinds=settings.recording.exclude_kinds,
                 header_extra=self._session_header(),
                 compress=settings.recording.compress,
+                transitions_path=self.transitions_path,
             )
         installed = self._install_signals(loop)
         tap = self.bus.tap(self._on_session_started, SessionStarted, name="runtime.sessions")

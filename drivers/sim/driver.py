@@ -90,7 +90,11 @@ class SimConfig(PluginConfig):
     skill_levels: tuple[Annotated[int, Field(ge=0, le=7)], ...] = Field(
         default=(1, 4, 2, 5, 3), min_length=1, max_length=999)
     pseudonym_prefix: str = Field(default="S", pattern=r"^[A-Za-z][A-Za-z0-9_-]{0,8}$")
+    #: ``emobot run`` (one run per subject): subject k's slot starts at
+    #: ``k × (max_session_s + between_subjects_s)``; in one runtime (the console, the real
+    #: clock) the next subject sits down this long after the previous session ended
     between_subjects_s: float = Field(default=300.0, ge=0, le=86400)
+    #: a session still running after this long is aborted (``sim_session_timeout``)
     max_session_s: float = Field(default=3 * 3600.0, gt=0, le=86400)
     # E4
     #: false: no fake E4 at all — the EDA comes from another driver (e.g. ``lsl_inlet``
@@ -239,15 +243,36 @@ class SimWorld(Component[SimConfig]):
     def pseudonym(self, index: int) -> str:
         return f"{self.cfg.pseudonym_prefix}{index + 1:02d}"
 
+    def indices(self) -> list[int]:
+        """The subjects this process simulates: all of them, or its share of a split run.
+
+        ``emobot run`` simulates each subject in its own run (``run_info["subject_indices"]``:
+        that one index, its clock starting at the subject's slot, see
+        :func:`emobot.cli.run_subjects.schedule`), so that a subject's session does not depend
+        on the subjects before it and several run at once.
+        """
+        share = self.ctx.run_info.get("subject_indices")
+        if share is None:
+            return list(range(self.cfg.subjects))
+        bad = [i for i in share if not 0 <= i < self.cfg.subjects]
+        if bad:
+            raise ValueError(f"subject indices {bad} outside the study's {self.cfg.subjects}")
+        return list(share)
+
     async def run(self) -> None:
-        self.ctx.emit(DriverStatus, driver=self.ctx.name, status="running",
-                      detail=f"simulating {self.cfg.subjects} subjects")
-        for index in range(self.cfg.subjects):
-            if index:
+        share = self.indices()
+        detail = (f"simulating {self.cfg.subjects} subjects" if len(share) == self.cfg.subjects
+                  else f"simulating {', '.join(self.pseudonym(i) for i in share)} "
+                       f"of {self.cfg.subjects} subjects")
+        self.ctx.emit(DriverStatus, driver=self.ctx.name, status="running", detail=detail)
+        for n, index in enumerate(share):
+            if n:
                 await self.ctx.clock.sleep(self.cfg.between_subjects_s)
             await self._run_subject(index)
             self.subjects_done += 1
-        self.ctx.emit(DriverStatus, driver=self.ctx.name, status="stopped", detail="study complete")
+        self.ctx.emit(DriverStatus, driver=self.ctx.name, status="stopped",
+                      detail="study complete" if len(share) == self.cfg.subjects
+                      else f"{', '.join(self.pseudonym(i) for i in share)} done")
 
     async def _run_subject(self, index: int) -> None:
         params = self.subject_params(index)

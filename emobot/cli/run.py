@@ -6,10 +6,13 @@ import argparse
 import hashlib
 import json
 import re
+import shutil
 import sys
+import time
 from pathlib import Path
 from typing import Any, ClassVar
 
+from emobot.cli import run_subjects
 from emobot.cli._common import add_config_option, load_config, positive_int
 from emobot.clock import Clock, run
 from emobot.errors import UserInputError
@@ -42,6 +45,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--policy-model", type=Path, help="ONNX model or Q-table JSON for the policy")
     p.add_argument("--overwrite", action="store_true",
                    help="replace earlier recordings in the output directory (simulation only)")
+    p.add_argument("--jobs", "-j", type=positive_int,
+                   help="simulated subjects run at once, each in its own process (default: one "
+                   "per core; 1: one after another in this process); the files are the same "
+                   "for any number")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress display")
     p.add_argument("--verbose", "-v", action="store_true",
                    help="info logs on stderr (default: warnings and errors only)")
@@ -76,9 +83,15 @@ class Progress(Component[PluginConfig]):
         subjects: int | None = None,
         games: int | None = None,
         budget_s: float | None = None,
+        first_index: int = 0,
+        lane: int | None = None,
     ) -> None:
         super().__init__(Component.Config(), ctx)
         self.quiet = quiet
+        self.first_index = first_index
+        #: a parallel run's bar line (tqdm's ``position``): its bar is drawn there while it
+        #: runs and written above the running bars when it is done
+        self.lane = lane
         self.use_bars = bars and not quiet
         self.n_subjects = subjects
         self.games = games
@@ -102,11 +115,12 @@ class Progress(Component[PluginConfig]):
     def _open_bar(self, s: str) -> None:
         from tqdm import tqdm
 
-        i = len(self.started)
+        i = self.first_index + len(self.started)
         of = f"/{self.n_subjects}" if self.n_subjects else ""
         self._bar = tqdm(
             total=round(self.budget_s / 60, 1) if self.budget_s else None,
-            desc=f"subject {i}{of} {s}", unit="sim min", file=sys.stderr, leave=True,
+            desc=f"subject {i}{of} {s}", unit="sim min", file=sys.stderr,
+            leave=self.lane is None, position=self.lane,
             dynamic_ncols=True, bar_format="{desc}: {percentage:3.0f}%|{bar}| "
             "{n:.1f}/{total:.1f} sim min{postfix} [{elapsed}]" if self.budget_s else None,
         )
@@ -127,7 +141,14 @@ class Progress(Component[PluginConfig]):
             self._bar.set_postfix_str(
                 f"games {self._games_text(s)}, {sum(r.subject == s for r in self.rows)} steps"
             )
-            self._bar.close()
+            if self.lane is None:
+                self._bar.close()
+            else:
+                from tqdm import tqdm
+
+                done = str(self._bar)
+                self._bar.close()
+                tqdm.write(done, file=sys.stderr)
             self._bar = None
 
     async def handle(self, event: Event) -> None:
@@ -219,15 +240,24 @@ def _run(args: argparse.Namespace) -> int:
     from emobot.runtime import App, prepare
 
     prepared = prepare(loaded)  # every plugin validated before anything starts
+    split = is_sim and out is not None and loaded.settings.clock.mode == "virtual" and not (
+        isinstance(loaded.settings.console, dict)
+        and loaded.settings.console.get("enabled", True) is not False)
+    if args.jobs is not None and not split:
+        raise UserInputError("--jobs needs the simulator on the virtual clock and no operator "
+                             "console (those runs are one process)")
     if marker is not None and out is not None:
         _write_marker(Path(out), marker)
-    holder: dict[str, Progress] = {}
     session = loaded.settings.session or {}
     bars = (
         sys.stderr.isatty()
         and not getattr(args, "verbose", False)
         and args.log_level in (None, "warning", "error", "critical")
     )
+    if split:
+        assert out is not None
+        return _run_split(args, overrides, loaded, prepared, Path(out), bars=bars)
+    holder: dict[str, Progress] = {}
 
     def progress(ctx: Context) -> Progress:
         holder["p"] = Progress(
@@ -252,6 +282,78 @@ def _run(args: argparse.Namespace) -> int:
         where = Path(loaded.settings.recording.dir)
         print(f"recordings and transitions.csv in {where}/")
     return code
+
+
+def _run_split(args: argparse.Namespace, overrides: dict[str, Any], loaded: Any,
+               prepared: list[Any], out: Path, *, bars: bool) -> int:
+    """The simulated study, one run per subject (:mod:`emobot.cli.run_subjects`)."""
+    rs = run_subjects
+    from emobot.runtime import App
+
+    sim = next(p.config for p in prepared
+               if p.spec.group == "emobot.drivers" and p.spec.name == "sim")
+    session = next((p.config for p in prepared
+                    if p.spec.group == "emobot.handlers" and p.spec.name == "session"), None)
+    slots = rs.schedule(sim.subjects, max_session_s=sim.max_session_s,
+                        between_subjects_s=sim.between_subjects_s,
+                        games_per_session=getattr(session, "games_per_session", None))
+    jobs = args.jobs or rs.default_jobs(len(slots))
+    budget = (loaded.settings.session or {}).get("session_budget_s")
+    games = (loaded.settings.session or {}).get("games_per_session")
+
+    def simulate(slot: rs.Slot, lane: int) -> rs.Outcome:
+        holder: dict[str, Any] = {}
+
+        def progress(ctx: Context) -> Progress:
+            holder["p"] = shown = Progress(
+                ctx, quiet=args.quiet, bars=bars, subjects=len(slots), games=games,
+                budget_s=budget, first_index=slot.index, lane=lane if jobs > 1 else None)
+            return shown
+
+        async def main(clock: Clock) -> int:
+            holder["clock"] = clock
+            holder["app"] = app = App(
+                loaded, clock, prepared=prepared, extra=[("progress", progress)],
+                run_info={"subject_indices": [slot.index],
+                          "resume_ids": {"first_game_id": slot.first_game_id}},
+                transitions_path=rs.transitions_part(out, slot),
+            )
+            return await app.run()
+
+        t0 = time.perf_counter()
+        try:
+            code = run(main, "virtual", start_ns=slot.start_ns)
+        finally:
+            if "p" in holder:
+                holder["p"].close()
+        p, app, clock = holder.get("p"), holder.get("app"), holder.get("clock")
+        return rs.Outcome(slot.index, code=code, rows=p.rows if p else [],
+                          durations_s=p.durations_s if p else {},
+                          stop_reason=app.stop_reason if app else "",
+                          simulated_s=(clock.now_ns() - slot.start_ns) / 1e9 if clock else 0.0,
+                          wall_s=time.perf_counter() - t0)
+
+    t0 = time.perf_counter()
+    outcomes = rs.run_split(slots, simulate, jobs=jobs, out=out)
+    wall = time.perf_counter() - t0
+    rows = [r for o in outcomes for r in o.rows]
+    durations = {k: v for o in outcomes for k, v in o.durations_s.items()}
+    if rows:
+        print(format_summary(summarize(rows, durations)))
+        print(f"recordings and transitions.csv in {out}/")
+    if not args.quiet and outcomes:
+        sim_s = sum(o.simulated_s for o in outcomes)
+        print(f"simulated {sim_s / 60:.1f} min of sessions in {wall:.1f} s "
+              f"({sim_s / wall:,.0f}x real time, {jobs} job{'s' if jobs > 1 else ''})",
+              file=sys.stderr)
+    failed = [o for o in outcomes if o.error is not None]
+    for o in failed:
+        assert o.error is not None
+        print(f"emobot run: subject {sim.pseudonym_prefix}{o.index + 1:02d}: {o.error[1]}",
+              file=sys.stderr)
+    if failed and all(o.error and o.error[0] == "user" for o in failed):
+        return 2
+    return max((o.code for o in outcomes), default=0)
 
 
 def parse_console_address(text: str) -> tuple[str, int]:
@@ -318,6 +420,7 @@ def _prepare_out(out: Path, *, overwrite: bool, derived: bool = False,
         raise UserInputError(f"--out {out}: exists and is not a directory")
     old = sorted(out.glob("*.jsonl")) + sorted(out.glob("*.jsonl.gz"))
     old += [out / "transitions.csv"] if (out / "transitions.csv").exists() else []
+    old += run_subjects.stale_parts(out)  # what a killed split run left in its parts
     if old and not overwrite:
         if not derived:
             raise UserInputError(f"--out {out}: already holds recordings ({len(old)} files); "
@@ -333,3 +436,4 @@ def _prepare_out(out: Path, *, overwrite: bool, derived: bool = False,
               file=sys.stderr)
     for f in old:
         f.unlink()
+    shutil.rmtree(out / run_subjects.PARTS, ignore_errors=True)

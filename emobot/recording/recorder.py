@@ -45,7 +45,8 @@ class Recorder:
     def __init__(self, bus: Bus, clock: Clock, directory: Path, *, config_digest: str,
                  config: dict[str, Any], seed: int, raw_frames: bool = False,
                  transitions_csv: bool = True, exclude_kinds: tuple[str, ...] = (),
-                 header_extra: RecordingHeader | None = None, compress: str = "none") -> None:
+                 header_extra: RecordingHeader | None = None, compress: str = "none",
+                 transitions_path: Path | None = None) -> None:
         self.directory = Path(directory)
         self.clock = clock
         self.config_digest = config_digest
@@ -54,6 +55,9 @@ class Recorder:
         self.raw_frames = raw_frames
         self.exclude = frozenset(exclude_kinds)
         self.want_csv = transitions_csv
+        #: where the Transition rows go (default ``directory/transitions.csv``; a subject's run
+        #: of a split study writes a part that ``emobot run`` joins)
+        self.transitions_path = transitions_path or self.directory / "transitions.csv"
         self.header_extra: RecordingHeader = (
             header_extra.copy() if header_extra is not None else {})
         self.suffix = recio.suffix(compress)
@@ -121,7 +125,8 @@ class Recorder:
                     self._write_daemon(cause)
         if isinstance(event, Transition) and self.want_csv:
             if self._csv is None:
-                self._csv = TransitionsCsv(self.directory / "transitions.csv")
+                self.transitions_path.parent.mkdir(parents=True, exist_ok=True)
+                self._csv = TransitionsCsv(self.transitions_path)
                 self.files.append(self._csv.path)
             self._csv.write(event)
         if self._session is not None:
