@@ -246,6 +246,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.jobs is not None and not split:
         raise UserInputError("--jobs needs the simulator on the virtual clock and no operator "
                              "console (those runs are one process)")
+    if args.jobs is not None and args.jobs > 1 and (outside := _outside(prepared)):
+        raise UserInputError(f"--jobs {args.jobs}: the configuration also runs "
+                             f"{', '.join(outside)}, which every worker would open at once; "
+                             "use --jobs 1 (the subjects one after another)")
     if marker is not None and out is not None:
         _write_marker(Path(out), marker)
     session = loaded.settings.session or {}
@@ -284,6 +288,15 @@ def _run(args: argparse.Namespace) -> int:
     return code
 
 
+def _outside(prepared: list[Any]) -> list[str]:
+    """Components besides the simulator that talk to the outside (an MQTT broker, an LSL
+    outlet, another driver): several workers would open them at once, so a split run with
+    them goes one subject at a time."""
+    return sorted(p.spec.where for p in prepared
+                  if (p.spec.group == "emobot.drivers" and p.spec.name != "sim")
+                  or (p.spec.group == "emobot.handlers" and p.spec.name == "lsl"))
+
+
 def _run_split(args: argparse.Namespace, overrides: dict[str, Any], loaded: Any,
                prepared: list[Any], out: Path, *, bars: bool) -> int:
     """The simulated study, one run per subject (:mod:`emobot.cli.run_subjects`)."""
@@ -297,7 +310,7 @@ def _run_split(args: argparse.Namespace, overrides: dict[str, Any], loaded: Any,
     slots = rs.schedule(sim.subjects, max_session_s=sim.max_session_s,
                         between_subjects_s=sim.between_subjects_s,
                         games_per_session=getattr(session, "games_per_session", None))
-    jobs = args.jobs or rs.default_jobs(len(slots))
+    jobs = args.jobs or (1 if _outside(prepared) else rs.default_jobs(len(slots)))
     budget = (loaded.settings.session or {}).get("session_budget_s")
     games = (loaded.settings.session or {}).get("games_per_session")
 

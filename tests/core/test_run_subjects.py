@@ -167,6 +167,11 @@ def test_jobs_without_a_split_run_is_refused_in_one_line(tmp_path):
     assert "--jobs needs the simulator" in proc.stderr and "Traceback" not in proc.stderr
     proc = emobot("run", "--jobs", "0")
     assert proc.returncode == 2 and "must be >= 1" in proc.stderr
+    # an LSL outlet per worker at once would be N outlets of one name: one subject at a time
+    cfg = write_config(tmp_path / "lsl.toml", extra="[lsl]")
+    proc = emobot("run", "--config", str(cfg), "--out", str(tmp_path / "l"), "--jobs", "2")
+    assert proc.returncode == 2 and "--jobs 2: the configuration also runs lsl" in proc.stderr
+    assert "use --jobs 1" in proc.stderr and not (tmp_path / "l").exists()
 
 
 def test_parts_a_killed_run_left_need_overwrite_and_go_with_it(tmp_path):
