@@ -40,13 +40,17 @@ Grouping = Literal["all", "shape", "units"]
 #: Cost of one training step of a stack, ms of one core: (fixed, per member). The fixed part is
 #: the ops a step dispatches whatever the stack's size, the per-member part its arithmetic
 #: (a stack pads its members to the widest, so this is for paper-grid stacks of mixed widths).
-#: Measured by ``bench/bench_study_batched.py --calibrate`` (full and quarter paper-grid stacks
-#: of each kind, the faster of two runs) on the shared 2-core machine at load 5, 2026-12-17;
-#: only the ratios matter.
+#: Measured by ``bench/bench_study_batched.py --calibrate 300`` (full and quarter paper-grid
+#: stacks of each kind, the faster of two runs) on the 2-core machine, quiet (load 1.1),
+#: 2026-12-17 evening; only the ratios matter. They move with the load: the figures measured
+#: at load 5 the same morning (SAC 3.5 + 0.070, BCQ 2.7 + 0.037, Q family 1.94 + 0.0255 per
+#: member) put relatively less on SAC and left the paper study's SAC worker 18 % longer than
+#: the other on a quiet machine (84.3 against 71.7 s of CPU, 86.7 s wall); these balance it
+#: (75.7 against 74.9 s, 77.9 s wall). A study normally has the machine to itself.
 _STACK_COST: dict[str, tuple[float, float]] = {
-    "DiscreteSAC": (3.5, 0.070),
-    "DiscreteBCQ": (2.7, 0.037),
-    "QFamily": (1.94, 0.0255),  # NFQ, DQN, DoubleDQN and DiscreteCQL members in one stack
+    "DiscreteSAC": (0.964, 0.0393),
+    "DiscreteBCQ": (0.778, 0.018),
+    "QFamily": (1.089, 0.0106),  # NFQ, DQN, DoubleDQN and DiscreteCQL members in one stack
 }
 #: An unfused Q-family stack (``fuse=False``): the fused stack's costs, CQL's extra term on top.
 _Q_ALONE = {"NFQ": 1.0, "DQN": 1.0, "DoubleDQN": 1.0, "DiscreteCQL": 1.25}
