@@ -85,6 +85,7 @@ class Progress(Component[PluginConfig]):
         budget_s: float | None = None,
         first_index: int = 0,
         lane: int | None = None,
+        origin_ns: int = 0,
     ) -> None:
         super().__init__(Component.Config(), ctx)
         self.quiet = quiet
@@ -92,6 +93,7 @@ class Progress(Component[PluginConfig]):
         #: a parallel run's bar line (tqdm's ``position``): its bar is drawn there while it
         #: runs and written above the running bars when it is done
         self.lane = lane
+        self.origin_ns = origin_ns
         self.use_bars = bars and not quiet
         self.n_subjects = subjects
         self.games = games
@@ -107,6 +109,10 @@ class Progress(Component[PluginConfig]):
     def _say(self, text: str) -> None:
         if not self.quiet:
             print(text, file=sys.stderr, flush=True)
+
+    def _min(self, t_ns: int) -> str:
+        """Clock minutes since the run's origin (a split run's subject: its slot's start)."""
+        return f"{(t_ns - self.origin_ns) / 6e10:7.1f} min"
 
     def _games_text(self, s: str) -> str:
         n = self.games_over.get(s, 0)
@@ -159,7 +165,7 @@ class Progress(Component[PluginConfig]):
                 if self.use_bars:
                     self._open_bar(s)
                 else:
-                    self._say(f"[{t / 6e10:7.1f} min] session {s} started")
+                    self._say(f"[{self._min(t)}] session {s} started")
             case SessionEnded(subject=s, t_ns=t, reason=why):
                 self.durations_s[s] = (t - self.started.get(s, t)) / 1e9
                 n = sum(r.subject == s for r in self.rows)
@@ -168,7 +174,7 @@ class Progress(Component[PluginConfig]):
                     self._close_bar(s)
                 else:
                     self._say(
-                        f"[{t / 6e10:7.1f} min] session {s} ended ({why}): "
+                        f"[{self._min(t)}] session {s} ended ({why}): "
                         f"{self._games_text(s)} games, {n} steps, "
                         f"{self.durations_s[s] / 60:.1f} min"
                     )
@@ -178,7 +184,7 @@ class Progress(Component[PluginConfig]):
                 if self.use_bars:
                     self._advance(s, t)
                 else:
-                    self._say(f"[{t / 6e10:7.1f} min]   game {g} over: {res} after {ply} plies")
+                    self._say(f"[{self._min(t)}]   {s} game {g} over: {res} after {ply} plies")
             case Transition() as tr:
                 self.rows.append(Row(tr.subject, tr.game_id, tr.step, tr.state, tr.action,
                                      tr.reward, tr.next_state, tr.terminal))
@@ -320,7 +326,8 @@ def _run_split(args: argparse.Namespace, overrides: dict[str, Any], loaded: Any,
         def progress(ctx: Context) -> Progress:
             holder["p"] = shown = Progress(
                 ctx, quiet=args.quiet, bars=bars, subjects=len(slots), games=games,
-                budget_s=budget, first_index=slot.index, lane=lane if jobs > 1 else None)
+                budget_s=budget, first_index=slot.index, lane=lane if jobs > 1 else None,
+                origin_ns=slot.start_ns)
             return shown
 
         async def main(clock: Clock) -> int:
