@@ -19,44 +19,11 @@ from pathlib import Path
 import pytest
 
 from emobot.recording import read_recording
+from emobot.testing.sim_config import short_study
 
 REPO = Path(__file__).resolve().parents[2]
 
 pytestmark = pytest.mark.slow
-
-CONFIG = """
-seed = {seed}
-[clock]
-mode = "virtual"
-[recording]
-dir = "recordings"
-[drivers.sim]
-subjects = {subjects}
-skill_levels = [3, 2, 4]
-bvp_hz = 0.0
-acc_hz = 0.0
-temp_hz = 0.0
-head_fps = 0.5
-between_subjects_s = 30
-grasp_failure_rate = 0.0
-[drivers.sim.defaults]
-think_median_s = 10.0
-[interpreters.eda_arousal]
-[interpreters.facial_emotion]
-mode = "sim"
-[interpreters.board_state]
-camera = "arm"
-[session]
-games_per_session = {games}
-between_games_s = 5
-first_move = "random"
-[policy]
-{policy}
-[game]
-start_level = 2
-start_fen = "B:W18,22,26,27,31:B3,6,9,10,13"
-max_plies = 10
-"""
 
 
 def emobot(*args, cwd=REPO, timeout=600):
@@ -65,7 +32,7 @@ def emobot(*args, cwd=REPO, timeout=600):
 
 
 def write_config(path: Path, *, seed=3, subjects=2, games=2, policy='policy = "random"') -> Path:
-    path.write_text(CONFIG.format(seed=seed, subjects=subjects, games=games, policy=policy))
+    path.write_text(short_study(seed=seed, subjects=subjects, games=games, policy=policy))
     return path
 
 

@@ -19,52 +19,14 @@ import pytest
 from emobot.cli import run_subjects as rs
 from emobot.errors import UserInputError
 from emobot.recording import read_recording
+from emobot.testing.sim_config import LATE_FEN, short_study
 
 REPO = Path(__file__).resolve().parents[2]
 
-CONFIG = """
-seed = 5
-[clock]
-mode = "virtual"
-[recording]
-dir = "recordings"
-[drivers.sim]
-subjects = {subjects}
-skill_levels = [3, 2, 4]
-bvp_hz = 0.0
-acc_hz = 0.0
-temp_hz = 0.0
-head_fps = 0.5
-between_subjects_s = 30
-max_session_s = {max_session_s}
-[drivers.sim.defaults]
-think_median_s = {think}
-[interpreters.eda_arousal]
-[interpreters.facial_emotion]
-mode = "sim"
-[interpreters.board_state]
-camera = "arm"
-[session]
-games_per_session = 2
-between_games_s = 5
-first_move = "random"
-[policy]
-policy = "random"
-[game]
-start_level = 2
-{fen}
-max_plies = {plies}
-{extra}
-"""
-
-
-LATE = 'start_fen = "B:W18,22,26,27,31:B3,6,9,10,13"'  # a game of a few moves
-
-
 def write_config(path: Path, *, subjects: int = 3, max_session_s: float = 3600, plies: int = 10,
-                 think: float = 10.0, fen: str = LATE, extra: str = "") -> Path:
-    path.write_text(CONFIG.format(subjects=subjects, max_session_s=max_session_s, plies=plies,
-                                  think=think, fen=fen, extra=extra))
+                 think: float = 10.0, fen: str = LATE_FEN, extra: str = "") -> Path:
+    path.write_text(short_study(seed=5, subjects=subjects, max_session_s=max_session_s,
+                                plies=plies, think_s=think, fen=fen, extra=extra))
     return path
 
 
