@@ -8,8 +8,10 @@ times, each in a fresh interpreter, one after another:
   the subjects' runs and the merge (CPU of the workers included), ``per_subject_wall_s`` each
   subject's run, ``parallel_efficiency`` their sum over jobs × wall;
 * ``current_one_process``: this checkout with every subject in one ``App``, one after another
-  (the layout of the reference, so the two compare step for step; its ``transitions.csv`` is
-  byte-identical to the reference's), instrumented for the CPU split below;
+  (the layout of the reference, instrumented for the CPU split below); against a reference of
+  the same defaults (``--reference e3941f0``) its ``transitions.csv`` is byte-identical
+  (``transitions_identical_to_reference``; the per-sample build's defaults sent EDA one sample
+  per packet, so its draws differ);
 * ``reference``: the reference build (``--reference``, default ``7844af2``: the last commit
   whose fake E4 published one event per sample), extracted with ``git archive`` into a
   temporary directory and put first on ``PYTHONPATH``, run the same one-process way.
