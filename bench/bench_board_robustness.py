@@ -37,8 +37,13 @@ scene found here can be drawn again alone (``--first N --scenes 1``). ``--kings`
 ``--conditions`` restrict the draw to some king styles or conditions (the weak ones, while
 working on them); the targets are for the full mix.
 
+``calibration_failures`` lists the first 10 refused calibrations (scene, scheme, king style
+and the refusal's text, which names the squares); ``--all-refusals`` lists every one, to find
+the scenes to draw again alone.
+
 Usage: ``python bench/bench_board_robustness.py [--scenes 500] [--frames 2] [--seed N]
-[--first N] [--kings stacked,crown-embossed] [--conditions spot_shadow,glare]``.
+[--first N] [--kings stacked,crown-embossed] [--conditions spot_shadow,glare]
+[--all-refusals]``.
 """
 
 from __future__ import annotations
@@ -183,7 +188,10 @@ class _Tally:
 
 def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
         styles: tuple[str, ...] = KING_STYLES,
-        conditions: tuple[str, ...] = CONDITIONS) -> dict[str, Any]:
+        conditions: tuple[str, ...] = CONDITIONS,
+        max_failures: int | None = 10) -> dict[str, Any]:
+    """The benchmark's result (see the module's docstring); ``max_failures``: how many refused
+    calibrations ``calibration_failures`` lists (None: all)."""
     import cv2
 
     from emobot.perception.board import (
@@ -215,7 +223,7 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
         try:
             cal = calibrate_scene(cfg, render, style, rng)
         except CalibrationError as err:
-            if len(failures) < 10:
+            if max_failures is None or len(failures) < max_failures:
                 failures.append(f"scene {n} ({scheme}, {style}): {err}")
             continue
         for k in keys:
@@ -286,13 +294,16 @@ if __name__ == "__main__":
                     help="king styles to draw from, comma-separated")
     ap.add_argument("--conditions", default=",".join(CONDITIONS),
                     help="conditions to cycle through, comma-separated")
+    ap.add_argument("--all-refusals", action="store_true",
+                    help="list every refused calibration (default: the first 10)")
     args = ap.parse_args()
     if args.scenes < 1 or args.frames < 1 or args.first < 0:
         ap.error("--scenes and --frames must be at least 1, --first at least 0")
     try:
         result = run(args.scenes, args.frames, args.seed, first=args.first,
                      styles=tuple(x for x in args.kings.split(",") if x),
-                     conditions=tuple(x for x in args.conditions.split(",") if x))
+                     conditions=tuple(x for x in args.conditions.split(",") if x),
+                     max_failures=None if args.all_refusals else 10)
     except ValueError as err:
         ap.error(str(err))
     print(json.dumps(result))

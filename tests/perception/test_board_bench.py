@@ -53,6 +53,18 @@ def test_filters_restrict_the_draw() -> None:
         bench.run(1, 1, SEED, styles=("crowned",))
 
 
+def test_every_refused_calibration_can_be_listed() -> None:
+    # Scenes 9-11 of this seed with stacked kings: 9 and 11 have their kings photos refused
+    # (one king each not read back confidently), 10 calibrates.
+    bench = _bench()
+    listed = bench.run(3, 1, SEED, first=9, styles=("stacked",),
+                       max_failures=None)["calibration_failures"]
+    assert [f.split(" ")[1] for f in listed] == ["9", "11"]
+    assert all("not read back confidently" in f for f in listed)
+    assert len(bench.run(3, 1, SEED, first=9, styles=("stacked",),
+                         max_failures=1)["calibration_failures"]) == 1
+
+
 @pytest.mark.parametrize("args", [["--kings", "crowned"], ["--conditions", "fog"],
                                   ["--scenes", "0"]])
 def test_bad_bench_arguments_exit_2_without_a_traceback(args: list[str]) -> None:
