@@ -251,6 +251,10 @@ class Calibration(BaseModel):
     #: adds it to the references of a square on an edge (a corner square: both edges'). Empty:
     #: not learned (squares on the edges are read as they are).
     edge_look: tuple[float, ...] = ()
+    #: the looks' edge strips were measured around each piece's base disc, found alike for a
+    #: man and a king (see :func:`_anchors`), so they do not move with where a piece stands
+    #: on its square; False: at fixed places on the square (calibrations written before)
+    look_anchored: bool = False
 
     @field_validator("edge_look")
     @classmethod
@@ -348,7 +352,10 @@ class Calibration(BaseModel):
         0.001 square, looks to 0.01; empty optional fields left out)."""
         out: dict[str, Any] = {}
         for k, v in self.model_dump().items():
-            if k == "marker_corners":
+            if k == "look_anchored":
+                if v:
+                    out[k] = True
+            elif k == "marker_corners":
                 if v:
                     out[k] = [[round(float(x), 3) for x in quad] for quad in v]
             elif k.endswith("_look") or k in ("look_spread", "look_blur", "look_resolution"):
@@ -367,7 +374,9 @@ class Calibration(BaseModel):
         """A TOML table holding this calibration."""
         lines = [f"[{table}]"]
         for key, value in self.to_dict().items():
-            if key == "marker_corners":
+            if key == "look_anchored":
+                lines.append(f"{key} = {'true' if value else 'false'}")
+            elif key == "marker_corners":
                 quads = ", ".join("[" + ", ".join(f"{x:.3f}" for x in q) + "]" for q in value)
                 lines.append(f"{key} = [{quads}]")
             elif key.endswith("_look") or key in ("look_spread", "look_blur", "look_resolution"):
@@ -883,7 +892,8 @@ def _dark_light_cells(top: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _features(top: np.ndarray | None, *, look: bool = False, look_blur: float = 0.0,
               dark_ref: np.ndarray | None = None,
-              cells: tuple[np.ndarray, np.ndarray] | None = None) -> _Features:
+              cells: tuple[np.ndarray, np.ndarray] | None = None,
+              anchored: bool = False) -> _Features:
     """Colours of the 32 dark squares; ``look`` also asks for the learned-look features
     (:data:`LOOK_SIZE` per square), measured on the top view blurred by ``look_blur`` and
     relative to the local light level there (``dark_ref``: the dark squares' ratio colour;
@@ -920,8 +930,8 @@ def _features(top: np.ndarray | None, *, look: bool = False, look_blur: float = 
         if dark_ref is None or top is None:
             raise ValueError("learned looks need the top view and the dark squares' colour "
                              "(dark_ref)")
-        looks = (_looks(top, look_blur, dark_ref) if look_blur > 0 or given
-                 else _looks(top, 0.0, dark_ref, (dark, fld, corner)))
+        looks = (_looks(top, look_blur, dark_ref, anchored=anchored) if look_blur > 0 or given
+                 else _looks(top, 0.0, dark_ref, (dark, fld, corner), anchored=anchored))
     return _Features(
         inner=inner_mean / fld,
         inner_spread=(inner_dev / fld).mean(axis=1),
@@ -934,7 +944,8 @@ def _features(top: np.ndarray | None, *, look: bool = False, look_blur: float = 
 
 
 def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
-           unblurred: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+           unblurred: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None, *,
+           anchored: bool = False) -> np.ndarray:
     """(32, LOOK_SIZE) learned-look features of the top view blurred by ``blur``: ratios to
     the light field, divided by each square's local light level (its corners against
     ``dark_ref``), all measured on the blurred view (``unblurred``: the dark cells, light
@@ -944,7 +955,11 @@ def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
     light piece and the light squares into a square's corners, so the level it measures is
     off by an amount that depends on the blur and the piece, and a look divided by it is off
     too; measured alike in the photo and the frame, at the same total blur, it is off alike.
+
+    ``anchored``: the edge strips move with each square's piece (:func:`_anchored_strips`,
+    ``Calibration.look_anchored``); else they stay at their places on the square.
     """
+    view = top
     if unblurred is None:
         view = top if blur <= 0 else _blur_board(top, blur)
         dark, light_cells = _dark_light_cells(view)
@@ -956,6 +971,16 @@ def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
     means = dark @ _W_DARK
     inner_dev = np.abs(dark[:, :, _PIX["inner"]] - means[:, :, 0:1]).mean(axis=2)
     emblem_dev = np.abs(dark[:, :, _PIX["emblem"]] - means[:, :, 1:2]).mean(axis=2)
+    if anchored:
+        # Where the pieces stand, from the view as sharp as it comes (a blur brings more of
+        # the light neighbours into a cell's ends).
+        if view is top:
+            off = _anchors(dark, means[:, :, 0], corner * fld)
+        else:
+            sharp = _dark_light_cells(top)[0]
+            off = _anchors(sharp, sharp @ _W_DARK[:, 0], _median_last(sharp[:, :, _PIX["corner"]]))
+        means = means.copy()
+        means[:, :, 3:7] = _anchored_strips(view, off)
     looks = np.concatenate(
         [means[:, :, 0], means[:, :, 1], means[:, :, 2], inner_dev, emblem_dev]
         + [means[:, :, k] for k in range(3, 7)]
@@ -963,6 +988,96 @@ def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
         axis=1)
     looks /= np.tile(fld, (1, LOOK_SIZE // 3 - 1)) * s_local[:, None]
     return np.concatenate([looks, _extents(dark, means[:, :, 0], corner * fld)], axis=1)
+
+
+#: pixels at each end of a cell left out where a piece's edges are found: a blur brings the
+#: light neighbours' colour that far in, and it would count as piece
+_EDGE_CUT = 3
+#: the anchored strips stay within this much of the cell's centre (squares): moved out with
+#: a man placed off centre they would reach into the light neighbour
+_ANCHOR_CLIP = 0.49
+
+
+def _piece_edges(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.ndarray:
+    """(32, 4) where each square's piece ends left, right, up and down (squares from the
+    cell's centre), along the band through the middle: the piece-ness summed over each half
+    of the cell, as in :func:`_extents`, but of the colour's part across the bare board's
+    colour (a shadow darkens the board without turning it: a piece's shadow, larger and
+    darker under a stacked king, then does not count as piece), and without the
+    :data:`_EDGE_CUT` pixels at the cell's ends."""
+    n, ch = dark.shape[0], dark.shape[1]
+    px = dark.reshape(n, ch, TOP_PX, TOP_PX) - bare[:, :, None, None]
+    d = centre - bare
+    if ch > 1 and not (np.array_equal(dark[:, 0], dark[:, 1])
+                       and np.array_equal(dark[:, 1], dark[:, 2])):  # a grey camera: as is
+        u = bare / np.maximum(np.linalg.norm(bare, axis=1, keepdims=True), 1e-6)
+        px = px - np.einsum("nc,nchw->nhw", u, px)[:, None] * u[:, :, None, None]
+        d = d - (d * u).sum(axis=1, keepdims=True) * u
+    span = np.maximum(np.linalg.norm(d, axis=1), 1.0)
+    q = np.minimum(np.sqrt((px * px).sum(axis=1)) / span[:, None, None], 1.0)
+    qy = q[:, :, _ACROSS].mean(axis=2)
+    qx = q[:, _ACROSS, :].mean(axis=1)
+    k, h = _EDGE_CUT, TOP_PX // 2
+    return np.stack([-qx[:, k:h].sum(1), qx[:, h:TOP_PX - k].sum(1), -qy[:, k:h].sum(1),
+                     qy[:, h:TOP_PX - k].sum(1)], axis=1) / TOP_PX
+
+
+def _anchors(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.ndarray:
+    """(32, 2) where each square's piece's base disc is centred (x, y, squares off the cell's
+    centre), found alike for a man and a king. Along an axis on which the piece is no longer
+    than across (a man, either way; a stacked king across its stacking): the middle of its
+    two edges. Along an axis on which it is longer (a stacked king's upper man reaches past
+    its base on one side): a radius back from the edge nearer the cell's centre, the base's
+    (the radius the piece's half width across); in between, blended. 0 without a piece."""
+    e = _piece_edges(dark, centre, bare)
+    lo, hi = e[:, 0::2], e[:, 1::2]
+    half = 0.5 * (hi - lo)  # (32, 2) half lengths along x and along y
+    radius = half.min(axis=1, keepdims=True)
+    near = np.where(-lo < hi, lo + radius, hi - radius)
+    w = np.clip((half - half[:, ::-1] - 0.015) / 0.03, 0.0, 1.0)
+    c = (1.0 - w) * 0.5 * (lo + hi) + w * near
+    piece = radius > 0.25
+    out: np.ndarray = (np.clip(c, -0.08, 0.08) * piece).astype(np.float32)
+    return out
+
+
+def _anchored_strips(view: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """(32, channels, 4) the means of the four edge strips (top, bottom, left, right) moved
+    with each square's base disc (:func:`_anchors`) and kept within :data:`_ANCHOR_CLIP` of
+    the cell's centre: box sums of the view's integral image at sub-pixel corners."""
+    off = anchors * TOP_PX
+    ii = cv2.integral(np.ascontiguousarray(view, dtype=np.float64))
+    ii = ii.reshape(ii.shape[0], ii.shape[1], -1)
+    size = ii.shape[0] - 1
+
+    def at(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        x = np.clip(x, 0.0, size - 1e-6)
+        y = np.clip(y, 0.0, size - 1e-6)
+        x0, y0 = np.floor(x).astype(np.intp), np.floor(y).astype(np.intp)
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+        top = ii[y0, x0] * (1 - fx) + ii[y0, x0 + 1] * fx
+        bottom = ii[y0 + 1, x0] * (1 - fx) + ii[y0 + 1, x0 + 1] * fx
+        out: np.ndarray = top * (1 - fy) + bottom * fy
+        return out
+
+    cyc = (SQUARE_CELLS[:, 0] + 0.5) * TOP_PX
+    cxc = (SQUARE_CELLS[:, 1] + 0.5) * TOP_PX
+    cx, cy = cxc + off[:, 0], cyc + off[:, 1]
+    a0, a1, b = _STRIP[0] * TOP_PX, _STRIP[1] * TOP_PX, _STRIP_HALF * TOP_PX
+    lim = _ANCHOR_CLIP * TOP_PX
+    out = []
+    for bx0, bx1, by0, by1 in ((-b, b, -a1, -a0), (-b, b, a0, a1), (-a1, -a0, -b, b),
+                               (a0, a1, -b, b)):
+        x0 = np.clip(cx + bx0, cxc - lim, cxc + lim)
+        x1 = np.clip(cx + bx1, cxc - lim, cxc + lim)
+        y0 = np.clip(cy + by0, cyc - lim, cyc + lim)
+        y1 = np.clip(cy + by1, cyc - lim, cyc + lim)
+        # A strip pushed wholly past the limit: the half pixel inside it.
+        x0, y0 = np.minimum(x0, x1 - 0.5), np.minimum(y0, y1 - 0.5)
+        x1, y1 = np.maximum(x1, x0 + 0.5), np.maximum(y1, y0 + 0.5)
+        total = at(x1, y1) - at(x0, y1) - at(x1, y0) + at(x0, y0)
+        out.append(total / ((x1 - x0) * (y1 - y0))[:, None])
+    return np.stack(out, axis=2).astype(np.float32)
 
 
 def _blur_board(top: np.ndarray, blur: float) -> np.ndarray:
@@ -1051,6 +1166,8 @@ class _Refs:
     #: (levels, 32, LOOK_SIZE) the frame's part in each square's look (the sum of its edges'
     #: ``edge_look``), added to the references there; None where not learned
     edge: np.ndarray | None = None
+    #: the looks' edge strips move with each piece (``Calibration.look_anchored``)
+    anchored: bool = False
 
     @classmethod
     def from_calibration(cls, cal: Calibration, *, mono: bool) -> _Refs:
@@ -1096,7 +1213,8 @@ class _Refs:
                    max(float(np.linalg.norm(king - white)) / 2, 1e-3), looks, spread,
                    cal.look_levels[0],
                    np.array(cal.look_resolution, dtype=np.float64).reshape(4, 2, 2)
-                   if looks is not None and cal.look_resolution else None, edge)
+                   if looks is not None and cal.look_resolution else None, edge,
+                   cal.look_anchored)
 
 
 def square_resolution(homography: np.ndarray) -> np.ndarray:
@@ -1732,7 +1850,8 @@ class BoardReader:
             feats = _features(None, cells=self.sampled_cells(bgr, homography))
         else:
             feats = _features(self.top_view(bgr, homography), look=True,
-                              look_blur=refs.look_blur, dark_ref=refs.dark)
+                              look_blur=refs.look_blur, dark_ref=refs.dark,
+                              anchored=refs.anchored)
         pieces, conf, conf_bg = _classify(
             feats, refs, square_resolution(homography) if refs.look_res is not None else None)
         method: Method = how
@@ -1822,8 +1941,11 @@ class BoardReader:
             king = _rgb(np.clip(np.array(king) / old_light * light_mean, 0, 255))
         # The men's looks (centre, rim, skirt), as colours at this photo's light level.
         dark_ratio = means["dark_square"].astype(np.float32)
-        # At every blur of LOOK_BLUR, level after level in one row per look.
-        looks = _looks_at_levels(top, dark_ratio, LOOK_BLUR)
+        # At every blur of LOOK_BLUR, level after level in one row per look. Strips around
+        # each piece's base (look_anchored), unless kings learned the old way are kept below.
+        keep_kings = old.kings_learned and old.look_blur == LOOK_BLUR
+        anchored = old.look_anchored if keep_kings else True
+        looks = _looks_at_levels(top, dark_ratio, LOOK_BLUR, anchored=anchored)
         men = {"black_man_look": looks[:12], "white_man_look": looks[20:]}
         man_looks = {k: tuple(float(np.clip(x, 0, 10)) for x in v.mean(axis=0).ravel())
                      for k, v in men.items()}
@@ -1832,8 +1954,8 @@ class BoardReader:
         # The men's spread is kept even before kings are learned: a dozen men per side measure
         # it better than the kings photo's few kings can.
         kept: dict[str, Any] = {"look_spread": tuple(float(np.clip(x, 0, 10)) for x in spread),
-                                "look_blur": LOOK_BLUR}
-        if old.kings_learned and old.look_blur == LOOK_BLUR:
+                                "look_blur": LOOK_BLUR, "look_anchored": anchored}
+        if keep_kings:
             # Looks are ratios to the light squares: they carry over to the new light as they are.
             for key in ("black_king_look", "white_king_look", "edge_look"):
                 kept[key] = getattr(old, key)
@@ -1911,7 +2033,8 @@ class BoardReader:
             raise CalibrationError(f"no board found in the kings photo: {detail}")
         top = self.top_view(bgr, homography)
         refs = _Refs.from_calibration(cal, mono=mono)
-        feats = _features(top, look=True, look_blur=levels[0], dark_ref=refs.dark)
+        feats = _features(top, look=True, look_blur=levels[0], dark_ref=refs.dark,
+                          anchored=cal.look_anchored)
         # Body colours against the start photo's classes: every square must hold what the
         # layout says (by colour; man or king is what we are here to learn).
         got, _, _ = _classify(feats, _Refs.from_calibration(
@@ -1923,7 +2046,8 @@ class BoardReader:
             raise CalibrationError("the kings photo does not show the layout: squares "
                                    + ", ".join(wrong[:6]) + (" ..." if len(wrong) > 6 else ""))
         # At each blur the men were measured at (one row per blur, flattened in that order).
-        looks = _looks_at_levels(top, refs.dark, levels).reshape(32, -1)
+        looks = _looks_at_levels(top, refs.dark, levels,
+                                 anchored=cal.look_anchored).reshape(32, -1)
         idx = {ch: [i for i, c in enumerate(pieces) if c == ch] for ch in "bBwW"}
         update: dict[str, Any] = {}
         # The frame's part in the looks of the squares along it, from this photo's empty
@@ -2001,10 +2125,10 @@ def _edge_looks(looks: np.ndarray, pieces: str, levels: int) -> np.ndarray:
 
 
 def _looks_at_levels(top: np.ndarray, dark_ref: np.ndarray,
-                     levels: tuple[float, ...]) -> np.ndarray:
+                     levels: tuple[float, ...], *, anchored: bool = False) -> np.ndarray:
     """(32, levels, LOOK_SIZE) learned looks (:func:`_looks`) of a calibration photo's top
     view at each blur of ``levels``."""
-    return np.stack([_looks(top, blur, dark_ref) for blur in levels], axis=1)
+    return np.stack([_looks(top, blur, dark_ref, anchored=anchored) for blur in levels], axis=1)
 
 
 def _local_brightness(corner: np.ndarray, dark: np.ndarray) -> np.ndarray:

@@ -90,7 +90,8 @@ def test_calibrate_prints_the_section(photos, capsys):
     table = tomllib.loads(capsys.readouterr().out)["interpreters"]["board_state"]["calibration"]
     assert set(table) == {"light_square", "dark_square", "black_piece", "white_piece", "king_mark",
                           "black_man_look", "white_man_look", "look_spread", "look_blur",
-                          "look_resolution", "marker_corners"}
+                          "look_resolution", "marker_corners", "look_anchored"}
+    assert table["look_anchored"] is True  # the strips around each piece's base
     # Where the men were learned: pixels per square, min <= max, both axes, four looks.
     res = np.array(table["look_resolution"]).reshape(4, 2, 2)
     assert (res > 5).all() and (res[:, :, 0] <= res[:, :, 1]).all()

@@ -439,3 +439,57 @@ def test_reader_config_keys_for_the_new_settings():
         Calibration(marker_corners=((0.0,) * 8,) * 3)
     with pytest.raises(ValueError, match="piece look"):
         Calibration(black_king_look=(0.5,) * 4)
+
+
+
+def _bench_module():  # the robustness bench's scene draw (its _setup and calibrate_scene)
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "bench" / "bench_board_robustness.py"
+    spec = importlib.util.spec_from_file_location("bench_board_robustness_h14a", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_stacked_kings_photos_calibrate_wherever_each_piece_stands():
+    """Each piece stands up to 0.04 square off its square's centre; a stacked king's upper
+    man reaches through the edge strips, so strips measured at fixed places on the square
+    moved with the placement and a kings photo's own kings scattered along the man-king axis
+    (refused: "not read back confidently"; 2 of these 12 labs, 5 of the first 40 of this
+    seed). The strips are now measured around each piece's base disc, found alike for a man
+    and a king (``Calibration.look_anchored``). Scenes drawn as the bench draws them, from
+    this test's own seed."""
+    bench = _bench_module()
+    refused = []
+    for n in range(12):
+        rng = np.random.default_rng((1421, n))
+        look, _, style, pose, persp = bench._setup(rng, ("stacked",))
+        render = {"config": look, "pose_seed": pose, "perspective": persp}
+        try:
+            cal = bench.calibrate_scene(look.reader_config(), render, style, rng)
+        except CalibrationError as e:
+            refused.append((n, str(e)[:80]))
+            continue
+        assert cal.kings_learned
+    assert not refused, refused
+
+
+def test_a_calibration_written_before_anchored_strips_loads_and_reads_as_before():
+    """A calibration without ``look_anchored`` (files written before it) loads, says False,
+    and its looks are read with the strips at their fixed places; a new one round-trips the
+    flag through TOML."""
+    import tomllib
+
+    cal = Calibration(black_man_look=(0.5,) * 36, white_man_look=(0.6,) * 36,
+                      black_king_look=(0.7,) * 36, white_king_look=(0.8,) * 36,
+                      look_spread=(0.05,) * 36)
+    assert not cal.look_anchored
+    assert "look_anchored" not in cal.to_dict()
+    table = tomllib.loads(cal.to_toml())["interpreters"]["board_state"]["calibration"]
+    assert not Calibration.from_dict(table).look_anchored
+    new = cal.model_copy(update={"look_anchored": True})
+    table = tomllib.loads(new.to_toml())["interpreters"]["board_state"]["calibration"]
+    assert Calibration.from_dict(table).look_anchored
