@@ -1006,17 +1006,24 @@ def _piece_edges(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.n
     darker under a stacked king, then does not count as piece), and without the
     :data:`_EDGE_CUT` pixels at the cell's ends."""
     n, ch = dark.shape[0], dark.shape[1]
-    px = dark.reshape(n, ch, TOP_PX, TOP_PX) - bare[:, :, None, None]
+    cells = dark.reshape(n, ch, TOP_PX, TOP_PX)
     d = centre - bare
-    if ch > 1 and not (np.array_equal(dark[:, 0], dark[:, 1])
-                       and np.array_equal(dark[:, 1], dark[:, 2])):  # a grey camera: as is
-        u = bare / np.maximum(np.linalg.norm(bare, axis=1, keepdims=True), 1e-6)
-        px = px - np.einsum("nc,nchw->nhw", u, px)[:, None] * u[:, :, None, None]
+    grey = ch == 1 or (np.array_equal(dark[:, 0], dark[:, 1])
+                       and np.array_equal(dark[:, 1], dark[:, 2]))  # a grey camera: as is
+    u = bare / np.maximum(np.linalg.norm(bare, axis=1, keepdims=True), 1e-6)
+    if not grey:
         d = d - (d * u).sum(axis=1, keepdims=True) * u
-    span = np.maximum(np.linalg.norm(d, axis=1), 1.0)
-    q = np.minimum(np.sqrt((px * px).sum(axis=1)) / span[:, None, None], 1.0)
-    qy = q[:, :, _ACROSS].mean(axis=2)
-    qx = q[:, _ACROSS, :].mean(axis=1)
+    span = np.maximum(np.linalg.norm(d, axis=1), 1.0)[:, None, None]
+
+    def piece_ness(band: np.ndarray) -> np.ndarray:  # (n, ch, a, b) -> (n, a, b)
+        px = band - bare[:, :, None, None]
+        if not grey:
+            px = px - np.einsum("nc,ncab->nab", u, px)[:, None] * u[:, :, None, None]
+        out: np.ndarray = np.minimum(np.sqrt((px * px).sum(axis=1)) / span, 1.0)
+        return out
+
+    qy = piece_ness(cells[:, :, :, _ACROSS]).mean(axis=2)
+    qx = piece_ness(cells[:, :, _ACROSS, :]).mean(axis=1)
     k, h = _EDGE_CUT, TOP_PX // 2
     return np.stack([-qx[:, k:h].sum(1), qx[:, h:TOP_PX - k].sum(1), -qy[:, k:h].sum(1),
                      qy[:, h:TOP_PX - k].sum(1)], axis=1) / TOP_PX
@@ -1046,7 +1053,7 @@ def _anchored_strips(view: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     with each square's base disc (:func:`_anchors`) and kept within :data:`_ANCHOR_CLIP` of
     the cell's centre: box sums of the view's integral image at sub-pixel corners."""
     off = anchors * TOP_PX
-    ii = cv2.integral(np.ascontiguousarray(view, dtype=np.float64))
+    ii = cv2.integral(np.ascontiguousarray(view), sdepth=cv2.CV_64F)
     ii = ii.reshape(ii.shape[0], ii.shape[1], -1)
     size = ii.shape[0] - 1
 
@@ -1065,19 +1072,21 @@ def _anchored_strips(view: np.ndarray, anchors: np.ndarray) -> np.ndarray:
     cx, cy = cxc + off[:, 0], cyc + off[:, 1]
     a0, a1, b = _STRIP[0] * TOP_PX, _STRIP[1] * TOP_PX, _STRIP_HALF * TOP_PX
     lim = _ANCHOR_CLIP * TOP_PX
-    out = []
-    for bx0, bx1, by0, by1 in ((-b, b, -a1, -a0), (-b, b, a0, a1), (-a1, -a0, -b, b),
-                               (a0, a1, -b, b)):
-        x0 = np.clip(cx + bx0, cxc - lim, cxc + lim)
-        x1 = np.clip(cx + bx1, cxc - lim, cxc + lim)
-        y0 = np.clip(cy + by0, cyc - lim, cyc + lim)
-        y1 = np.clip(cy + by1, cyc - lim, cyc + lim)
-        # A strip pushed wholly past the limit: the half pixel inside it.
-        x0, y0 = np.minimum(x0, x1 - 0.5), np.minimum(y0, y1 - 0.5)
-        x1, y1 = np.maximum(x1, x0 + 0.5), np.maximum(y1, y0 + 0.5)
-        total = at(x1, y1) - at(x0, y1) - at(x1, y0) + at(x0, y0)
-        out.append(total / ((x1 - x0) * (y1 - y0))[:, None])
-    return np.stack(out, axis=2).astype(np.float32)
+    box = np.array([(-b, b, -a1, -a0), (-b, b, a0, a1), (-a1, -a0, -b, b), (a0, a1, -b, b)])
+    x0 = np.clip(cx[:, None] + box[:, 0], (cxc - lim)[:, None], (cxc + lim)[:, None])
+    x1 = np.clip(cx[:, None] + box[:, 1], (cxc - lim)[:, None], (cxc + lim)[:, None])
+    y0 = np.clip(cy[:, None] + box[:, 2], (cyc - lim)[:, None], (cyc + lim)[:, None])
+    y1 = np.clip(cy[:, None] + box[:, 3], (cyc - lim)[:, None], (cyc + lim)[:, None])
+    # A strip pushed wholly past the limit: the half pixel inside it.
+    x0, y0 = np.minimum(x0, x1 - 0.5), np.minimum(y0, y1 - 0.5)
+    x1, y1 = np.maximum(x1, x0 + 0.5), np.maximum(y1, y0 + 0.5)
+    xs = np.stack([x1, x0, x1, x0]).ravel()
+    ys = np.stack([y1, y1, y0, y0]).ravel()
+    corners = at(xs, ys).reshape(4, 32, 4, -1)  # (corner, square, strip, channel)
+    total = corners[0] - corners[1] - corners[2] + corners[3]
+    area = ((x1 - x0) * (y1 - y0))[:, :, None]
+    out: np.ndarray = (total / area).transpose(0, 2, 1).astype(np.float32)
+    return out
 
 
 def _blur_board(top: np.ndarray, blur: float) -> np.ndarray:
