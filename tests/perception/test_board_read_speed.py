@@ -78,7 +78,8 @@ def _ref_read(reader: BoardReader, image: Any, monkeypatch: pytest.MonkeyPatch) 
     with monkeypatch.context() as m:
         m.setattr(B, "_dark_light_cells", _ref_dark_light_cells)
         feats = B._features(_ref_top_view(bgr, homography), look=refs.looks is not None,
-                            look_blur=refs.look_blur, dark_ref=refs.dark)
+                            look_blur=refs.look_blur, dark_ref=refs.dark,
+                            anchored=refs.anchored)
     pieces, conf, _ = B._classify(feats, refs, None if refs.look_res is None
                                   else B.square_resolution(homography))
     return BoardReading(True, "".join(pieces), tuple(round(float(c), 4) for c in conf),
@@ -116,7 +117,7 @@ def _same_features(reader: BoardReader, homography: np.ndarray, frame: np.ndarra
     bgr, _, mono = B.as_bgr8(frame)
     refs = reader._refs[mono]
     kw: dict[str, Any] = {"look": refs.looks is not None, "look_blur": refs.look_blur,
-                          "dark_ref": refs.dark}
+                          "dark_ref": refs.dark, "anchored": refs.anchored}
     new = B._features(reader.top_view(bgr, homography), **kw)
     with monkeypatch.context() as m:
         m.setattr(B, "_dark_light_cells", _ref_dark_light_cells)
