@@ -54,14 +54,15 @@ def test_filters_restrict_the_draw() -> None:
 
 
 def test_every_refused_calibration_can_be_listed() -> None:
-    # Scenes 9-11 of this seed with stacked kings: 9 and 11 have their kings photos refused
-    # (one king each not read back confidently), 10 calibrates.
+    # Scenes 11-21 of this seed with stacked kings: 11 and 21 have their kings photos refused
+    # (one king each not read back confidently), the others calibrate (with the strips
+    # anchored, look_anchored; before it, 9 and 11 of 9-11 were).
     bench = _bench()
-    listed = bench.run(3, 1, SEED, first=9, styles=("stacked",),
+    listed = bench.run(11, 1, SEED, first=11, styles=("stacked",),
                        max_failures=None)["calibration_failures"]
-    assert [f.split(" ")[1] for f in listed] == ["9", "11"]
+    assert [f.split(" ")[1] for f in listed] == ["11", "21"]
     assert all("not read back confidently" in f for f in listed)
-    assert len(bench.run(3, 1, SEED, first=9, styles=("stacked",),
+    assert len(bench.run(11, 1, SEED, first=11, styles=("stacked",),
                          max_failures=1)["calibration_failures"]) == 1
 
 
