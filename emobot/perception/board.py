@@ -974,13 +974,15 @@ def _looks(top: np.ndarray, blur: float, dark_ref: np.ndarray,
     if anchored:
         # Where the pieces stand, from the view as sharp as it comes (a blur brings more of
         # the light neighbours into a cell's ends).
-        if view is top:
-            off = _anchors(dark, means[:, :, 0], corner * fld)
-        else:
-            sharp = _dark_light_cells(top)[0]
-            off = _anchors(sharp, sharp @ _W_DARK[:, 0], _median_last(sharp[:, :, _PIX["corner"]]))
-        means = means.copy()
-        means[:, :, 3:7] = _anchored_strips(view, off)
+        # A grey camera has no colour to tell a piece's shadow from the piece by: its strips
+        # stay at their places.
+        sharp = dark if view is top else _dark_light_cells(top)[0]
+        if not _grey(sharp):
+            off = (_anchors(dark, means[:, :, 0], corner * fld) if view is top else
+                   _anchors(sharp, sharp @ _W_DARK[:, 0],
+                            _median_last(sharp[:, :, _PIX["corner"]])))
+            means = means.copy()
+            means[:, :, 3:7] = _anchored_strips(view, off)
     looks = np.concatenate(
         [means[:, :, 0], means[:, :, 1], means[:, :, 2], inner_dev, emblem_dev]
         + [means[:, :, k] for k in range(3, 7)]
@@ -998,6 +1000,12 @@ _EDGE_CUT = 3
 _ANCHOR_CLIP = 0.49
 
 
+def _grey(dark: np.ndarray) -> bool:
+    """True for a grey camera's cells (one channel, or three equal ones)."""
+    return dark.shape[1] == 1 or bool(np.array_equal(dark[:, 0], dark[:, 1])
+                                      and np.array_equal(dark[:, 1], dark[:, 2]))
+
+
 def _piece_edges(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.ndarray:
     """(32, 4) where each square's piece ends left, right, up and down (squares from the
     cell's centre), along the band through the middle: the piece-ness summed over each half
@@ -1008,8 +1016,7 @@ def _piece_edges(dark: np.ndarray, centre: np.ndarray, bare: np.ndarray) -> np.n
     n, ch = dark.shape[0], dark.shape[1]
     cells = dark.reshape(n, ch, TOP_PX, TOP_PX)
     d = centre - bare
-    grey = ch == 1 or (np.array_equal(dark[:, 0], dark[:, 1])
-                       and np.array_equal(dark[:, 1], dark[:, 2]))  # a grey camera: as is
+    grey = _grey(dark)
     u = bare / np.maximum(np.linalg.norm(bare, axis=1, keepdims=True), 1e-6)
     if not grey:
         d = d - (d * u).sum(axis=1, keepdims=True) * u
