@@ -261,18 +261,18 @@ class SimWorld(Component[SimConfig]):
 
     async def run(self) -> None:
         share = self.indices()
-        detail = (f"simulating {self.cfg.subjects} subjects" if len(share) == self.cfg.subjects
-                  else f"simulating {', '.join(self.pseudonym(i) for i in share)} "
-                       f"of {self.cfg.subjects} subjects")
-        self.ctx.emit(DriverStatus, driver=self.ctx.name, status="running", detail=detail)
+        whole = len(share) == self.cfg.subjects
+        who = ", ".join(self.pseudonym(i) for i in share)
+        self.ctx.emit(DriverStatus, driver=self.ctx.name, status="running",
+                      detail=f"simulating {self.cfg.subjects} subjects" if whole
+                      else f"simulating {who} of {self.cfg.subjects} subjects")
         for n, index in enumerate(share):
             if n:
                 await self.ctx.clock.sleep(self.cfg.between_subjects_s)
             await self._run_subject(index)
             self.subjects_done += 1
         self.ctx.emit(DriverStatus, driver=self.ctx.name, status="stopped",
-                      detail="study complete" if len(share) == self.cfg.subjects
-                      else f"{', '.join(self.pseudonym(i) for i in share)} done")
+                      detail="study complete" if whole else f"{who} done")
 
     async def _run_subject(self, index: int) -> None:
         params = self.subject_params(index)

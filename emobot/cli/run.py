@@ -266,7 +266,7 @@ def _run(args: argparse.Namespace) -> int:
     )
     if split:
         assert out is not None
-        return _run_split(args, overrides, loaded, prepared, Path(out), bars=bars)
+        return _run_split(args, loaded, session, prepared, Path(out), bars=bars)
     holder: dict[str, Progress] = {}
 
     def progress(ctx: Context) -> Progress:
@@ -303,24 +303,22 @@ def _outside(prepared: list[Any]) -> list[str]:
                   or (p.spec.group == "emobot.handlers" and p.spec.name == "lsl"))
 
 
-def _run_split(args: argparse.Namespace, overrides: dict[str, Any], loaded: Any,
+def _run_split(args: argparse.Namespace, loaded: Any, session_raw: dict[str, Any],
                prepared: list[Any], out: Path, *, bars: bool) -> int:
     """The simulated study, one run per subject (:mod:`emobot.cli.run_subjects`)."""
-    rs = run_subjects
     from emobot.runtime import App
 
     sim = next(p.config for p in prepared
                if p.spec.group == "emobot.drivers" and p.spec.name == "sim")
     session = next((p.config for p in prepared
                     if p.spec.group == "emobot.handlers" and p.spec.name == "session"), None)
-    slots = rs.schedule(sim.subjects, max_session_s=sim.max_session_s,
-                        between_subjects_s=sim.between_subjects_s,
-                        games_per_session=getattr(session, "games_per_session", None))
-    jobs = args.jobs or (1 if _outside(prepared) else rs.default_jobs(len(slots)))
-    budget = (loaded.settings.session or {}).get("session_budget_s")
-    games = (loaded.settings.session or {}).get("games_per_session")
+    slots = run_subjects.schedule(
+        sim.subjects, max_session_s=sim.max_session_s, between_subjects_s=sim.between_subjects_s,
+        games_per_session=getattr(session, "games_per_session", None))
+    jobs = args.jobs or (1 if _outside(prepared) else run_subjects.default_jobs(len(slots)))
+    budget, games = session_raw.get("session_budget_s"), session_raw.get("games_per_session")
 
-    def simulate(slot: rs.Slot, lane: int) -> rs.Outcome:
+    def simulate(slot: run_subjects.Slot, lane: int) -> run_subjects.Outcome:
         holder: dict[str, Any] = {}
 
         def progress(ctx: Context) -> Progress:
@@ -336,7 +334,7 @@ def _run_split(args: argparse.Namespace, overrides: dict[str, Any], loaded: Any,
                 loaded, clock, prepared=prepared, extra=[("progress", progress)],
                 run_info={"subject_indices": [slot.index],
                           "resume_ids": {"first_game_id": slot.first_game_id}},
-                transitions_path=rs.transitions_part(out, slot),
+                transitions_path=run_subjects.transitions_part(out, slot),
             )
             return await app.run()
 
@@ -347,14 +345,14 @@ def _run_split(args: argparse.Namespace, overrides: dict[str, Any], loaded: Any,
             if "p" in holder:
                 holder["p"].close()
         p, app, clock = holder.get("p"), holder.get("app"), holder.get("clock")
-        return rs.Outcome(slot.index, code=code, rows=p.rows if p else [],
+        return run_subjects.Outcome(slot.index, code=code, rows=p.rows if p else [],
                           durations_s=p.durations_s if p else {},
                           stop_reason=app.stop_reason if app else "",
                           simulated_s=(clock.now_ns() - slot.start_ns) / 1e9 if clock else 0.0,
                           wall_s=time.perf_counter() - t0)
 
     t0 = time.perf_counter()
-    outcomes = rs.run_split(slots, simulate, jobs=jobs, out=out)
+    outcomes = run_subjects.run_split(slots, simulate, jobs=jobs, out=out)
     wall = time.perf_counter() - t0
     rows = [r for o in outcomes for r in o.rows]
     durations = {k: v for o in outcomes for k, v in o.durations_s.items()}

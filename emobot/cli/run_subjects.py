@@ -137,9 +137,10 @@ def run_split(slots: Sequence[Slot], simulate: Callable[[Slot, int], Outcome], *
             if res.signalled or res.error is not None:
                 break
     else:
-        outcomes = _in_workers(slots, simulate, jobs=jobs, out=out)
+        outcomes = _in_workers(slots, simulate, jobs=jobs)
     outcomes.sort(key=lambda o: o.index)
-    _join_transitions(out, [s for s in slots if any(o.index == s.index for o in outcomes)])
+    ran = {o.index for o in outcomes}
+    _join_transitions(out, [s for s in slots if s.index in ran])
     with contextlib.suppress(OSError):
         (out / PARTS).rmdir()  # only when empty: a part the join refused stays for the user
     return outcomes
@@ -169,8 +170,8 @@ def _child(simulate: Callable[[Slot, int], Outcome], slot: Slot, lane: int,
     conn.close()
 
 
-def _in_workers(slots: Sequence[Slot], simulate: Callable[[Slot, int], Outcome], *, jobs: int,
-                out: Path) -> list[Outcome]:
+def _in_workers(slots: Sequence[Slot], simulate: Callable[[Slot, int], Outcome], *,
+                jobs: int) -> list[Outcome]:
     ctx = multiprocessing.get_context("fork")
     _share_tqdm_lock(ctx)
     pending = list(slots)
@@ -258,5 +259,7 @@ def _join_transitions(out: Path, slots: Sequence[Slot]) -> None:
                     raise UserInputError(f"{p}: its columns differ from the first subject's "
                                          "(the part is kept there)")
                 shutil.copyfileobj(src, dst)
+        dst.flush()
+        os.fsync(dst.fileno())  # as the recorder leaves its files
     for p in parts:
         p.unlink()

@@ -125,7 +125,6 @@ class Recorder:
                     self._write_daemon(cause)
         if isinstance(event, Transition) and self.want_csv:
             if self._csv is None:
-                self.transitions_path.parent.mkdir(parents=True, exist_ok=True)
                 self._csv = TransitionsCsv(self.transitions_path)
                 self.files.append(self._csv.path)
             self._csv.write(event)

@@ -1,14 +1,28 @@
-"""Fixtures of the perception tests: the fetched face model and real photos."""
+"""Fixtures of the perception tests: the fetched face model, real photos, the board bench."""
 
 from __future__ import annotations
 
+import importlib.util
 from pathlib import Path
+from types import ModuleType
 
 import numpy as np
 import pytest
 
 from emobot.errors import EmobotError
 from emobot.perception import facemodel
+
+
+@pytest.fixture
+def robustness_bench() -> ModuleType:
+    """``bench/bench_board_robustness.py`` as a module (its scene draw, calibration recipe and
+    ``run``), loaded afresh for each test; the tests draw with their own seeds."""
+    path = Path(__file__).resolve().parents[2] / "bench" / "bench_board_robustness.py"
+    spec = importlib.util.spec_from_file_location("bench_board_robustness", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture(scope="session")

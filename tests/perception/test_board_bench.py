@@ -7,7 +7,6 @@ scene's frames). Runs a handful of scenes with this test's own seed, not the ben
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -20,22 +19,14 @@ SEED = 0x7E57B14
 BENCH = Path(__file__).resolve().parents[2] / "bench" / "bench_board_robustness.py"
 
 
-def _bench() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("bench_board_robustness_scenes", BENCH)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _counts(result: dict[str, Any]) -> tuple[int, int, int, int]:
     o = result["overall"]
     return (o["scenes"], o["frames"], round(o["squares_right"] * 32 * o["frames"]),
             o["confident_but_wrong"])
 
 
-def test_each_scene_is_drawn_alike_alone_and_among_others() -> None:
-    bench = _bench()
+def test_each_scene_is_drawn_alike_alone_and_among_others(robustness_bench: ModuleType) -> None:
+    bench = robustness_bench
     together = bench.run(3, 1, SEED)
     alone = [bench.run(1, 1, SEED, first=n) for n in range(3)]
     assert _counts(together) == tuple(sum(c) for c in zip(*map(_counts, alone), strict=True))
@@ -44,8 +35,8 @@ def test_each_scene_is_drawn_alike_alone_and_among_others() -> None:
     assert alone[0]["first"] == 0 and alone[2]["first"] == 2
 
 
-def test_filters_restrict_the_draw() -> None:
-    bench = _bench()
+def test_filters_restrict_the_draw(robustness_bench: ModuleType) -> None:
+    bench = robustness_bench
     out = bench.run(2, 1, SEED, styles=("stacked",), conditions=("glare",))
     assert set(out["per_king_style"]) == {"stacked"}
     assert set(out["per_condition"]) == {"glare"}
@@ -53,11 +44,11 @@ def test_filters_restrict_the_draw() -> None:
         bench.run(1, 1, SEED, styles=("crowned",))
 
 
-def test_every_refused_calibration_can_be_listed() -> None:
+def test_every_refused_calibration_can_be_listed(robustness_bench: ModuleType) -> None:
     # Scenes 11-21 of this seed with stacked kings: 11 and 21 have their kings photos refused
     # (one king each not read back confidently), the others calibrate (with the strips
     # anchored, look_anchored; before it, 9 and 11 of 9-11 were).
-    bench = _bench()
+    bench = robustness_bench
     listed = bench.run(11, 1, SEED, first=11, styles=("stacked",),
                        max_failures=None)["calibration_failures"]
     assert [f.split(" ")[1] for f in listed] == ["11", "21"]

@@ -12,8 +12,6 @@ file's seed.
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 from types import MethodType, ModuleType
 
 import cv2
@@ -25,15 +23,6 @@ from emobot.perception.board import BoardReader, CalibrationError
 from emobot.perception.board_render import random_position, render_board_scene
 
 SEED = 0x10CA7E
-
-
-def _bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[2] / "bench" / "bench_board_robustness.py"
-    spec = importlib.util.spec_from_file_location("bench_board_robustness_for_locate", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 # ----------------------------------------------------------------- the code before the speed-up
@@ -101,10 +90,10 @@ def _ref_fit_light(light: np.ndarray) -> tuple[np.ndarray, int]:
 # ----------------------------------------------------------------- the comparison
 
 
-def _sequences(count: int) -> list[tuple[B.BoardReaderConfig, list[np.ndarray]]]:
+def _sequences(bench: ModuleType,
+               count: int) -> list[tuple[B.BoardReaderConfig, list[np.ndarray]]]:
     """Calibrated scenes, each with six frames: three of the still camera (the second with a
     hand over the board), then the camera moved, and still again."""
-    bench = _bench()
     out: list[tuple[B.BoardReaderConfig, list[np.ndarray]]] = []
     for n in range(3 * count):
         if len(out) >= count:
@@ -130,8 +119,8 @@ def _sequences(count: int) -> list[tuple[B.BoardReaderConfig, list[np.ndarray]]]
 
 @pytest.mark.slow
 def test_new_locating_reads_as_the_old_on_frame_sequences(
-        monkeypatch: pytest.MonkeyPatch) -> None:
-    scenes = _sequences(36)
+        monkeypatch: pytest.MonkeyPatch, robustness_bench: ModuleType) -> None:
+    scenes = _sequences(robustness_bench, 36)
     assert len(scenes) == 36
     compared = found = near = missing = 0
     for cfg, frames in scenes:

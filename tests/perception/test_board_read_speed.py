@@ -9,8 +9,6 @@ generators (``bench/bench_board_robustness.py``), with this test's seed, not the
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
 from types import ModuleType
 from typing import Any
 
@@ -29,15 +27,6 @@ from emobot.perception.board_render import random_position, render_board_scene
 
 SEED = 0x5EED14
 SCENES = 104  # calibrated scenes, through the bench's eight conditions in turn
-
-
-def _bench() -> ModuleType:
-    path = Path(__file__).resolve().parents[2] / "bench" / "bench_board_robustness.py"
-    spec = importlib.util.spec_from_file_location("bench_board_robustness_for_test", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 # ----------------------------------------------------------------- the code before the speed-up
@@ -89,8 +78,7 @@ def _ref_read(reader: BoardReader, image: Any, monkeypatch: pytest.MonkeyPatch) 
 # ----------------------------------------------------------------- the comparison
 
 
-def _scenes(count: int) -> list[tuple[Any, list[np.ndarray]]]:
-    bench = _bench()
+def _scenes(bench: ModuleType, count: int) -> list[tuple[Any, list[np.ndarray]]]:
     rng = np.random.default_rng(SEED)
     out: list[tuple[Any, list[np.ndarray]]] = []
     for n in range(2 * count):  # a scene whose photos do not calibrate is drawn again
@@ -133,8 +121,9 @@ def _same_features(reader: BoardReader, homography: np.ndarray, frame: np.ndarra
     assert np.array_equal(conf_new, conf_old) and np.array_equal(bg_new, bg_old)
 
 
-def test_new_read_equals_the_old_on_varied_scenes(monkeypatch: pytest.MonkeyPatch) -> None:
-    scenes = _scenes(SCENES)
+def test_new_read_equals_the_old_on_varied_scenes(monkeypatch: pytest.MonkeyPatch,
+                                                  robustness_bench: ModuleType) -> None:
+    scenes = _scenes(robustness_bench, SCENES)
     assert len(scenes) == SCENES
     read = compared = 0
     for cfg, frames in scenes:

@@ -442,19 +442,7 @@ def test_reader_config_keys_for_the_new_settings():
 
 
 
-def _bench_module():  # the robustness bench's scene draw (its _setup and calibrate_scene)
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[2] / "bench" / "bench_board_robustness.py"
-    spec = importlib.util.spec_from_file_location("bench_board_robustness_h14a", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-def test_stacked_kings_photos_calibrate_wherever_each_piece_stands():
+def test_stacked_kings_photos_calibrate_wherever_each_piece_stands(robustness_bench):
     """Each piece stands up to 0.04 square off its square's centre; a stacked king's upper
     man reaches through the edge strips, so strips measured at fixed places on the square
     moved with the placement and a kings photo's own kings scattered along the man-king axis
@@ -462,7 +450,7 @@ def test_stacked_kings_photos_calibrate_wherever_each_piece_stands():
     seed). The strips are now measured around each piece's base disc, found alike for a man
     and a king (``Calibration.look_anchored``). Scenes drawn as the bench draws them, from
     this test's own seed."""
-    bench = _bench_module()
+    bench = robustness_bench
     refused = []
     for n in range(12):
         rng = np.random.default_rng((1421, n))
