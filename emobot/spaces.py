@@ -15,11 +15,12 @@ Datasets depend on these orders: change them only with :data:`SPACES_VERSION`.
 from __future__ import annotations
 
 import math
-from typing import Final, NamedTuple
+from typing import TYPE_CHECKING, Final, NamedTuple
 
 import numpy as np
 
-from emobot.events import DifficultyChange, FaceLabel, GameSituation
+if TYPE_CHECKING:  # type names only: the study's workers import this without pydantic
+    from emobot.events import DifficultyChange, FaceLabel, GameSituation
 
 SPACES_VERSION: Final = 1
 

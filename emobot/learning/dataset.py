@@ -31,17 +31,18 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import structlog
 
 from emobot import spaces
 from emobot.errors import RecordingError, UserInputError
-from emobot.events import Transition
 from emobot.recording.transitions import COLUMNS, LEGACY_COLUMNS, row
 
-_LOGGER = structlog.get_logger("emobot.learning.dataset")
+if TYPE_CHECKING:
+    # pydantic's events (and structlog, below) are imported where rows are read or made: the
+    # study's workers import this module for the arrays alone, before their first step
+    from emobot.events import Transition
 
 #: Sidecar written next to a built dataset: sources, session durations, sha256.
 META_SUFFIX = ".meta.json"
@@ -186,6 +187,8 @@ class TransitionsDataset:
 
     def transitions(self) -> list[Transition]:
         """The rows as ``Transition`` events (``t_ns`` 0, source ``emobot.learning``)."""
+        from emobot.events import Transition
+
         return [
             Transition(
                 t_ns=0,
@@ -379,6 +382,8 @@ def load(paths: str | Path | Sequence[str | Path]) -> TransitionsDataset:
 
 
 def _read_csv(path: Path) -> list[Transition]:
+    from emobot.events import Transition
+
     out: list[Transition] = []
     with path.open(newline="", encoding="utf-8") as f:
         reader = csv.reader(f)
@@ -461,6 +466,9 @@ def _read_meta_durations(path: Path) -> dict[str, float]:
 
 
 def _read_recording(path: Path) -> tuple[list[Transition], dict[str, float]]:
+    import structlog
+
+    from emobot.events import Transition
     from emobot.recording.reader import read_recording
 
     rec = read_recording(path)
@@ -473,7 +481,7 @@ def _read_recording(path: Path) -> tuple[list[Transition], dict[str, float]]:
         if isinstance(ev, Transition):
             transitions.append(ev)
     for p in rec.problems:
-        _LOGGER.warning(
+        structlog.get_logger("emobot.learning.dataset").warning(
             "dataset.recording_line_skipped", file=str(path), line=p.line, problem=p.message
         )
     subjects = {t.subject for t in transitions}
@@ -533,7 +541,7 @@ def drop_flagged(
 
 def _read_xdf(path: Path) -> tuple[list[Transition], dict[str, float]]:
     """Transitions from the ``emobot-markers`` stream of an XDF file (LabRecorder's format)."""
-    from emobot.events import SessionEnded, SessionStarted
+    from emobot.events import SessionEnded, SessionStarted, Transition
     from emobot.recording.xdf import read_marker_events
 
     transitions: list[Transition] = []

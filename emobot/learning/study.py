@@ -51,7 +51,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import structlog
 
 from emobot import __version__, spaces
 from emobot.errors import UserInputError
@@ -74,7 +73,16 @@ from emobot.learning.foldsplit import Splitter
 from emobot.learning.progress import StudyProgress
 from emobot.learning.records import BestPoint, RunRecord, StudyManifest, StudyProtocol
 
-_LOGGER = structlog.get_logger("emobot.learning.study")
+
+def _log() -> Any:
+    """The study's logger. structlog is imported at the first log line (in the parent): the
+    workers import this module for their functions and never log, and structlog's import (its
+    dev renderer brings rich and pygments where they are installed) would precede their first
+    step."""
+    import structlog
+
+    return structlog.get_logger("emobot.learning.study")
+
 
 STORE_SCHEMA = "emobot.study"
 STORE_VERSION = 1
@@ -615,7 +623,7 @@ def _run_study(
         raise UserInputError(f"{store.root} holds a different study ({diff}); use another -o DIR")
     done, todo = _split_todo(store, members, grid, algos, only)
     plan = StudyPlan(members if only is None else todo, done, todo)
-    _LOGGER.info(
+    _log().info(
         "study.plan",
         out=str(store.root),
         runs=len(plan.members),
@@ -691,7 +699,7 @@ def _run_study(
     if isinstance(pool, _Pool):
         plan.workers_cpu_s = sum(pool.worker_cpu_s.values())
     plan.wall_s = time.perf_counter() - t_call
-    _LOGGER.info(
+    _log().info(
         "study.done",
         out=str(store.root),
         runs=len(todo),

@@ -20,9 +20,14 @@ from multiprocessing.context import BaseContext
 #: Modules a worker of each engine imports, preloaded by the fork server. ``__main__``: the
 #: parent's main script, when it is one (the ``emobot`` console script, which imports the CLI):
 #: multiprocessing imports it in every child it starts, so the server imports it once for all
-#: (a no-op under ``python -m``); ``emobot.learning.study`` holds the worker's functions.
+#: (a no-op under ``python -m``); ``emobot.learning.study`` holds the worker's functions;
+#: ``emobot.log`` (structlog) is what each worker's initializer configures. These import
+#: neither pydantic nor the event models (the batched worker has no use for them).
 WORKER_MODULES: dict[str, tuple[str, ...]] = {
-    "batched": ("torch", "emobot.learning.batched.trainer", "emobot.learning.study", "__main__"),
+    "batched": (
+        "torch", "emobot.learning.batched.trainer", "emobot.learning.study", "emobot.log",
+        "__main__",
+    ),
     "d3rlpy": (
         "torch", "emobot.learning.engines.d3rlpy_engine", "emobot.learning.study", "__main__"
     ),

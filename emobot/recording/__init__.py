@@ -6,8 +6,22 @@ wall/monotonic time anchor) followed by one event per line (``emobot.events.to_j
 per line, file mode 0600. Readers report a torn or corrupt line with its number and skip it.
 """
 
-from emobot.recording.reader import LineProblem, Recording, read_recording
-from emobot.recording.writer import SCHEMA, SCHEMA_VERSION, RecordingWriter
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from emobot.recording.reader import LineProblem, Recording, read_recording
+    from emobot.recording.writer import SCHEMA, SCHEMA_VERSION, RecordingWriter
+
+#: The package's names and their modules, imported at first use (PEP 562): importing one
+#: submodule (``emobot.recording.transitions``'s columns, in the study's workers) does not
+#: import the reader and writer, and with them pydantic's event models.
+_LAZY = {
+    "LineProblem": "reader", "Recording": "reader", "read_recording": "reader",
+    "SCHEMA": "writer", "SCHEMA_VERSION": "writer", "RecordingWriter": "writer",
+}  # fmt: skip
 
 __all__ = [
     "SCHEMA",
@@ -17,3 +31,12 @@ __all__ = [
     "RecordingWriter",
     "read_recording",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value

@@ -6,8 +6,10 @@ import csv
 import io
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from emobot.events import Transition
+if TYPE_CHECKING:  # rows are read off the events' fields; the study's workers import no pydantic
+    from emobot.events import Transition
 
 #: The columns before the belief filter existed (files with exactly these still load).
 LEGACY_COLUMNS = (

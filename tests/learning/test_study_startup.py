@@ -5,7 +5,8 @@
   scikit-learn; the CLI parses with the study command's module only), checked in
   a fresh interpreter; there the bar is drawn before the parent imports the study's modules
   (numpy included), and shows each start-up phase before the first step;
-* the workers are forks of a fork server that already imported torch and the batched trainer;
+* the workers are forks of a fork server that already imported torch and the batched trainer
+  (and not pydantic's event models, which a batched worker does not use);
 * the fold split helper gives the folds scikit-learn gives in this process, and its errors;
   a resumed study takes its folds from its manifest (no helper used);
 * the first minibatches drawn apart (so the first step comes at once) change no number: a stack
@@ -107,6 +108,24 @@ def test_workers_fork_from_a_server_that_imported_torch() -> None:
         assert q.get(timeout=300) == wanted
     finally:
         p.join(timeout=60)
+
+
+def test_the_batched_workers_preload_imports_no_event_models() -> None:
+    # pydantic's event models cost the fork server ~0.1-0.2 s before the first step, and the
+    # batched trainer only needs the dataset's arrays: none of its modules imports them
+    mods = [m for m in study_pool.WORKER_MODULES["batched"] if m != "__main__"]
+    unwanted = ("pydantic", "emobot.events", "emobot.recording.reader", "sklearn")
+    code = (
+        "import importlib, json, sys\n"
+        f"for m in {mods!r}: importlib.import_module(m)\n"
+        f"print(json.dumps(sorted(m for m in {unwanted!r} if m in sys.modules)))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert json.loads(out.stdout) == []
+    # and what the parent then needs is still there, where it is used
+    from emobot.recording import SCHEMA, read_recording
+
+    assert SCHEMA == "emobot.recording" and callable(read_recording)
 
 
 def test_first_draw_apart_changes_no_number(synthetic_csv: Path) -> None:
