@@ -24,8 +24,12 @@ calibrated scenes; a frame with no board found counts every square wrong),
 ``squares_right_in_view`` (the same, of the squares the hand or its shadow leaves in view:
 the renderer's ``occluded_squares``), ``confident_clear`` (share of clear frames read confidently),
 ``confident_but_wrong`` (count, all frames), and ``cpu_ms`` per ``read`` (process CPU time,
-OpenCV on one thread: median and p90). CPU rather than wall time because the machine is
-shared; figures from a loaded machine are still noisy.
+OpenCV and BLAS on one thread each, as the daemon runs them: median and p90). CPU rather than
+wall time because the machine is shared; figures from a loaded machine are still noisy.
+``cpu_ms_first_frame`` is the first frame a scene's new reader sees (the full marker search
+and the grid refinement: what a frame costs after the camera moved), ``cpu_ms_later_frames``
+the frames after it with the camera where it was (another position, the same condition: what
+the daemon reads between two moves of the arm); ``--frames 6`` weighs them as a session would.
 
 Targets (issue 14): calibration >= 99 %, squares right >= 99.5 %, confident >= 95 % of clear
 frames, confident-but-wrong 0, <= 10 ms per frame on one core.
@@ -168,6 +172,8 @@ class _Tally:
         self.in_view = self.right_in_view = 0
         self.clear = self.clear_confident = self.confident_wrong = 0
         self.cpu_ms: list[float] = []
+        self.cpu_ms_first: list[float] = []
+        self.cpu_ms_later: list[float] = []
 
     def result(self) -> dict[str, Any]:
         out: dict[str, Any] = {
@@ -179,10 +185,12 @@ class _Tally:
             "confident_clear": round(self.clear_confident / max(self.clear, 1), 4),
             "confident_but_wrong": self.confident_wrong,
         }
-        if self.cpu_ms:
-            ordered = sorted(self.cpu_ms)
-            out["cpu_ms"] = {"median": round(statistics.median(ordered), 2),
-                             "p90": round(ordered[math.ceil(0.9 * len(ordered)) - 1], 2)}
+        for key, values in (("cpu_ms", self.cpu_ms), ("cpu_ms_first_frame", self.cpu_ms_first),
+                            ("cpu_ms_later_frames", self.cpu_ms_later)):
+            if values:
+                ordered = sorted(values)
+                out[key] = {"median": round(statistics.median(ordered), 2),
+                            "p90": round(ordered[math.ceil(0.9 * len(ordered)) - 1], 2)}
         return out
 
 
@@ -199,8 +207,10 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
         CalibrationError,
     )
     from emobot.perception.board_render import random_position, render_board_scene
+    from emobot.threads import one_blas_thread
 
     cv2.setNumThreads(1)
+    blas_one = one_blas_thread()  # one core, as the daemon reads (OpenBLAS threads spin otherwise)
     bad = [k for k in styles if k not in KING_STYLES] + [c for c in conditions
                                                           if c not in CONDITIONS]
     if bad or not styles or not conditions:
@@ -229,7 +239,7 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
         for k in keys:
             tallies[k].calibrated += 1
         reader = BoardReader(cfg.model_copy(update={"calibration": cal}))
-        for _ in range(frames):
+        for frame in range(frames):
             pieces = random_position(rng)
             scene = render_board_scene(pieces, rng=rng, **render, **_condition(condition, rng))
             c0 = time.process_time()
@@ -255,6 +265,7 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
                 t.clear_confident += clear and reading.confident
                 t.confident_wrong += wrong
                 t.cpu_ms.append(cpu)
+                (t.cpu_ms_later if frame else t.cpu_ms_first).append(cpu)
     elapsed = time.perf_counter() - t_start
 
     def group(prefix: str) -> dict[str, Any]:
@@ -270,6 +281,7 @@ def run(scenes: int = 500, frames: int = 2, seed: int = SEED, *, first: int = 0,
         "conditions": list(conditions),
         "frames_per_scene": frames,
         "opencv": cv2.__version__,
+        "blas_threads": 1 if blas_one else "as the environment sets",
         "python": platform.python_version(),
         "overall": tallies["overall"].result(),
         "per_condition": group("condition"),

@@ -69,8 +69,10 @@ def run(frames: int = 30, fallback_frames: int = 10, repeats: int = 3, seed: int
     from emobot.perception import board as board_mod
     from emobot.perception.board import BoardReader
     from emobot.perception.board_render import random_position, render_board
+    from emobot.threads import one_blas_thread
 
     cv2.setNumThreads(threads)
+    one_blas_thread()  # BLAS on one thread, as the daemon runs it (emobot.runtime.App.run)
     rng = np.random.default_rng(seed)
     reader = BoardReader()
 

@@ -48,6 +48,7 @@ from emobot.plugin import Component, Context, PluginConfig, RunInfo, load, valid
 from emobot.recording.header import ModelFile, RecordingHeader
 from emobot.recording.recorder import Recorder
 from emobot.retry import Backoff, derive_rng
+from emobot.threads import one_blas_thread
 
 _LOGGER = structlog.get_logger("emobot.runtime")
 
@@ -441,6 +442,7 @@ class App:
 
     async def run(self) -> int:
         """Run until stopped; returns the process exit code (0 on a clean stop)."""
+        one_blas_thread()
         loop = asyncio.get_running_loop()
         self.bus.bind_loop(loop)
         self._build()
