@@ -137,6 +137,13 @@ _LOOK_RES_TOL = 0.08
 #: softer than this (as a log) even a man that reads a man at every learned blur is not
 #: confident: the blurs of :data:`LOOK_BLUR` stand for about that much less resolution
 _LOOK_RES_SPAN = 0.24
+#: beyond the king's reference a look loses confidence at this share of the rate beyond the
+#: man's (confidence 0.5 at half the separation beyond, none at a whole): a king's look
+#: scatters along the man->king axis by about a tenth of the separation from frame to frame
+#: (a crown's outline, turned, lit and focused otherwise than on the kings photo's four
+#: kings a side) and lies beyond the king by a quarter or more often enough to take a
+#: frame's confidence; nothing of this set looks more like a man there (see _king_check)
+_LOOK_KING_BEYOND = 0.5
 
 # Luminance weights (BGR order) used when the image is grey.
 _LUMA = np.array([0.114, 0.587, 0.299], dtype=np.float32)
@@ -1303,12 +1310,16 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
         # reference and beyond it, 0 half-way. And how plausible the look is: beyond either
         # reference (a man "more man than the men", a king "more king than the kings") the
         # look is still on its side but is something the calibration did not see (a shadow,
-        # a glare, another blur); it loses confidence with the distance it overshoots as fast
-        # as inside (a quarter of the separation beyond reaches the threshold: at half the
-        # separation, a stacked king under a spot shadow's edge once read as a confident man).
+        # a glare, another blur). Beyond the man it loses confidence with the distance it
+        # overshoots as fast as inside (a quarter of the separation beyond reaches the
+        # threshold: at half the separation, a stacked king under a spot shadow's edge once
+        # read as a confident man). Beyond the king at half that rate (_LOOK_KING_BEYOND):
+        # kings scatter along the axis further than men do (standard deviation about 0.1 of
+        # the separation against 0.06), and a look further from the man than the king is, is
+        # no man; a look that is neither piece lies off the axis (_LOOK_FAR).
         half = np.maximum(sep / 2, 1e-3)
         margin = np.minimum(1.0, np.abs(t - sep / 2) / half)
-        overshoot = np.maximum(0.0, np.maximum(-t, t - sep))
+        overshoot = np.maximum(np.maximum(0.0, -t), _LOOK_KING_BEYOND * np.maximum(0.0, t - sep))
         conf_k = np.clip(np.minimum(margin, 1 - overshoot / half), 0.0, 1.0)
         conf_k[(off_axis > _LOOK_FAR) | (sep < _LOOK_MIN_SEP)] = 0.0
         kingly = t > sep / 2  # (levels, squares)
