@@ -45,15 +45,16 @@ def test_filters_restrict_the_draw(robustness_bench: ModuleType) -> None:
 
 
 def test_every_refused_calibration_can_be_listed(robustness_bench: ModuleType) -> None:
-    # Scenes 11-21 of this seed with stacked kings: 11 and 21 have their kings photos refused
-    # (one king each not read back confidently), the others calibrate (with the strips
-    # anchored, look_anchored; before it, 9 and 11 of 9-11 were).
+    # Scenes 86-89 of this seed with stacked kings: 86 and 89 have their kings photos refused
+    # (one king each not read back confidently), 87 and 88 calibrate (since a look beyond
+    # the king keeps confidence further, _LOOK_KING_BEYOND, scene 11 calibrates, and 21 is
+    # the only refusal of 0-39; with the strips anchored, look_anchored, 9 calibrated).
     bench = robustness_bench
-    listed = bench.run(11, 1, SEED, first=11, styles=("stacked",),
+    listed = bench.run(4, 1, SEED, first=86, styles=("stacked",),
                        max_failures=None)["calibration_failures"]
-    assert [f.split(" ")[1] for f in listed] == ["11", "21"]
+    assert [f.split(" ")[1] for f in listed] == ["86", "89"]
     assert all("not read back confidently" in f for f in listed)
-    assert len(bench.run(11, 1, SEED, first=11, styles=("stacked",),
+    assert len(bench.run(4, 1, SEED, first=86, styles=("stacked",),
                          max_failures=1)["calibration_failures"]) == 1
 
 
