@@ -1370,8 +1370,18 @@ def _king_check(f: _Features, refs: _Refs, s: np.ndarray, is_black: np.ndarray,
     # The scale is the nearer of half the man/king-mark distance and the scale of the
     # classes themselves: a centre far from both a man's top and the king mark (a crown
     # in a colour never calibrated) is nobody's look, even if it is nearer the man.
-    conf_k = np.maximum(0.0, 1 - np.minimum(d_man, d_king)
-                        / np.minimum(tau_k, 2.0 * refs.tau_cls))
+    scale = np.minimum(tau_k, 2.0 * refs.tau_cls)
+    # A blur mixes the mark with the man's colour around it: a centre *between* the two, on
+    # the line through them, is a mark seen soft, and how far along that line decides (1 at
+    # either colour, 0 half-way), as for learned looks. Off the line, and beyond either end,
+    # the distance counts at the classes' scale as before (a crown in another colour, a glare).
+    seg = refs.king[None, :] - body_ref
+    length = np.maximum(np.linalg.norm(seg, axis=1), 1e-6)
+    t = ((inner - body_ref) * seg).sum(axis=1) / length ** 2
+    off = np.linalg.norm(inner - body_ref - t[:, None] * seg, axis=1)
+    beyond = np.maximum(0.0, np.maximum(-t, t - 1.0)) * length
+    margin = np.minimum(1.0, np.abs(t - 0.5) / 0.5)
+    conf_k = np.maximum(0.0, np.minimum(margin, 1 - np.maximum(off, beyond) / scale))
     if f.inner_spread is not None:
         # A patterned centre (an emblem this calibration never saw) is neither a man's
         # plain top nor the plain king mark: not confident, whatever its mean colour.
