@@ -1,7 +1,7 @@
 """Thread pools of the numeric libraries: BLAS on one thread in the daemon's processes.
 
-Only the standard library is imported at the top: the study's workers call this before their
-first step.
+Called by :meth:`emobot.runtime.App.run` (every daemon process, a split run's subjects
+included) and by the board benches; threadpoolctl is imported at the call.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ def one_blas_thread() -> bool:
     busy 2-core machine one top-view map took 7 ms of CPU that way against 0.35 ms on one
     thread, its threads spinning for each other, and the robustness bench's first frame of a
     scene 22 ms against 9.8 ms. A process per core (the simulated subjects of ``emobot run
-    --jobs``, the study's workers) wants one thread each anyway. Left alone where the user
+    --jobs``) wants one thread each anyway. Left alone where the user
     chose a count (one of :data:`BLAS_THREAD_VARIABLES` set); uses threadpoolctl, which finds
     every BLAS loaded (numpy's and scipy's each bundle their own OpenBLAS).
     """

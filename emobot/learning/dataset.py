@@ -480,8 +480,9 @@ def _read_recording(path: Path) -> tuple[list[Transition], dict[str, float]]:
         last_ns = ev.t_ns if last_ns is None else max(last_ns, ev.t_ns)
         if isinstance(ev, Transition):
             transitions.append(ev)
+    log = structlog.get_logger("emobot.learning.dataset")
     for p in rec.problems:
-        structlog.get_logger("emobot.learning.dataset").warning(
+        log.warning(
             "dataset.recording_line_skipped", file=str(path), line=p.line, problem=p.message
         )
     subjects = {t.subject for t in transitions}
